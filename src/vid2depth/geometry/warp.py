@@ -1,0 +1,63 @@
+"""Inverse warping: rebuild a target view by sampling a source image through depth and pose."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from vid2depth.geometry.camera import backproject, invert_intrinsics, project, transform_points
+from vid2depth.geometry.shapes import check_shape
+
+
+def pixels_to_grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Absolute pixel coordinates `(B, H, W, 2)` to `grid_sample`'s `[-1, 1]` grid.
+
+    Pairs with `align_corners=True`: `u = 0` maps to -1 and `u = W - 1` to +1, the centres of the
+    first and last pixels, matching the absolute pixel convention.
+    """
+    scale = pixels.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
+    return pixels * scale - 1.0
+
+
+def principled_mask(pixels: torch.Tensor, in_front: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """1 where every bilinear neighbour that carries weight lies inside the source image.
+
+    Args:
+        pixels: `(B, H, W, 2)` source-image coordinates `(u, v)`.
+        in_front: `(B, H, W)` bool, point in front of the source camera.
+    Returns:
+        `(B, 1, H, W)` float mask in {0, 1}.
+    """
+    u, v = pixels[..., 0], pixels[..., 1]
+    inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & in_front
+    return inside.unsqueeze(1).to(pixels.dtype)
+
+
+def inverse_warp(
+    src_image: torch.Tensor, tgt_depth: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rebuild the target view from the source image.
+
+    Each target pixel is back-projected with its depth, moved into the source frame by
+    `T_src_tgt` and projected with `K`; the source image is sampled there bilinearly.
+
+    Args:
+        src_image: `(B, C, H, W)`.
+        tgt_depth: `(B, 1, H, W)` z-depth of the target view.
+        T_src_tgt: `(B, 4, 4)` maps target-frame points into the source frame.
+        K: `(B, 3, 3)` intrinsics at this resolution (shared by both views).
+    Returns:
+        warped `(B, C, H, W)` and the principled mask `(B, 1, H, W)`; where the mask is 0 the
+        warped value is that of zero padding and carries no meaning.
+    """
+    dims = check_shape(src_image, ("B", "C", "H", "W"), "src_image")
+    check_shape(tgt_depth, ("B", 1, "H", "W"), "tgt_depth", dims)
+    check_shape(T_src_tgt, ("B", 4, 4), "T_src_tgt", dims)
+    check_shape(K, ("B", 3, 3), "K", dims)
+    height, width = dims["H"], dims["W"]
+    points_tgt = backproject(tgt_depth, invert_intrinsics(K))  # (B, H, W, 3)
+    points_src = transform_points(T_src_tgt, points_tgt)
+    pixels, in_front = project(points_src, K)  # (B, H, W, 2), (B, H, W)
+    grid = pixels_to_grid(pixels, height, width)
+    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return warped, principled_mask(pixels, in_front, height, width)
