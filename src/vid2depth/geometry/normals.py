@@ -11,9 +11,8 @@ def estimate_normals(points: torch.Tensor, min_depth: float = 1e-3) -> tuple[tor
     """Unit normals from central differences on the pixel grid.
 
     The normal at pixel `(v, u)` is the cross product of the horizontal difference
-    `P[v, u+1] - P[v, u-1]` and the vertical one `P[v+1, u] - P[v-1, u]`, oriented toward the
-    camera (`n . p < 0`). With x right, y down and z forward that cross product already faces the
-    camera for a surface seen from the front.
+    `P[v, u+1] - P[v, u-1]` and the vertical one `P[v+1, u] - P[v-1, u]`, flipped where needed so
+    that it faces the camera (`n . p < 0`).
 
     Args:
         points: `(B, H, W, 3)` organized cloud in its camera frame.

@@ -121,8 +121,9 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     check_shape(R, ("B", 3, 3), "R")
     trace = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
     cos = ((trace - 1) / 2).clamp(-1.0, 1.0)
-    theta = torch.acos(cos)
     vee = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=-1)
+    # atan2 keeps full precision at both ends, where acos(cos) loses half the digits.
+    theta = torch.atan2(vee.norm(dim=-1) / 2, cos)
     small = theta < _SMALL_ANGLE
     near_pi = theta > math.pi - 1e-3
     # Regular case: w = theta / (2 sin theta) * vee(R - R^T); Taylor near zero.

@@ -9,6 +9,11 @@ from vid2depth.geometry.camera import backproject, invert_intrinsics, project, t
 from vid2depth.geometry.shapes import check_shape
 
 
+MASK_TOLERANCE_PX = 1e-3
+"""Slack at the image border for rounding error: a point that projects to u = -1e-7 is inside.
+Sampling uses border padding, so within this slack the sample equals the border pixel."""
+
+
 def pixels_to_grid(pixels: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Absolute pixel coordinates `(B, H, W, 2)` to `grid_sample`'s `[-1, 1]` grid.
 
@@ -29,7 +34,8 @@ def principled_mask(pixels: torch.Tensor, in_front: torch.Tensor, height: int, w
         `(B, 1, H, W)` float mask in {0, 1}.
     """
     u, v = pixels[..., 0], pixels[..., 1]
-    inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & in_front
+    tol = MASK_TOLERANCE_PX
+    inside = (u >= -tol) & (u <= width - 1 + tol) & (v >= -tol) & (v <= height - 1 + tol) & in_front
     return inside.unsqueeze(1).to(pixels.dtype)
 
 
@@ -48,7 +54,7 @@ def inverse_warp(
         K: `(B, 3, 3)` intrinsics at this resolution (shared by both views).
     Returns:
         warped `(B, C, H, W)` and the principled mask `(B, 1, H, W)`; where the mask is 0 the
-        warped value is that of zero padding and carries no meaning.
+        warped value is that of border padding and carries no meaning.
     """
     dims = check_shape(src_image, ("B", "C", "H", "W"), "src_image")
     check_shape(tgt_depth, ("B", 1, "H", "W"), "tgt_depth", dims)
@@ -59,5 +65,5 @@ def inverse_warp(
     points_src = transform_points(T_src_tgt, points_tgt)
     pixels, in_front = project(points_src, K)  # (B, H, W, 2), (B, H, W)
     grid = pixels_to_grid(pixels, height, width)
-    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return warped, principled_mask(pixels, in_front, height, width)
