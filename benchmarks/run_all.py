@@ -1,0 +1,78 @@
+"""Run every benchmark under benchmarks/ and write one table (`make bench`).
+
+Each `bench_*.py` exposes `main() -> list[dict]`; every row has at least `benchmark`, `metric`,
+`value` and `unit` and may add `notes`. The combined table goes to stdout and to
+`benchmarks/results.md` with the machine it was measured on.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib.util
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def machine_description() -> str:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (
+        f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), {gpu}, Python {platform.python_version()}"
+    )
+
+
+def load(path: Path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = ["| benchmark | metric | value | unit | notes |", "|---|---|---|---|---|"]
+    for row in rows:
+        value = row["value"]
+        shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+        lines.append(f"| {row['benchmark']} | {row['metric']} | {shown} | {row['unit']} | {row.get('notes', '')} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    names = sys.argv[1:] if argv is None else argv
+    paths = sorted(HERE.glob("bench_*.py"))
+    if names:
+        paths = [p for p in paths if any(n in p.stem for n in names)]
+    rows: list[dict] = []
+    for path in paths:
+        print(f"== {path.stem}", flush=True)
+        start = time.perf_counter()
+        rows.extend(load(path).main())
+        print(f"   ({time.perf_counter() - start:.0f} s)", flush=True)
+    machine = machine_description()
+    stamp = datetime.date.today().isoformat()
+    table = format_table(rows)
+    text = f"Measured {stamp} on: {machine}\n\n{table}\n"
+    (HERE / "results.md").write_text(text)
+    print()
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
