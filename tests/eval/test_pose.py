@@ -1,0 +1,140 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vid2depth.eval.pose import (
+    ate_over_snippets,
+    chain_trajectory,
+    format_ate,
+    invert_rigid,
+    pose_vectors_to_matrices,
+    read_kitti_poses,
+    read_tum_trajectory,
+    relative_to_first,
+    snippet_ate,
+    snippet_starts,
+    write_kitti_poses,
+    write_tum_trajectory,
+)
+from vid2depth.geometry.pose import pose_vec_to_mat
+
+
+def random_trajectory(n, seed=0):
+    rng = np.random.default_rng(seed)
+    vectors = np.concatenate([rng.normal(0, 0.5, (n - 1, 3)) + [0, 0, 1], rng.normal(0, 0.05, (n - 1, 3))], 1)
+    world = np.eye(4)
+    world[:3, 3] = [3.0, -1.0, 7.0]
+    return world[None] @ chain_trajectory(vectors)
+
+
+class TestTransforms:
+    def test_vectors_match_geometry_core(self):
+        vec = torch.tensor([[0.1, -0.2, 0.3, 0.4, -0.5, 0.6], [1, 2, 3, -0.1, 0.2, 3.0]], dtype=torch.float64)
+        np.testing.assert_allclose(pose_vectors_to_matrices(vec.numpy()), pose_vec_to_mat(vec).numpy(), atol=1e-12)
+
+    def test_invert(self):
+        T = random_trajectory(5)
+        np.testing.assert_allclose(invert_rigid(T) @ T, np.tile(np.eye(4), (5, 1, 1)), atol=1e-12)
+
+    def test_chain_hand_computed(self):
+        step = np.eye(4)
+        step[:3, 3] = [0, 0, 1]
+        turn = pose_vectors_to_matrices(np.array([[0, 0, 0, 0, math.pi / 2, 0]]))[0]
+        poses = chain_trajectory(np.stack([step, turn, step]))
+        np.testing.assert_allclose(poses[0], np.eye(4))
+        np.testing.assert_allclose(poses[2][:3, 3], [0, 0, 1])
+        # after a 90 degree turn about y, the camera's forward z is the world's +x
+        np.testing.assert_allclose(poses[3][:3, 3], [1, 0, 1], atol=1e-12)
+
+    def test_chain_inverts_relative_motion(self):
+        gt = random_trajectory(6)
+        motions = invert_rigid(gt[:-1]) @ gt[1:]  # T_k_{k+1} = inv(P_k) P_{k+1}
+        np.testing.assert_allclose(chain_trajectory(motions), relative_to_first(gt), atol=1e-10)
+
+    def test_bad_shapes(self):
+        with pytest.raises(ValueError, match="egomotion"):
+            chain_trajectory(np.zeros((3, 3, 3)))
+        with pytest.raises(ValueError, match="non-finite"):
+            chain_trajectory(np.full((2, 4, 4), np.nan))
+
+
+class TestATE:
+    def test_scaled_copy_is_zero(self):
+        gt = np.array([[0, 0, 0], [0.1, 0, 1.0], [0.3, 0.1, 2.2]])
+        m = snippet_ate(gt, gt * 0.02)
+        assert m["ate_sfmlearner"] == pytest.approx(0, abs=1e-12)
+        assert m["ate_rmse"] == pytest.approx(0, abs=1e-12)
+        assert m["scale"] == pytest.approx(50)
+
+    def test_offset_first_frame_aligned(self):
+        gt = np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 2.0]])
+        m = snippet_ate(gt, gt + [5, 5, 5])
+        assert m["ate_sfmlearner"] == pytest.approx(0, abs=1e-12)
+
+    def test_hand_computed(self):
+        gt = np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 2.0]])
+        pred = np.array([[0, 0, 0], [1.0, 0, 0], [0, 0, 2.0]])
+        # scale = sum(gt*pred)/sum(pred^2) = 4 / 5; errors: 0, (0.8, 0, -1), (0, 0, -0.4)
+        sq = 0.64 + 1 + 0.16
+        m = snippet_ate(gt, pred)
+        assert m["scale"] == pytest.approx(0.8)
+        assert m["ate_sfmlearner"] == pytest.approx(math.sqrt(sq) / 3)
+        assert m["ate_rmse"] == pytest.approx(math.sqrt(sq / 3))
+
+    def test_over_snippets_scaled_truth_is_zero(self):
+        gt = random_trajectory(8)
+        starts = snippet_starts(8, 3)
+        snippets = np.stack([relative_to_first(gt[s : s + 3]) for s in starts])
+        snippets[:, :, :3, 3] *= 0.1 * np.arange(1, len(starts) + 1)[:, None, None]  # a scale per snippet
+        r = ate_over_snippets(gt, snippets)
+        assert r["num_snippets"] == 6 and r["seq_length"] == 3
+        assert r["ate_sfmlearner"]["mean"] == pytest.approx(0, abs=1e-10)
+        assert r["ate_rmse"]["std"] == pytest.approx(0, abs=1e-10)
+        assert "paper Table 2" in format_ate({"09": r})
+
+    def test_over_snippets_mean_std(self):
+        gt = random_trajectory(5, seed=3)
+        snippets = np.stack([relative_to_first(gt[s : s + 3]) for s in snippet_starts(5, 3)])
+        snippets[1, 1, :3, 3] += [0.3, 0.0, 0.0]
+        r = ate_over_snippets(gt, snippets)
+        per = [
+            snippet_ate(relative_to_first(gt[s : s + 3])[:, :3, 3], snippets[i, :, :3, 3])["ate_sfmlearner"]
+            for i, s in enumerate(range(3))
+        ]
+        assert per[0] == pytest.approx(0, abs=1e-10) and per[1] > 0
+        assert r["ate_sfmlearner"]["mean"] == pytest.approx(np.mean(per))
+        assert r["ate_sfmlearner"]["std"] == pytest.approx(np.std(per))
+
+    def test_wrong_snippet_count(self):
+        gt = random_trajectory(6)
+        with pytest.raises(ValueError, match="has 4"):
+            ate_over_snippets(gt, np.tile(np.eye(4), (3, 3, 1, 1)))
+        with pytest.raises(ValueError, match="no snippet"):
+            snippet_starts(2, 3)
+
+
+class TestTrajectoryFiles:
+    def test_kitti_round_trip(self, tmp_path):
+        poses = random_trajectory(4)
+        write_kitti_poses(tmp_path / "t.txt", poses)
+        lines = (tmp_path / "t.txt").read_text().splitlines()
+        assert len(lines) == 4 and all(len(line.split()) == 12 for line in lines)
+        np.testing.assert_allclose(read_kitti_poses(tmp_path / "t.txt"), poses, atol=1e-8)
+
+    def test_tum_round_trip(self, tmp_path):
+        poses = random_trajectory(4)
+        write_tum_trajectory(tmp_path / "t.tum", poses, [0.0, 0.1, 0.2, 0.3])
+        first = (tmp_path / "t.tum").read_text().splitlines()[0].split()
+        assert [float(x) for x in first] == pytest.approx([0, 3, -1, 7, 0, 0, 0, 1])  # identity: qw = 1
+        times, back = read_tum_trajectory(tmp_path / "t.tum")
+        np.testing.assert_allclose(times, [0, 0.1, 0.2, 0.3])
+        np.testing.assert_allclose(back, poses, atol=1e-7)
+
+    def test_bad_files(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="missing.txt"):
+            read_kitti_poses(tmp_path / "missing.txt")
+        (tmp_path / "bad.txt").write_text("1 2 3\n")
+        with pytest.raises(ValueError, match="bad.txt:1"):
+            read_kitti_poses(tmp_path / "bad.txt")
