@@ -1,0 +1,15 @@
+"""The two networks: `DepthNet` (one image to four disparities) and `PoseNet` (a frame stack to
+the motions between neighbours)."""
+
+from __future__ import annotations
+
+from vid2depth.config import ModelConfig
+from vid2depth.models.depth_net import DepthNet, disp_to_depth
+from vid2depth.models.pose_net import PoseNet
+
+__all__ = ["DepthNet", "PoseNet", "build_models", "disp_to_depth"]
+
+
+def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
+    """Both networks as the model config describes them, freshly initialised."""
+    return DepthNet(width=cfg.width), PoseNet(num_frames=cfg.num_frames, width=cfg.width)

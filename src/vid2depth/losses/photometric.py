@@ -1,0 +1,83 @@
+"""Photometric losses as per-pixel maps, before any reduction, so masks can be combined outside.
+
+Both compare a warped (reconstructed) view with its target: masked L1 and SSIM dissimilarity.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from vid2depth.geometry.shapes import check_shape
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+"""SSIM stabilisers `(K * L)^2` for images of dynamic range `L = 1`, K1 = 0.01, K2 = 0.03."""
+
+
+def reconstruction_map(
+    warped: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Per-pixel L1 photometric error, averaged over channels and weighted by a validity mask.
+
+    Args:
+        warped: `(B, C, H, W)` reconstruction of the target.
+        target: `(B, C, H, W)`.
+        mask: `(B, 1, H, W)` weights (the principled mask), or None for all ones.
+    Returns:
+        `(B, 1, H, W)`; its plain mean is the release's `mean(|warped - target| * mask)`.
+    """
+    dims = check_shape(warped, ("B", "C", "H", "W"), "warped")
+    check_shape(target, ("B", "C", "H", "W"), "target", dims)
+    error = (warped - target).abs().mean(dim=1, keepdim=True)
+    if mask is None:
+        return error
+    check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
+    return error * mask
+
+
+def pool_mask(mask: torch.Tensor) -> torch.Tensor:
+    """A mask on the grid of `ssim_map`: its 3x3 mean, no padding, `(B, 1, H, W) -> (B, 1, H-2, W-2)`.
+
+    A window that straddles the mask's edge gets a fractional weight (as in the release; a 3x3
+    minimum would drop such windows altogether).
+    """
+    check_shape(mask, ("B", 1, "H", "W"), "mask")
+    return F.avg_pool2d(mask, kernel_size=3, stride=1)
+
+
+def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Structural dissimilarity `clip((1 - SSIM) / 2, 0, 1)` over 3x3 windows, channel-averaged.
+
+    Means, variances and the covariance come from 3x3 mean pooling without padding ("VALID"),
+    with population (biased) statistics, as the release. Computed in at least float32, also
+    under autocast: the variance terms are differences of nearly equal squares, which half
+    precision loses.
+
+    Args:
+        x, y: `(B, C, H, W)` images in `[0, 1]`, `H, W >= 3`.
+        mask: optional `(B, 1, H, W)` validity mask, applied as `pool_mask(mask)`.
+    Returns:
+        `(B, 1, H - 2, W - 2)` in `[0, 1]`, 0 where the windows are identical; the entry
+        `[v, u]` is the window centred on pixel `(v + 1, u + 1)`.
+    """
+    dims = check_shape(x, ("B", "C", "H", "W"), "x")
+    check_shape(y, ("B", "C", "H", "W"), "y", dims)
+    if dims["H"] < 3 or dims["W"] < 3:
+        raise ValueError(f"ssim_map needs images of at least 3x3 pixels, got {dims['H']}x{dims['W']}")
+    if mask is not None:
+        check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
+    dtype = torch.promote_types(torch.promote_types(x.dtype, y.dtype), torch.float32)
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        x, y = x.to(dtype), y.to(dtype)
+        mu_x = F.avg_pool2d(x, 3, 1)
+        mu_y = F.avg_pool2d(y, 3, 1)
+        sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
+        sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
+        sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+        numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+        denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+        dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+        if mask is None:
+            return dissimilarity
+        return dissimilarity * pool_mask(mask.to(dtype))

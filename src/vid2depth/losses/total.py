@@ -1,0 +1,195 @@
+"""The training objective: every term, at every scale, for every adjacent pair in both directions.
+
+    L = sum_s  alpha L_rec^s + omega L_ssim^s + gamma L_sm^s / 2^s + beta L_3D^s / 2^s
+
+(the paper's eq. 6 with the release's reductions). For frames `0 .. N-1` and each adjacent pair
+`(k, k+1)`, frame `k+1` is rebuilt from frame `k` with `T_k_{k+1}` and frame `k` from frame
+`k+1` with its inverse.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from vid2depth.config import LossConfig
+from vid2depth.geometry.camera import backproject, invert_intrinsics, scale_intrinsics
+from vid2depth.geometry.pose import invert_pose, mat_to_pose_vec, pose_vec_to_mat
+from vid2depth.geometry.shapes import check_shape
+from vid2depth.geometry.warp import inverse_warp
+from vid2depth.losses.photometric import reconstruction_map, ssim_map
+from vid2depth.losses.smoothness import smoothness_map
+from vid2depth.models.depth_net import disp_to_depth
+
+TERMS = ("reconstruction", "ssim", "smoothness", "icp")
+
+
+@dataclass(frozen=True)
+class _Pair:
+    """Rebuild frame `target` from frame `source` through `T_src_tgt`."""
+
+    source: int
+    target: int
+    T_src_tgt: torch.Tensor  # (B, 4, 4)
+    egomotion_vec: torch.Tensor  # (B, 6), the pose vector of T_src_tgt
+
+
+def _adjacent_pairs(egomotion: torch.Tensor) -> list[_Pair]:
+    pairs = []
+    for k in range(egomotion.shape[1]):
+        vec = egomotion[:, k]
+        T_k_next = pose_vec_to_mat(vec)
+        # The exact inverse: the release negated the 6-vector instead, which is only a first-order
+        # approximation of the inverse (it ignores that R^-1 t != t and that Euler angles do not
+        # simply negate).
+        T_next_k = invert_pose(T_k_next)
+        pairs.append(_Pair(k, k + 1, T_k_next, vec))
+        pairs.append(_Pair(k + 1, k, T_next_k, mat_to_pose_vec(T_next_k)))
+    return pairs
+
+
+def _check_inputs(
+    images: list[torch.Tensor],
+    disps: list[list[torch.Tensor]],
+    egomotion: torch.Tensor,
+    K: torch.Tensor,
+    num_scales: int,
+) -> dict[str, int]:
+    num_frames = len(images)
+    if num_frames < 2:
+        raise ValueError(f"compute_losses needs at least 2 frames, got {num_frames}")
+    if len(disps) != num_frames:
+        raise ValueError(f"got {num_frames} images but disparities for {len(disps)} frames")
+    dims = check_shape(images[0], ("B", 3, "H", "W"), "images[0]")
+    for i, image in enumerate(images):
+        check_shape(image, ("B", 3, "H", "W"), f"images[{i}]", dims)
+    check_shape(egomotion, ("B", num_frames - 1, 6), "egomotion", dims)
+    check_shape(K, ("B", 3, 3), "K", dims)
+    for i, frame_disps in enumerate(disps):
+        if len(frame_disps) < num_scales:
+            raise ValueError(
+                f"disps[{i}] has {len(frame_disps)} scales, the loss config asks for {num_scales}"
+            )
+    for s in range(num_scales):
+        size = check_shape(disps[0][s], (dims["B"], 1, "h", "w"), f"disps[0][{s}]")
+        for i in range(1, num_frames):
+            check_shape(disps[i][s], (dims["B"], 1, "h", "w"), f"disps[{i}][{s}]", size)
+        if s == 0 and (size["h"], size["w"]) != (dims["H"], dims["W"]):
+            raise ValueError(
+                f"disps[*][0] must be at the image size {dims['H']}x{dims['W']}, "
+                f"got {size['h']}x{size['w']}"
+            )
+    return dims
+
+
+def compute_losses(
+    images: list[torch.Tensor],
+    disps: list[list[torch.Tensor]],
+    egomotion: torch.Tensor,
+    K: torch.Tensor,
+    cfg: LossConfig,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """The weighted training loss and its parts.
+
+    Args:
+        images: N frames `(B, 3, H, W)` in `[0, 1]`, in sequence order, full resolution.
+        disps: per frame, the disparities per scale as `DepthNet` returns them; scale `s` is
+            `(B, 1, h_s, w_s)` with scale 0 at `H x W`. Only the first `cfg.num_scales` are used.
+        egomotion: `(B, N - 1, 6)`; vector `k` is `T_k_{k+1}` (as `PoseNet` returns it).
+        K: `(B, 3, 3)` intrinsics of the full-resolution frames.
+        cfg: weights and switches.
+    Returns:
+        loss: scalar, `sum_t weight_t * terms[t]` over the terms that are on.
+        terms: detached scalars. `reconstruction`, `ssim`, `smoothness`, `icp` are the unweighted
+            sums over scales, pairs (and frames, for smoothness), each already carrying its
+            `1 / 2^s` where the loss has one; terms that are off are 0. Also `icp_transform`,
+            `icp_residual` (when ICP is on), `total` (= loss) and `total/scale{s}`.
+        visuals: detached images at scale 0 for each ordered pair `j <- i`:
+            `warped/{j}_from_{i}` `(B, 3, H, W)` and `mask/{j}_from_{i}` `(B, 1, H, W)`.
+
+    Per scale, images are area-resized to the disparity size and the intrinsics rescaled by the
+    exact pixel-centre rule; reductions are plain means over all pixels, so masked-out pixels
+    count as zero (as the release).
+    """
+    dims = _check_inputs(images, disps, egomotion, K, cfg.num_scales)
+    use_ssim = cfg.use_ssim and cfg.ssim_weight > 0
+    use_smoothness = cfg.smoothness_weight > 0
+    weights = {
+        "reconstruction": cfg.reconstruction_weight,
+        "ssim": cfg.ssim_weight if use_ssim else 0.0,
+        "smoothness": cfg.smoothness_weight,
+        "icp": cfg.icp_weight,
+    }
+    if cfg.use_icp:
+        # Imported here so that 2D-only training works without the ICP module.
+        icp = importlib.import_module("vid2depth.losses.icp")
+
+    pairs = _adjacent_pairs(egomotion)
+    zero = egomotion.new_zeros(())
+    sums = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
+    loss = zero
+    terms: dict[str, torch.Tensor] = {}
+    visuals: dict[str, torch.Tensor] = {}
+    for s in range(cfg.num_scales):
+        height, width = disps[0][s].shape[-2:]
+        # (width / W) equals 1 / 2^s whenever the size divides evenly; otherwise it is the exact
+        # factor of the resize that actually happened.
+        K_s = scale_intrinsics(K, width / dims["W"], height / dims["H"])
+        images_s = [
+            image if s == 0 else F.interpolate(image, size=(height, width), mode="area") for image in images
+        ]
+        depths_s = [disp_to_depth(frame_disps[s]) for frame_disps in disps]
+        scale = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
+
+        if use_smoothness:
+            for frame_disps, image in zip(disps, images_s):
+                smooth_x, smooth_y = smoothness_map(frame_disps[s], image)
+                scale["smoothness"] = scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
+
+        if cfg.use_icp:
+            K_inv_s = invert_intrinsics(K_s)
+            points_s = [backproject(depth, K_inv_s) for depth in depths_s]  # (B, h, w, 3) each
+
+        for pair in pairs:
+            source, target = images_s[pair.source], images_s[pair.target]
+            warped, mask = inverse_warp(source, depths_s[pair.target], pair.T_src_tgt, K_s)
+            if not cfg.use_principled_masks:
+                mask = torch.ones_like(mask)
+            scale["reconstruction"] = scale["reconstruction"] + reconstruction_map(warped, target, mask).mean()
+            if use_ssim:
+                scale["ssim"] = scale["ssim"] + ssim_map(warped, target, mask).mean()
+            if cfg.use_icp:
+                # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
+                # that the warp used, then aligned to Q = cloud of the source frame i.
+                transform_loss, residual_loss = icp.icp_loss(
+                    points_tgt=points_s[pair.target],
+                    egomotion_vec=pair.egomotion_vec,
+                    points_src=points_s[pair.source],
+                    K=K_s,
+                    metric=cfg.icp_metric,
+                    correspondence=cfg.icp_correspondence,
+                    iterations=cfg.icp_iterations,
+                )
+                scale["icp_transform"] = scale["icp_transform"] + transform_loss / 2**s
+                scale["icp_residual"] = scale["icp_residual"] + residual_loss / 2**s
+            if s == 0:
+                key = f"{pair.target}_from_{pair.source}"
+                visuals[f"warped/{key}"] = warped.detach()
+                visuals[f"mask/{key}"] = mask.detach()
+
+        scale["icp"] = scale["icp_transform"] + scale["icp_residual"]
+        scale_loss = sum((weights[name] * scale[name] for name in TERMS), zero)
+        terms[f"total/scale{s}"] = scale_loss.detach()
+        loss = loss + scale_loss
+        sums = {name: sums[name] + scale[name] for name in sums}
+
+    for name in TERMS:
+        terms[name] = sums[name].detach()
+    if cfg.use_icp:
+        terms["icp_transform"] = sums["icp_transform"].detach()
+        terms["icp_residual"] = sums["icp_residual"].detach()
+    terms["total"] = loss.detach()
+    return loss, terms, visuals

@@ -1,0 +1,56 @@
+"""The few building blocks both towers share: conv + batch norm + ReLU, width scaling, init.
+
+Batch norm follows the release's slim defaults where they matter (epsilon 1e-3, no conv bias
+before a normaliser) but uses PyTorch's running-average momentum of 0.1: slim's decay of 0.999
+needs thousands of steps before the running statistics mean anything, and the release sidestepped
+that by running batch norm in training mode at test time, which this project does not do.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+BATCH_NORM_EPS = 1e-3
+BATCH_NORM_MOMENTUM = 0.1
+
+
+def scaled_channels(channels: int, width: float) -> int:
+    """Channels of a layer under a width multiplier; never fewer than one."""
+    if not width > 0:
+        raise ValueError(f"width multiplier must be > 0, got {width}")
+    return max(1, int(round(channels * width)))
+
+
+def conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int, stride: int) -> nn.Sequential:
+    """A "SAME"-padded conv: with odd kernels the output size is `ceil(input / stride)`."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False),
+        nn.BatchNorm2d(out_channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM),
+        nn.ReLU(inplace=True),
+    )
+
+
+def upconv_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
+    """3x3 transposed conv with stride 2 that exactly doubles height and width (TF "SAME")."""
+    return nn.Sequential(
+        nn.ConvTranspose2d(
+            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False
+        ),
+        nn.BatchNorm2d(out_channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM),
+        nn.ReLU(inplace=True),
+    )
+
+
+def init_weights(module: nn.Module) -> None:
+    """Glorot-uniform conv weights and zero biases, the slim defaults the release trained with."""
+    for layer in module.modules():
+        if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
+            nn.init.xavier_uniform_(layer.weight)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
+
+
+def normalize_image(image: torch.Tensor) -> torch.Tensor:
+    """Images in `[0, 1]` to the `[-1, 1]` the networks see."""
+    return image * 2.0 - 1.0
