@@ -1,0 +1,199 @@
+"""Running the trained networks: depth for images, ego-motion for frame sequences.
+
+Frames are RGB uint8 arrays `(H, W, 3)` of any size; they are resized to the size the model was
+trained at (the checkpoint's ``data.height x data.width``) before the networks see them.
+Depth is the network's, up to an unknown global scale (monocular training).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import av
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch import nn
+from tqdm import tqdm
+
+from vid2depth.eval.pose import chain_trajectory, pose_vectors_to_matrices, snippet_starts
+from vid2depth.models import disp_to_depth
+
+IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp")
+VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+DEFAULT_BATCH_SIZE = 8
+
+
+def select_device(device: str | torch.device | None = None) -> torch.device:
+    """The given device, or CUDA when available, else the CPU."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """An image file as RGB uint8 `(H, W, 3)`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image {path} does not exist")
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image.convert("RGB"))
+    except OSError as error:
+        raise ValueError(f"{path}: not a readable image ({error})") from None
+
+
+def read_video(path: str | Path) -> tuple[list[np.ndarray], float]:
+    """All frames of a video as RGB uint8 `(H, W, 3)`, and its frame rate."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"video {path} does not exist")
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            fps = float(stream.average_rate) if stream.average_rate else 10.0
+            frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+    except (av.FFmpegError, IndexError) as error:
+        raise ValueError(f"{path}: not a readable video ({error})") from None
+    if not frames:
+        raise ValueError(f"{path}: the video has no frames")
+    return frames, fps
+
+
+def load_frames(path: str | Path) -> tuple[list[np.ndarray], list[str], float | None]:
+    """Frames from an image file, a folder of images (sorted by name) or a video file.
+
+    Returns:
+        (frames, names, fps) where names are file stems (``frame_000123`` for video) and fps is
+        None unless the input is a video.
+    """
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise ValueError(f"{path}: the folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+        frames = [read_image(p) for p in files]
+        shapes = {f.shape for f in frames}
+        if len(shapes) != 1:
+            raise ValueError(f"{path}: the images differ in size: {sorted(shapes)}")
+        return frames, [p.stem for p in files], None
+    if not path.exists():
+        raise FileNotFoundError(f"input {path} does not exist")
+    suffix = path.suffix.lower()
+    if suffix in VIDEO_SUFFIXES:
+        frames, fps = read_video(path)
+        return frames, [f"frame_{i:06d}" for i in range(len(frames))], fps
+    if suffix in IMAGE_SUFFIXES:
+        return [read_image(path)], [path.stem], None
+    raise ValueError(
+        f"{path}: unknown input type {suffix!r}; give an image ({', '.join(IMAGE_SUFFIXES)}), "
+        f"a folder of images or a video ({', '.join(VIDEO_SUFFIXES)})"
+    )
+
+
+def images_to_tensor(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> torch.Tensor:
+    """RGB uint8 images `(N, H, W, 3)` -> float `(N, 3, height, width)` in [0, 1].
+
+    Antialiased bilinear resizing with half-pixel centres (the pixel-centre rule of
+    docs/conventions.md), so downscaling a large frame does not alias.
+    """
+    batch = np.stack([np.asarray(im) for im in images]) if not isinstance(images, np.ndarray) else images
+    if batch.ndim != 4 or batch.shape[-1] != 3:
+        raise ValueError(f"images must have shape (N, H, W, 3), got {batch.shape}")
+    tensor = torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float() / 255.0
+    if tensor.shape[-2:] != (height, width):
+        tensor = F.interpolate(tensor, size=(height, width), mode="bilinear", align_corners=False, antialias=True)
+    return tensor.clamp_(0.0, 1.0)
+
+
+@torch.no_grad()
+def predict_depth(
+    depth_net: nn.Module,
+    images: Sequence[np.ndarray] | np.ndarray,
+    height: int,
+    width: int,
+    device: str | torch.device | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: bool = False,
+) -> np.ndarray:
+    """Depth `(N, height, width)` float32 for RGB uint8 images `(N, H, W, 3)`, at the model's size."""
+    device = select_device(device)
+    depth_net.eval()
+    out = []
+    for start in tqdm(range(0, len(images), batch_size), desc="depth", disable=not progress):
+        batch = images_to_tensor(images[start : start + batch_size], height, width).to(device)
+        disp = depth_net(batch)[0]  # (B, 1, height, width), the full-resolution head
+        out.append(disp_to_depth(disp)[:, 0].float().cpu().numpy())
+    if not out:
+        raise ValueError("no images to predict depth for")
+    return np.concatenate(out)
+
+
+@torch.no_grad()
+def predict_snippet_motions(
+    pose_net: nn.Module,
+    frames: Sequence[np.ndarray] | np.ndarray,
+    starts: Sequence[int],
+    seq_length: int,
+    height: int,
+    width: int,
+    device: str | torch.device | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: bool = False,
+) -> np.ndarray:
+    """Ego-motion of the snippets ``frames[s : s + seq_length]`` for each start s.
+
+    Returns:
+        `(S, seq_length - 1, 4, 4)` float64; entry ``[i, k]`` is ``T_k_{k+1}`` inside snippet i.
+    """
+    device = select_device(device)
+    pose_net.eval()
+    # Each frame is resized once, not once per snippet it appears in.
+    resized = torch.cat(
+        [images_to_tensor(frames[i : i + 64], height, width) for i in range(0, len(frames), 64)]
+    )  # (N, 3, height, width)
+    out = []
+    for begin in tqdm(range(0, len(starts), batch_size), desc="ego-motion", disable=not progress):
+        chunk = starts[begin : begin + batch_size]
+        stacks = torch.stack([resized[s : s + seq_length].reshape(-1, height, width) for s in chunk])
+        vectors = pose_net(stacks.to(device)).double().cpu().numpy()  # (B, L-1, 6)
+        out.append(pose_vectors_to_matrices(vectors.reshape(-1, 6)).reshape(len(chunk), seq_length - 1, 4, 4))
+    return np.concatenate(out)
+
+
+def snippet_poses(motions: np.ndarray) -> np.ndarray:
+    """`(S, L-1, 4, 4)` motions -> `(S, L, 4, 4)` poses relative to each snippet's first frame."""
+    return np.stack([chain_trajectory(m) for m in motions])
+
+
+def predict_trajectory(
+    pose_net: nn.Module,
+    frames: Sequence[np.ndarray] | np.ndarray,
+    seq_length: int,
+    height: int,
+    width: int,
+    device: str | torch.device | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: bool = False,
+) -> np.ndarray:
+    """The camera trajectory ``T_0_k`` `(N, 4, 4)` of a frame sequence, up to scale.
+
+    The sequence is covered by snippets of `seq_length` frames that share their end frames
+    (starts 0, L-1, 2(L-1), ...); a last snippet ending at the final frame supplies the motions
+    the regular ones do not reach. Each motion ``T_k_{k+1}`` is used once, then chained.
+    """
+    num_frames = len(frames)
+    snippet_starts(num_frames, seq_length)  # raises for too short a sequence
+    step = seq_length - 1
+    starts = list(range(0, num_frames - seq_length + 1, step))
+    if starts[-1] + seq_length < num_frames:
+        starts.append(num_frames - seq_length)
+    motions_per_snippet = predict_snippet_motions(
+        pose_net, frames, starts, seq_length, height, width, device, batch_size, progress
+    )
+    motions = np.empty((num_frames - 1, 4, 4))
+    for start, snippet in zip(starts, motions_per_snippet):
+        motions[start : start + step] = snippet
+    return chain_trajectory(motions)
