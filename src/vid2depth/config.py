@@ -6,7 +6,15 @@ the whole tree is validated once when built and saved into every checkpoint.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
 
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
@@ -69,3 +77,278 @@ class LossConfig:
     @property
     def use_icp(self) -> bool:
         return self.icp_weight > 0
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    root: str = ""
+    """Folder of the prepared training format (train.txt, val.txt, examples); set by `--data`."""
+    height: int = 128
+    """Height of one frame in pixels; stored images must have exactly this height."""
+    width: int = 416
+    """Width of one frame in pixels; stored images must be `num_frames * width` wide."""
+    num_frames: int = 3
+    """Frames per example; must equal `model.num_frames`."""
+    train_split: str = "train"
+    """Split list used for training (`ROOT/<train_split>.txt`)."""
+    val_split: str = "val"
+    """Split list used for validation each epoch (`ROOT/<val_split>.txt`)."""
+    augment: bool = True
+    """Apply the release's augmentations to training examples (never to validation)."""
+    gamma_range: tuple[float, float] = (0.8, 1.2)
+    """Random gamma `image ** g`, g uniform in this range."""
+    brightness_range: tuple[float, float] = (0.5, 2.0)
+    """Random brightness factor, uniform in this range."""
+    color_range: tuple[float, float] = (0.8, 1.2)
+    """Random per-channel colour factor, each of R, G, B uniform in this range."""
+    scale_range: tuple[float, float] = (1.0, 1.15)
+    """Random zoom per axis, uniform in this range, then a random crop back to height x width."""
+    num_workers: int = 2
+    """DataLoader worker processes (0 reads in the training process)."""
+
+    def __post_init__(self) -> None:
+        if self.height < 1 or self.width < 1:
+            raise ValueError(f"data.height and data.width must be >= 1, got {self.height}x{self.width}")
+        if self.num_frames < 2:
+            raise ValueError(f"data.num_frames must be >= 2, got {self.num_frames}")
+        if not self.train_split or not self.val_split:
+            raise ValueError("data.train_split and data.val_split must be non-empty")
+        for name in ("gamma_range", "brightness_range", "color_range", "scale_range"):
+            low, high = getattr(self, name)
+            if not 0 < low <= high:
+                raise ValueError(f"data.{name} must be (low, high) with 0 < low <= high, got {(low, high)}")
+        if self.scale_range[0] < 1:
+            raise ValueError(
+                f"data.scale_range must start at >= 1 so that the zoomed image covers the crop, "
+                f"got {self.scale_range}"
+            )
+        if self.num_workers < 0:
+            raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    lr: float = 2e-4
+    """Adam learning rate (the release's 0.0002)."""
+    beta1: float = 0.9
+    """Adam beta1."""
+    beta2: float = 0.999
+    """Adam beta2 (the TF and torch default; the release did not set it)."""
+    weight_decay: float = 0.0
+    """L2 penalty added by Adam. 0 by default because the release, although it attached a 0.05 L2
+    regularizer to its conv layers, never added the regularization losses to the total loss it
+    optimized, so its effective weight decay was zero."""
+    batch_size: int = 4
+    """Examples per step."""
+    epochs: int = 20
+    """Passes over the training split (the paper trains about 20)."""
+    max_steps: int | None = None
+    """Stop after this many optimizer steps in total (None: run all epochs)."""
+    time_budget_s: float | None = None
+    """Stop, validate and checkpoint once one call of `train` has run this many seconds."""
+    seed: int = 0
+    """Seeds weight initialization, the data order and the augmentations."""
+    device: str = "auto"
+    """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
+    deterministic: bool = False
+    """Deterministic kernels, so that a resumed run matches an uninterrupted one bit for bit."""
+    grad_clip_norm: float | None = None
+    """Clip the global gradient norm to this value (None: no clipping, as in the release)."""
+    log_every: int = 10
+    """Write scalar losses to TensorBoard and train_log.jsonl every this many steps."""
+    image_log_every: int = 500
+    """Write depth, warped-frame and mask images to TensorBoard every this many steps (0: never)."""
+    checkpoint_every: int = 1000
+    """Also write `last.pt` every this many steps (one is always written after each epoch)."""
+    keep_step_checkpoints: bool = False
+    """Also keep a copy of each periodic checkpoint as `step_XXXXXXX.pt`."""
+    max_nonfinite_steps: int = 5
+    """Stop when this many steps in a row had a non-finite loss or gradient (each one is skipped)."""
+    val_min_depth: float = 1e-3
+    """Validation depth metrics: ground truth below this is ignored (metres)."""
+    val_max_depth: float = 80.0
+    """Validation depth metrics: ground truth above this is ignored and predictions are capped."""
+
+    def __post_init__(self) -> None:
+        for name in ("lr", "batch_size", "epochs", "log_every", "checkpoint_every", "max_nonfinite_steps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"train.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("beta1", "beta2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be in [0, 1), got {getattr(self, name)}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"train.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"train.max_steps must be >= 1 or None, got {self.max_steps}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"train.time_budget_s must be > 0 or None, got {self.time_budget_s}")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            raise ValueError(f"train.grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
+        if self.image_log_every < 0:
+            raise ValueError(f"train.image_log_every must be >= 0, got {self.image_log_every}")
+        if not (self.device in DEVICES or re.fullmatch(r"cuda:\d+", self.device)):
+            raise ValueError(f"train.device must be one of {DEVICES} or 'cuda:N', got {self.device!r}")
+        if not 0 < self.val_min_depth < self.val_max_depth:
+            raise ValueError(
+                f"train.val_min_depth and val_max_depth must satisfy 0 < min < max, "
+                f"got {self.val_min_depth}, {self.val_max_depth}"
+            )
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole tree; build it with `Config(...)`, `Config.from_dict` or `load_config`."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        for name, group in (("data", DataConfig), ("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
+            if not isinstance(getattr(self, name), group):
+                raise ValueError(f"Config.{name} must be a {group.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.data.num_frames != self.model.num_frames:
+            raise ValueError(
+                f"data.num_frames ({self.data.num_frames}) must equal model.num_frames ({self.model.num_frames})"
+            )
+        # Each loss scale s needs the frame size divisible by 2^s, so that every pyramid level
+        # has integer size and the intrinsics pyramid matches it exactly.
+        factor = 2 ** (self.loss.num_scales - 1)
+        if self.data.height % factor or self.data.width % factor:
+            raise ValueError(
+                f"data.height x data.width ({self.data.height}x{self.data.width}) must be divisible by "
+                f"2^(loss.num_scales - 1) = {factor}"
+            )
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict of builtin types (tuples become lists), safe for YAML and checkpoints."""
+        return {name: _group_to_dict(getattr(self, name)) for name in GROUPS}
+
+    @classmethod
+    def from_dict(cls, tree: Mapping[str, Any]) -> Config:
+        """Build and validate from a nested mapping; missing fields take their defaults.
+
+        Raises:
+            ValueError: on an unknown group or field (naming it) or a value of the wrong type.
+        """
+        if not isinstance(tree, Mapping):
+            raise ValueError(f"config must be a mapping of groups, got {type(tree).__name__}")
+        unknown = sorted(set(tree) - set(GROUPS))
+        if unknown:
+            raise ValueError(f"unknown config group(s) {unknown}; known: {list(GROUPS)}")
+        groups = {}
+        for name, group_cls in GROUPS.items():
+            values = tree.get(name) or {}
+            if not isinstance(values, Mapping):
+                raise ValueError(f"config group {name!r} must be a mapping, got {type(values).__name__}")
+            groups[name] = _group_from_dict(group_cls, name, values)
+        return cls(**groups)
+
+    def with_overrides(self, overrides: Sequence[str]) -> Config:
+        """A new validated config with dotted overrides applied, e.g. ``["train.lr=1e-4"]``.
+
+        Values are parsed as YAML scalars (``1e-4``, ``true``, ``null``, ``[0.9, 1.1]``) and then
+        checked against the field's type.
+        """
+        tree = self.to_dict()
+        for item in overrides:
+            key, sep, text = item.partition("=")
+            parts = key.strip().split(".")
+            if not sep or len(parts) != 2 or not all(parts):
+                raise ValueError(f"override {item!r} must look like GROUP.FIELD=VALUE, e.g. train.lr=1e-4")
+            group, name = parts
+            if group not in GROUPS:
+                raise ValueError(f"override {item!r}: unknown group {group!r}; known: {list(GROUPS)}")
+            if name not in {f.name for f in fields(GROUPS[group])}:
+                raise ValueError(f"override {item!r}: unknown field {group}.{name}")
+            try:
+                tree[group][name] = yaml.safe_load(text)
+            except yaml.YAMLError as error:
+                raise ValueError(f"override {item!r}: value is not valid YAML ({error})") from None
+        return Config.from_dict(tree)
+
+
+GROUPS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "loss": LossConfig, "train": TrainConfig}
+
+
+def _group_to_dict(group: Any) -> dict[str, Any]:
+    return {f.name: list(v) if isinstance(v := getattr(group, f.name), tuple) else v for f in fields(group)}
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Check `value` against a field's type hint, allowing int -> float and list -> tuple."""
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        options = typing.get_args(hint)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in (o for o in options if o is not type(None)):
+            try:
+                return _coerce(value, option, where)
+            except ValueError as error:
+                errors.append(str(error))
+        raise ValueError(errors[0])
+    if origin is tuple:
+        items = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)) or len(value) != len(items):
+            raise ValueError(f"{where} must be a list of {len(items)} values, got {value!r}")
+        return tuple(_coerce(v, h, f"{where}[{i}]") for i, (v, h) in enumerate(zip(value, items)))
+    # bool is a subclass of int in Python; a flag given where a number belongs is a mistake.
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        # PyYAML reads exponent-only numbers such as 1e-4 (no dot) as strings.
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    else:
+        raise TypeError(f"{where}: unsupported config type {hint!r}")
+    raise ValueError(f"{where} must be {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+def _group_from_dict(group_cls: type, name: str, values: Mapping[str, Any]) -> Any:
+    hints = typing.get_type_hints(group_cls)
+    known = {f.name for f in fields(group_cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown field(s) in config group {name!r}: {unknown}")
+    kwargs = {key: _coerce(value, hints[key], f"{name}.{key}") for key, value in values.items()}
+    return group_cls(**kwargs)
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Defaults, then the YAML file at `path` (if given), then dotted `overrides`."""
+    config = Config()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: config file not found")
+        try:
+            tree = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as error:
+            raise ValueError(f"{path}: not valid YAML ({error})") from None
+        try:
+            config = Config.from_dict(tree or {})
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
+    return config.with_overrides(overrides)
+
+
+def config_to_yaml(config: Config) -> str:
+    return yaml.safe_dump(config.to_dict(), sort_keys=False)

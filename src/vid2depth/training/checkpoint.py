@@ -1,0 +1,152 @@
+"""Checkpoints: atomic writes, safe loads, and models rebuilt from the checkpoint alone.
+
+A checkpoint is a plain dict of tensors and builtin types, so that it loads with
+`torch.load(weights_only=True)` (which never runs code from the file). It holds the config as
+a plain dict, so `load_models` needs nothing but the path. A content digest over every entry
+is stored with it: a file that was truncated, corrupted or edited is refused with a message
+naming it, instead of loading wrong weights quietly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import torch
+from torch import nn
+
+from vid2depth.config import Config
+from vid2depth.models import build_models
+
+FORMAT_VERSION = 1
+"""Bumped when the layout of the checkpoint dict changes incompatibly."""
+DIGEST_KEY = "digest"
+REQUIRED_KEYS = ("format_version", "config", "depth_net", "pose_net")
+
+
+def _update_digest(hasher: Any, obj: Any) -> None:
+    """Feed `obj` (nested dicts, lists, tuples, tensors, builtins) into `hasher`, unambiguously."""
+    if isinstance(obj, torch.Tensor):
+        tensor = obj.detach().to("cpu").contiguous()
+        hasher.update(f"T{tensor.dtype}{tuple(tensor.shape)}|".encode())
+        # Raw bytes of any dtype, bfloat16 included, through a uint8 view.
+        hasher.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, Mapping):
+        hasher.update(f"D{len(obj)}|".encode())
+        for key in sorted(obj, key=repr):
+            _update_digest(hasher, key)
+            _update_digest(hasher, obj[key])
+    elif isinstance(obj, (list, tuple)):
+        hasher.update(f"{'L' if isinstance(obj, list) else 'U'}{len(obj)}|".encode())
+        for item in obj:
+            _update_digest(hasher, item)
+    elif obj is None or isinstance(obj, (bool, int, float, str, bytes, torch.dtype, torch.Size)):
+        hasher.update(f"{type(obj).__name__}:{obj!r}|".encode())
+    else:
+        raise TypeError(f"checkpoint entries must be tensors or builtin types, got {type(obj).__name__}")
+
+
+def state_digest(state: Mapping[str, Any]) -> str:
+    """BLAKE2b digest of every entry of `state` except the digest itself."""
+    hasher = hashlib.blake2b(digest_size=32)
+    _update_digest(hasher, {k: v for k, v in state.items() if k != DIGEST_KEY})
+    return hasher.hexdigest()
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> None:
+    """Write through `write(handle)` to a temporary file in the same folder, flush and fsync it,
+    rename it over `path`, then fsync the folder so that the rename itself is durable."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
+    """Write `state` to `path` atomically: a temporary file in the same folder, flushed and
+    fsynced, then renamed over `path` (so a crash leaves either the old file or the new one).
+
+    Args:
+        state: tensors and builtin types only (so it loads with `weights_only=True`); it must
+            hold at least `REQUIRED_KEYS`. `format_version` and `digest` are added here.
+    """
+    path = Path(path)
+    payload = {**state, "format_version": FORMAT_VERSION}
+    missing = [k for k in REQUIRED_KEYS if k not in payload]
+    if missing:
+        raise ValueError(f"checkpoint state for {path} lacks {missing}")
+    payload[DIGEST_KEY] = state_digest(payload)
+    atomic_write(path, lambda handle: torch.save(payload, handle))
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
+    """Load and verify a checkpoint written by `save_checkpoint`.
+
+    Raises:
+        FileNotFoundError: when `path` does not exist.
+        ValueError: naming `path`, when the file is truncated, corrupt, not a vid2depth
+            checkpoint, holds anything but tensors and builtin types, or fails its digest.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # zip, pickle and unpickler-allowlist errors all mean: refuse
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"{path}: not a readable checkpoint (truncated, corrupt or unsafe): {reason}") from None
+    if not isinstance(state, dict) or DIGEST_KEY not in state or any(k not in state for k in REQUIRED_KEYS):
+        raise ValueError(f"{path}: not a vid2depth checkpoint (missing entries)")
+    if state["format_version"] != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: checkpoint format {state['format_version']} is not supported (this version reads {FORMAT_VERSION})"
+        )
+    if state_digest(state) != state[DIGEST_KEY]:
+        raise ValueError(f"{path}: checkpoint content does not match its digest (corrupted or edited)")
+    return state
+
+
+def load_models(
+    path: str | Path, device: str | torch.device | None = None
+) -> tuple[nn.Module, nn.Module, Config]:
+    """Rebuild both networks from a checkpoint alone, in eval mode.
+
+    Args:
+        device: where to put the models; None picks CUDA when available, else the CPU.
+    Returns:
+        `(depth_net, pose_net, config)`.
+    """
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    state = load_checkpoint(path, map_location="cpu")
+    try:
+        config = Config.from_dict(state["config"])
+    except ValueError as error:
+        raise ValueError(f"{path}: the stored config is invalid: {error}") from None
+    depth_net, pose_net = build_models(config.model)
+    try:
+        depth_net.load_state_dict(state["depth_net"])
+        pose_net.load_state_dict(state["pose_net"])
+    except RuntimeError as error:
+        raise ValueError(f"{path}: weights do not fit the stored model config: {error}") from None
+    depth_net.to(device).eval()
+    pose_net.to(device).eval()
+    return depth_net, pose_net, config

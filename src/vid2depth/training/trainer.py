@@ -1,0 +1,628 @@
+"""The training loop: `train(config, out_dir, resume)`.
+
+Run folder layout:
+
+    RUN/config.yaml            the validated config of the run
+    RUN/checkpoints/last.pt    written every `train.checkpoint_every` steps, after each epoch,
+                               at the end and on SIGTERM
+    RUN/checkpoints/best.pt    the checkpoint with the best validation metric so far
+    RUN/checkpoints/step_XXXXXXX.pt   copies of periodic checkpoints (`train.keep_step_checkpoints`)
+    RUN/tensorboard/           scalars (each loss term) and images (depth, warped frames, masks)
+    RUN/metrics.jsonl          one line per validation
+    RUN/train_log.jsonl        one line per logged step, and one per skipped step
+
+A "step" is one batch taken from the data, including batches skipped for a non-finite loss or
+gradient, so the step number alone fixes the position in the data order. The data order is a
+pure function of (seed, epoch), augmentations of (seed, epoch, index), and a checkpoint holds
+the model, optimizer, step and RNG states, so a resumed run continues exactly where the
+checkpoint was written. Side effects (logging, validation, checkpoints) sit behind one
+predicate (`DistInfo.is_main`) and the model and loss are evaluated in one function
+(`forward_losses`), so DistributedDataParallel can later be added by wrapping.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from vid2depth.config import Config, LossConfig, config_to_yaml
+from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, make_loader, raise_batch_errors
+from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
+from vid2depth.losses.total import compute_losses
+from vid2depth.models import build_models, disp_to_depth
+from vid2depth.training.checkpoint import atomic_write, load_checkpoint, save_checkpoint
+from vid2depth.training.distributed import DistInfo, device_for, env_dist_info
+
+RESUME_MAY_CHANGE = frozenset(
+    {
+        "data.root",
+        "data.num_workers",
+        "train.epochs",
+        "train.max_steps",
+        "train.time_budget_s",
+        "train.device",
+        "train.log_every",
+        "train.image_log_every",
+        "train.checkpoint_every",
+        "train.keep_step_checkpoints",
+        "train.max_nonfinite_steps",
+    }
+)
+"""Fields a resumed run may change: where the data lies, how long to run, how much to log.
+Everything else would make the resumed run a different experiment."""
+
+
+class TrainingDiverged(RuntimeError):
+    """Too many steps in a row had a non-finite loss or gradient."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a call of `train` did."""
+
+    run_dir: Path
+    step: int
+    """Steps done in total (this call and any before it)."""
+    stop_reason: str
+    """"finished" (all epochs), "max_steps", "time_budget" or "sigterm"."""
+    last_checkpoint: Path
+    best_checkpoint: Path | None
+    best_metric: str | None
+    """Name of the validation value that picks the best checkpoint ("abs_rel" or "loss")."""
+    best_value: float | None
+    val_metrics: dict[str, float] = field(default_factory=dict)
+    """The latest validation (empty if none ran in this call)."""
+
+
+@dataclass
+class _Progress:
+    """The mutable part of a run that a checkpoint saves besides weights and optimizer."""
+
+    step: int = 0
+    best_value: float | None = None
+    nonfinite_streak: int = 0
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """One optimizer step, or the reason it was skipped."""
+
+    loss: float
+    terms: dict[str, float]
+    visuals: dict[str, torch.Tensor]
+    disp: torch.Tensor | None
+    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
+    grad_norm: float
+    skipped: str | None = None
+    """None, "loss" or "gradient": what was non-finite."""
+
+
+def forward_losses(
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    config: Config,
+    loss_config: LossConfig | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
+    """Both networks and the loss on one batch.
+
+    Args:
+        images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
+        loss_config: overrides `config.loss` (validation turns ICP off).
+    Returns:
+        `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
+    """
+    batch, frames, _, height, width = images.shape
+    # All frames of all examples go through the depth net as one batch of B * N images.
+    flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
+    per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
+    disps = [[d[:, i] for d in per_scale] for i in range(frames)]
+    # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
+    egomotion = pose_net(images.reshape(batch, frames * 3, height, width))
+    loss, terms, visuals = compute_losses(
+        [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
+    )
+    return loss, terms, visuals, disps
+
+
+def _buffers(*modules: nn.Module) -> list[torch.Tensor]:
+    return [b for m in modules for b in m.buffers()]
+
+
+def train_step(
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    config: Config,
+) -> StepOutcome:
+    """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched."""
+    # Batch norm updates its running statistics in the forward pass, before the loss is known.
+    saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
+    optimizer.zero_grad(set_to_none=True)
+    loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config)
+    scalars = {name: float(value) for name, value in terms.items()}
+    disp = disps[0][0].detach()
+    skipped = None
+    grad_norm = float("nan")
+    if not torch.isfinite(loss):
+        skipped = "loss"
+    else:
+        loss.backward()
+        params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        grads = [p.grad for p in params]
+        total_norm = torch.nn.utils.get_total_norm(grads)
+        grad_norm = float(total_norm)
+        if not math.isfinite(grad_norm):
+            skipped = "gradient"
+        else:
+            if config.train.grad_clip_norm is not None:
+                torch.nn.utils.clip_grads_with_norm_(params, config.train.grad_clip_norm, total_norm)
+            optimizer.step()
+    if skipped is not None:
+        optimizer.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            for buffer, saved in zip(_buffers(depth_net, pose_net), saved_buffers):
+                buffer.copy_(saved)
+    return StepOutcome(float(loss.detach()), scalars, visuals, disp, grad_norm, skipped)
+
+
+@torch.no_grad()
+def validate(
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    dataset: ExampleDataset,
+    config: Config,
+    device: torch.device,
+) -> dict[str, float]:
+    """Photometric loss (without the 3D term) over a split, and median-scaled depth metrics
+    against ground truth (every frame of every example) where the split has it.
+
+    Returns:
+        ``loss``, ``loss/<term>`` and, with ground truth, the metrics of
+        `vid2depth.eval.metrics.average_metrics` (``abs_rel``, ``rmse``, ...).
+    """
+    was_training = depth_net.training
+    depth_net.eval()
+    pose_net.eval()
+    loss_config = dataclasses.replace(config.loss, icp_weight=0.0)
+    sampler = EpochBatchSampler(len(dataset), config.train.batch_size, config.train.seed, shuffle=False, drop_last=False)
+    loader = make_loader(dataset, sampler, config.data.num_workers, pin_memory=device.type == "cuda")
+    sums: dict[str, float] = {}
+    count = 0
+    per_image: list[dict[str, float] | None] = []
+    try:
+        for batch in loader:
+            raise_batch_errors(batch)
+            images = batch["images"].to(device, non_blocking=True)
+            K = batch["K"].to(device, non_blocking=True)
+            loss, terms, _, disps = forward_losses(depth_net, pose_net, images, K, config, loss_config)
+            size = images.shape[0]
+            count += size
+            for name, value in {"loss": loss, **{f"loss/{k}": v for k, v in terms.items()}}.items():
+                sums[name] = sums.get(name, 0.0) + float(value) * size
+            if "depth" in batch:
+                gt = batch["depth"].numpy()  # (B, N, 1, H, W)
+                for frame, frame_disps in enumerate(disps):
+                    pred = disp_to_depth(frame_disps[0]).cpu().numpy()  # (B, 1, H, W)
+                    for b in range(size):
+                        per_image.append(
+                            compute_depth_metrics(
+                                gt[b, frame, 0],
+                                pred[b, 0],
+                                config.train.val_min_depth,
+                                config.train.val_max_depth,
+                                median_scaling=True,
+                                crop=None,
+                            )
+                        )
+    finally:
+        depth_net.train(was_training)
+        pose_net.train(was_training)
+    metrics = {name: value / count for name, value in sums.items()}
+    if per_image:
+        metrics.update(average_metrics(per_image))
+    return metrics
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """Where a run writes its files."""
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def last(self) -> Path:
+        return self.checkpoints / "last.pt"
+
+    @property
+    def best(self) -> Path:
+        return self.checkpoints / "best.pt"
+
+    def step_checkpoint(self, step: int) -> Path:
+        return self.checkpoints / f"step_{step:07d}.pt"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tensorboard"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.jsonl"
+
+    @property
+    def train_log(self) -> Path:
+        return self.root / "train_log.jsonl"
+
+
+def _config_differences(a: Config, b: Config) -> list[str]:
+    tree_a, tree_b = a.to_dict(), b.to_dict()
+    return [
+        f"{group}.{name}"
+        for group in tree_a
+        for name in tree_a[group]
+        if tree_a[group][name] != tree_b[group][name]
+    ]
+
+
+def _rng_state() -> dict[str, Any]:
+    """Every global RNG as tensors and builtin types (so the checkpoint loads with weights_only)."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {
+            "name": np_state[0],
+            "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {"version": py_version, "internal": list(py_internal), "gauss": py_gauss},
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
+
+
+def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a") as handle:
+        handle.write(json.dumps(record) + "\n")
+
+
+def _truncate_jsonl(path: Path, step: int) -> None:
+    """Drop the records after `step`: a resumed run writes them again."""
+    if not path.is_file():
+        return
+    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    text = "".join(line + "\n" for line in kept)
+    atomic_write(path, lambda handle: handle.write(text.encode()))
+
+
+@contextmanager
+def _deterministic(enabled: bool) -> Iterator[None]:
+    """Deterministic kernels for the duration of a run, restoring the global flags afterwards."""
+    previous = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.backends.cudnn.deterministic,
+        torch.backends.cudnn.benchmark,
+    )
+    if enabled:
+        # cuBLAS needs a fixed workspace to be deterministic; it reads this when it starts.
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous[0])
+        torch.backends.cudnn.deterministic = previous[1]
+        torch.backends.cudnn.benchmark = previous[2]
+
+
+@contextmanager
+def _sigterm_flag() -> Iterator[threading.Event]:
+    """An event set by SIGTERM while the block runs (handlers can only be set from the main thread)."""
+    event = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield event
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: event.set())
+    try:
+        yield event
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
+    disp = outcome.disp[0]  # (1, H, W), first example, first frame
+    writer.add_image("depth/disp_frame0", (disp - disp.min()) / (disp.max() - disp.min() + 1e-12), step)
+    for name, visual in outcome.visuals.items():
+        writer.add_image(name, visual[0].clamp(0.0, 1.0), step)
+
+
+class _Run:
+    """The state of one call of `train`; `train` below is its only user."""
+
+    def __init__(self, config: Config, out_dir: Path, resume: bool, info: DistInfo) -> None:
+        self.paths = RunPaths(out_dir)
+        self.info = info
+        self.device = device_for(info, config.train.device)
+        state = None
+        if resume:
+            state = load_checkpoint(self.paths.last, map_location="cpu")
+            saved = Config.from_dict(state["config"])
+            changed = [name for name in _config_differences(saved, config) if name not in RESUME_MAY_CHANGE]
+            if changed:
+                raise ValueError(
+                    f"{self.paths.last}: cannot resume with a different {', '.join(changed)} "
+                    f"(a resumed run may change only {', '.join(sorted(RESUME_MAY_CHANGE))})"
+                )
+        elif self.paths.last.exists():
+            raise ValueError(
+                f"{out_dir} already holds a run ({self.paths.last}); pass --resume to continue it "
+                f"or choose another --out"
+            )
+        self.config = config
+        train_cfg = config.train
+
+        self.train_set = ExampleDataset(
+            config.data, config.data.train_split, augment=config.data.augment, seed=train_cfg.seed, load_depth=False
+        )
+        self.val_set = ExampleDataset(config.data, config.data.val_split, augment=False, seed=train_cfg.seed)
+        if len(self.train_set) < train_cfg.batch_size:
+            raise ValueError(
+                f"{config.data.root}: the {config.data.train_split} split has {len(self.train_set)} examples, "
+                f"fewer than train.batch_size={train_cfg.batch_size}"
+            )
+        self.sampler = EpochBatchSampler(
+            len(self.train_set), train_cfg.batch_size, train_cfg.seed, shuffle=True, drop_last=True
+        )
+        self.steps_per_epoch = len(self.sampler)
+        self.total_steps = train_cfg.epochs * self.steps_per_epoch
+        if train_cfg.max_steps is not None:
+            self.total_steps = min(self.total_steps, train_cfg.max_steps)
+
+        torch.manual_seed(train_cfg.seed)
+        self.depth_net, self.pose_net = build_models(config.model)
+        self.depth_net.to(self.device).train()
+        self.pose_net.to(self.device).train()
+        self.optimizer = torch.optim.Adam(
+            [*self.depth_net.parameters(), *self.pose_net.parameters()],
+            lr=train_cfg.lr,
+            betas=(train_cfg.beta1, train_cfg.beta2),
+            weight_decay=train_cfg.weight_decay,
+        )
+        self.progress = _Progress()
+        if state is not None:
+            if state["steps_per_epoch"] != self.steps_per_epoch:
+                raise ValueError(
+                    f"{self.paths.last}: the run had {state['steps_per_epoch']} steps per epoch, the data now "
+                    f"gives {self.steps_per_epoch}; the {config.data.train_split} split changed since"
+                )
+            self.depth_net.load_state_dict(state["depth_net"])
+            self.pose_net.load_state_dict(state["pose_net"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.progress = _Progress(state["step"], state["best_value"], state["nonfinite_streak"])
+            _set_rng_state(state["rng"])
+        self.best_metric = "abs_rel" if self.val_set.has_depth else "loss"
+        self.writer = None
+        if info.is_main:
+            self._open_outputs(resumed=state is not None)
+
+    def _open_outputs(self, resumed: bool) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.paths.checkpoints.mkdir(parents=True, exist_ok=True)
+        text = config_to_yaml(self.config)
+        atomic_write(self.paths.config, lambda handle: handle.write(text.encode()))
+        if resumed:
+            for path in (self.paths.metrics, self.paths.train_log):
+                _truncate_jsonl(path, self.progress.step)
+        self.writer = SummaryWriter(str(self.paths.tensorboard), purge_step=self.progress.step if resumed else None)
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "config": self.config.to_dict(),
+            "depth_net": self.depth_net.state_dict(),
+            "pose_net": self.pose_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.progress.step,
+            "epoch": self.progress.step // self.steps_per_epoch,
+            "steps_per_epoch": self.steps_per_epoch,
+            "best_value": self.progress.best_value,
+            "best_metric": self.best_metric,
+            "nonfinite_streak": self.progress.nonfinite_streak,
+            "rng": _rng_state(),
+        }
+
+    def save(self, best: bool = False) -> None:
+        if not self.info.is_main:
+            return
+        state = self.state()
+        save_checkpoint(self.paths.last, state)
+        if best:
+            save_checkpoint(self.paths.best, state)
+
+    def validate_and_record(self) -> dict[str, float]:
+        """Validate, append to metrics.jsonl, and write best.pt (and last.pt) when it improved."""
+        metrics = validate(self.depth_net, self.pose_net, self.val_set, self.config, self.device)
+        value = metrics.get(self.best_metric, float("nan"))
+        improved = math.isfinite(value) and (self.progress.best_value is None or value < self.progress.best_value)
+        if improved:
+            self.progress.best_value = value
+        step = self.progress.step
+        _append_jsonl(
+            self.paths.metrics,
+            {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric, "is_best": improved},
+        )
+        for name, metric in metrics.items():
+            self.writer.add_scalar(f"val/{name}", metric, step)
+        self.save(best=improved)
+        return metrics
+
+    def record_step(self, outcome: StepOutcome, names: list[str], examples_per_s: float | None) -> None:
+        step = self.progress.step
+        if outcome.skipped is not None:
+            record = {"step": step, "skipped": outcome.skipped, "loss": outcome.loss, "names": names}
+            _append_jsonl(self.paths.train_log, record)
+            tqdm.write(f"step {step}: non-finite {outcome.skipped}, step skipped; examples: {', '.join(names)}")
+            return
+        if step % self.config.train.log_every == 0:
+            record = {"step": step, "loss": outcome.loss, "grad_norm": outcome.grad_norm, **outcome.terms}
+            if examples_per_s is not None:
+                record["examples_per_s"] = examples_per_s
+                self.writer.add_scalar("train/examples_per_s", examples_per_s, step)
+            _append_jsonl(self.paths.train_log, record)
+            self.writer.add_scalar("train/loss", outcome.loss, step)
+            self.writer.add_scalar("train/grad_norm", outcome.grad_norm, step)
+            for name, value in outcome.terms.items():
+                self.writer.add_scalar(f"train/{name}", value, step)
+        every = self.config.train.image_log_every
+        if every and step % every == 0:
+            _log_images(self.writer, outcome, step)
+
+
+def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainResult:
+    """Train both networks on `config.data.root`, writing the run into `out_dir`.
+
+    Args:
+        resume: continue from `out_dir/checkpoints/last.pt` (model, optimizer, step, RNG states
+            and data order); the config may differ only in `RESUME_MAY_CHANGE`.
+
+    Raises:
+        ValueError / FormatError: bad config, bad data (naming the file), or a run folder that
+            already holds a run when `resume` is False.
+        FileNotFoundError: nothing to resume from, or no data folder.
+        TrainingDiverged: `train.max_nonfinite_steps` steps in a row were non-finite.
+    """
+    info = env_dist_info()
+    if info.enabled:
+        raise ValueError(
+            f"distributed training (WORLD_SIZE={info.world_size}) is not supported yet; run one process"
+        )
+    started = time.monotonic()
+    with _deterministic(config.train.deterministic), _sigterm_flag() as sigterm:
+        run = _Run(config, Path(out_dir), resume, info)
+        try:
+            return _loop(run, sigterm, started)
+        finally:
+            if run.writer is not None:
+                run.writer.close()
+
+
+def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
+    cfg = run.config.train
+    progress = run.progress
+    first_step = progress.step
+    val_metrics: dict[str, float] = {}
+    validated_at = -1
+
+    def stop_reason() -> str | None:
+        if sigterm.is_set():
+            return "sigterm"
+        if cfg.max_steps is not None and progress.step >= cfg.max_steps:
+            return "max_steps"
+        if progress.step >= cfg.epochs * run.steps_per_epoch:
+            return "finished"
+        if cfg.time_budget_s is not None and time.monotonic() - started >= cfg.time_budget_s:
+            return "time_budget"
+        return None
+
+    stop = stop_reason()
+    bar = tqdm(total=run.total_steps, initial=progress.step, unit="step", disable=not run.info.is_main, dynamic_ncols=True)
+    window_start, window_examples = time.monotonic(), 0
+    try:
+        while stop is None:
+            epoch, start_batch = divmod(progress.step, run.steps_per_epoch)
+            run.train_set.set_epoch(epoch)
+            run.sampler.set_epoch(epoch, start_batch)
+            for batch in make_loader(run.train_set, run.sampler, run.config.data.num_workers, run.device.type == "cuda"):
+                raise_batch_errors(batch)
+                images = batch["images"].to(run.device, non_blocking=True)
+                K = batch["K"].to(run.device, non_blocking=True)
+                outcome = train_step(run.depth_net, run.pose_net, run.optimizer, images, K, run.config)
+                progress.step += 1
+                bar.update(1)
+                window_examples += images.shape[0]
+                examples_per_s = None
+                if progress.step % cfg.log_every == 0:
+                    now = time.monotonic()
+                    examples_per_s = window_examples / max(now - window_start, 1e-9)
+                    window_start, window_examples = now, 0
+                    bar.set_postfix(loss=f"{outcome.loss:.4f}", ex_s=f"{examples_per_s:.1f}")
+                if run.info.is_main:
+                    run.record_step(outcome, list(batch["name"]), examples_per_s)
+                if outcome.skipped is None:
+                    progress.nonfinite_streak = 0
+                else:
+                    progress.nonfinite_streak += 1
+                    if progress.nonfinite_streak >= cfg.max_nonfinite_steps:
+                        raise TrainingDiverged(
+                            f"stopped at step {progress.step}: {progress.nonfinite_streak} steps in a row had a "
+                            f"non-finite {outcome.skipped} (last examples: {', '.join(batch['name'])}); "
+                            f"see {run.paths.train_log}. Try a lower train.lr or set train.grad_clip_norm"
+                        )
+                if run.info.is_main:
+                    if progress.step % run.steps_per_epoch == 0:
+                        val_metrics = run.validate_and_record()
+                        validated_at = progress.step
+                    elif progress.step % cfg.checkpoint_every == 0:
+                        run.save()
+                    if cfg.keep_step_checkpoints and progress.step % cfg.checkpoint_every == 0:
+                        save_checkpoint(run.paths.step_checkpoint(progress.step), run.state())
+                stop = stop_reason()
+                if stop is not None:
+                    break
+    finally:
+        bar.close()
+    if run.info.is_main and progress.step > first_step:
+        if stop == "sigterm":
+            run.save()
+        elif validated_at != progress.step:
+            val_metrics = run.validate_and_record()
+    return TrainResult(
+        run_dir=run.paths.root,
+        step=progress.step,
+        stop_reason=stop,
+        last_checkpoint=run.paths.last,
+        best_checkpoint=run.paths.best if run.paths.best.is_file() else None,
+        best_metric=run.best_metric,
+        best_value=progress.best_value,
+        val_metrics=val_metrics,
+    )
