@@ -1,0 +1,116 @@
+import pytest
+import torch
+import torch.nn.functional as F
+from skimage.metrics import structural_similarity
+
+from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, pool_mask, reconstruction_map, ssim_map
+
+
+def _smooth_noise(*shape, seed=0, dtype=torch.float32):
+    generator = torch.Generator().manual_seed(seed)
+    noise = torch.rand(*shape, generator=generator, dtype=torch.float64)
+    return F.avg_pool2d(F.pad(noise, (1, 1, 1, 1), mode="replicate"), 3, 1).to(dtype)
+
+
+class TestReconstructionMap:
+    def test_hand_computed(self):
+        warped = torch.zeros(1, 2, 1, 3)
+        target = torch.tensor([[[[0.2, -0.4, 1.0]], [[0.6, 0.4, 0.0]]]])
+        expected = torch.tensor([[[[0.4, 0.4, 0.5]]]])
+        torch.testing.assert_close(reconstruction_map(warped, target), expected)
+        mask = torch.tensor([[[[1.0, 0.0, 1.0]]]])
+        torch.testing.assert_close(reconstruction_map(warped, target, mask), expected * mask)
+
+    @pytest.mark.parametrize("batch", [1, 3])
+    def test_shape_and_no_mask_equals_all_ones(self, batch):
+        a, b = torch.rand(batch, 3, 5, 7), torch.rand(batch, 3, 5, 7)
+        out = reconstruction_map(a, b)
+        assert out.shape == (batch, 1, 5, 7)
+        torch.testing.assert_close(out, reconstruction_map(a, b, torch.ones(batch, 1, 5, 7)))
+        assert torch.equal(reconstruction_map(a, a), torch.zeros(batch, 1, 5, 7))
+
+    def test_gradcheck(self):
+        a = torch.rand(2, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+        b = torch.rand(2, 3, 4, 5, dtype=torch.float64)
+        mask = (torch.rand(2, 1, 4, 5) > 0.3).double()
+        assert torch.autograd.gradcheck(lambda x: reconstruction_map(x, b, mask), (a,))
+
+    def test_bad_shapes_raise(self):
+        with pytest.raises(ValueError, match="target"):
+            reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
+        with pytest.raises(ValueError, match="mask"):
+            reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 4), torch.ones(1, 3, 4, 4))
+
+
+class TestSsimMap:
+    def test_identical_images_give_zero(self):
+        x = torch.rand(2, 3, 9, 11)
+        out = ssim_map(x, x)
+        assert out.shape == (2, 1, 7, 9)
+        torch.testing.assert_close(out, torch.zeros_like(out), atol=1e-6, rtol=0)
+
+    def test_hand_computed_constant_windows(self):
+        # Constant windows: variances vanish, SSIM reduces to its luminance part.
+        a, b = 0.2, 0.6
+        x = torch.full((1, 1, 3, 3), a, dtype=torch.float64)
+        y = torch.full((1, 1, 3, 3), b, dtype=torch.float64)
+        ssim = (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1)
+        expected = torch.full((1, 1, 1, 1), (1 - ssim) / 2, dtype=torch.float64)
+        torch.testing.assert_close(ssim_map(x, y), expected)
+
+    def test_opposite_patterns_are_dissimilar_and_bounded(self):
+        x = torch.rand(1, 3, 8, 8)
+        out = ssim_map(x, 1 - x)
+        assert out.min() >= 0 and out.max() <= 1
+        assert out.mean() > 0.3
+
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_agrees_with_scikit_image_uniform_3x3_window(self, seed):
+        x = _smooth_noise(3, 12, 17, seed=seed, dtype=torch.float64)
+        y = (x + 0.2 * _smooth_noise(3, 12, 17, seed=seed + 10, dtype=torch.float64)).clamp(0, 1)
+        _, ssim_full = structural_similarity(
+            x.numpy(), y.numpy(), win_size=3, gaussian_weights=False, use_sample_covariance=False,
+            data_range=1.0, K1=0.01, K2=0.03, channel_axis=0, full=True,
+        )
+        # scikit-image pads by reflection; its interior is exactly the "VALID" map.
+        interior = torch.from_numpy(ssim_full[:, 1:-1, 1:-1])
+        expected = ((1 - interior) / 2).clamp(0, 1).mean(dim=0)[None, None]
+        torch.testing.assert_close(ssim_map(x[None], y[None]), expected, atol=1e-10, rtol=0)
+
+    def test_mask_weight_is_the_3x3_mean_of_the_mask(self):
+        x, y = torch.rand(2, 3, 6, 7), torch.rand(2, 3, 6, 7)
+        mask = (torch.rand(2, 1, 6, 7) > 0.5).float()
+        torch.testing.assert_close(ssim_map(x, y, mask), ssim_map(x, y) * pool_mask(mask))
+
+    def test_pool_mask_hand_computed(self):
+        mask = torch.ones(1, 1, 3, 4)
+        mask[0, 0, 1, 1] = 0.0
+        torch.testing.assert_close(pool_mask(mask), torch.tensor([[[[8 / 9, 8 / 9]]]]))
+
+    def test_float32_under_autocast_and_half_inputs(self):
+        x = _smooth_noise(1, 3, 16, 16, seed=3)
+        y = (x + 0.01).clamp(0, 1)
+        reference = ssim_map(x.double(), y.double())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = ssim_map(x.bfloat16(), y.bfloat16())
+        assert out.dtype == torch.float32
+        # Half-precision variances of nearly equal images would be mostly rounding noise; inputs
+        # rounded to bfloat16 then computed in float32 stay close to the float64 answer.
+        assert (out.double() - reference).abs().max() < 0.02
+        assert ssim_map(x.half(), y.half()).dtype == torch.float32
+        assert ssim_map(x.double(), y.double()).dtype == torch.float64
+
+    def test_gradcheck(self):
+        x = _smooth_noise(1, 2, 5, 6, seed=4, dtype=torch.float64).requires_grad_()
+        y = _smooth_noise(1, 2, 5, 6, seed=5, dtype=torch.float64)
+        mask = torch.ones(1, 1, 5, 6, dtype=torch.float64)
+        mask[..., 0, 0] = 0
+        assert torch.autograd.gradcheck(lambda a: ssim_map(a, y, mask), (x,))
+
+    def test_bad_inputs_raise(self):
+        with pytest.raises(ValueError, match="3x3"):
+            ssim_map(torch.rand(1, 3, 2, 8), torch.rand(1, 3, 2, 8))
+        with pytest.raises(ValueError, match="y"):
+            ssim_map(torch.rand(1, 3, 5, 8), torch.rand(1, 1, 5, 8))
+        with pytest.raises(ValueError, match="mask"):
+            ssim_map(torch.rand(1, 3, 5, 8), torch.rand(1, 3, 5, 8), torch.ones(1, 1, 3, 6))

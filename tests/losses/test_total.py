@@ -1,0 +1,319 @@
+import sys
+from dataclasses import replace
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import vid2depth.losses
+from vid2depth.config import LossConfig
+from vid2depth.geometry.pose import invert_pose, pose_vec_to_mat
+from vid2depth.geometry.warp import inverse_warp
+from vid2depth.losses.photometric import SSIM_C1
+from vid2depth.losses.total import compute_losses
+
+CFG_2D = LossConfig(icp_weight=0.0)
+B, H, W = 2, 32, 96
+
+
+def _disps(depth, num_frames=3, num_scales=4):
+    """Per frame, per scale: constant disparity 1 / depth."""
+    return [
+        [torch.full((B, 1, H // 2**s, W // 2**s), 1.0 / depth) for s in range(num_scales)]
+        for _ in range(num_frames)
+    ]
+
+
+def _sliding_scene(num_frames=3, shift_px=8, depth=4.0, focal=80.0, seed=0):
+    """A textured fronto-parallel plane seen by a camera moving right.
+
+    Camera k+1 sits `tx = shift_px * depth / focal` to the right of camera k, so
+    `image_{k+1}(u) = image_k(u + shift_px)`: every frame is a window of one wide texture. A shift
+    of 8 pixels stays a whole number of pixels at every scale down to 1/8, where the area-resized
+    windows are again exact windows of the area-resized texture.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    noise = torch.rand(B, 3, H, W + (num_frames - 1) * shift_px, generator=generator)
+    texture = F.avg_pool2d(F.pad(noise, (1, 1, 1, 1), mode="replicate"), 3, 1)
+    images = [texture[..., k * shift_px : k * shift_px + W] for k in range(num_frames)]
+    K = torch.tensor([[focal, 0.0, (W - 1) / 2], [0.0, focal, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    egomotion = torch.zeros(B, num_frames - 1, 6)
+    egomotion[..., 0] = shift_px * depth / focal
+    return images, _disps(depth, num_frames), egomotion, K.expand(B, 3, 3)
+
+
+def _weighted_sum(terms, cfg):
+    ssim_weight = cfg.ssim_weight if cfg.use_ssim else 0.0
+    return (
+        cfg.reconstruction_weight * terms["reconstruction"]
+        + ssim_weight * terms["ssim"]
+        + cfg.smoothness_weight * terms["smoothness"]
+        + cfg.icp_weight * terms["icp"]
+    )
+
+
+class TestSyntheticScene:
+    def test_true_depth_and_pose_reconstruct_the_frames(self):
+        images, disps, egomotion, K = _sliding_scene()
+        loss, terms, visuals = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert terms["reconstruction"] < 1e-4
+        assert terms["smoothness"] == 0
+        mask = visuals["mask/1_from_0"]
+        assert 0 < mask.mean() < 1  # the strip that left the view is masked out
+        inside = mask.expand_as(images[1]).bool()
+        torch.testing.assert_close(visuals["warped/1_from_0"][inside], images[1][inside], atol=1e-4, rtol=0)
+
+    @pytest.mark.parametrize(
+        "perturb",
+        [
+            lambda d, e: (_disps(6.0), e),  # depth 1.5 times too far
+            lambda d, e: (_disps(2.5), e),  # too near
+            lambda d, e: (d, -e),  # motion the wrong way round
+            lambda d, e: (d, e + torch.tensor([0.0, 0.0, 0.0, 0.0, 0.02, 0.0])),  # spurious yaw
+            lambda d, e: (d, e + torch.tensor([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])),  # spurious forward motion
+        ],
+    )
+    def test_perturbed_depth_or_pose_costs_more(self, perturb):
+        images, disps, egomotion, K = _sliding_scene()
+        true_loss, true_terms, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        bad_disps, bad_egomotion = perturb(disps, egomotion)
+        bad_loss, bad_terms, _ = compute_losses(images, bad_disps, bad_egomotion, K, CFG_2D)
+        assert bad_terms["reconstruction"] > 100 * true_terms["reconstruction"]
+        assert bad_terms["ssim"] > 5 * true_terms["ssim"]
+        assert bad_loss > 10 * true_loss
+
+    def test_backward_pairs_use_the_exact_inverse(self, monkeypatch):
+        # With rotation and translation together, the negated vector the release used is not
+        # the inverse; frame k must be rebuilt from frame k+1 with inverse(T_k_{k+1}) itself.
+        import vid2depth.losses.total as total
+
+        seen = []
+
+        def recording_warp(src_image, tgt_depth, T_src_tgt, K):
+            seen.append(T_src_tgt)
+            return inverse_warp(src_image, tgt_depth, T_src_tgt, K)
+
+        monkeypatch.setattr(total, "inverse_warp", recording_warp)
+        images, disps, _, K = _sliding_scene(num_frames=2)
+        egomotion = torch.tensor([0.3, -0.1, 0.2, 0.05, -0.08, 0.1]).expand(B, 1, 6).clone()
+        _, _, visuals = compute_losses(images, [f[:1] for f in disps], egomotion, K, replace(CFG_2D, num_scales=1))
+        assert set(visuals) == {"warped/1_from_0", "mask/1_from_0", "warped/0_from_1", "mask/0_from_1"}
+        T = pose_vec_to_mat(egomotion[:, 0])
+        assert len(seen) == 2
+        torch.testing.assert_close(seen[0], T)
+        torch.testing.assert_close(seen[1], invert_pose(T))
+        assert not torch.allclose(seen[1], pose_vec_to_mat(-egomotion[:, 0]), atol=1e-3)
+
+
+class TestReductions:
+    def test_hand_computed_with_constant_frames_and_no_motion(self):
+        # Zero motion warps each frame onto itself, every mask is 1: per scale and ordered pair the
+        # reconstruction is |a - b| and the SSIM dissimilarity its luminance-only value.
+        values = [0.2, 0.5, 0.6]
+        images = [torch.full((B, 3, H, W), v, dtype=torch.float64) for v in values]
+        disps = [[d.double() for d in frame] for frame in _disps(3.0)]
+        egomotion = torch.zeros(B, 2, 6, dtype=torch.float64)
+        K = torch.tensor([[50.0, 0, 47.5], [0, 50.0, 15.5], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+        loss, terms, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+
+        def dissimilarity(a, b):
+            return (1 - (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1)) / 2
+
+        adjacent = list(zip(values, values[1:]))
+        reconstruction = 4 * sum(2 * abs(a - b) for a, b in adjacent)  # 4 scales, 2 directions
+        ssim = 4 * sum(2 * dissimilarity(a, b) for a, b in adjacent)
+        assert terms["reconstruction"].item() == pytest.approx(reconstruction, rel=1e-6)
+        assert terms["ssim"].item() == pytest.approx(ssim, rel=1e-6)
+        assert terms["smoothness"] == 0 and terms["icp"] == 0
+        assert loss.item() == pytest.approx(0.85 * reconstruction + 0.15 * ssim, rel=1e-6)
+
+    def test_smoothness_sums_frames_and_halves_per_scale(self):
+        images, _, egomotion, K = _sliding_scene(num_frames=2)
+        # Disparity ramps of slope 1 per pixel (at every scale), flat images: each frame's
+        # smoothness at scale s is mean|d_x| = 1 plus mean|d_y| = 0, then weighted 1 / 2^s.
+        flat = [torch.full_like(image, 0.5) for image in images]
+        ramps = [
+            [torch.arange(W // 2**s, dtype=torch.float32).expand(B, 1, H // 2**s, W // 2**s) + 1 for s in range(4)]
+            for _ in range(2)
+        ]
+        _, terms, _ = compute_losses(flat, ramps, egomotion, K, CFG_2D)
+        assert terms["smoothness"].item() == pytest.approx(2 * (1 + 1 / 2 + 1 / 4 + 1 / 8))
+
+    def test_loss_is_the_weighted_sum_of_terms_and_of_scales(self):
+        images, disps, egomotion, K = _sliding_scene()
+        disps = [[d * (1 + 0.2 * torch.rand_like(d)) for d in frame] for frame in disps]
+        cfg = replace(CFG_2D, reconstruction_weight=0.7, ssim_weight=0.3, smoothness_weight=0.2)
+        loss, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+        assert terms["smoothness"] > 0
+        torch.testing.assert_close(loss.detach(), _weighted_sum(terms, cfg))
+        torch.testing.assert_close(sum(terms[f"total/scale{s}"] for s in range(4)), terms["total"])
+        assert all(not t.requires_grad for t in terms.values())
+
+    def test_num_scales_limits_the_pyramid(self):
+        images, disps, egomotion, K = _sliding_scene()
+        one_scale = [frame[:1] for frame in disps]
+        _, terms, _ = compute_losses(images, one_scale, egomotion, K, replace(CFG_2D, num_scales=1))
+        assert "total/scale1" not in terms
+        _, all_terms, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        torch.testing.assert_close(terms["total"], all_terms["total/scale0"])
+
+
+class TestSwitches:
+    def test_no_ssim(self):
+        images, disps, egomotion, K = _sliding_scene()
+        disps = [[d * 1.3 for d in frame] for frame in disps]
+        for cfg in (replace(CFG_2D, use_ssim=False), replace(CFG_2D, ssim_weight=0.0)):
+            loss, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+            assert terms["ssim"] == 0
+            torch.testing.assert_close(loss.detach(), 0.85 * terms["reconstruction"] + 0.05 * terms["smoothness"])
+
+    def test_no_principled_masks_counts_every_pixel(self):
+        images, disps, egomotion, K = _sliding_scene()
+        _, masked, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        _, unmasked, visuals = compute_losses(images, disps, egomotion, K, replace(CFG_2D, use_principled_masks=False))
+        assert all(visuals[key].all() for key in visuals if key.startswith("mask/"))
+        # The strip that left the view is now compared with border padding.
+        assert unmasked["reconstruction"] > 100 * masked["reconstruction"]
+
+    def test_no_smoothness(self):
+        images, _, egomotion, K = _sliding_scene()
+        noisy = [[torch.rand(B, 1, H // 2**s, W // 2**s) + 0.1 for s in range(4)] for _ in range(3)]
+        loss, terms, _ = compute_losses(images, noisy, egomotion, K, replace(CFG_2D, smoothness_weight=0.0))
+        assert terms["smoothness"] == 0
+        torch.testing.assert_close(loss.detach(), 0.85 * terms["reconstruction"] + 0.15 * terms["ssim"])
+
+
+class _FakeIcp:
+    """Stands in for vid2depth.losses.icp: records the calls, returns fixed losses."""
+
+    def __init__(self):
+        self.calls = []
+
+    def icp_loss(self, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations):
+        self.calls.append(dict(points_tgt=points_tgt, egomotion_vec=egomotion_vec, points_src=points_src,
+                               K=K, metric=metric, correspondence=correspondence, iterations=iterations))
+        transform = egomotion_vec.abs().sum() * 0 + 1.0
+        return transform, points_tgt.sum() * 0 + 2.0
+
+
+class TestIcpPlumbing:
+    @pytest.fixture
+    def fake_icp(self, monkeypatch):
+        fake = _FakeIcp()
+        monkeypatch.setitem(sys.modules, "vid2depth.losses.icp", fake)
+        monkeypatch.setattr(vid2depth.losses, "icp", fake, raising=False)
+        return fake
+
+    def test_every_scale_and_ordered_pair_calls_icp_with_the_release_roles(self, fake_icp):
+        images, _, egomotion, K = _sliding_scene()
+        egomotion[..., 3:] = torch.tensor([0.01, -0.02, 0.03])
+        depths = [2.0, 3.0, 4.0]
+        disps = [[torch.full((B, 1, H // 2**s, W // 2**s), 1 / z) for s in range(4)] for z in depths]
+        cfg = LossConfig(icp_weight=0.1, icp_metric="point_to_point", icp_correspondence="nearest", icp_iterations=3)
+        loss, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+
+        assert len(fake_icp.calls) == 4 * 4  # scales x ordered pairs
+        assert {(c["metric"], c["correspondence"], c["iterations"]) for c in fake_icp.calls} == {
+            ("point_to_point", "nearest", 3)
+        }
+        forward, backward = fake_icp.calls[0], fake_icp.calls[1]  # frame 1 from 0, frame 0 from 1
+        # points_tgt is the cloud of the frame being rebuilt, points_src that of the source frame.
+        assert forward["points_tgt"][..., 2].unique().tolist() == [3.0]
+        assert forward["points_src"][..., 2].unique().tolist() == [2.0]
+        assert backward["points_tgt"][..., 2].unique().tolist() == [2.0]
+        assert forward["points_tgt"].shape == (B, H, W, 3)
+        assert fake_icp.calls[-1]["points_tgt"].shape == (B, H // 8, W // 8, 3)
+        torch.testing.assert_close(forward["egomotion_vec"], egomotion[:, 0])
+        torch.testing.assert_close(
+            pose_vec_to_mat(backward["egomotion_vec"]), invert_pose(pose_vec_to_mat(egomotion[:, 0]))
+        )
+        torch.testing.assert_close(forward["K"][:, 0, 0], K[:, 0, 0])
+        torch.testing.assert_close(fake_icp.calls[-1]["K"][:, 0, 0], K[:, 0, 0] / 8)
+
+        icp = 4 * 3 * (1 + 1 / 2 + 1 / 4 + 1 / 8)  # 4 pairs, transform 1 + residual 2, per scale
+        assert terms["icp"].item() == pytest.approx(icp)
+        assert terms["icp_transform"].item() == pytest.approx(icp / 3)
+        assert terms["icp_residual"].item() == pytest.approx(2 * icp / 3)
+        torch.testing.assert_close(loss.detach(), _weighted_sum(terms, cfg))
+
+    def test_icp_is_not_imported_when_off(self, monkeypatch):
+        monkeypatch.setitem(sys.modules, "vid2depth.losses.icp", None)  # importing it would fail
+        images, disps, egomotion, K = _sliding_scene()
+        compute_losses(images, disps, egomotion, K, CFG_2D)
+
+
+def test_gradients_reach_every_disparity_and_the_egomotion():
+    images, disps, egomotion, K = _sliding_scene()
+    disps = [[(d * 1.2).requires_grad_() for d in frame] for frame in disps]
+    egomotion = egomotion.clone().requires_grad_()
+    loss, _, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+    loss.backward()
+    assert egomotion.grad.abs().sum() > 0
+    assert all(d.grad is not None and d.grad.abs().sum() > 0 for frame in disps for d in frame)
+
+
+def _drop_first_frame(im, d, e, K):
+    return im[:1], d[:1], e[:, :0], K
+
+
+def _drop_a_disparity_frame(im, d, e, K):
+    return im, d[:2], e, K
+
+
+def _short_egomotion(im, d, e, K):
+    return im, d, e[:, :1], K
+
+
+def _three_scales(im, d, e, K):
+    return im, [f[:3] for f in d], e, K
+
+
+def _one_narrow_disparity(im, d, e, K):
+    d[2][1] = d[2][1][..., :-1]
+    return im, d, e, K
+
+
+def _grey_frame(im, d, e, K):
+    return [im[0], im[1][:, :1], im[2]], d, e, K
+
+
+def _one_intrinsics(im, d, e, K):
+    return im, d, e, K[:1]
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (_drop_first_frame, "at least 2 frames"),
+        (_drop_a_disparity_frame, "disparities for 2 frames"),
+        (_short_egomotion, "egomotion"),
+        (_three_scales, "3 scales"),
+        (_one_narrow_disparity, r"disps\[2\]\[1\]"),
+        (_grey_frame, r"images\[1\]"),
+        (_one_intrinsics, "K"),
+    ],
+)
+def test_bad_inputs_raise(mutate, match):
+    with pytest.raises(ValueError, match=match):
+        compute_losses(*mutate(*_sliding_scene()), CFG_2D)
+
+
+def test_first_disparity_must_be_at_full_resolution():
+    images, disps, egomotion, K = _sliding_scene()
+    with pytest.raises(ValueError, match="image size"):
+        compute_losses(images, [f[1:] for f in disps], egomotion, K, replace(CFG_2D, num_scales=3))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_under_autocast_matches_cpu():
+    images, disps, egomotion, K = _sliding_scene()
+    disps = [[d * 1.3 for d in frame] for frame in disps]
+    cpu_loss, _, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+    cuda = lambda t: t.cuda()  # noqa: E731
+    with torch.autocast("cuda", dtype=torch.float16):
+        gpu_loss, terms, _ = compute_losses(
+            [cuda(i) for i in images], [[cuda(d) for d in f] for f in disps], cuda(egomotion), cuda(K), CFG_2D
+        )
+    assert torch.isfinite(gpu_loss)
+    assert gpu_loss.item() == pytest.approx(cpu_loss.item(), rel=1e-2)
