@@ -251,8 +251,8 @@ class Config:
     def with_overrides(self, overrides: Sequence[str]) -> Config:
         """A new validated config with dotted overrides applied, e.g. ``["train.lr=1e-4"]``.
 
-        Values are parsed as YAML scalars (``1e-4``, ``true``, ``null``, ``[0.9, 1.1]``) and then
-        checked against the field's type.
+        Values of string fields are taken verbatim; others are parsed as YAML (``1e-4``, ``true``,
+        ``null``, ``[0.9, 1.1]``) and then checked against the field's type.
         """
         tree = self.to_dict()
         for item in overrides:
@@ -265,6 +265,10 @@ class Config:
                 raise ValueError(f"override {item!r}: unknown group {group!r}; known: {list(GROUPS)}")
             if name not in {f.name for f in fields(GROUPS[group])}:
                 raise ValueError(f"override {item!r}: unknown field {group}.{name}")
+            if typing.get_type_hints(GROUPS[group])[name] is str:
+                # Taken verbatim: a path such as "runs/a: b" or "2024" must stay a string.
+                tree[group][name] = text
+                continue
             try:
                 tree[group][name] = yaml.safe_load(text)
             except yaml.YAMLError as error:
@@ -332,19 +336,34 @@ def _group_from_dict(group_cls: type, name: str, values: Mapping[str, Any]) -> A
     return group_cls(**kwargs)
 
 
-def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
-    """Defaults, then the YAML file at `path` (if given), then dotted `overrides`."""
-    config = Config()
+def load_config(
+    path: str | Path | None = None, overrides: Sequence[str] = (), base: Config | None = None
+) -> Config:
+    """`base` (default: the defaults), then the fields set in the YAML file at `path`, then
+    dotted `overrides`; validated once at the end of each layer.
+
+    Raises:
+        FileNotFoundError: when `path` does not exist.
+        ValueError: naming the file or the override, for invalid YAML, unknown fields or values.
+    """
+    config = Config() if base is None else base
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: config file not found")
         try:
-            tree = yaml.safe_load(path.read_text())
+            tree = yaml.safe_load(path.read_text()) or {}
         except yaml.YAMLError as error:
             raise ValueError(f"{path}: not valid YAML ({error})") from None
+        if not isinstance(tree, Mapping):
+            raise ValueError(f"{path}: a config file must map group names to fields, got {type(tree).__name__}")
+        merged = config.to_dict()
+        for group, values in tree.items():
+            if not isinstance(values, Mapping):
+                raise ValueError(f"{path}: config group {group!r} must be a mapping, got {type(values).__name__}")
+            merged.setdefault(group, {}).update(values)
         try:
-            config = Config.from_dict(tree or {})
+            config = Config.from_dict(merged)
         except ValueError as error:
             raise ValueError(f"{path}: {error}") from None
     return config.with_overrides(overrides)
