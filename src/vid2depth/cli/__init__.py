@@ -16,6 +16,7 @@ from vid2depth import __version__
 
 # One line per subcommand module; each module registers one top-level command.
 COMMAND_MODULES: tuple[str, ...] = (
+    "vid2depth.cli.train",
 )
 
 
