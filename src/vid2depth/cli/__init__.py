@@ -17,6 +17,9 @@ from vid2depth import __version__
 # One line per subcommand module; each module registers one top-level command.
 COMMAND_MODULES: tuple[str, ...] = (
     "vid2depth.cli.train",
+    "vid2depth.cli.evaluate",
+    "vid2depth.cli.infer",
+    "vid2depth.cli.export",
 )
 
 

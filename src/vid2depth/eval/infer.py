@@ -7,6 +7,7 @@ Depth is the network's, up to an unknown global scale (monocular training).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -18,12 +19,23 @@ from PIL import Image
 from torch import nn
 from tqdm import tqdm
 
-from vid2depth.eval.pose import chain_trajectory, pose_vectors_to_matrices, snippet_starts
+from vid2depth.eval.pose import (
+    chain_trajectory,
+    pose_vectors_to_matrices,
+    snippet_starts,
+    write_kitti_poses,
+    write_tum_trajectory,
+)
+from vid2depth.eval.visualize import colorize_depth, plot_trajectory, write_ply, write_video
+from vid2depth.geometry.camera import backproject, intrinsics_from_hfov, invert_intrinsics, make_intrinsics, scale_intrinsics
 from vid2depth.models import disp_to_depth
 
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp")
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 DEFAULT_BATCH_SIZE = 8
+DEFAULT_HFOV_DEG = 50.9
+"""Horizontal field of view assumed for point clouds when no intrinsics are given: the phone
+camera of the paper's bike videos (principal point at the image centre)."""
 
 
 def select_device(device: str | torch.device | None = None) -> torch.device:
@@ -181,8 +193,9 @@ def predict_trajectory(
     """The camera trajectory ``T_0_k`` `(N, 4, 4)` of a frame sequence, up to scale.
 
     The sequence is covered by snippets of `seq_length` frames that share their end frames
-    (starts 0, L-1, 2(L-1), ...); a last snippet ending at the final frame supplies the motions
-    the regular ones do not reach. Each motion ``T_k_{k+1}`` is used once, then chained.
+    (starts 0, L-1, 2(L-1), ...), plus, when those do not reach the final frame, one snippet
+    ending there. Each motion ``T_k_{k+1}`` is taken from one snippet (the later one where two
+    overlap), then all are chained.
     """
     num_frames = len(frames)
     snippet_starts(num_frames, seq_length)  # raises for too short a sequence
@@ -197,3 +210,112 @@ def predict_trajectory(
     for start, snippet in zip(starts, motions_per_snippet):
         motions[start : start + step] = snippet
     return chain_trajectory(motions)
+
+
+def resized_uint8(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> np.ndarray:
+    """Images resized as the networks see them, back as RGB uint8 `(N, height, width, 3)`."""
+    tensor = images_to_tensor(images, height, width)
+    return (tensor.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
+def point_cloud(depth: np.ndarray, image: np.ndarray, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Coloured point cloud of one frame: depth `(H, W)`, RGB uint8 `(H, W, 3)`, `K` `(3, 3)` of that size.
+
+    Returns:
+        points `(H*W, 3)` in the camera frame and colours `(H*W, 3)` uint8, row-major pixel order.
+    """
+    depth_t = torch.as_tensor(np.asarray(depth, dtype=np.float64))[None, None]
+    points = backproject(depth_t, invert_intrinsics(K.to(torch.float64))[None])[0]  # (H, W, 3)
+    return points.reshape(-1, 3).numpy(), np.asarray(image, dtype=np.uint8).reshape(-1, 3)
+
+
+def frame_intrinsics(
+    input_height: int,
+    input_width: int,
+    height: int,
+    width: int,
+    intrinsics: Sequence[float] | None = None,
+    hfov_deg: float = DEFAULT_HFOV_DEG,
+) -> torch.Tensor:
+    """`(3, 3)` intrinsics at the model size, from ``(fx, fy, cx, cy)`` of the input image or a field of view."""
+    if intrinsics is None:
+        return intrinsics_from_hfov(width, height, hfov_deg)
+    if len(intrinsics) != 4:
+        raise ValueError(f"intrinsics must be fx, fy, cx, cy (4 numbers), got {len(intrinsics)}")
+    K = make_intrinsics(*[float(x) for x in intrinsics])
+    return scale_intrinsics(K, width / input_width, height / input_height)
+
+
+def infer_to_files(
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    num_frames: int,
+    height: int,
+    width: int,
+    input_path: str | Path,
+    output_dir: str | Path,
+    device: str | torch.device | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    ply_frames: Sequence[int] = (),
+    intrinsics: Sequence[float] | None = None,
+    hfov_deg: float = DEFAULT_HFOV_DEG,
+    fps: float | None = None,
+    progress: bool = True,
+) -> dict:
+    """Depth (and, for sequences, ego-motion) for an image, a folder of images or a video.
+
+    Writes to `output_dir`:
+
+    - ``depth/NAME.npy`` float32 depth at the model size (up to scale), ``depth/NAME.png`` its
+      colour map (near is bright);
+    - for a video: ``depth.mp4``, the resized input above its colour-mapped depth;
+    - for `num_frames` frames or more: ``trajectory_kitti.txt`` (KITTI odometry format),
+      ``trajectory_tum.txt`` (TUM format; timestamps from the video's frame rate, else `fps`,
+      else the frame index) and ``trajectory.png`` (top view); camera-to-first-camera poses;
+    - ``cloud_NAME.ply`` for each frame index in `ply_frames`.
+
+    Returns:
+        a summary dict (also written as ``summary.json``).
+    """
+    frames, names, video_fps = load_frames(input_path)
+    output_dir = Path(output_dir)
+    depth_dir = output_dir / "depth"
+    depth_dir.mkdir(parents=True, exist_ok=True)
+    for index in ply_frames:
+        if not 0 <= index < len(frames):
+            raise ValueError(f"point-cloud frame {index} is out of range: the input has {len(frames)} frames")
+    depths = predict_depth(depth_net, frames, height, width, device, batch_size, progress)
+    colored = []
+    for name, depth in zip(names, depths):
+        np.save(depth_dir / f"{name}.npy", depth.astype(np.float32))
+        color = colorize_depth(depth)
+        Image.fromarray(color).save(depth_dir / f"{name}.png")
+        colored.append(color)
+    summary: dict = {"input": str(input_path), "frames": len(frames), "model_size": [height, width], "outputs": {}}
+    summary["outputs"]["depth"] = str(depth_dir)
+    small = resized_uint8(frames, height, width) if (video_fps is not None or ply_frames) else None
+    if video_fps is not None:
+        video_path = output_dir / "depth.mp4"
+        write_video(video_path, [np.concatenate([im, c], axis=0) for im, c in zip(small, colored)], video_fps)
+        summary["outputs"]["video"] = str(video_path)
+    if len(frames) >= num_frames:
+        trajectory = predict_trajectory(pose_net, frames, num_frames, height, width, device, batch_size, progress)
+        rate = video_fps or fps
+        timestamps = np.arange(len(frames)) / rate if rate else np.arange(len(frames), dtype=np.float64)
+        write_kitti_poses(output_dir / "trajectory_kitti.txt", trajectory)
+        write_tum_trajectory(output_dir / "trajectory_tum.txt", trajectory, timestamps)
+        plot_trajectory(output_dir / "trajectory.png", [trajectory], ["predicted (up to scale)"])
+        summary["outputs"]["trajectory"] = [
+            str(output_dir / f) for f in ("trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png")
+        ]
+    if ply_frames:
+        input_height, input_width = frames[0].shape[:2]
+        K = frame_intrinsics(input_height, input_width, height, width, intrinsics, hfov_deg)
+        summary["outputs"]["point_clouds"] = []
+        for index in ply_frames:
+            points, colors = point_cloud(depths[index], small[index], K)
+            path = output_dir / f"cloud_{names[index]}.ply"
+            write_ply(path, points, colors)
+            summary["outputs"]["point_clouds"].append(str(path))
+    (output_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

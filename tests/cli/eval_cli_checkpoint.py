@@ -1,0 +1,27 @@
+"""A tiny random-weight checkpoint for the end-to-end tests of evaluate, infer and export."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from vid2depth.config import Config
+from vid2depth.models import build_models
+from vid2depth.training.checkpoint import save_checkpoint
+
+HEIGHT, WIDTH = 32, 64
+
+
+def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0) -> Path:
+    torch.manual_seed(seed)
+    config = Config.from_dict(
+        {
+            "data": {"height": HEIGHT, "width": WIDTH, "num_frames": num_frames},
+            "model": {"num_frames": num_frames, "width": 0.25},
+        }
+    )
+    depth_net, pose_net = build_models(config.model)
+    return save_checkpoint(
+        path, {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
+    )

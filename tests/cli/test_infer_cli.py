@@ -1,0 +1,85 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint
+from vid2depth.cli import main
+from vid2depth.eval.infer import read_video
+from vid2depth.eval.pose import read_kitti_poses, read_tum_trajectory
+from vid2depth.eval.visualize import read_ply, write_video
+
+
+def moving_frames(n, height=48, width=80):
+    """A textured strip sliding sideways: something for both networks to look at."""
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (height, width + 4 * n, 3), dtype=np.uint8)
+    return [texture[:, 4 * i : 4 * i + width] for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
+
+
+def test_single_image(tmp_path, checkpoint):
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    out = tmp_path / "out"
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--output", str(out),
+                 "--ply-frame", "0", "--intrinsics", "50", "50", "39.5", "23.5"]) == 0
+    depth = np.load(out / "depth" / "im.npy")
+    assert depth.shape == (HEIGHT, WIDTH) and depth.dtype == np.float32 and np.all(depth > 0)
+    assert np.asarray(Image.open(out / "depth" / "im.png")).shape == (HEIGHT, WIDTH, 3)
+    assert not (out / "trajectory_kitti.txt").exists()  # one frame has no ego-motion
+    points, colors = read_ply(out / "cloud_im.ply")
+    assert points.shape == (HEIGHT * WIDTH, 3) and colors.shape == points.shape
+    # z of each point is the predicted depth of its pixel
+    np.testing.assert_allclose(points[:, 2], depth.reshape(-1), rtol=1e-5)
+
+
+def test_image_folder_trajectory(tmp_path, checkpoint):
+    frames = moving_frames(6)
+    (tmp_path / "seq").mkdir()
+    for i, frame in enumerate(frames):
+        Image.fromarray(frame).save(tmp_path / "seq" / f"{i:04d}.jpg")
+    out = tmp_path / "out"
+    assert main(["infer", str(tmp_path / "seq"), "--checkpoint", str(checkpoint), "--output", str(out),
+                 "--fps", "5"]) == 0
+    assert sorted(p.name for p in (out / "depth").glob("*.npy")) == [f"{i:04d}.npy" for i in range(6)]
+    poses = read_kitti_poses(out / "trajectory_kitti.txt")
+    times, tum = read_tum_trajectory(out / "trajectory_tum.txt")
+    assert poses.shape == (6, 4, 4)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(times, np.arange(6) / 5)
+    np.testing.assert_allclose(tum, poses, atol=1e-6)
+    assert (out / "trajectory.png").stat().st_size > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 6
+
+
+def test_video(tmp_path, checkpoint):
+    write_video(tmp_path / "clip.mp4", moving_frames(5), fps=10)
+    out = tmp_path / "out"
+    assert main(["infer", str(tmp_path / "clip.mp4"), "--checkpoint", str(checkpoint), "--output", str(out)]) == 0
+    assert len(list((out / "depth").glob("frame_*.npy"))) == 5
+    video, fps = read_video(out / "depth.mp4")
+    assert len(video) == 5 and fps == pytest.approx(10)
+    assert video[0].shape == (2 * HEIGHT, WIDTH, 3)  # input above depth
+    times, _ = read_tum_trajectory(out / "trajectory_tum.txt")
+    np.testing.assert_allclose(times, np.arange(5) / 10)
+
+
+def test_bad_inputs(tmp_path, checkpoint, capsys):
+    args = ["--checkpoint", str(checkpoint), "--output", str(tmp_path / "out")]
+    assert main(["infer", str(tmp_path / "missing.png"), *args]) == 2
+    assert "missing.png" in capsys.readouterr().err
+    (tmp_path / "notes.txt").write_text("hello")
+    assert main(["infer", str(tmp_path / "notes.txt"), *args]) == 2
+    assert "unknown input type" in capsys.readouterr().err
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    assert main(["infer", str(tmp_path / "im.png"), *args, "--ply-frame", "3"]) == 2
+    assert "out of range" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["infer", str(tmp_path / "empty"), *args]) == 2
+    assert "no images" in capsys.readouterr().err
