@@ -142,12 +142,12 @@ def compute_losses(
             image if s == 0 else F.interpolate(image, size=(height, width), mode="area") for image in images
         ]
         depths_s = [disp_to_depth(frame_disps[s]) for frame_disps in disps]
-        scale = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
+        per_scale = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
 
         if use_smoothness:
             for frame_disps, image in zip(disps, images_s):
                 smooth_x, smooth_y = smoothness_map(frame_disps[s], image)
-                scale["smoothness"] = scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
+                per_scale["smoothness"] = per_scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
 
         if cfg.use_icp:
             K_inv_s = invert_intrinsics(K_s)
@@ -158,9 +158,9 @@ def compute_losses(
             warped, mask = inverse_warp(source, depths_s[pair.target], pair.T_src_tgt, K_s)
             if not cfg.use_principled_masks:
                 mask = torch.ones_like(mask)
-            scale["reconstruction"] = scale["reconstruction"] + reconstruction_map(warped, target, mask).mean()
+            per_scale["reconstruction"] = per_scale["reconstruction"] + reconstruction_map(warped, target, mask).mean()
             if use_ssim:
-                scale["ssim"] = scale["ssim"] + ssim_map(warped, target, mask).mean()
+                per_scale["ssim"] = per_scale["ssim"] + ssim_map(warped, target, mask).mean()
             if cfg.use_icp:
                 # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
                 # that the warp used, then aligned to Q = cloud of the source frame i.
@@ -173,18 +173,18 @@ def compute_losses(
                     correspondence=cfg.icp_correspondence,
                     iterations=cfg.icp_iterations,
                 )
-                scale["icp_transform"] = scale["icp_transform"] + transform_loss / 2**s
-                scale["icp_residual"] = scale["icp_residual"] + residual_loss / 2**s
+                per_scale["icp_transform"] = per_scale["icp_transform"] + transform_loss / 2**s
+                per_scale["icp_residual"] = per_scale["icp_residual"] + residual_loss / 2**s
             if s == 0:
                 key = f"{pair.target}_from_{pair.source}"
                 visuals[f"warped/{key}"] = warped.detach()
                 visuals[f"mask/{key}"] = mask.detach()
 
-        scale["icp"] = scale["icp_transform"] + scale["icp_residual"]
-        scale_loss = sum((weights[name] * scale[name] for name in TERMS), zero)
+        per_scale["icp"] = per_scale["icp_transform"] + per_scale["icp_residual"]
+        scale_loss = sum((weights[name] * per_scale[name] for name in TERMS), zero)
         terms[f"total/scale{s}"] = scale_loss.detach()
         loss = loss + scale_loss
-        sums = {name: sums[name] + scale[name] for name in sums}
+        sums = {name: sums[name] + per_scale[name] for name in sums}
 
     for name in TERMS:
         terms[name] = sums[name].detach()
