@@ -1,0 +1,563 @@
+"""Shared machinery of `vid2depth prepare`: from streams of frames to training examples on disk.
+
+A source (KITTI raw, KITTI odometry, Cityscapes, video files and image folders; one module each)
+turns its input into `Stream`s: one monocular camera each, with its frames in order and its
+intrinsics. For every stream, a worker reads the frames, crops and resizes them (`View`,
+`fit_frame`, `fit_intrinsics`), optionally drops static frames by frame difference, and writes
+every run of `seq_length` consecutive kept frames as one example through `vid2depth.data.format`
+(the release's layout). Streams run in parallel in a process pool; examples that are already
+complete on disk are not written again; `train.txt`, `val.txt` and `manifest.json` (counts,
+settings, every skipped input with its reason) are written at the end.
+
+Resizing is PIL's bilinear filter, which widens its support by the shrink factor, so it
+averages over each output pixel's whole footprint (antialiased) rather than point-sampling.
+PIL maps output pixel centres to input ones as `u_in = (u_out + 0.5) / s - 0.5`, the exact rule
+of docs/conventions.md that `scale_intrinsics_np` applies to the intrinsics.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from vid2depth.data.format import (
+    ExampleRef,
+    example_is_complete,
+    parse_intrinsics,
+    write_example,
+    write_manifest,
+    write_split,
+)
+
+CROP_MODES: tuple[str, ...] = ("none", "three")
+THREE_CROP_NAMES: tuple[str, ...] = ("upper", "middle", "lower")
+
+
+def default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class PrepareSettings:
+    """Settings shared by every source."""
+
+    height: int = 128
+    """Output frame height in pixels (the release's 128)."""
+    width: int = 416
+    """Output frame width in pixels (the release's 416)."""
+    seq_length: int = 3
+    """Frames per example, side by side in one image."""
+    val_fraction: float = 0.1
+    """Share of the examples listed in val.txt (a seeded random choice)."""
+    seed: int = 0
+    """Seed of the train/val choice."""
+    workers: int = field(default_factory=default_workers)
+    """Processes that prepare streams in parallel; 1 runs everything in this process."""
+
+    def __post_init__(self) -> None:
+        if self.height < 4 or self.width < 4:
+            raise ValueError(f"output size must be at least 4x4, got {self.height}x{self.width}")
+        if self.seq_length < 2:
+            raise ValueError(f"seq_length must be >= 2, got {self.seq_length}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Intrinsics (numpy twins of vid2depth.geometry.camera, same exact pixel-centre rule)
+
+
+def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def check_intrinsics(K: np.ndarray, height: int, width: int, source: str) -> np.ndarray:
+    """Return `K` as float64 3x3 if it is a possible pinhole camera for a `height x width` image.
+
+    Raises:
+        ValueError: naming `source` and the impossible value (non-finite, focal length <= 0,
+            principal point outside the image, last row not `[0, 0, 1]`).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"{source}: intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{source}: intrinsics contain a non-finite value: {K.tolist()}")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"{source}: focal lengths must be > 0, got fx={fx}, fy={fy}")
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise ValueError(f"{source}: intrinsics must be upper-triangular with last row [0, 0, 1], got {K.tolist()}")
+    if not (0 <= cx <= width - 1 and 0 <= cy <= height - 1):
+        raise ValueError(
+            f"{source}: principal point ({cx}, {cy}) lies outside the {width}x{height} image"
+        )
+    return K
+
+
+def intrinsics_from_hfov_np(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """`fx = fy = (W / 2) / tan(hfov / 2)`, principal point at the image centre `((W-1)/2, (H-1)/2)`."""
+    if not 0 < hfov_deg < 180:
+        raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
+    f = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
+    return make_K(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def scale_intrinsics_np(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """After a resize by `(sx, sy)`: `fx' = sx fx`, `cx' = sx (cx + 0.5) - 0.5` (and likewise y)."""
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] = K[0, 0] * sx
+    out[0, 1] = K[0, 1] * sx
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1] = K[1, 1] * sy
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def crop_intrinsics_np(K: np.ndarray, left: float, top: float) -> np.ndarray:
+    """After removing `left` columns and `top` rows: `cx' = cx - left`, `cy' = cy - top`."""
+    out = np.array(K, dtype=np.float64)
+    out[0, 2] -= left
+    out[1, 2] -= top
+    return out
+
+
+def read_cam_file(path: Path) -> np.ndarray:
+    """A 3x3 intrinsics file: 9 numbers, comma- and/or whitespace-separated (the release's `_cam.txt`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: camera intrinsics file is missing")
+    return parse_intrinsics(path.read_text(), str(path))
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """How a stream gets the intrinsics of its original (uncropped, full-size) frames.
+
+    Exactly one of `K` (a fixed matrix), `hfov_deg` (a guessed field of view) or `exif`
+    (the focal length stored in the first image) is used, in that order.
+    """
+
+    K: tuple[float, ...] | None = None
+    """The 9 numbers of a fixed 3x3 matrix, row-major."""
+    hfov_deg: float | None = None
+    """Horizontal field of view in degrees; principal point at the image centre."""
+    exif: bool = False
+    """Read the focal length from the first image's EXIF data."""
+    source: str = ""
+    """Where the intrinsics came from, for messages and the manifest."""
+
+    @staticmethod
+    def fixed(K: np.ndarray, source: str) -> CameraSpec:
+        return CameraSpec(K=tuple(float(x) for x in np.asarray(K, dtype=np.float64).reshape(-1)), source=source)
+
+    def resolve(self, height: int, width: int, first_input: str) -> np.ndarray:
+        """The intrinsics of a `height x width` original frame, validated."""
+        if self.K is not None:
+            K = np.array(self.K, dtype=np.float64).reshape(3, 3)
+            where = self.source or "intrinsics"
+        elif self.hfov_deg is not None:
+            K = intrinsics_from_hfov_np(width, height, self.hfov_deg)
+            where = f"--hfov {self.hfov_deg}"
+        elif self.exif:
+            K = exif_intrinsics(Path(first_input), height, width)
+            where = f"{first_input} (EXIF focal length)"
+        else:
+            raise ValueError(f"{first_input}: no intrinsics given; use --hfov, --cam or --intrinsics")
+        return check_intrinsics(K, height, width, where)
+
+
+# EXIF tags (CIPA DC-008, Exif 2.3): FocalLengthIn35mmFilm is the focal length of the lens
+# that gives the same angle of view on a 36x24 mm frame, matched on the diagonal.
+_EXIF_IFD = 0x8769
+_FOCAL_LENGTH_35MM = 0xA405
+_FULL_FRAME_DIAGONAL_MM = float(np.hypot(36.0, 24.0))
+
+
+def exif_intrinsics(path: Path, height: int, width: int) -> np.ndarray:
+    """Intrinsics from the EXIF 35 mm-equivalent focal length: `f = f35 * diag_px / 43.27 mm`.
+
+    Raises:
+        ValueError: the file has no usable `FocalLengthIn35mmFilm` entry.
+    """
+    try:
+        with Image.open(path) as image:
+            exif = image.getexif()
+            f35 = exif.get_ifd(_EXIF_IFD).get(_FOCAL_LENGTH_35MM) or exif.get(_FOCAL_LENGTH_35MM)
+    except Exception as error:  # PIL raises many types for unreadable files
+        raise ValueError(f"{path}: cannot read EXIF data ({error})") from None
+    if not f35 or float(f35) <= 0:
+        raise ValueError(
+            f"{path}: no EXIF FocalLengthIn35mmFilm entry; give the intrinsics with --hfov, --cam or --intrinsics"
+        )
+    f = float(f35) * float(np.hypot(width, height)) / _FULL_FRAME_DIAGONAL_MM
+    return make_K(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Crops and resizing
+
+
+@dataclass(frozen=True)
+class View:
+    """One crop of the original frame, resized to the output size; `suffix` names its folder."""
+
+    suffix: str
+    top: int
+    left: int
+    height: int
+    width: int
+
+
+def make_views(image_height: int, image_width: int, out_height: int, out_width: int,
+               crops: str = "none", crop_bottom: float = 0.0) -> list[View]:
+    """The views of a frame: the whole frame, or the release's three vertical crops.
+
+    `crop_bottom` removes that fraction of the rows at the bottom first (Cityscapes' car hood).
+    With `crops="three"`, a frame taller than the output aspect gives three full-width crops of
+    the output aspect (upper, middle, lower, suffixes `_upper`, ...); a frame that is not
+    taller gives the whole frame only.
+    """
+    if crops not in CROP_MODES:
+        raise ValueError(f"crops must be one of {CROP_MODES}, got {crops!r}")
+    if not 0 <= crop_bottom < 1:
+        raise ValueError(f"crop_bottom must be in [0, 1), got {crop_bottom}")
+    usable = image_height - int(round(image_height * crop_bottom))
+    whole = [View("", 0, 0, usable, image_width)]
+    if crops == "none":
+        return whole
+    crop_height = int(round(image_width * out_height / out_width))
+    if crop_height >= usable:
+        return whole
+    tops = (0, (usable - crop_height) // 2, usable - crop_height)
+    return [View(f"_{name}", top, 0, crop_height, image_width) for name, top in zip(THREE_CROP_NAMES, tops)]
+
+
+def fit_frame(image: np.ndarray, view: View, out_height: int, out_width: int) -> np.ndarray:
+    """Crop `image` `(H, W, 3)` uint8 to `view` and resize it (PIL bilinear, antialiased)."""
+    crop = image[view.top : view.top + view.height, view.left : view.left + view.width]
+    if crop.shape[:2] == (out_height, out_width):
+        return np.ascontiguousarray(crop)
+    resized = Image.fromarray(crop).resize((out_width, out_height), Image.Resampling.BILINEAR)
+    return np.asarray(resized)
+
+
+def fit_intrinsics(K: np.ndarray, view: View, out_height: int, out_width: int) -> np.ndarray:
+    """Intrinsics of `fit_frame`'s output: crop, then resize by `(out_w / w, out_h / h)`."""
+    cropped = crop_intrinsics_np(K, view.left, view.top)
+    return scale_intrinsics_np(cropped, out_width / view.width, out_height / view.height)
+
+
+def mean_abs_difference(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean absolute difference of two uint8 images, in [0, 1]."""
+    return float(np.mean(np.abs(a.astype(np.int16) - b.astype(np.int16)))) / 255.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames and streams
+
+
+@dataclass
+class FrameItem:
+    """One frame of a stream, or the reason it could not be read."""
+
+    frame_id: str
+    input: str
+    image: np.ndarray | None = None
+    error: str | None = None
+
+
+class FrameSource(Protocol):
+    def iterate(self) -> Iterator[FrameItem]: ...
+
+    @property
+    def decoded(self) -> int: ...
+
+    @property
+    def estimated_frames(self) -> int | None: ...
+
+
+def load_image(path: Path) -> np.ndarray:
+    """Read an image file as `(H, W, 3)` uint8 RGB; raises ValueError naming the file."""
+    try:
+        with Image.open(path) as image:
+            image.load()
+            return np.asarray(image.convert("RGB"))
+    except Exception as error:  # PIL raises many types for truncated or corrupt files
+        raise ValueError(f"{path}: cannot read image ({error})") from None
+
+
+@dataclass
+class FileFrames:
+    """Frames stored as image files, already in order and sub-sampled."""
+
+    paths: list[Path]
+    frame_ids: list[str]
+    _decoded: int = 0
+
+    def iterate(self) -> Iterator[FrameItem]:
+        for path, frame_id in zip(self.paths, self.frame_ids):
+            try:
+                image = load_image(path)
+            except ValueError as error:
+                yield FrameItem(frame_id, str(path), error=str(error))
+                continue
+            self._decoded += 1
+            yield FrameItem(frame_id, str(path), image=image)
+
+    @property
+    def decoded(self) -> int:
+        return self._decoded
+
+    @property
+    def estimated_frames(self) -> int | None:
+        return len(self.paths)
+
+
+@dataclass
+class Stream:
+    """One monocular camera: its frames in order, how to get its intrinsics, and its crops."""
+
+    folder: str
+    """Output folder name (views append their suffix)."""
+    input: str
+    """The input it comes from (a drive, a video file, ...), for messages."""
+    frames: FrameSource
+    camera: CameraSpec
+    crops: str = "none"
+    crop_bottom: float = 0.0
+    static_threshold: float = 0.0
+    """Drop a frame whose mean absolute difference to the last kept frame is below this (0: off)."""
+
+
+@dataclass
+class StreamReport:
+    folder: str
+    frames_decoded: int = 0
+    frames_read: int = 0
+    frames_kept: int = 0
+    static_removed: int = 0
+    written: int = 0
+    existing: int = 0
+    refs: list[ExampleRef] = field(default_factory=list)
+    skipped: list[dict] = field(default_factory=list)
+    intrinsics: dict[str, list[float]] = field(default_factory=dict)
+
+
+def run_stream(stream: Stream, root: Path, settings: PrepareSettings,
+               on_frame: Callable[[], None] | None = None) -> StreamReport:
+    """Read, fit and write one stream; runs in a worker process."""
+    root = Path(root)
+    report = StreamReport(stream.folder)
+    L, H, W = settings.seq_length, settings.height, settings.width
+    size: tuple[int, ...] | None = None
+    views: list[View] = []
+    Ks: list[np.ndarray] = []
+    windows: list[deque] = []
+    last_kept: np.ndarray | None = None
+    for item in stream.frames.iterate():
+        if on_frame is not None:
+            on_frame()
+        if item.image is None:
+            report.skipped.append({"input": item.input, "reason": item.error})
+            # An example must be consecutive frames, so none may span the unreadable one.
+            for window in windows:
+                window.clear()
+            continue
+        image = item.image
+        if size is None:
+            size = image.shape
+            views = make_views(size[0], size[1], H, W, stream.crops, stream.crop_bottom)
+            K = stream.camera.resolve(size[0], size[1], item.input)
+            Ks = [fit_intrinsics(K, view, H, W) for view in views]
+            windows = [deque(maxlen=L) for _ in views]
+            report.intrinsics = {stream.folder + v.suffix: k.reshape(-1).tolist() for v, k in zip(views, Ks)}
+        elif image.shape != size:
+            report.skipped.append({
+                "input": item.input,
+                "reason": f"frame size {image.shape[1]}x{image.shape[0]} differs from the stream's {size[1]}x{size[0]}",
+            })
+            for window in windows:
+                window.clear()
+            continue
+        report.frames_read += 1
+        fitted = [fit_frame(image, view, H, W) for view in views]
+        if (stream.static_threshold > 0 and last_kept is not None
+                and mean_abs_difference(fitted[0], last_kept) < stream.static_threshold):
+            report.static_removed += 1
+            continue
+        last_kept = fitted[0]
+        report.frames_kept += 1
+        for view, K_view, window, frame in zip(views, Ks, windows, fitted):
+            window.append((item.frame_id, frame))
+            if len(window) < L:
+                continue
+            ref = ExampleRef(stream.folder + view.suffix, window[L // 2][0])
+            if example_is_complete(root, ref):
+                report.existing += 1
+            else:
+                write_example(root, ref, [f for _, f in window], K_view)
+                report.written += 1
+            report.refs.append(ref)
+    report.frames_decoded = stream.frames.decoded
+    if not report.refs and not report.skipped:
+        report.skipped.append({"input": stream.input, "reason": _too_short(report, L)})
+    return report
+
+
+def _too_short(report: StreamReport, seq_length: int) -> str:
+    if report.frames_read == 0:
+        return "no frames could be read"
+    static = f", {report.static_removed} dropped as static" if report.static_removed else ""
+    return (f"only {report.frames_kept} frame(s) kept of {report.frames_read} read{static}: "
+            f"fewer than one {seq_length}-frame example")
+
+
+# ---------------------------------------------------------------------------------------------
+# Splits, the manifest and the parallel driver
+
+
+def split_refs(refs: Sequence[ExampleRef], val_fraction: float, seed: int) -> tuple[list[ExampleRef], list[ExampleRef]]:
+    """A seeded random `val_fraction` of the examples for validation (at least one when possible).
+
+    The choice depends only on the set of examples and the seed, so re-running gives the same lists.
+    """
+    ordered = sorted(set(refs), key=lambda r: (r.folder, r.frame_id))
+    n = len(ordered)
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    chosen = set(np.random.default_rng(seed).permutation(n)[:n_val].tolist())
+    train = [r for i, r in enumerate(ordered) if i not in chosen]
+    val = [r for i, r in enumerate(ordered) if i in chosen]
+    return train, val
+
+
+@dataclass
+class PrepareResult:
+    root: Path
+    train: int
+    val: int
+    written: int
+    existing: int
+    manifest: dict
+
+
+def prepare_streams(
+    streams: Sequence[Stream],
+    root: Path,
+    settings: PrepareSettings,
+    source: str,
+    input_path: Path,
+    source_settings: dict | None = None,
+    skipped: Sequence[dict] = (),
+    counts: dict | None = None,
+    extra: dict | None = None,
+) -> PrepareResult:
+    """Prepare every stream (in parallel), then write the splits and the manifest.
+
+    Args:
+        skipped: inputs the source already left out, `{"input", "reason"}` each.
+        counts: source-specific counts for the manifest (excluded test scenes, ...).
+        extra: further source-specific manifest entries.
+    Raises:
+        ValueError: no example could be made; the message gives the first skip reasons.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    reports = _run_all(list(streams), root, settings)
+    reports.sort(key=lambda r: r.folder)
+    all_skipped = list(skipped) + [s for r in reports for s in r.skipped]
+    refs = [ref for r in reports for ref in r.refs]
+    if not refs:
+        reasons = "; ".join(f"{s['input']}: {s['reason']}" for s in all_skipped[:5])
+        detail = f" ({reasons})" if reasons else ""
+        raise ValueError(
+            f"{input_path}: no {settings.seq_length}-frame example could be made from "
+            f"{len(streams)} stream(s){detail}"
+        )
+    train, val = split_refs(refs, settings.val_fraction, settings.seed)
+    write_split(root, "train", train)
+    write_split(root, "val", val)
+    manifest = {
+        "source": source,
+        "input": str(input_path),
+        "settings": {**asdict(settings), **(source_settings or {})},
+        "counts": {
+            "streams": len(reports),
+            "frames_decoded": sum(r.frames_decoded for r in reports),
+            "frames_read": sum(r.frames_read for r in reports),
+            "frames_kept": sum(r.frames_kept for r in reports),
+            "static_frames_removed_by_difference": sum(r.static_removed for r in reports),
+            "examples": len(refs),
+            "examples_written": sum(r.written for r in reports),
+            "examples_already_complete": sum(r.existing for r in reports),
+            "train": len(train),
+            "val": len(val),
+            "skipped_inputs": len(all_skipped),
+            **(counts or {}),
+        },
+        "streams": {
+            r.folder: {"frames_kept": r.frames_kept, "examples": len(r.refs), "intrinsics": r.intrinsics}
+            for r in reports
+        },
+        "skipped": all_skipped,
+        **(extra or {}),
+    }
+    write_manifest(root, manifest)
+    return PrepareResult(root, len(train), len(val), manifest["counts"]["examples_written"],
+                         manifest["counts"]["examples_already_complete"], manifest)
+
+
+def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings) -> list[StreamReport]:
+    if settings.workers == 1 or len(streams) <= 1:
+        # One stream cannot be split across processes (frames depend on the last kept one);
+        # a per-frame bar shows its progress instead.
+        reports = []
+        for stream in streams:
+            with tqdm(total=stream.frames.estimated_frames, desc=f"prepare {stream.folder}",
+                      unit="frame", disable=None, leave=False) as bar:
+                reports.append(run_stream(stream, root, settings, on_frame=bar.update))
+        return reports
+    # "spawn": the parent may hold torch's thread pools, which do not survive a fork.
+    context = multiprocessing.get_context("spawn")
+    workers = min(settings.workers, len(streams))
+    reports = []
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = [pool.submit(run_stream, stream, root, settings) for stream in streams]
+        try:
+            with tqdm(total=len(futures), desc="prepare", unit="stream", disable=None) as bar:
+                for future in as_completed(futures):
+                    reports.append(future.result())
+                    bar.update()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+    return reports
+
+
+def package_list(name: str) -> list[str]:
+    """Non-empty lines of a text file shipped in `vid2depth/resources/`."""
+    text = resources.files("vid2depth").joinpath("resources", name).read_text()
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
+
+def subsample(items: Sequence, every: int) -> list:
+    """Every `every`-th item, starting with the first."""
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    return list(items[::every])

@@ -1,0 +1,194 @@
+"""Any video file (MP4, MOV, MKV, ...) or folder of images as training examples.
+
+This is the paper's point that any video with camera motion will do: its bike videos were a
+hand-held phone's, 30 fps sampled every 6th frame, with intrinsics from a guessed 50.9 degree
+horizontal field of view (no distortion model) and three vertical crops of each frame.
+
+- `--input` is a video file, a folder of videos (one stream each, folder = file stem), or a
+  folder of images (one stream, frames sorted by name, folder = the folder's name).
+- Videos are decoded with PyAV (FFmpeg); frames are taken `--every N` decoded frames or at
+  `--fps F` by their timestamps. Frame ids are the decoded frame index, zero-padded.
+- Intrinsics of the original frame come from `--intrinsics fx,fy,cx,cy`, a `--cam` file (9
+  numbers), `--hfov` (principal point at the centre), or, for images, the EXIF 35 mm-equivalent
+  focal length.
+- Frames whose mean absolute difference to the last kept frame is below `static_threshold`
+  (intensities in [0, 1]) are dropped: the camera did not move, and a static pair teaches
+  nothing about depth.
+- Rotation metadata of phone videos is not applied: frames are used as stored, and a rotated
+  video is noted in the manifest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+
+from vid2depth.data.prepare import (
+    CameraSpec,
+    FileFrames,
+    FrameItem,
+    PrepareResult,
+    PrepareSettings,
+    Stream,
+    make_K,
+    prepare_streams,
+    read_cam_file,
+    subsample,
+)
+
+VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".3gp", ".ts")
+IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+DEFAULT_STATIC_THRESHOLD = 0.01
+"""Mean absolute frame difference (in [0, 1]) below which a frame counts as static."""
+
+
+@dataclass
+class VideoFrames:
+    """Frames decoded from a video file, sub-sampled by count (`every`) or by time (`fps`)."""
+
+    path: Path
+    every: int = 1
+    fps: float | None = None
+    _decoded: int = 0
+
+    def iterate(self) -> Iterator[FrameItem]:
+        try:
+            container = av.open(str(self.path))
+        except Exception as error:  # FFmpeg reports unreadable files through many error types
+            yield FrameItem("", str(self.path), error=f"cannot open video ({error})")
+            return
+        with container:
+            if not container.streams.video:
+                yield FrameItem("", str(self.path), error="the file has no video stream")
+                return
+            stream = container.streams.video[0]
+            # Frame-level threads let FFmpeg decode on the other cores while this one resizes.
+            stream.thread_type = "AUTO"
+            rate = float(stream.average_rate) if stream.average_rate else None
+            next_time: float | None = None
+            index = -1
+            untimed = False
+            try:
+                for frame in container.decode(stream):
+                    index += 1
+                    self._decoded = index + 1
+                    if self.fps is None:
+                        if index % self.every:
+                            continue
+                    else:
+                        time = frame.time if frame.time is not None else (index / rate if rate else None)
+                        if time is None:
+                            untimed = True
+                            break
+                        if next_time is not None and time < next_time - 1e-6:
+                            continue
+                        next_time = time if next_time is None else next_time
+                        while next_time <= time + 1e-6:
+                            next_time += 1.0 / self.fps
+                    yield FrameItem(f"{index:010d}", f"{self.path}#{index}", image=frame.to_ndarray(format="rgb24"))
+            except Exception as error:  # a truncated or corrupt stream: keep what decoded
+                yield FrameItem("", str(self.path), error=f"decoding stopped after {index + 1} frame(s) ({error})")
+                return
+            if untimed:
+                raise ValueError(f"{self.path}: frames carry no timestamps; use --every instead of --fps")
+
+    @property
+    def decoded(self) -> int:
+        return self._decoded
+
+    @property
+    def estimated_frames(self) -> int | None:
+        return None
+
+
+def video_rotation(path: Path) -> int:
+    """Rotation (degrees) in the first frame's display matrix, 0 when none or unreadable."""
+    try:
+        with av.open(str(path)) as container:
+            for frame in container.decode(video=0):
+                return int(getattr(frame, "rotation", 0) or 0)
+    except Exception:  # an unreadable file is reported by the stream itself
+        return 0
+    return 0
+
+
+def camera_spec(intrinsics: tuple[float, float, float, float] | None = None, cam_file: Path | None = None,
+                hfov_deg: float | None = None, allow_exif: bool = False) -> CameraSpec:
+    """The `CameraSpec` of the one given option, else EXIF (images only)."""
+    given = [name for name, v in (("--intrinsics", intrinsics), ("--cam", cam_file), ("--hfov", hfov_deg)) if v is not None]
+    if len(given) > 1:
+        raise ValueError(f"give only one of --intrinsics, --cam, --hfov (got {', '.join(given)})")
+    if intrinsics is not None:
+        fx, fy, cx, cy = intrinsics
+        return CameraSpec.fixed(make_K(fx, fy, cx, cy), f"--intrinsics {fx},{fy},{cx},{cy}")
+    if cam_file is not None:
+        return CameraSpec.fixed(read_cam_file(cam_file), str(cam_file))
+    if hfov_deg is not None:
+        if not 0 < hfov_deg < 180:
+            raise ValueError(f"--hfov must be in (0, 180) degrees, got {hfov_deg}")
+        return CameraSpec(hfov_deg=hfov_deg, source=f"--hfov {hfov_deg}")
+    if allow_exif:
+        return CameraSpec(exif=True, source="EXIF")
+    raise ValueError("videos carry no focal length: give --hfov DEG, --cam FILE or --intrinsics fx,fy,cx,cy")
+
+
+def _files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+
+
+def video_streams(path: Path, camera: CameraSpec, every: int = 1, fps: float | None = None,
+                  crops: str = "none", static_threshold: float = DEFAULT_STATIC_THRESHOLD) -> list[Stream]:
+    """The streams of a video file, a folder of videos, or a folder of images."""
+    path = Path(path)
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    if fps is not None and not fps > 0:
+        raise ValueError(f"--fps must be > 0, got {fps}")
+    if static_threshold < 0:
+        raise ValueError(f"--static-threshold must be >= 0, got {static_threshold}")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: input does not exist")
+
+    def video(file: Path) -> Stream:
+        return Stream(file.stem, str(file), VideoFrames(file, every, fps), camera, crops, 0.0, static_threshold)
+
+    no_focal = "videos carry no focal length: give --hfov DEG, --cam FILE or --intrinsics fx,fy,cx,cy"
+    if path.is_file():
+        if camera.exif:
+            raise ValueError(f"{path}: {no_focal}")
+        return [video(path)]
+    videos, images = _files(path, VIDEO_SUFFIXES), _files(path, IMAGE_SUFFIXES)
+    if videos and images:
+        raise ValueError(f"{path}: holds both videos and images; point --input at a folder of one kind")
+    if videos:
+        if camera.exif:
+            raise ValueError(f"{path}: {no_focal}")
+        return [video(v) for v in videos]
+    if not images:
+        raise ValueError(f"{path}: no video files ({', '.join(VIDEO_SUFFIXES)}) or images found")
+    if fps is not None:
+        raise ValueError(f"{path}: --fps needs timestamps, which image folders lack; use --every")
+    kept = subsample(images, every)
+    frames = FileFrames(kept, [p.stem for p in kept])
+    return [Stream(path.resolve().name, str(path), frames, camera, crops, 0.0, static_threshold)]
+
+
+def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: CameraSpec, every: int = 1,
+                  fps: float | None = None, crops: str = "none",
+                  static_threshold: float = DEFAULT_STATIC_THRESHOLD) -> PrepareResult:
+    """Prepare a video file, a folder of videos or a folder of images into the training format."""
+    streams = video_streams(path, camera, every, fps, crops, static_threshold)
+    rotated = {
+        s.input: video_rotation(Path(s.input)) for s in streams if isinstance(s.frames, VideoFrames)
+    }
+    notes = [f"{name}: rotation metadata of {deg} degrees not applied" for name, deg in rotated.items() if deg]
+    return prepare_streams(
+        streams, out, settings, "video", path,
+        source_settings={"every": every, "fps": fps, "crops": crops, "static_threshold": static_threshold,
+                         "intrinsics": camera.source},
+        extra={"notes": notes},
+    )
+
