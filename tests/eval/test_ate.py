@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
+from vid2depth.data.kitti_odometry import read_poses as read_kitti_poses
 from vid2depth.eval.pose import (
     ate_over_snippets,
     chain_trajectory,
     format_ate,
     invert_rigid,
     pose_vectors_to_matrices,
-    read_kitti_poses,
     read_tum_trajectory,
     relative_to_first,
     snippet_ate,
@@ -134,7 +134,9 @@ class TestTrajectoryFiles:
 
     def test_bad_files(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="missing.txt"):
-            read_kitti_poses(tmp_path / "missing.txt")
-        (tmp_path / "bad.txt").write_text("1 2 3\n")
-        with pytest.raises(ValueError, match="bad.txt:1"):
-            read_kitti_poses(tmp_path / "bad.txt")
+            read_tum_trajectory(tmp_path / "missing.txt")
+        (tmp_path / "bad.txt").write_text("# t x y z qx qy qz qw\n1 2 3\n")
+        with pytest.raises(ValueError, match="bad.txt:2"):
+            read_tum_trajectory(tmp_path / "bad.txt")
+        with pytest.raises(ValueError, match="2 timestamps for 4 poses"):
+            write_tum_trajectory(tmp_path / "t.tum", random_trajectory(4), [0.0, 1.0])

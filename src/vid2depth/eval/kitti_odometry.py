@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vid2depth.eval.infer import IMAGE_SUFFIXES, images_to_tensor, read_image
-from vid2depth.eval.pose import read_kitti_poses
+from vid2depth.data.kitti_odometry import read_poses
 
 DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
 """The two test sequences of the paper's Table 2 (SfMLearner's split)."""
@@ -36,7 +36,7 @@ def load_odometry_sequence(
     if not image_dir.is_dir():
         raise FileNotFoundError(f"KITTI odometry images {image_dir} do not exist")
     files = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    poses = read_kitti_poses(root / "poses" / f"{sequence}.txt")
+    poses = read_poses(root / "poses" / f"{sequence}.txt")
     if len(files) != len(poses):
         raise ValueError(f"sequence {sequence}: {len(files)} images in {image_dir} but {len(poses)} poses")
     frames = np.empty((len(files), height, width, 3), dtype=np.uint8)

@@ -172,29 +172,6 @@ def format_ate(results: dict[str, dict], method: str = "vid2depth") -> str:
     return "\n".join(lines)
 
 
-def read_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI odometry / KITTI-format poses: 12 numbers per line (3x4 row-major) -> `(N, 4, 4)`."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pose file {path} does not exist")
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        fields = line.split()
-        if len(fields) != 12:
-            raise ValueError(f"{path}:{number}: expected 12 numbers, got {len(fields)}")
-        try:
-            rows.append([float(x) for x in fields])
-        except ValueError:
-            raise ValueError(f"{path}:{number}: not numbers: {line.strip()!r}") from None
-    if not rows:
-        raise ValueError(f"{path}: no poses")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = np.array(rows).reshape(-1, 3, 4)
-    return poses
-
-
 def write_kitti_poses(path: str | Path, poses: np.ndarray) -> None:
     """Write `(N, 4, 4)` poses in the KITTI odometry format (evo's ``kitti`` reader)."""
     poses = _check_poses(poses, "poses")
