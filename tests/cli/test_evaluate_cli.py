@@ -113,3 +113,24 @@ def test_pose_image_pose_count_mismatch(tmp_path, checkpoint, capsys):
     assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(tmp_path),
                  "--sequences", "09"]) == 2
     assert "5 images" in capsys.readouterr().err
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+from kitti_fixtures import make_kitti_odometry, make_kitti_raw  # noqa: E402
+
+
+def test_on_shared_kitti_fixtures(tmp_path, checkpoint, capsys):
+    """The data package's miniature KITTI (real calibration layout, random scans) runs end to end."""
+    raw = make_kitti_raw(tmp_path / "raw", drives={"0002": [0, 1, 2]}, height=24, width=80, velodyne=True)
+    lines = [str(raw.image_path("0002", 2, f).relative_to(raw.root)) for f in range(3)]
+    (tmp_path / "list.txt").write_text("\n".join(lines) + "\n")
+    assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--kitti-root", str(raw.root),
+                 "--test-files", str(tmp_path / "list.txt"), "--json", str(tmp_path / "d.json")]) == 0
+    results = json.loads((tmp_path / "d.json").read_text())
+    for cap in ("80", "50"):
+        m = results["caps"][cap]
+        assert (m["count"], m["excluded"]) == (3, 0)
+        assert np.isfinite(m["abs_rel"]) and 0 <= m["a1"] <= m["a2"] <= m["a3"] <= 1
+    odo = make_kitti_odometry(tmp_path / "odo", sequences={"09": 5, "10": 4})
+    assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(odo.root)]) == 0
+    assert "| vid2depth | 10 | 2 x 3 |" in capsys.readouterr().out
