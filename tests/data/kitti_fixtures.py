@@ -50,7 +50,10 @@ def _line(key: str, values: Iterable[float]) -> str:
 
 
 def scaled_projection(camera: int, width: int) -> np.ndarray:
-    """`P_rect_0X` of the 2011_09_26 calibration, with fx, fy, cx, cy scaled by `width / 1242`."""
+    """`P_rect_0X` of the 2011_09_26 calibration, with fx, fy, cx, cy scaled by `width / 1242`.
+
+    Rounded to the 7 significant digits the calibration files hold, so it equals what is read back.
+    """
     P = np.array(P_RECT_FULL[camera], dtype=np.float64).reshape(3, 4)
     s = width / FULL_WIDTH
     P[0, 0] *= s
@@ -58,7 +61,7 @@ def scaled_projection(camera: int, width: int) -> np.ndarray:
     P[0, 2] *= s
     P[1, 2] *= s
     P[0, 3] *= s
-    return P
+    return np.array([float(f"{v:.6e}") for v in P.reshape(-1)]).reshape(3, 4)
 
 
 def write_calib_cam_to_cam(path: Path, height: int, width: int) -> dict[int, np.ndarray]:

@@ -147,6 +147,8 @@ def video_streams(path: Path, camera: CameraSpec, every: int = 1, fps: float | N
         raise ValueError(f"--every must be >= 1, got {every}")
     if fps is not None and not fps > 0:
         raise ValueError(f"--fps must be > 0, got {fps}")
+    if fps is not None and every != 1:
+        raise ValueError(f"give --every or --fps, not both (got --every {every} --fps {fps})")
     if static_threshold < 0:
         raise ValueError(f"--static-threshold must be >= 0, got {static_threshold}")
     if not path.exists():
