@@ -162,14 +162,13 @@ def predict_snippet_motions(
     """
     device = select_device(device)
     pose_net.eval()
-    # Each frame is resized once, not once per snippet it appears in.
-    resized = torch.cat(
-        [images_to_tensor(frames[i : i + 64], height, width) for i in range(0, len(frames), 64)]
-    )  # (N, 3, height, width)
     out = []
     for begin in tqdm(range(0, len(starts), batch_size), desc="ego-motion", disable=not progress):
         chunk = starts[begin : begin + batch_size]
-        stacks = torch.stack([resized[s : s + seq_length].reshape(-1, height, width) for s in chunk])
+        # Only the frames this batch of snippets spans are converted, each once.
+        first, last = min(chunk), max(chunk) + seq_length
+        resized = images_to_tensor(frames[first:last], height, width)  # (last - first, 3, height, width)
+        stacks = torch.stack([resized[s - first : s - first + seq_length].reshape(-1, height, width) for s in chunk])
         vectors = pose_net(stacks.to(device)).double().cpu().numpy()  # (B, L-1, 6)
         out.append(pose_vectors_to_matrices(vectors.reshape(-1, 6)).reshape(len(chunk), seq_length - 1, 4, 4))
     return np.concatenate(out)
