@@ -1,0 +1,51 @@
+"""`vid2depth synth`: render a synthetic dataset with ground-truth depth and poses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from vid2depth.data.synthetic import MOTION_KINDS, SCENE_KINDS, SynthSettings, generate_dataset
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "synth",
+        help="render a synthetic video dataset with exact depth and poses",
+        description="Render procedural scenes seen by a moving camera and write them in the training "
+        "format, with ground-truth depth, KITTI-format poses and held-out test scenes. Re-running with "
+        "the same settings resumes (complete scenes are skipped).",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--kind", choices=SCENE_KINDS, default="street", help="scene kind (default: street)")
+    parser.add_argument("--motion", choices=MOTION_KINDS, default="drive", help="camera motion (default: drive)")
+    parser.add_argument("--scenes", type=int, default=4, help="training scenes (default: 4)")
+    parser.add_argument("--val-scenes", type=int, default=1, help="validation scenes (default: 1)")
+    parser.add_argument("--test-scenes", type=int, default=1, help="held-out test scenes (default: 1)")
+    parser.add_argument("--frames", type=int, default=100, help="frames per scene, >= 3 (default: 100)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--height", type=int, default=128, help="frame height (default: 128)")
+    parser.add_argument("--width", type=int, default=416, help="frame width (default: 416)")
+    parser.add_argument("--hfov", type=float, default=None,
+                        help="horizontal field of view in degrees (default: 81 for drive, 50.9 for handheld)")
+    parser.add_argument("--exposure-jitter", type=float, default=0.0,
+                        help="std of the per-frame log exposure gain (default: 0, off)")
+    parser.add_argument("--video", action="store_true", help="also write sequences/<scene>/video.mp4")
+    parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg",
+                        help="image format of the training examples (default: jpg)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty folder that is not a dataset with these settings")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = SynthSettings(kind=args.kind, motion=args.motion, height=args.height, width=args.width,
+                             hfov_deg=args.hfov, exposure_jitter=args.exposure_jitter)
+    manifest = generate_dataset(
+        args.out, settings, num_scenes=args.scenes, frames_per_scene=args.frames, seed=args.seed,
+        num_val_scenes=args.val_scenes, num_test_scenes=args.test_scenes, write_videos=args.video,
+        overwrite=args.overwrite, image_format=args.image_format,
+    )
+    print(f"wrote {args.out}: {json.dumps(manifest['counts'])} examples")
+    return 0

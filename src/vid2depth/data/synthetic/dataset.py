@@ -1,0 +1,341 @@
+"""Rendering sequences and writing them as a training dataset with ground truth.
+
+Dataset layout written by `generate_dataset(out, ...)`:
+
+    OUT/
+      manifest.json                   settings, scene seeds, counts; "complete": true when done
+      train.txt, val.txt, test.txt    example lists ("FOLDER FRAME_ID"), see `vid2depth.data.format`
+      <scene>/FRAME_ID.jpg            3 consecutive frames side by side (the middle one is FRAME_ID)
+      <scene>/FRAME_ID_cam.txt        intrinsics of one frame
+      <scene>/FRAME_ID_depth.npy      ground-truth z-depth of the 3 frames, metres, 0 = sky
+      sequences/<scene>/image/%06d.png  every frame, lossless
+      sequences/<scene>/depth/%06d.npy  float32 (H, W) z-depth in metres, 0 where invalid (sky)
+      sequences/<scene>/poses.txt       camera-to-world poses, KITTI odometry format (12 numbers
+                                        a line: the 3x4 [R | t] rows), world = the first camera
+      sequences/<scene>/cam.txt         intrinsics, 9 numbers
+      sequences/<scene>/sequence.json   kind, motion, seed, fps
+      sequences/<scene>/video.mp4       optional, H.264
+
+Scenes are named `train_000`, `val_000`, `test_000`, ...: validation and test scenes are
+separate scenes (not frames held out of a training scene), so nothing leaks between splits. A
+scene's content depends only on (seed, split, index), so adding scenes never changes existing
+ones. Re-running with the same settings resumes: complete scenes are skipped.
+
+Depth is z-depth (the camera z of the surface point), as `backproject` in the geometry core
+expects; the sky is 0 (invalid). Poses follow docs/conventions.md: `T_world_cam`, so the motion
+between frames k and k+1 is `inverse(P_k) @ P_{k+1}`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from vid2depth.data.format import (
+    ExampleRef,
+    FormatError,
+    example_is_complete,
+    format_intrinsics,
+    read_intrinsics,
+    read_manifest,
+    write_example,
+    write_manifest,
+    write_split,
+)
+from vid2depth.data.synthetic.render import Renderer
+from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, make_scene
+from vid2depth.data.synthetic.trajectory import (
+    MOTION_KINDS,
+    camera_poses,
+    motion_profile,
+    smooth_noise,
+    travel_distances,
+)
+
+FRAMES_PER_EXAMPLE = 3
+SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SynthSettings:
+    """What a synthetic sequence looks like (everything but its seed and length)."""
+
+    kind: str = "street"
+    """Scene kind: "street" (a driving dataset) or "park" (a path through a park)."""
+    motion: str = "drive"
+    """Camera motion: "drive" (car, ~1 m/frame, 81 deg FOV) or "handheld" (bike, shaky, 50.9 deg)."""
+    height: int = 128
+    """Frame height, pixels."""
+    width: int = 416
+    """Frame width, pixels."""
+    hfov_deg: float | None = None
+    """Horizontal field of view, degrees; None takes the motion's (81 for drive, 50.9 handheld)."""
+    exposure_jitter: float = 0.0
+    """Standard deviation of the log exposure gain, varying smoothly from frame to frame; 0 is off."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in SCENE_KINDS:
+            raise ValueError(f"kind must be one of {SCENE_KINDS}, got {self.kind!r}")
+        if self.motion not in MOTION_KINDS:
+            raise ValueError(f"motion must be one of {MOTION_KINDS}, got {self.motion!r}")
+        if self.height < 1 or self.width < 1:
+            raise ValueError(f"frame size must be positive, got {self.height}x{self.width}")
+        if self.hfov_deg is not None and not 0 < self.hfov_deg < 180:
+            raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {self.hfov_deg}")
+        if not self.exposure_jitter >= 0:
+            raise ValueError(f"exposure jitter must be >= 0, got {self.exposure_jitter}")
+
+    @property
+    def field_of_view(self) -> float:
+        return motion_profile(self.motion).hfov_deg if self.hfov_deg is None else float(self.hfov_deg)
+
+    def intrinsics(self) -> np.ndarray:
+        """K (3, 3): fx = fy = (W / 2) / tan(hfov / 2), principal point at the image centre."""
+        focal = (self.width / 2) / np.tan(np.deg2rad(self.field_of_view) / 2)
+        return np.array([[focal, 0.0, (self.width - 1) / 2], [0.0, focal, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def _check_seed(seed: int) -> int:
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+@dataclass
+class Sequence:
+    """A rendered (or loaded) sequence with its ground truth."""
+
+    frames: np.ndarray  # (N, H, W, 3) uint8 RGB
+    depths: np.ndarray  # (N, H, W) float32 z-depth, metres, 0 = invalid
+    poses: np.ndarray  # (N, 4, 4) float64 T_world_cam, world = the first camera
+    K: np.ndarray  # (3, 3) float64
+    fps: float
+
+
+def render_sequence(
+    settings: SynthSettings, num_frames: int, seed: int | np.random.SeedSequence, progress: tqdm | None = None
+) -> Sequence:
+    """Render `num_frames` frames of a new random scene; deterministic given `seed`.
+
+    The world frame of the returned poses is the first camera's (as in KITTI odometry).
+    """
+    if num_frames < 1:
+        raise ValueError(f"a sequence needs at least 1 frame, got {num_frames}")
+    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(_check_seed(seed))
+    # Children built from the root's key, not root.spawn(), which would change with every call.
+    scene_rng, motion_rng, exposure_rng = (
+        np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, j))) for j in range(3)
+    )
+    motion = motion_profile(settings.motion)
+    distances = travel_distances(motion, num_frames, motion_rng)
+    scene = make_scene(settings.kind, scene_rng, float(distances[-1]))
+    poses = camera_poses(scene.route, motion, distances, TRAVEL_LATERAL[settings.kind][settings.motion], motion_rng)
+    gains = np.exp(settings.exposure_jitter * smooth_noise(exposure_rng, num_frames, 2.0))
+    K = settings.intrinsics()
+    renderer = Renderer(settings.height, settings.width, K)
+    frames = np.empty((num_frames, settings.height, settings.width, 3), dtype=np.uint8)
+    depths = np.empty((num_frames, settings.height, settings.width), dtype=np.float32)
+    for k in range(num_frames):
+        image, depths[k] = renderer.render(scene, poses[k], exposure=float(gains[k]))
+        frames[k] = np.round(image * 255.0).astype(np.uint8)
+        if progress is not None:
+            progress.update(1)
+    relative = np.linalg.inv(poses[0]) @ poses
+    return Sequence(frames, depths, relative, K, motion.fps)
+
+
+def write_poses(path: Path, poses: np.ndarray) -> None:
+    """Write (N, 4, 4) poses as KITTI odometry lines: the 12 numbers of each 3x4 [R | t], row-major."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be (N, 4, 4), got {poses.shape}")
+    lines = "".join(" ".join(f"{x:.12e}" for x in pose[:3].reshape(-1)) + "\n" for pose in poses)
+    Path(path).write_text(lines)
+
+
+def read_poses(path: Path) -> np.ndarray:
+    """Read KITTI odometry poses into (N, 4, 4) float64."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: poses file is missing")
+    poses = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(x) for x in line.split()]
+        except ValueError:
+            raise FormatError(f"{path}:{number}: poses must be numbers, got {line!r}") from None
+        if len(values) != 12 or not np.all(np.isfinite(values)):
+            raise FormatError(f"{path}:{number}: expected 12 finite numbers, got {len(values)}")
+        pose = np.eye(4)
+        pose[:3] = np.reshape(values, (3, 4))
+        poses.append(pose)
+    if not poses:
+        raise FormatError(f"{path}: no poses")
+    return np.stack(poses)
+
+
+def write_video(frames: np.ndarray, path: Path, fps: float) -> None:
+    """Write frames (N, H, W, 3) uint8 RGB as an H.264 MP4 (yuv420p, so H and W must be even)."""
+    import av  # imported here: only video writing needs PyAV
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise ValueError(f"frames must be a non-empty (N, H, W, 3) uint8 array, got {frames.shape} {frames.dtype}")
+    height, width = frames.shape[1:3]
+    if height % 2 or width % 2:
+        raise ValueError(f"{path}: yuv420p video needs an even frame size, got {height}x{width}")
+    if not fps > 0:
+        raise ValueError(f"{path}: fps must be positive, got {fps}")
+    codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream(codec, rate=round(fps))
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        if codec == "libx264":
+            stream.options = {"crf": "17"}
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def write_sequence(directory: Path, sequence: Sequence, info: dict) -> None:
+    """Write a sequence in the `sequences/<scene>` layout; poses.txt is written last (completion)."""
+    directory = Path(directory)
+    (directory / "image").mkdir(parents=True, exist_ok=True)
+    (directory / "depth").mkdir(parents=True, exist_ok=True)
+    for k, (frame, depth) in enumerate(zip(sequence.frames, sequence.depths)):
+        Image.fromarray(frame).save(directory / "image" / f"{k:06d}.png", compress_level=1)
+        np.save(directory / "depth" / f"{k:06d}.npy", depth)
+    (directory / "cam.txt").write_text(format_intrinsics(sequence.K))
+    (directory / "sequence.json").write_text(json.dumps({**info, "fps": sequence.fps}, indent=2) + "\n")
+    write_poses(directory / "poses.txt", sequence.poses)
+
+
+def load_sequence(directory: Path) -> Sequence:
+    """Read a sequence written by `write_sequence`; raises FormatError naming a bad file."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: sequence folder is missing")
+    poses = read_poses(directory / "poses.txt")
+    K = read_intrinsics(directory / "cam.txt")
+    info_path = directory / "sequence.json"
+    fps = float(json.loads(info_path.read_text())["fps"]) if info_path.is_file() else 10.0
+    image_paths = sorted((directory / "image").glob("*.png"))
+    depth_paths = sorted((directory / "depth").glob("*.npy"))
+    if len(image_paths) != len(poses) or len(depth_paths) != len(poses):
+        raise FormatError(f"{directory}: {len(image_paths)} images and {len(depth_paths)} depth maps "
+                          f"for {len(poses)} poses")
+    frames = []
+    for path in image_paths:
+        with Image.open(path) as image:
+            frames.append(np.asarray(image.convert("RGB")))
+    depths = [np.load(path, allow_pickle=False).astype(np.float32) for path in depth_paths]
+    if len({f.shape for f in frames}) != 1 or any(d.shape != frames[0].shape[:2] for d in depths):
+        raise FormatError(f"{directory}: images and depth maps differ in size")
+    return Sequence(np.stack(frames), np.stack(depths), poses, K, fps)
+
+
+def _scene_complete(out: Path, name: str, num_frames: int) -> bool:
+    sequence = out / "sequences" / name
+    if not (sequence / "poses.txt").is_file():
+        return False
+    refs = [ExampleRef(name, f"{k:06d}") for k in range(1, num_frames - 1)]
+    return all(example_is_complete(out, ref, with_depth=True) for ref in refs)
+
+
+def generate_dataset(
+    out: Path,
+    settings: SynthSettings = SynthSettings(),
+    num_scenes: int = 4,
+    frames_per_scene: int = 100,
+    seed: int = 0,
+    num_val_scenes: int = 1,
+    num_test_scenes: int = 1,
+    write_videos: bool = False,
+    overwrite: bool = False,
+    image_format: str = "jpg",
+    progress: bool = True,
+) -> dict:
+    """Render scenes and write them as a training dataset with ground truth (layout: module doc).
+
+    Returns the manifest (also written to OUT/manifest.json).
+
+    Raises:
+        ValueError: bad counts, or OUT is non-empty and not a dataset with these settings
+            (unless `overwrite`, which writes over it without deleting anything else).
+    """
+    if num_scenes < 1:
+        raise ValueError(f"need at least 1 training scene, got {num_scenes}")
+    if num_val_scenes < 1 or num_test_scenes < 0:
+        raise ValueError(f"need >= 1 validation and >= 0 test scenes, got {num_val_scenes} and {num_test_scenes}")
+    if frames_per_scene < FRAMES_PER_EXAMPLE:
+        raise ValueError(f"frames per scene must be >= {FRAMES_PER_EXAMPLE} (one example), got {frames_per_scene}")
+    _check_seed(seed)
+    if write_videos and (settings.height % 2 or settings.width % 2):
+        raise ValueError(f"videos need an even frame size, got {settings.height}x{settings.width}")
+    out = Path(out)
+    config = {
+        "format_version": FORMAT_VERSION,
+        **asdict(settings),
+        "hfov_deg": settings.field_of_view,
+        "frames_per_scene": frames_per_scene,
+        "seed": seed,
+        "image_format": image_format,
+    }
+    previous = read_manifest(out) if out.is_dir() else None
+    resuming = previous is not None and previous.get("synthetic") == config
+    if out.is_dir() and any(out.iterdir()) and not resuming and not overwrite:
+        raise ValueError(f"{out} is not empty and holds no synthetic dataset with these settings; "
+                         "choose another output folder or overwrite it")
+    scenes = [(split, i) for split, count in (("train", num_scenes), ("val", num_val_scenes), ("test", num_test_scenes))
+              for i in range(count)]
+    manifest = {
+        "source": "synthetic",
+        "synthetic": config,
+        "intrinsics": settings.intrinsics().tolist(),
+        "frames_per_example": FRAMES_PER_EXAMPLE,
+        "depth": "z-depth in metres; 0 = invalid (sky)",
+        "poses": "T_world_cam, KITTI odometry format, world = first camera of each sequence",
+        "scenes": {f"{split}_{i:03d}": {"split": split, "seed_key": [seed, SPLIT_CODES[split], i]} for split, i in scenes},
+        "complete": False,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_manifest(out, manifest)
+
+    splits: dict[str, list[ExampleRef]] = {"train": [], "val": [], "test": []}
+    bar = tqdm(total=len(scenes) * frames_per_scene, desc="synth", unit="frame", disable=not progress)
+    for split, i in scenes:
+        name = f"{split}_{i:03d}"
+        refs = [ExampleRef(name, f"{k:06d}") for k in range(1, frames_per_scene - 1)]
+        splits[split].extend(refs)
+        video = out / "sequences" / name / "video.mp4"
+        if resuming and _scene_complete(out, name, frames_per_scene) and (video.is_file() or not write_videos):
+            bar.update(frames_per_scene)
+            continue
+        sequence = render_sequence(settings, frames_per_scene, np.random.SeedSequence(seed, spawn_key=(SPLIT_CODES[split], i)), bar)
+        for k, ref in enumerate(refs, start=1):
+            window = slice(k - 1, k + 2)
+            write_example(out, ref, list(sequence.frames[window]), sequence.K, depths=list(sequence.depths[window]),
+                          image_format=image_format)
+        if write_videos:
+            (out / "sequences" / name).mkdir(parents=True, exist_ok=True)
+            write_video(sequence.frames, video, sequence.fps)
+        write_sequence(out / "sequences" / name, sequence,
+                       {"kind": settings.kind, "motion": settings.motion, "split": split, "seed_key": [seed, SPLIT_CODES[split], i]})
+    bar.close()
+    for split, refs in splits.items():
+        if refs:
+            write_split(out, split, refs)
+    manifest["counts"] = {split: len(refs) for split, refs in splits.items()}
+    manifest["complete"] = True
+    write_manifest(out, manifest)
+    return manifest

@@ -1,0 +1,333 @@
+"""A vectorised ray caster for the procedural scenes, with exact z-depth.
+
+One ray goes through every pixel centre; depth is that ray's, never an average across an edge.
+Anti-aliasing is adaptive quincunx supersampling: a pixel's colour is 1/2 its centre sample plus
+1/8 of each of its 4 corner samples (corners are shared between neighbouring pixels, and the
+filter is centred on the pixel centre, so the image stays registered to the intrinsics). A corner
+gets a ray of its own only where the centres around it do not all see the same object, i.e. on
+silhouettes; elsewhere the corner's colour is the centre's, since textures are already filtered
+over the pixel footprint (see `textures.py`). So about 1.1 rays are cast per pixel, and 5 samples
+anti-alias every silhouette.
+
+Ray directions are R K^-1 [u, v, 1], unnormalised, so a ray's parameter t at a hit *is* the hit's
+camera z: depth comes out of the intersection directly. Each primitive is tested only against the
+rays inside the screen rectangle of its bounding box (clipped to the near plane): all
+(primitive, ray) pairs of a frame are built and intersected at once, one array operation per step,
+and the nearest hit per ray is kept.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vid2depth.data.synthetic.materials import SurfaceHits, ground_albedo, object_albedo, sky_color
+from vid2depth.data.synthetic.scene import Scene, ShapeType
+
+NEAR = 0.05
+"""Nearest hit distance (m); also the near plane used to clip bounding boxes before projecting."""
+MAX_DEPTH = 250.0
+"""Primitives and ground beyond this z-depth (m) are not drawn (sky shows there)."""
+AMBIENT = 0.35
+"""Ambient light for vertical faces; upward-facing faces get up to 0.15 more (light from the sky)."""
+SKY, GROUND = -1, -2
+
+_BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
+
+
+def _check_intrinsics(K: np.ndarray) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"intrinsics must be finite with positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if np.any(K[[0, 1, 2, 2, 2], [1, 0, 0, 1, 2]] != [0, 0, 0, 0, 1]):
+        raise ValueError(f"intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    return K
+
+
+class Renderer:
+    """Renders `Scene`s at a fixed image size and intrinsics.
+
+    Args:
+        height, width: image size in pixels.
+        K: (3, 3) intrinsics of that image.
+    """
+
+    def __init__(self, height: int, width: int, K: np.ndarray) -> None:
+        if height < 1 or width < 1:
+            raise ValueError(f"image size must be positive, got {height}x{width}")
+        self.height, self.width = int(height), int(width)
+        self.K = _check_intrinsics(K)
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        # Normalised camera coordinates of the pixel centres and of the pixel corners (offset -1/2).
+        self._xn = ((np.arange(self.width + 1) - cx) / fx).astype(np.float32)
+        self._yn = ((np.arange(self.height + 1) - cy) / fy).astype(np.float32)
+        self._xn_corner = self._xn - np.float32(0.5 / fx)
+        self._yn_corner = self._yn - np.float32(0.5 / fy)
+        rows, cols = np.divmod(np.arange(self.height * self.width), self.width)
+        self._xn_flat, self._yn_flat = self._xn[cols], self._yn[rows]  # centre rays, row-major
+
+    def render(self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Render one frame.
+
+        Args:
+            scene: the scene.
+            T_world_cam: (4, 4) camera-to-world pose in the scene's world frame.
+            exposure: gain applied to the linear colour before clipping.
+
+        Returns:
+            image (H, W, 3) float32 in [0, 1] and depth (H, W) float32 z-depth in metres, 0 where a
+            ray hits nothing (sky).
+        """
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
+        H, W = self.height, self.width
+        R, origin = T[:3, :3], T[:3, 3]
+        bounds = self._screen_bounds(scene, R, origin)
+
+        dirs = _directions(R, self._xn_flat, self._yn_flat)
+        t, ids = self._trace(scene, origin, dirs, bounds, 0.0, (H, W), None)
+        centre = self._shade(scene, origin, t, ids, dirs).reshape(H, W, 3)
+        depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(H, W)
+
+        # Corners whose 4 surrounding centres (edge-replicated at the border) do not agree.
+        around = np.pad(ids.reshape(H, W), 1, mode="edge")
+        first = around[:-1, :-1]
+        needed = ~((first == around[:-1, 1:]) & (first == around[1:, :-1]) & (first == around[1:, 1:]))
+        corner_rows, corner_cols = np.nonzero(needed)
+        ray_map = np.full((H + 1, W + 1), -1, dtype=np.int32)
+        ray_map[corner_rows, corner_cols] = np.arange(len(corner_rows), dtype=np.int32)
+        corner_dirs = _directions(R, self._xn_corner[corner_cols], self._yn_corner[corner_rows])
+        t_k, ids_k = self._trace(scene, origin, corner_dirs, bounds, -0.5, (H + 1, W + 1), ray_map)
+        corner = np.zeros((H + 1, W + 1, 3), dtype=np.float32)
+        corner[corner_rows, corner_cols] = self._shade(scene, origin, t_k, ids_k, corner_dirs)
+
+        image = 0.5 * centre
+        for di in (0, 1):
+            for dj in (0, 1):
+                window = (slice(di, di + H), slice(dj, dj + W))
+                image += 0.125 * np.where(needed[window][..., None], corner[window], centre)
+        return np.clip(image * np.float32(exposure), 0.0, 1.0), depth
+
+    def _screen_bounds(self, scene: Scene, R: np.ndarray, origin: np.ndarray):
+        """Objects that may be visible, (n,), and their screen rectangles (u0, u1, v0, v1), (n,) each."""
+        objects = scene.objects
+        radius = np.linalg.norm(objects.half, axis=1)
+        forward = (objects.center - origin) @ R[:, 2]
+        candidates = np.nonzero((forward > -radius) & (forward - radius < MAX_DEPTH))[0]
+        cam = (objects.corners[candidates] - origin) @ R  # (n, 8, 3) camera coordinates
+        a, b = cam[:, _BOX_EDGES[:, 0]], cam[:, _BOX_EDGES[:, 1]]  # (n, 12, 3) edge endpoints
+        za, zb = a[..., 2], b[..., 2]
+        crosses = (za - NEAR) * (zb - NEAR) < 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(crosses, (NEAR - za) / (zb - za), 0.0)
+        points = np.concatenate([cam, a + frac[..., None] * (b - a)], axis=1)  # (n, 20, 3): clipped hull
+        valid = np.concatenate([cam[..., 2] >= NEAR, crosses], axis=1)
+        z = np.where(valid, points[..., 2], 1.0)
+        u = self.K[0, 0] * points[..., 0] / z + self.K[0, 2]
+        v = self.K[1, 1] * points[..., 1] / z + self.K[1, 2]
+        u0, u1 = np.where(valid, u, np.inf).min(axis=1), np.where(valid, u, -np.inf).max(axis=1)
+        v0, v1 = np.where(valid, v, np.inf).min(axis=1), np.where(valid, v, -np.inf).max(axis=1)
+        keep = valid.any(axis=1) & (u1 >= -1) & (u0 <= self.width) & (v1 >= -1) & (v0 <= self.height)
+        return candidates[keep], u0[keep], u1[keep], v0[keep], v1[keep]
+
+    def _trace(self, scene: Scene, origin, dirs, bounds, offset: float, grid: tuple[int, int], ray_map):
+        """Nearest hit of every ray: t (z-depth, inf on a miss) and id (object index, GROUND or SKY).
+
+        The rays `dirs` (n, 3) go through grid positions u = col + offset, v = row + offset of a
+        (rows, cols) grid; `ray_map` (rows, cols) gives each position's ray or -1, None when the
+        rays are the whole grid in row-major order.
+        """
+        rows, cols = grid
+        t = np.full(len(dirs), np.inf, dtype=np.float32)
+        ids = np.full(len(dirs), SKY, dtype=np.int32)
+        height = -float(origin[1])
+        if height > 0:
+            with np.errstate(divide="ignore"):
+                t_ground = np.where(dirs[:, 1] > 0, np.float32(height) / dirs[:, 1], np.float32(np.inf))
+            on_ground = t_ground < MAX_DEPTH
+            t[on_ground] = t_ground[on_ground]
+            ids[on_ground] = GROUND
+
+        visible, u0, u1, v0, v1 = bounds
+        c0 = np.clip(np.ceil(u0 - offset - 1e-3), 0, cols).astype(np.int64)
+        c1 = np.clip(np.floor(u1 - offset + 1e-3) + 1, 0, cols).astype(np.int64)
+        r0 = np.clip(np.ceil(v0 - offset - 1e-3), 0, rows).astype(np.int64)
+        r1 = np.clip(np.floor(v1 - offset + 1e-3) + 1, 0, rows).astype(np.int64)
+        slot, row, col = _rect_pairs(r0, r1, c0, c1)
+        ray = row * cols + col if ray_map is None else ray_map[row, col]
+        if ray_map is not None:
+            keep = ray >= 0
+            slot, ray = slot[keep], ray[keep]
+        if len(ray) == 0:
+            return t, ids
+        t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
+        closer = t_pair < t[ray]
+        slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
+        np.minimum.at(t, ray, t_pair)
+        won = t_pair == t[ray]
+        ids[ray[won]] = visible[slot[won]]
+        return t, ids
+
+    def _shade(self, scene: Scene, origin, t, ids, dirs) -> np.ndarray:
+        """Lit colour (n, 3) float32 of every ray's hit."""
+        color = np.empty((len(dirs), 3), dtype=np.float32)
+        pixel_angle = np.float32(1.0 / self.K[0, 0])
+
+        sky = np.nonzero(ids == SKY)[0]
+        if len(sky):
+            color[sky] = sky_color(dirs[sky], scene)
+
+        ground = np.nonzero(ids == GROUND)[0]
+        if len(ground):
+            tg, dg = t[ground], dirs[ground]
+            x = origin[0] + tg.astype(np.float64) * dg[:, 0]
+            z = origin[2] + tg.astype(np.float64) * dg[:, 2]
+            cos_incidence = dg[:, 1] / np.linalg.norm(dg, axis=1)
+            footprint = tg * pixel_angle / np.maximum(cos_incidence, 0.3)
+            light = _lighting(np.array([[0.0, -1.0, 0.0]], dtype=np.float32), scene.sun)
+            color[ground] = ground_albedo(scene, x, z, footprint) * light
+
+        hit = np.nonzero(ids >= 0)[0]
+        if len(hit):
+            color[hit] = self._shade_objects(scene, origin, t[hit], ids[hit], dirs[hit], pixel_angle)
+        return color
+
+    @staticmethod
+    def _shade_objects(scene: Scene, origin, t, index, dirs, pixel_angle) -> np.ndarray:
+        objects = scene.objects
+        offset = t[:, None] * dirs  # hit point relative to the camera
+        point = (origin + offset).astype(np.float32)
+        local = offset - (objects.center[index] - origin).astype(np.float32)  # relative to the centre
+        half = objects.half[index].astype(np.float32)
+        shape = objects.shape[index]
+        normal = np.empty_like(local)
+        axis = np.full(len(index), -1, dtype=np.int64)
+        # Vertical faces run u along the face from one edge and v up from the ground.
+        u = np.zeros(len(index), dtype=np.float32)
+        v = -point[:, 1]
+
+        boxes = np.nonzero(shape == ShapeType.BOX)[0]
+        if len(boxes):
+            yaw = objects.yaw[index[boxes]]
+            cos, sin = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+            rel = local[boxes]
+            q = np.stack([cos * rel[:, 0] - sin * rel[:, 2], rel[:, 1], sin * rel[:, 0] + cos * rel[:, 2]], axis=1)
+            h = half[boxes]
+            # A box hit lies on the face whose axis has the largest |q| / half-extent.
+            face = np.argmax(np.abs(q) / h, axis=1)
+            rows = np.arange(len(boxes))
+            n_local = np.zeros_like(q)
+            n_local[rows, face] = np.sign(q[rows, face])
+            normal[boxes] = np.stack([cos * n_local[:, 0] + sin * n_local[:, 2], n_local[:, 1],
+                                      -sin * n_local[:, 0] + cos * n_local[:, 2]], axis=1)
+            top = face == 1  # a box top uses its local (x, z)
+            u[boxes] = np.where(face == 0, q[:, 2] + h[:, 2], np.where(top, q[:, 0], q[:, 0] + h[:, 0]))
+            v[boxes] = np.where(top, q[:, 2], v[boxes])
+            local[boxes] = q
+            axis[boxes] = face
+        # Round shapes ignore yaw (they are symmetric about the vertical).
+        cylinders = np.nonzero(shape == ShapeType.CYLINDER)[0]
+        if len(cylinders):
+            rel, radius = local[cylinders], half[cylinders, 0]
+            normal[cylinders] = rel * (np.array([1.0, 0.0, 1.0], dtype=np.float32) / radius[:, None])
+            u[cylinders] = np.arctan2(rel[:, 2], rel[:, 0]) * radius
+        spheres = np.nonzero(shape == ShapeType.SPHERE)[0]
+        if len(spheres):
+            normal[spheres] = local[spheres] / half[spheres, :1]
+
+        cos_incidence = np.abs(np.einsum("pi,pi->p", normal, dirs)) / np.linalg.norm(dirs, axis=1)
+        footprint = t * pixel_angle / np.maximum(cos_incidence, 0.3)
+        hits = SurfaceHits(point, local, axis, u, v, footprint, index)
+        return object_albedo(scene, hits) * _lighting(normal, scene.sun)
+
+
+def _directions(R: np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+    """World directions R @ [xn, yn, 1] of rays (n, 3) float32; their camera z is 1."""
+    R32 = R.astype(np.float32)
+    return np.stack([R32[i, 0] * xn + R32[i, 1] * yn + R32[i, 2] for i in range(3)], axis=1)
+
+
+def _rect_pairs(r0, r1, c0, c1):
+    """All (rectangle, row, col) triples of the grid cells in rectangles [r0, r1) x [c0, c1)."""
+    width = np.maximum(c1 - c0, 0).astype(np.int32)
+    area = np.maximum(r1 - r0, 0).astype(np.int32) * width
+    total = int(area.sum())
+    slot = np.repeat(np.arange(len(area), dtype=np.int32), area)
+    k = np.arange(total, dtype=np.int32) - np.repeat(np.cumsum(area, dtype=np.int32) - area, area)  # index within the rectangle
+    w = np.repeat(width, area)
+    row, col = np.divmod(k, w)
+    return slot, np.repeat(r0.astype(np.int32), area) + row, np.repeat(c0.astype(np.int32), area) + col
+
+
+def _intersect(scene: Scene, origin, visible, slot, dirs) -> np.ndarray:
+    """t (P,) of the first hit of each (object, ray) pair, inf on a miss; rays start at `origin`.
+
+    Objects are sorted by shape, so the pairs of each shape form one contiguous run.
+    """
+    objects = scene.objects
+    centre = (objects.center[visible] - origin).astype(np.float32)  # (n, 3) relative to the camera
+    half = objects.half[visible].astype(np.float32)
+    shape = objects.shape[visible][slot]
+    starts = np.searchsorted(shape, [ShapeType.BOX, ShapeType.CYLINDER, ShapeType.SPHERE, len(ShapeType)])
+    t = np.empty(len(slot), dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        run = slice(starts[0], starts[1])
+        if run.start < run.stop:
+            yaw = objects.yaw[visible]
+            cos, sin = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+            # The camera (the rays' origin) in each box's frame; slab bounds relative to it.
+            o = -np.stack([cos * centre[:, 0] - sin * centre[:, 2], centre[:, 1], sin * centre[:, 0] + cos * centre[:, 2]], 1)
+            k = slot[run]
+            t[run] = _hit_boxes(dirs[run], cos[k], sin[k], (-half - o)[k], (half - o)[k])
+        run = slice(starts[1], starts[2])
+        if run.start < run.stop:
+            k = slot[run]
+            t[run] = _hit_cylinders(dirs[run], centre[k], half[k, 0], half[k, 1])
+        run = slice(starts[2], starts[3])
+        if run.start < run.stop:
+            k = slot[run]
+            t[run] = _hit_spheres(dirs[run], centre[k], half[k, 0])
+    return t
+
+
+def _hit_boxes(d, cos, sin, low, high) -> np.ndarray:
+    """Slab test: rays `d` (P, 3) from the box's frame origin offset; `low`/`high` (P, 3) slabs."""
+    local = (cos * d[:, 0] - sin * d[:, 2], d[:, 1], sin * d[:, 0] + cos * d[:, 2])
+    near = np.full(len(d), -np.inf, dtype=np.float32)
+    far = np.full(len(d), np.inf, dtype=np.float32)
+    for axis in range(3):
+        inverse = 1.0 / local[axis]
+        a, b = low[:, axis] * inverse, high[:, axis] * inverse
+        np.maximum(near, np.minimum(a, b), out=near)
+        np.minimum(far, np.maximum(a, b), out=far)
+    return np.where((near <= far) & (near > NEAR), near, np.float32(np.inf))
+
+
+def _hit_cylinders(d, centre, radius, half_height) -> np.ndarray:
+    """Rays `d` (P, 3) from the origin against the sides of vertical cylinders."""
+    a = d[:, 0] ** 2 + d[:, 2] ** 2
+    b = centre[:, 0] * d[:, 0] + centre[:, 2] * d[:, 2]  # minus half the linear coefficient
+    c = centre[:, 0] ** 2 + centre[:, 2] ** 2 - radius**2
+    disc = b * b - a * c
+    t = (b - np.sqrt(disc)) / a
+    ok = (disc >= 0) & (t > NEAR) & (np.abs(t * d[:, 1] - centre[:, 1]) <= half_height)
+    return np.where(ok, t, np.float32(np.inf))
+
+
+def _hit_spheres(d, centre, radius) -> np.ndarray:
+    """Rays `d` (P, 3) from the origin against spheres."""
+    a = np.einsum("pi,pi->p", d, d)
+    b = np.einsum("pi,pi->p", centre, d)
+    c = np.einsum("pi,pi->p", centre, centre) - radius**2
+    disc = b * b - a * c
+    t = (b - np.sqrt(disc)) / a
+    return np.where((disc >= 0) & (t > NEAR), t, np.float32(np.inf))
+
+
+def _lighting(normal: np.ndarray, sun: np.ndarray) -> np.ndarray:
+    """Lambertian light (M, 1): ambient (more for upward faces) plus the sun."""
+    up = np.clip(-normal[:, 1], 0.0, 1.0)
+    diffuse = np.clip(normal @ sun.astype(np.float32), 0.0, 1.0)
+    return (AMBIENT + 0.15 * up + (1.0 - AMBIENT) * diffuse).astype(np.float32)[:, None]

@@ -1,0 +1,352 @@
+"""Procedural scenes: a winding route, and the boxes, cylinders and spheres placed along it.
+
+The scene's world frame has the camera axes of a level camera looking along the route's start:
+x to the right, y down (gravity), z forward; the ground is the plane y = 0, so a point at height
+h above the ground has y = -h. The route is the curve x = f(z) with f a sum of long sinusoids, so
+it turns smoothly, never turns back, and its arclength and lateral offset are cheap to evaluate.
+Lateral offsets are positive to the right of the direction of travel.
+
+Two kinds of scene share this frame:
+- "street": asphalt with lane marks, parking strips with parked cars, sidewalks with street lamps
+  and trees, building facades (brick or plaster, with windows) at varying setbacks on both sides.
+- "park": a gravel path through grass, trees of varying size near and far, bushes, rocks,
+  benches and lamps: natural textures, irregular geometry and a different depth distribution.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from vid2depth.data.synthetic.textures import ValueNoise
+
+SCENE_KINDS: tuple[str, ...] = ("street", "park")
+
+
+class ShapeType(enum.IntEnum):
+    BOX = 0
+    CYLINDER = 1  # vertical, uncapped: the camera is always below the tops of poles and trunks
+    SPHERE = 2
+
+
+class Material(enum.IntEnum):
+    BRICK = 0
+    PLASTER = 1
+    CAR_BODY = 2
+    CAR_CABIN = 3
+    METAL = 4
+    BARK = 5
+    FOLIAGE = 6
+    ROCK = 7
+    WOOD = 8
+
+
+# Street cross-section (metres of lateral offset from the centre line).
+LANE_EDGE = 3.5
+PARKING_EDGE = 5.5
+CURB_EDGE = 5.7
+SIDEWALK_EDGE = 9.0
+PARK_PATH_HALF_WIDTH = 1.4
+
+# Where each motion travels, as a lateral offset from the route's centre line, per scene kind:
+# a car keeps to the right lane, a bike to the right edge of the road.
+TRAVEL_LATERAL: dict[str, dict[str, float]] = {
+    "street": {"drive": 1.75, "handheld": 2.7},
+    "park": {"drive": 0.0, "handheld": 0.0},
+}
+
+
+@dataclass(frozen=True)
+class Route:
+    """The route x = f(z), f(z) = sum_i a_i sin(k_i z + phi_i), with an arclength table."""
+
+    amplitudes: np.ndarray
+    wavenumbers: np.ndarray
+    phases: np.ndarray
+    z_table: np.ndarray
+    s_table: np.ndarray
+    x_table: np.ndarray
+    slope_table: np.ndarray
+
+    @staticmethod
+    def random(rng: np.random.Generator, length: float, max_slope: float = 0.45) -> "Route":
+        """A random route covering arclength [-50, length + 50] m; |f'| <= max_slope (~24 deg)."""
+        wavelengths = rng.uniform(120.0, 450.0, size=3)
+        wavenumbers = 2 * np.pi / wavelengths
+        slopes = rng.dirichlet(np.ones(3)) * max_slope * rng.uniform(0.3, 1.0)
+        amplitudes = slopes / wavenumbers
+        phases = rng.uniform(0, 2 * np.pi, size=3)
+        z_table = np.arange(-60.0, length + 60.0, 0.25)
+        zeros = np.zeros_like(z_table)
+        route = Route(amplitudes, wavenumbers, phases, z_table, zeros, zeros, zeros)
+        slope = route.slope(z_table)
+        speed = np.sqrt(1.0 + slope**2)
+        s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(z_table))])
+        s -= np.interp(0.0, z_table, s)
+        return Route(amplitudes, wavenumbers, phases, z_table, s, route.center_x(z_table), slope)
+
+    def center_x(self, z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64)
+        return np.sum(self.amplitudes * np.sin(z[..., None] * self.wavenumbers + self.phases), axis=-1)
+
+    def slope(self, z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64)
+        terms = self.amplitudes * self.wavenumbers * np.cos(z[..., None] * self.wavenumbers + self.phases)
+        return np.sum(terms, axis=-1)
+
+    def z_at(self, s: np.ndarray) -> np.ndarray:
+        return np.interp(s, self.s_table, self.z_table)
+
+    def frame_at(self, s: np.ndarray, lateral: np.ndarray | float = 0.0):
+        """Ground point (x, z) at arclength `s` shifted `lateral` m to the right, and the heading."""
+        z0 = self.z_at(s)
+        heading = np.arctan(self.slope(z0))
+        x = self.center_x(z0) + lateral * np.cos(heading)
+        z = z0 - lateral * np.sin(heading)
+        return x, z, heading
+
+    def lateral_and_arclength(self, x: np.ndarray, z: np.ndarray):
+        """Lateral offset and arclength of the closest route point to ground points (x, z).
+
+        Two Newton steps along the tangent from the point's own z; exact to ~1e-3 m for the
+        curvatures used here within the ~30 m of the route where markings are drawn. The route is
+        read from its 0.25 m tables (linear interpolation errs by < 1e-4 m at these wavelengths).
+        """
+        x = np.asarray(x, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        z0 = z
+        for _ in range(2):
+            slope = np.interp(z0, self.z_table, self.slope_table)
+            inv_norm = 1.0 / np.sqrt(1.0 + slope * slope)
+            dx = x - np.interp(z0, self.z_table, self.x_table)
+            dz = z - z0
+            along = (dx * slope + dz) * inv_norm
+            z0 = z0 + along * inv_norm
+        slope = np.interp(z0, self.z_table, self.slope_table)
+        inv_norm = 1.0 / np.sqrt(1.0 + slope * slope)
+        dx = x - np.interp(z0, self.z_table, self.x_table)
+        dz = z - z0
+        lateral = (dx - dz * slope) * inv_norm
+        along = (dx * slope + dz) * inv_norm
+        return lateral, np.interp(z0, self.z_table, self.s_table) + along
+
+
+@dataclass(frozen=True)
+class Objects:
+    """A table of N primitives, all with an oriented bounding box used for culling.
+
+    `half` holds the box half-extents in the object's frame (x across, y up-down, z along the
+    yaw direction); for a cylinder (radius, half height, radius), for a sphere (r, r, r).
+    `params` are material parameters (see `materials.py`); `tag` is a per-object random number
+    in [0, 1) for variation within a material.
+    """
+
+    shape: np.ndarray  # (N,) int8 ShapeType
+    center: np.ndarray  # (N, 3) float64, world
+    half: np.ndarray  # (N, 3) float64
+    yaw: np.ndarray  # (N,) float64, rotation about the world y axis
+    material: np.ndarray  # (N,) int8 Material
+    color: np.ndarray  # (N, 3) float32 base albedo
+    params: np.ndarray  # (N, 4) float32
+    tag: np.ndarray  # (N,) float32
+
+    def __len__(self) -> int:
+        return len(self.shape)
+
+    @functools.cached_property
+    def corners(self) -> np.ndarray:
+        """The 8 corners of every bounding box, (N, 8, 3) world (computed once, used every frame)."""
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        local = signs[None] * self.half[:, None, :]  # (N, 8, 3)
+        cos, sin = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
+        x = cos * local[..., 0] + sin * local[..., 2]
+        z = -sin * local[..., 0] + cos * local[..., 2]
+        return np.stack([x, local[..., 1], z], axis=-1) + self.center[:, None, :]
+
+
+@dataclass(frozen=True)
+class Scene:
+    kind: str
+    route: Route
+    objects: Objects
+    noise: ValueNoise
+    ground_tint: np.ndarray
+    """(3,) float32: a per-scene colour tint of the ground, so scenes differ in overall look."""
+    sun: np.ndarray
+    """(3,) unit vector towards the sun, world frame."""
+
+
+class _ObjectList:
+    """Collects primitives row by row, then freezes them into an `Objects` table."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple] = []
+
+    def add(self, shape, x, y, z, half, yaw, material, color, params=(0, 0, 0, 0), tag=0.0) -> None:
+        self.rows.append((int(shape), (x, y, z), tuple(half), float(yaw), int(material), tuple(color),
+                          tuple(params), float(tag)))
+
+    def freeze(self) -> Objects:
+        if not self.rows:
+            empty3 = np.zeros((0, 3))
+            return Objects(np.zeros(0, np.int8), empty3, empty3, np.zeros(0), np.zeros(0, np.int8),
+                           empty3.astype(np.float32), np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+        # Sorted by shape, so the renderer's (object, ray) pairs come in one run per shape.
+        cols = list(zip(*sorted(self.rows, key=lambda row: row[0])))
+        return Objects(
+            shape=np.array(cols[0], dtype=np.int8),
+            center=np.array(cols[1], dtype=np.float64),
+            half=np.array(cols[2], dtype=np.float64),
+            yaw=np.array(cols[3], dtype=np.float64),
+            material=np.array(cols[4], dtype=np.int8),
+            color=np.array(cols[5], dtype=np.float32),
+            params=np.array(cols[6], dtype=np.float32),
+            tag=np.array(cols[7], dtype=np.float32),
+        )
+
+
+def _sun(rng: np.random.Generator) -> np.ndarray:
+    elevation = rng.uniform(np.deg2rad(30), np.deg2rad(60))
+    azimuth = rng.uniform(0, 2 * np.pi)
+    sun = np.array([np.cos(elevation) * np.sin(azimuth), -np.sin(elevation), np.cos(elevation) * np.cos(azimuth)])
+    return sun / np.linalg.norm(sun)
+
+
+CAR_COLORS = np.array([
+    [0.85, 0.85, 0.85], [0.6, 0.62, 0.65], [0.1, 0.1, 0.12], [0.55, 0.08, 0.08], [0.12, 0.2, 0.5],
+    [0.35, 0.36, 0.38], [0.75, 0.7, 0.55], [0.15, 0.35, 0.2],
+], dtype=np.float32)
+BRICK_COLORS = np.array([[0.55, 0.25, 0.18], [0.62, 0.38, 0.25], [0.7, 0.6, 0.45], [0.45, 0.2, 0.15]], dtype=np.float32)
+PLASTER_COLORS = np.array([
+    [0.85, 0.8, 0.7], [0.8, 0.75, 0.6], [0.7, 0.75, 0.78], [0.9, 0.88, 0.85], [0.78, 0.62, 0.5],
+    [0.6, 0.65, 0.58],
+], dtype=np.float32)
+
+
+def _add_tree(objs: _ObjectList, rng, x, z, trunk_radius, trunk_height, crown_radius, crowns=1) -> None:
+    objs.add(ShapeType.CYLINDER, x, -trunk_height / 2, z, (trunk_radius, trunk_height / 2, trunk_radius), 0.0,
+             Material.BARK, (0.35, 0.25, 0.17) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
+    green = np.array([0.22, 0.4, 0.15]) * rng.uniform(0.75, 1.25, 3)
+    for k in range(crowns):
+        r = crown_radius * (1.0 if k == 0 else rng.uniform(0.6, 0.85))
+        dx, dz = (0.0, 0.0) if k == 0 else rng.normal(0, 0.45 * crown_radius, 2)
+        height = trunk_height + 0.6 * r + (0.0 if k == 0 else rng.uniform(-0.3, 0.5) * crown_radius)
+        objs.add(ShapeType.SPHERE, x + dx, -height, z + dz, (r, r, r), 0.0, Material.FOLIAGE,
+                 green * rng.uniform(0.9, 1.1, 3), tag=rng.random())
+
+
+def make_street(rng: np.random.Generator, length: float) -> Scene:
+    """A street scene whose route covers arclength [0, length] m with room to look ahead."""
+    route = Route.random(rng, length + 200.0)
+    objs = _ObjectList()
+    s_end = length + 190.0
+    for side in (-1.0, 1.0):
+        s = -40.0 + rng.uniform(0, 10)
+        while s < s_end:  # building facades
+            if rng.random() < 0.2:
+                s += rng.uniform(3.0, 12.0)  # an alley or a yard
+            frontage = rng.uniform(8.0, 24.0)
+            depth = rng.uniform(10.0, 18.0)
+            height = rng.uniform(5.0, 22.0)
+            setback = rng.uniform(0.0, 5.0) if rng.random() < 0.6 else 0.0
+            x, z, heading = route.frame_at(s + frontage / 2, side * (SIDEWALK_EDGE + setback + depth / 2))
+            brick = rng.random() < 0.5
+            palette = BRICK_COLORS if brick else PLASTER_COLORS
+            color = palette[rng.integers(len(palette))] * rng.uniform(0.9, 1.1, 3)
+            bay = rng.uniform(2.2, 3.6)
+            floor = rng.uniform(2.8, 3.4)
+            params = (bay, floor, rng.uniform(0.35, 0.6), rng.uniform(0.4, 0.6))
+            objs.add(ShapeType.BOX, x, -height / 2, z, (depth / 2, height / 2, frontage / 2), heading,
+                     Material.BRICK if brick else Material.PLASTER, color, params, rng.random())
+            s += frontage + rng.uniform(0.0, 1.5)
+        s = -40.0 + rng.uniform(0, 6)
+        while s < s_end:  # parked cars
+            if rng.random() < 0.25:
+                s += rng.uniform(8.0, 25.0)
+            car_length = rng.uniform(3.9, 4.7)
+            width = rng.uniform(1.7, 1.85)
+            body = rng.uniform(0.85, 1.0)
+            cabin = rng.uniform(0.45, 0.6)
+            color = CAR_COLORS[rng.integers(len(CAR_COLORS))] * rng.uniform(0.9, 1.1, 3)
+            x, z, heading = route.frame_at(s + car_length / 2, side * rng.uniform(4.4, 4.6))
+            objs.add(ShapeType.BOX, x, -body / 2, z, (width / 2, body / 2, car_length / 2), heading,
+                     Material.CAR_BODY, color, tag=rng.random())
+            cabin_length = car_length * rng.uniform(0.5, 0.6)
+            objs.add(ShapeType.BOX, x, -(body + cabin / 2), z,
+                     (0.45 * width, cabin / 2, cabin_length / 2), heading, Material.CAR_CABIN, color,
+                     (cabin_length, 0, 0, 0), rng.random())
+            s += car_length + rng.uniform(0.8, 6.0)
+        s = -40.0 + rng.uniform(0, 20)
+        while s < s_end:  # street lamps
+            x, z, _ = route.frame_at(s, side * 6.0)
+            h = rng.uniform(6.0, 8.0)
+            r = rng.uniform(0.1, 0.15)
+            objs.add(ShapeType.CYLINDER, x, -h / 2, z, (r, h / 2, r), 0.0, Material.METAL,
+                     (0.45, 0.46, 0.48) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
+            s += rng.uniform(25.0, 40.0)
+        s = -40.0 + rng.uniform(0, 10)
+        while s < s_end:  # sidewalk trees
+            if rng.random() < 0.55:
+                x, z, _ = route.frame_at(s, side * rng.uniform(7.3, 7.8))
+                _add_tree(objs, rng, x, z, rng.uniform(0.14, 0.22), rng.uniform(2.6, 3.4), rng.uniform(1.5, 2.3))
+            s += rng.uniform(9.0, 18.0)
+    return Scene("street", route, objs.freeze(), ValueNoise(rng), rng.uniform(0.9, 1.1, 3).astype(np.float32),
+                 _sun(rng))
+
+
+def make_park(rng: np.random.Generator, length: float) -> Scene:
+    """A park scene whose path covers arclength [0, length] m with room to look ahead."""
+    route = Route.random(rng, length + 200.0, max_slope=0.6)
+    objs = _ObjectList()
+    s_end = length + 190.0
+    for side in (-1.0, 1.0):
+        # Trees in three bands: near ones give strong parallax, the far ring bounds the depth.
+        for lateral_range, spacing, trunk_r, crown_r in (
+            ((3.5, 14.0), 9.0, (0.15, 0.3), (1.3, 2.6)),
+            ((14.0, 38.0), 7.0, (0.2, 0.35), (2.0, 3.5)),
+            ((38.0, 70.0), 5.0, (0.3, 0.5), (3.5, 6.0)),
+        ):
+            s = -40.0 + rng.uniform(0, spacing)
+            while s < s_end:
+                x, z, _ = route.frame_at(s, side * rng.uniform(*lateral_range))
+                crown = rng.uniform(*crown_r)
+                _add_tree(objs, rng, x, z, rng.uniform(*trunk_r), rng.uniform(1.8, 3.5) + 0.3 * crown, crown,
+                          crowns=int(rng.integers(1, 4)))
+                s += rng.uniform(0.5, 1.5) * spacing
+        s = -40.0 + rng.uniform(0, 5)
+        while s < s_end:  # bushes, partly sunk into the ground
+            r = rng.uniform(0.4, 1.1)
+            x, z, _ = route.frame_at(s, side * (PARK_PATH_HALF_WIDTH + r + rng.uniform(0.3, 8.0)))
+            objs.add(ShapeType.SPHERE, x, 0.3 * r, z, (r, r, r), 0.0, Material.FOLIAGE,
+                     np.array([0.18, 0.33, 0.12]) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
+            s += rng.uniform(3.0, 9.0)
+        s = -40.0 + rng.uniform(0, 10)
+        while s < s_end:  # rocks
+            size = rng.uniform(0.3, 1.0, 3)
+            x, z, heading = route.frame_at(s, side * rng.uniform(2.2, 15.0))
+            objs.add(ShapeType.BOX, x, -0.35 * size[1], z, size / 2, heading + rng.uniform(0, np.pi), Material.ROCK,
+                     (0.5, 0.49, 0.46) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
+            s += rng.uniform(6.0, 16.0)
+        s = -40.0 + rng.uniform(0, 30)
+        while s < s_end:  # benches and lamps along the path
+            x, z, heading = route.frame_at(s, side * 2.3)
+            objs.add(ShapeType.BOX, x, -0.25, z, (0.25, 0.25, 0.9), heading, Material.WOOD,
+                     (0.45, 0.3, 0.18) * rng.uniform(0.85, 1.15, 3), tag=rng.random())
+            x, z, _ = route.frame_at(s + rng.uniform(4.0, 8.0), side * 1.9)
+            objs.add(ShapeType.CYLINDER, x, -2.0, z, (0.08, 2.0, 0.08), 0.0, Material.METAL,
+                     (0.2, 0.22, 0.2) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
+            s += rng.uniform(25.0, 60.0)
+    return Scene("park", route, objs.freeze(), ValueNoise(rng), rng.uniform(0.9, 1.1, 3).astype(np.float32),
+                 _sun(rng))
+
+
+def make_scene(kind: str, rng: np.random.Generator, length: float) -> Scene:
+    """A scene of `kind` ("street" or "park") for a camera path of `length` metres."""
+    if kind == "street":
+        return make_street(rng, length)
+    if kind == "park":
+        return make_park(rng, length)
+    raise ValueError(f"unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
