@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vid2depth.cli.infer",
     "vid2depth.cli.export",
     "vid2depth.cli.prepare",
+    "vid2depth.cli.synth",
 )
 
 
