@@ -66,6 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--split", default="test",
+                        help="which scenes of a --synthetic dataset: train, val or test (default: the held-out test scenes)")
     parser.add_argument("--json", help="also write the results to this JSON file")
     parser.add_argument("--method", default="vid2depth", help="name in the table's Method column")
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
@@ -109,12 +111,13 @@ def run_depth(args: argparse.Namespace) -> int:
             raise ValueError("--test-files applies to --kitti-root only")
         if args.predictions is not None:
             results = ev.evaluate_synthetic_depth_predictions(
-                args.synthetic, _load_predictions(args.predictions, args.prediction_kind), args.caps
+                args.synthetic, _load_predictions(args.predictions, args.prediction_kind), args.caps, args.split
             )
         else:
             depth_net, _, config = _load(args)
             results = ev.evaluate_synthetic_depth(
-                depth_net, args.synthetic, config.data.height, config.data.width, args.caps, args.device, args.batch_size
+                depth_net, args.synthetic, config.data.height, config.data.width, args.caps, args.device,
+                args.batch_size, args.split,
             )
     print(format_depth_table(results, args.method))
     if args.json:
@@ -135,7 +138,7 @@ def run_pose(args: argparse.Namespace) -> int:
     if args.kitti_odometry is not None:
         results = ev.evaluate_kitti_odometry(pose_net, args.kitti_odometry, args.sequences, *size)
     else:
-        results = ev.evaluate_synthetic_pose(pose_net, args.synthetic, *size)
+        results = ev.evaluate_synthetic_pose(pose_net, args.synthetic, *size, split=args.split)
     print(format_ate(results, args.method))
     if args.json:
         write_json(results, args.json)

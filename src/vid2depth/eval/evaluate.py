@@ -1,4 +1,10 @@
-"""Evaluations that run the networks: KITTI Eigen depth, KITTI odometry ATE, the synthetic world."""
+"""Evaluations that run the networks: KITTI Eigen depth, KITTI odometry ATE, the synthetic world.
+
+The synthetic world has dense ground truth: every pixel's z-depth (0 for the sky) and every
+camera pose. Its depth is scored with the same metrics as KITTI but without the Garg crop (a
+crop for KITTI's velodyne coverage), with per-image median scaling; its ego-motion with the same
+snippet ATE as KITTI odometry.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +15,7 @@ import numpy as np
 from torch import nn
 from tqdm import tqdm
 
+from vid2depth.data.synthetic import load_sequence
 from vid2depth.eval.depth import DEFAULT_CAPS, evaluate_depth_arrays
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, predict_depth, predict_snippet_motions, read_image, snippet_poses
 from vid2depth.eval.kitti_depth import KittiFrame, load_ground_truth
@@ -97,5 +104,88 @@ def evaluate_kitti_odometry(
         frames, poses, _ = load_odometry_sequence(root, sequence, height, width, progress)
         results[sequence] = evaluate_pose_snippets(
             pose_net, frames, poses, seq_length, height, width, device, batch_size, progress
+        )
+    return results
+
+
+SYNTHETIC_SPLITS: tuple[str, ...] = ("train", "val", "test")
+"""Scene splits of a synthetic dataset; its scenes are `sequences/<split>_NNN`."""
+
+
+def synthetic_sequence_dirs(root: str | Path, split: str = "test") -> list[Path]:
+    """The sequence folders to evaluate: `root` itself if it is one (it holds poses.txt), else the
+    `split` scenes of the dataset at `root`, sorted by name."""
+    root = Path(root)
+    if split not in SYNTHETIC_SPLITS:
+        raise ValueError(f"split must be one of {SYNTHETIC_SPLITS}, got {split!r}")
+    if (root / "poses.txt").is_file():
+        return [root]
+    sequences = root / "sequences"
+    if not sequences.is_dir():
+        raise FileNotFoundError(
+            f"{root} is neither a synthetic dataset (no sequences/ folder) nor a sequence folder (no poses.txt)"
+        )
+    dirs = sorted(p for p in sequences.iterdir() if p.is_dir() and p.name.startswith(f"{split}_"))
+    if not dirs:
+        raise ValueError(f"{sequences}: no {split} scenes ({split}_NNN folders)")
+    return dirs
+
+
+def evaluate_synthetic_depth(
+    depth_net: nn.Module,
+    root: str | Path,
+    height: int,
+    width: int,
+    caps: Sequence[float] = DEFAULT_CAPS,
+    device=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    split: str = "test",
+    progress: bool = True,
+) -> dict:
+    """Depth metrics over every frame of the split's scenes (see the module doc)."""
+    gts, preds, names = [], [], []
+    for directory in synthetic_sequence_dirs(root, split):
+        sequence = load_sequence(directory)
+        preds.extend(predict_depth(depth_net, sequence.frames, height, width, device, batch_size, progress))
+        gts.extend(sequence.depths)
+        names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
+    return evaluate_depth_arrays(gts, preds, caps, crop=None, names=names)
+
+
+def evaluate_synthetic_depth_predictions(
+    root: str | Path, predictions: np.ndarray | Sequence[np.ndarray], caps: Sequence[float] = DEFAULT_CAPS,
+    split: str = "test",
+) -> dict:
+    """Depth metrics of saved predictions: one map per frame, scenes in name order, frames in order."""
+    gts, names = [], []
+    for directory in synthetic_sequence_dirs(root, split):
+        sequence = load_sequence(directory)
+        gts.extend(sequence.depths)
+        names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
+    if len(predictions) != len(gts):
+        raise ValueError(
+            f"{len(predictions)} predictions for {len(gts)} frames of the {split} scenes of {root}; "
+            "a prediction array must hold one depth map per frame, scenes in name order"
+        )
+    return evaluate_depth_arrays(gts, list(predictions), caps, crop=None, names=names)
+
+
+def evaluate_synthetic_pose(
+    pose_net: nn.Module,
+    root: str | Path,
+    seq_length: int,
+    height: int,
+    width: int,
+    device=None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    split: str = "test",
+    progress: bool = True,
+) -> dict[str, dict]:
+    """Snippet ATE per scene of the split: ``{scene: ate_over_snippets result}``."""
+    results = {}
+    for directory in synthetic_sequence_dirs(root, split):
+        sequence = load_sequence(directory)
+        results[directory.name] = evaluate_pose_snippets(
+            pose_net, sequence.frames, sequence.poses, seq_length, height, width, device, batch_size, progress
         )
     return results

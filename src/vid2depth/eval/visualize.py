@@ -8,13 +8,8 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
-import matplotlib
-
-matplotlib.use("Agg")  # files only; never needs a display
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import colormaps  # noqa: E402
+import numpy as np
+from matplotlib import colormaps
 
 DISPARITY_PERCENTILE = 95.0
 """The colour scale saturates at this percentile of the disparity, as monodepth2's figures do,
@@ -49,6 +44,11 @@ def plot_trajectory(
     title: str = "Trajectory (top view)",
 ) -> None:
     """Plot camera-to-world trajectories `(N, 4, 4)` seen from above (x right, z forward) to an image file."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never needs a display
+    import matplotlib.pyplot as plt  # imported here: only plotting needs pyplot, and it is slow to import
+
     labels = [f"trajectory {i}" for i in range(len(trajectories))] if labels is None else list(labels)
     if len(labels) != len(trajectories):
         raise ValueError(f"{len(labels)} labels for {len(trajectories)} trajectories")
