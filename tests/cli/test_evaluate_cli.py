@@ -134,3 +134,12 @@ def test_on_shared_kitti_fixtures(tmp_path, checkpoint, capsys):
     odo = make_kitti_odometry(tmp_path / "odo", sequences={"09": 5, "10": 4})
     assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(odo.root)]) == 0
     assert "| vid2depth | 10 | 2 x 3 |" in capsys.readouterr().out
+
+
+def test_pose_five_frame_model(tmp_path, capsys):
+    checkpoint = write_tiny_checkpoint(tmp_path / "five.pt", num_frames=5)
+    write_odometry(tmp_path, "09", 7)
+    assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(tmp_path),
+                 "--sequences", "09", "--seq-length", "5", "--json", str(tmp_path / "ate.json")]) == 0
+    results = json.loads((tmp_path / "ate.json").read_text())
+    assert (results["09"]["num_snippets"], results["09"]["seq_length"]) == (3, 5)

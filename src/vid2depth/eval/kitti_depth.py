@@ -159,8 +159,7 @@ def velodyne_depth_map(points: np.ndarray, P_velo_to_img: np.ndarray, height: in
     u, v, depth = u[inside].astype(np.int64), v[inside].astype(np.int64), depth[inside]
     out = np.full(height * width, np.inf)
     np.minimum.at(out, v * width + u, depth)  # the nearest point wins on shared pixels
-    out[~np.isfinite(out)] = 0
-    out[out < 0] = 0
+    out[~np.isfinite(out)] = 0  # no point; depths themselves are >= 0 since x < 0 was dropped
     return out.reshape(height, width).astype(np.float32)
 
 
