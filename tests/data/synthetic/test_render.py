@@ -130,7 +130,8 @@ def _reprojection_error(kind: str, motion: str, T_fn) -> float:
     warped, mask = inverse_warp(src, depth, T_src_tgt.float(), K.float())
     valid = (mask[0, 0] > 0) & (depth[0, 0] > 0)
     assert valid.float().mean() > 0.5
-    return (warped - tgt).abs().mean(dim=1)[0][valid].mean().item()
+    error = (warped - tgt).abs().mean(dim=1)[0][valid]
+    return error.median().item(), error.mean().item()
 
 
 class TestReprojection:
@@ -138,13 +139,16 @@ class TestReprojection:
 
     @pytest.mark.parametrize("kind,motion", [("street", "drive"), ("park", "handheld")])
     def test_true_geometry_reproduces_the_next_frame(self, kind, motion):
-        error = _reprojection_error(kind, motion, lambda P_src, P_tgt: invert_pose(P_src[None])[0] @ P_tgt)
-        assert error < 0.025
+        median, mean = _reprojection_error(kind, motion, lambda P_src, P_tgt: invert_pose(P_src[None])[0] @ P_tgt)
+        # Most pixels match to about a grey level; the mean includes occlusions and the
+        # resampling error of fine texture.
+        assert median < 0.008
+        assert mean < 0.03
 
     def test_wrong_pose_direction_does_not(self):
         # The same warp with the inverse motion must fail: the test above can tell conventions apart.
-        error = _reprojection_error("street", "drive", lambda P_src, P_tgt: invert_pose(P_tgt[None])[0] @ P_src)
-        assert error > 0.04
+        median, mean = _reprojection_error("street", "drive", lambda P_src, P_tgt: invert_pose(P_tgt[None])[0] @ P_src)
+        assert median > 0.02 and mean > 0.05
 
 
 class TestBadInput:

@@ -111,8 +111,8 @@ class Route:
     def lateral_and_arclength(self, x: np.ndarray, z: np.ndarray):
         """Lateral offset and arclength of the closest route point to ground points (x, z).
 
-        Two Newton steps along the tangent from the point's own z; exact to ~1e-3 m for the
-        curvatures used here within the ~30 m of the route where markings are drawn. The route is
+        Two Newton steps along the tangent from the point's own z; exact to ~2e-3 m for the
+        curvatures used here within the 10 m of the route where markings are drawn. The route is
         read from its 0.25 m tables (linear interpolation errs by < 1e-4 m at these wavelengths).
         """
         x = np.asarray(x, dtype=np.float64)

@@ -1,0 +1,209 @@
+"""The dataset writer: layout, ground truth, the training reader, resume, video, errors."""
+
+from __future__ import annotations
+
+import json
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from vid2depth.config import DataConfig
+from vid2depth.data.dataset import ExampleDataset
+from vid2depth.data.format import ExampleRef, FormatError, read_example_image, read_intrinsics, read_split
+from vid2depth.data.synthetic import dataset as synth_dataset
+from vid2depth.data.synthetic.dataset import (
+    SynthSettings,
+    generate_dataset,
+    load_sequence,
+    read_poses,
+    render_sequence,
+    write_poses,
+    write_video,
+)
+from vid2depth.geometry.camera import intrinsics_from_hfov
+
+TINY = SynthSettings(kind="street", motion="drive", height=24, width=64)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "data"
+    manifest = generate_dataset(out, TINY, num_scenes=2, frames_per_scene=5, seed=1, num_val_scenes=1,
+                                num_test_scenes=1, write_videos=True, progress=False)
+    return out, manifest
+
+
+class TestLayout:
+    def test_splits_and_counts(self, tiny_dataset):
+        out, manifest = tiny_dataset
+        assert manifest["complete"] and manifest["counts"] == {"train": 6, "val": 3, "test": 3}
+        assert [r.name() for r in read_split(out, "train")][:3] == ["train_000/000001", "train_000/000002",
+                                                                      "train_000/000003"]
+        assert {r.folder for r in read_split(out, "test")} == {"test_000"}
+        assert json.loads((out / "manifest.json").read_text())["counts"] == manifest["counts"]
+
+    def test_examples_are_three_consecutive_frames_with_depth(self, tiny_dataset):
+        out, _ = tiny_dataset
+        sequence = load_sequence(out / "sequences" / "train_001")
+        ref = ExampleRef("train_001", "000002")
+        frames = read_example_image(out, ref, 3)
+        for k, frame in enumerate(frames):  # JPEG, so close to the lossless sequence frames
+            assert np.abs(frame.astype(float) - sequence.frames[1 + k]).mean() < 6.0
+        depth = np.load(ref.depth_path(out))
+        np.testing.assert_array_equal(depth, np.concatenate(list(sequence.depths[1:4]), axis=1))
+        np.testing.assert_allclose(read_intrinsics(ref.cam_path(out)), sequence.K)
+
+    def test_sequence_ground_truth(self, tiny_dataset):
+        out, _ = tiny_dataset
+        sequence = load_sequence(out / "sequences" / "test_000")
+        assert sequence.frames.shape == (5, 24, 64, 3) and sequence.depths.shape == (5, 24, 64)
+        np.testing.assert_allclose(sequence.poses[0], np.eye(4), atol=1e-12)  # world = first camera
+        assert np.all(sequence.poses[1:, 2, 3] > 0)  # driving forward along +z
+        valid = sequence.depths[sequence.depths > 0]
+        assert (sequence.depths == 0).any() and valid.min() > 1.0  # sky is invalid, road is not
+        np.testing.assert_allclose(sequence.K, intrinsics_from_hfov(64, 24, 81.0).double().numpy(), rtol=1e-6)  # float32 there
+        assert sequence.fps == 10.0
+
+    def test_training_reader_reads_it(self, tiny_dataset):
+        out, _ = tiny_dataset
+        data = ExampleDataset(DataConfig(root=str(out), height=24, width=64), "train")
+        sample = data[0]
+        assert sample["images"].shape == (3, 3, 24, 64) and sample["depth"].shape == (3, 1, 24, 64)
+        assert torch.all(sample["depth"] >= 0)
+
+    def test_video_decodes_to_the_frames(self, tiny_dataset):
+        out, _ = tiny_dataset
+        sequence = load_sequence(out / "sequences" / "val_000")
+        with av.open(str(out / "sequences" / "val_000" / "video.mp4")) as container:
+            decoded = np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
+        assert decoded.shape == sequence.frames.shape
+        assert np.abs(decoded.astype(float) - sequence.frames).mean() < 12.0
+
+
+class TestDeterminism:
+    def test_same_seed_same_sequence(self):
+        a = render_sequence(TINY, 3, seed=4)
+        b = render_sequence(TINY, 3, seed=4)
+        np.testing.assert_array_equal(a.frames, b.frames)
+        np.testing.assert_array_equal(a.depths, b.depths)
+        np.testing.assert_array_equal(a.poses, b.poses)
+        c = render_sequence(TINY, 3, seed=5)
+        assert not np.array_equal(a.frames, c.frames)
+
+    def test_a_scene_does_not_depend_on_the_number_of_scenes(self, tmp_path, tiny_dataset):
+        out, _ = tiny_dataset
+        generate_dataset(tmp_path / "one", TINY, num_scenes=1, frames_per_scene=5, seed=1, num_test_scenes=0,
+                         progress=False)
+        a = load_sequence(tmp_path / "one" / "sequences" / "train_000")
+        b = load_sequence(out / "sequences" / "train_000")
+        np.testing.assert_array_equal(a.frames, b.frames)
+        assert not (tmp_path / "one" / "test.txt").exists()
+
+    def test_exposure_jitter_changes_brightness_not_geometry(self):
+        plain = render_sequence(TINY, 4, seed=2)
+        jittered = render_sequence(SynthSettings(kind="street", height=24, width=64, exposure_jitter=0.2), 4, seed=2)
+        np.testing.assert_array_equal(plain.depths, jittered.depths)
+        ratio = jittered.frames.reshape(4, -1).mean(1) / plain.frames.reshape(4, -1).mean(1)
+        assert np.ptp(ratio) > 0.02
+
+
+class TestResume:
+    def test_rerun_with_same_settings_skips_complete_scenes(self, tmp_path, monkeypatch):
+        out = tmp_path / "d"
+        first = generate_dataset(out, TINY, num_scenes=1, frames_per_scene=3, seed=0, num_test_scenes=0, progress=False)
+
+        def no_render(*args, **kwargs):
+            raise AssertionError("a complete scene was rendered again")
+
+        monkeypatch.setattr(synth_dataset, "render_sequence", no_render)
+        assert generate_dataset(out, TINY, num_scenes=1, frames_per_scene=3, seed=0, num_test_scenes=0,
+                                progress=False) == first
+
+    def test_incomplete_scene_is_rendered_again(self, tmp_path):
+        out = tmp_path / "d"
+        generate_dataset(out, TINY, num_scenes=1, frames_per_scene=3, seed=0, num_test_scenes=0, progress=False)
+        (out / "sequences" / "val_000" / "poses.txt").unlink()
+        generate_dataset(out, TINY, num_scenes=1, frames_per_scene=3, seed=0, num_test_scenes=0, progress=False)
+        assert len(read_poses(out / "sequences" / "val_000" / "poses.txt")) == 3
+
+    def test_refuses_a_foreign_or_different_folder(self, tmp_path):
+        (tmp_path / "foreign").mkdir()
+        (tmp_path / "foreign" / "notes.txt").write_text("mine")
+        with pytest.raises(ValueError, match="not empty"):
+            generate_dataset(tmp_path / "foreign", TINY, num_scenes=1, frames_per_scene=3, progress=False)
+        generate_dataset(tmp_path / "d", TINY, num_scenes=1, frames_per_scene=3, num_test_scenes=0, progress=False)
+        with pytest.raises(ValueError, match="not empty"):
+            generate_dataset(tmp_path / "d", TINY, num_scenes=1, frames_per_scene=3, seed=9, progress=False)
+        generate_dataset(tmp_path / "foreign", TINY, num_scenes=1, frames_per_scene=3, num_test_scenes=0,
+                         overwrite=True, progress=False)
+        assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"  # overwrite deletes nothing
+
+
+class TestPosesFile:
+    def test_round_trip_and_kitti_layout(self, tmp_path):
+        poses = np.tile(np.eye(4), (3, 1, 1))
+        poses[:, :3, 3] = np.arange(9).reshape(3, 3) * 0.5
+        poses[1, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+        write_poses(tmp_path / "p.txt", poses)
+        lines = (tmp_path / "p.txt").read_text().splitlines()
+        assert len(lines) == 3 and all(len(line.split()) == 12 for line in lines)
+        assert float(lines[2].split()[3]) == 3.0  # row-major 3x4: the 4th number is tx
+        np.testing.assert_array_equal(read_poses(tmp_path / "p.txt"), poses)
+
+    def test_malformed(self, tmp_path):
+        (tmp_path / "p.txt").write_text("1 2 3\n")
+        with pytest.raises(FormatError, match="p.txt:1"):
+            read_poses(tmp_path / "p.txt")
+        with pytest.raises(FormatError, match="missing"):
+            read_poses(tmp_path / "none.txt")
+
+
+class TestBadArguments:
+    @pytest.mark.parametrize("kwargs,match", [
+        ({"frames_per_scene": 0}, "frames per scene"),
+        ({"frames_per_scene": 2}, "frames per scene"),
+        ({"num_scenes": 0}, "training scene"),
+        ({"num_val_scenes": 0}, "validation"),
+        ({"seed": -1}, "seed"),
+    ])
+    def test_generate(self, tmp_path, kwargs, match):
+        args = {"num_scenes": 1, "frames_per_scene": 3, **kwargs}
+        with pytest.raises(ValueError, match=match):
+            generate_dataset(tmp_path / "x", TINY, progress=False, **args)
+
+    @pytest.mark.parametrize("kwargs,match", [
+        ({"hfov_deg": 0.0}, "field of view"),
+        ({"hfov_deg": -10.0}, "field of view"),
+        ({"hfov_deg": 180.0}, "field of view"),
+        ({"height": 0}, "size"),
+        ({"kind": "moon"}, "kind"),
+        ({"motion": "fly"}, "motion"),
+        ({"exposure_jitter": -1.0}, "exposure"),
+    ])
+    def test_settings(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            SynthSettings(**kwargs)
+
+    def test_zero_frames(self):
+        with pytest.raises(ValueError, match="at least 1 frame"):
+            render_sequence(TINY, 0, seed=0)
+
+    def test_video_needs_even_size(self, tmp_path):
+        with pytest.raises(ValueError, match="even"):
+            write_video(np.zeros((2, 5, 8, 3), np.uint8), tmp_path / "v.mp4", 10.0)
+        with pytest.raises(ValueError, match="even"):
+            generate_dataset(tmp_path / "x", SynthSettings(height=25, width=64), num_scenes=1, frames_per_scene=3,
+                             write_videos=True, progress=False)
+
+    def test_load_sequence_names_the_problem(self, tmp_path, tiny_dataset):
+        out, _ = tiny_dataset
+        with pytest.raises(FileNotFoundError, match="missing"):
+            load_sequence(tmp_path / "nothing")
+        broken = tmp_path / "broken"
+        broken.mkdir()
+        (broken / "poses.txt").write_text((out / "sequences" / "train_000" / "poses.txt").read_text())
+        (broken / "cam.txt").write_text((out / "sequences" / "train_000" / "cam.txt").read_text())
+        with pytest.raises(FormatError, match="0 images"):
+            load_sequence(broken)
