@@ -98,3 +98,20 @@ class TestLoadFrames:
         (tmp_path / "bad.mp4").write_bytes(b"not a video")
         with pytest.raises(ValueError, match="bad.mp4"):
             load_frames(tmp_path / "bad.mp4")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    from vid2depth.config import ModelConfig
+    from vid2depth.models import build_models
+
+    torch.manual_seed(0)
+    depth_net, pose_net = (m.eval() for m in build_models(ModelConfig(3, 0.25)))
+    frames = [np.random.default_rng(k).integers(0, 256, (32, 64, 3), dtype=np.uint8) for k in range(4)]
+    cpu = predict_depth(depth_net, frames, 32, 64, "cpu")
+    gpu = predict_depth(depth_net.cuda(), frames, 32, 64, "cuda")
+    np.testing.assert_allclose(gpu, cpu, rtol=1e-3)
+    cpu_traj = predict_trajectory(pose_net, frames, 3, 32, 64, "cpu")
+    gpu_traj = predict_trajectory(pose_net.cuda(), frames, 3, 32, 64, "cuda")
+    np.testing.assert_allclose(gpu_traj, cpu_traj, atol=1e-4)
