@@ -93,6 +93,19 @@ class TestViews:
         K = fit_intrinsics(make_K(100.0, 100.0, 99.5, 19.5), view, 10, 50)
         assert K[0, 2] == pytest.approx((99.5 + 0.5) * s - 0.5)
 
+    @pytest.mark.parametrize("out_height, out_width", [(128, 416), (100, 333)])
+    def test_large_shrinks_keep_the_pixel_centre_rule(self, out_height, out_width):
+        # 720x1280 -> 128x416 box-reduces by (5, 3) before the bilinear pass; the ramps must still
+        # land where the exact rule puts them, in both axes (values scaled into 0..255).
+        u = np.tile(np.linspace(0, 255, 1280)[None, :], (720, 1))
+        v = np.tile(np.linspace(0, 255, 720)[:, None], (1, 1280))
+        image = np.stack([u, v, np.zeros_like(u)], -1).round().astype(np.uint8)
+        out = fit_frame(image, View("", 0, 0, 720, 1280), out_height, out_width).astype(float)
+        u_in = (np.arange(out_width) + 0.5) * 1280 / out_width - 0.5
+        v_in = (np.arange(out_height) + 0.5) * 720 / out_height - 0.5
+        np.testing.assert_allclose(out[out_height // 2, 3:-3, 0], (u_in * 255 / 1279)[3:-3], atol=1.5)
+        np.testing.assert_allclose(out[3:-3, out_width // 2, 1], (v_in * 255 / 719)[3:-3], atol=1.5)
+
     def test_crop_then_resize_intrinsics(self):
         view = View("_middle", top=10, left=0, height=40, width=80)
         K = fit_intrinsics(make_K(60.0, 50.0, 39.5, 30.0), view, 20, 40)

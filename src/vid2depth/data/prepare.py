@@ -9,10 +9,12 @@ every run of `seq_length` consecutive kept frames as one example through `vid2de
 complete on disk are not written again; `train.txt`, `val.txt` and `manifest.json` (counts,
 settings, every skipped input with its reason) are written at the end.
 
-Resizing is PIL's bilinear filter, which widens its support by the shrink factor, so it
-averages over each output pixel's whole footprint (antialiased) rather than point-sampling.
-PIL maps output pixel centres to input ones as `u_in = (u_out + 0.5) / s - 0.5`, the exact rule
-of docs/conventions.md that `scale_intrinsics_np` applies to the intrinsics.
+Resizing is PIL's: a box reduction by the integer part of the shrink factor, then its bilinear
+filter, which widens its support by the remaining factor (`reducing_gap=1`); every output pixel
+averages its whole footprint (antialiased, no point-sampling), at half the cost of one bilinear
+pass over the full frame. Both steps map output pixel centres to input ones as
+`u_in = (u_out + 0.5) / s - 0.5`, the exact rule of docs/conventions.md that
+`scale_intrinsics_np` applies to the intrinsics (pinned by a ramp test).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import multiprocessing
 import os
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -41,6 +43,8 @@ from vid2depth.data.format import (
 )
 
 CROP_MODES: tuple[str, ...] = ("none", "three")
+RESIZE_REDUCING_GAP = 1.0
+"""PIL's `reducing_gap`: box-reduce by the integer part of the factor before the bilinear pass."""
 THREE_CROP_NAMES: tuple[str, ...] = ("upper", "middle", "lower")
 
 
@@ -247,11 +251,13 @@ def make_views(image_height: int, image_width: int, out_height: int, out_width: 
 
 
 def fit_frame(image: np.ndarray, view: View, out_height: int, out_width: int) -> np.ndarray:
-    """Crop `image` `(H, W, 3)` uint8 to `view` and resize it (PIL bilinear, antialiased)."""
+    """Crop `image` `(H, W, 3)` uint8 to `view` and resize it (box-reduce, then bilinear; antialiased)."""
     crop = image[view.top : view.top + view.height, view.left : view.left + view.width]
     if crop.shape[:2] == (out_height, out_width):
         return np.ascontiguousarray(crop)
-    resized = Image.fromarray(crop).resize((out_width, out_height), Image.Resampling.BILINEAR)
+    resized = Image.fromarray(crop).resize(
+        (out_width, out_height), Image.Resampling.BILINEAR, reducing_gap=RESIZE_REDUCING_GAP
+    )
     return np.asarray(resized)
 
 
@@ -357,61 +363,101 @@ class StreamReport:
     intrinsics: dict[str, list[float]] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """What the first readable frame fixes for its whole stream."""
+
+    size: tuple[int, ...]
+    views: list[View]
+    Ks: list[np.ndarray]
+
+
+def _layout(stream: Stream, item: FrameItem, settings: PrepareSettings) -> _Layout:
+    height, width = item.image.shape[:2]
+    views = make_views(height, width, settings.height, settings.width, stream.crops, stream.crop_bottom)
+    K = stream.camera.resolve(height, width, item.input)
+    return _Layout(item.image.shape, views, [fit_intrinsics(K, v, settings.height, settings.width) for v in views])
+
+
+def _fit_views(image: np.ndarray, views: list[View], height: int, width: int) -> list[np.ndarray]:
+    return [fit_frame(image, view, height, width) for view in views]
+
+
+def _fitted_frames(stream: Stream, settings: PrepareSettings, pool: ThreadPoolExecutor, depth: int,
+                   layout: list[_Layout]) -> Iterator[tuple[FrameItem, Future | None]]:
+    """The stream's frames in order, each with the future of its fitted views (None: unusable).
+
+    Fitting runs `depth` frames ahead in `pool` (PIL releases the GIL while resizing), so the
+    decoder, the resizer and the writer overlap. `layout` receives the stream's `_Layout`.
+    """
+    pending: deque[tuple[FrameItem, Future | None]] = deque()
+    for item in stream.frames.iterate():
+        future = None
+        if item.image is not None:
+            if not layout:
+                layout.append(_layout(stream, item, settings))
+            size = layout[0].size
+            if item.image.shape != size:
+                item = FrameItem(item.frame_id, item.input, error=(
+                    f"frame size {item.image.shape[1]}x{item.image.shape[0]} differs from the stream's "
+                    f"{size[1]}x{size[0]}"))
+            else:
+                future = pool.submit(_fit_views, item.image, layout[0].views, settings.height, settings.width)
+                item = FrameItem(item.frame_id, item.input)
+        pending.append((item, future))
+        if len(pending) > depth:
+            yield pending.popleft()
+    yield from pending
+
+
 def run_stream(stream: Stream, root: Path, settings: PrepareSettings,
-               on_frame: Callable[[], None] | None = None) -> StreamReport:
-    """Read, fit and write one stream; runs in a worker process."""
+               on_frame: Callable[[], None] | None = None, threads: int = 1) -> StreamReport:
+    """Read, fit and write one stream, fitting and writing in `threads` threads."""
     root = Path(root)
     report = StreamReport(stream.folder)
-    L, H, W = settings.seq_length, settings.height, settings.width
-    size: tuple[int, ...] | None = None
-    views: list[View] = []
-    Ks: list[np.ndarray] = []
+    L = settings.seq_length
+    layout: list[_Layout] = []
     windows: list[deque] = []
     last_kept: np.ndarray | None = None
-    for item in stream.frames.iterate():
-        if on_frame is not None:
-            on_frame()
-        if item.image is None:
-            report.skipped.append({"input": item.input, "reason": item.error})
-            # An example must be consecutive frames, so none may span the unreadable one.
-            for window in windows:
-                window.clear()
-            continue
-        image = item.image
-        if size is None:
-            size = image.shape
-            views = make_views(size[0], size[1], H, W, stream.crops, stream.crop_bottom)
-            K = stream.camera.resolve(size[0], size[1], item.input)
-            Ks = [fit_intrinsics(K, view, H, W) for view in views]
-            windows = [deque(maxlen=L) for _ in views]
-            report.intrinsics = {stream.folder + v.suffix: k.reshape(-1).tolist() for v, k in zip(views, Ks)}
-        elif image.shape != size:
-            report.skipped.append({
-                "input": item.input,
-                "reason": f"frame size {image.shape[1]}x{image.shape[0]} differs from the stream's {size[1]}x{size[0]}",
-            })
-            for window in windows:
-                window.clear()
-            continue
-        report.frames_read += 1
-        fitted = [fit_frame(image, view, H, W) for view in views]
-        if (stream.static_threshold > 0 and last_kept is not None
-                and mean_abs_difference(fitted[0], last_kept) < stream.static_threshold):
-            report.static_removed += 1
-            continue
-        last_kept = fitted[0]
-        report.frames_kept += 1
-        for view, K_view, window, frame in zip(views, Ks, windows, fitted):
-            window.append((item.frame_id, frame))
-            if len(window) < L:
+    depth = 2 * threads
+    writes: deque[Future] = deque()
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for item, future in _fitted_frames(stream, settings, pool, depth, layout):
+            if on_frame is not None:
+                on_frame()
+            if not windows and layout:
+                windows = [deque(maxlen=L) for _ in layout[0].views]
+                report.intrinsics = {stream.folder + v.suffix: k.reshape(-1).tolist()
+                                     for v, k in zip(layout[0].views, layout[0].Ks)}
+            if future is None:
+                report.skipped.append({"input": item.input, "reason": item.error})
+                # An example must be consecutive frames, so none may span the unusable one.
+                for window in windows:
+                    window.clear()
                 continue
-            ref = ExampleRef(stream.folder + view.suffix, window[L // 2][0])
-            if example_is_complete(root, ref):
-                report.existing += 1
-            else:
-                write_example(root, ref, [f for _, f in window], K_view)
-                report.written += 1
-            report.refs.append(ref)
+            fitted = future.result()
+            report.frames_read += 1
+            if (stream.static_threshold > 0 and last_kept is not None
+                    and mean_abs_difference(fitted[0], last_kept) < stream.static_threshold):
+                report.static_removed += 1
+                continue
+            last_kept = fitted[0]
+            report.frames_kept += 1
+            for view, K_view, window, frame in zip(layout[0].views, layout[0].Ks, windows, fitted):
+                window.append((item.frame_id, frame))
+                if len(window) < L:
+                    continue
+                ref = ExampleRef(stream.folder + view.suffix, window[L // 2][0])
+                if example_is_complete(root, ref):
+                    report.existing += 1
+                else:
+                    writes.append(pool.submit(write_example, root, ref, [f for _, f in window], K_view))
+                    report.written += 1
+                report.refs.append(ref)
+            while len(writes) > depth:
+                writes.popleft().result()
+        for write in writes:
+            write.result()
     report.frames_decoded = stream.frames.decoded
     if not report.refs and not report.skipped:
         report.skipped.append({"input": stream.input, "reason": _too_short(report, L)})
@@ -524,13 +570,13 @@ def prepare_streams(
 
 def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings) -> list[StreamReport]:
     if settings.workers == 1 or len(streams) <= 1:
-        # One stream cannot be split across processes (frames depend on the last kept one);
-        # a per-frame bar shows its progress instead.
+        # One stream cannot be split across processes (a frame's fate depends on the last kept
+        # one), so it runs here with threads for the resizing and writing, and a per-frame bar.
         reports = []
         for stream in streams:
             with tqdm(total=stream.frames.estimated_frames, desc=f"prepare {stream.folder}",
                       unit="frame", disable=None, leave=False) as bar:
-                reports.append(run_stream(stream, root, settings, on_frame=bar.update))
+                reports.append(run_stream(stream, root, settings, on_frame=bar.update, threads=settings.workers))
         return reports
     # "spawn": the parent may hold torch's thread pools, which do not survive a fork.
     context = multiprocessing.get_context("spawn")
