@@ -11,7 +11,7 @@ from vid2depth.config import DataConfig
 from vid2depth.data.dataset import ExampleDataset
 from vid2depth.data.format import ExampleRef, read_intrinsics, read_split
 from vid2depth.data.prepare import PrepareSettings, intrinsics_from_hfov_np
-from vid2depth.data.video import camera_spec, prepare_video
+from vid2depth.data.video import VideoFrames, camera_spec, prepare_video
 
 HEIGHT, WIDTH = 64, 96
 SETTINGS = PrepareSettings(height=16, width=32, workers=1)
@@ -53,6 +53,7 @@ def test_every_n_and_hfov_intrinsics(clip, tmp_path):
     assert [r.frame_id for r in refs(out)] == ["0000000002", "0000000004", "0000000006", "0000000008"]
     assert {r.folder for r in refs(out)} == {"walk"}
     assert result.manifest["counts"]["frames_decoded"] == 12
+    assert VideoFrames(clip, every=2).estimated_frames == 6 and VideoFrames(clip, fps=10.0).estimated_frames == 4
     f = (WIDTH / 2) / np.tan(np.radians(30.0))
     sx, sy = 32 / WIDTH, 16 / HEIGHT
     expected = [[f * sx, 0, (WIDTH / 2) * sx - 0.5], [0, f * sy, (HEIGHT / 2) * sy - 0.5], [0, 0, 1]]

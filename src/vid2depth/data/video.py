@@ -101,7 +101,18 @@ class VideoFrames:
 
     @property
     def estimated_frames(self) -> int | None:
-        return None
+        """Frames the sub-sampling will yield, from the container's frame count (None if unknown)."""
+        try:
+            with av.open(str(self.path)) as container:
+                stream = container.streams.video[0]
+                count, rate = stream.frames, stream.average_rate
+        except Exception:  # an unreadable file is reported when it is decoded
+            return None
+        if not count:
+            return None
+        if self.fps is not None and rate:
+            return max(1, round(count * self.fps / float(rate)))
+        return -(-count // self.every)
 
 
 def video_rotation(path: Path) -> int:
