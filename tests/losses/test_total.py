@@ -16,6 +16,16 @@ CFG_2D = LossConfig(icp_weight=0.0)
 B, H, W = 2, 32, 96
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Tensors this small gain nothing from intra-op threads, and on a shared, busy CPU the
+    # threads of one op wait for each other (tens of times slower).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _disps(depth, num_frames=3, num_scales=4):
     """Per frame, per scale: constant disparity 1 / depth."""
     return [
@@ -317,3 +327,23 @@ def test_cuda_under_autocast_matches_cpu():
         )
     assert torch.isfinite(gpu_loss)
     assert gpu_loss.item() == pytest.approx(cpu_loss.item(), rel=1e-2)
+
+
+def test_a_few_adam_steps_on_the_networks_lower_the_loss():
+    # The whole 2D objective, end to end through both networks: its gradients must be useful.
+    from vid2depth.models import DepthNet, PoseNet
+
+    torch.manual_seed(0)
+    images, _, _, K = _sliding_scene()
+    depth_net, pose_net = DepthNet(width=0.125), PoseNet(num_frames=3, width=0.125)
+    optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
+    losses = []
+    for _ in range(8):
+        stacked = depth_net(torch.cat(images))  # scale s: (3 B, 1, h_s, w_s)
+        disps = [list(frame) for frame in zip(*(d.chunk(3) for d in stacked))]
+        loss, _, _ = compute_losses(images, disps, pose_net(torch.cat(images, dim=1)), K, CFG_2D)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert min(losses[-3:]) < 0.9 * losses[0]
