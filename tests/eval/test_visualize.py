@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from vid2depth.eval.visualize import colorize_depth, plot_trajectory, read_ply, write_ply
+from vid2depth.eval.visualize import colorize_depth, disparity_vmax, plot_trajectory, read_ply, write_ply
 
 
 def test_colorize_near_is_bright_and_invalid_black():
@@ -39,3 +39,11 @@ def test_plot_trajectory(tmp_path):
     assert Image.open(tmp_path / "t.png").size[0] > 100
     with pytest.raises(ValueError, match="labels"):
         plot_trajectory(tmp_path / "t.png", [poses], ["a", "b"])
+
+
+def test_shared_colour_scale():
+    near, far = np.full((2, 2), 1.0), np.full((2, 2), 4.0)
+    vmax = disparity_vmax(np.stack([near, far]))
+    assert vmax == pytest.approx(1.0)
+    assert colorize_depth(far, vmax=vmax).astype(int).sum() < colorize_depth(near, vmax=vmax).astype(int).sum()
+    assert disparity_vmax(np.zeros((3, 3))) == 1.0

@@ -101,7 +101,7 @@ def evaluate_kitti_odometry(
     """ATE per KITTI odometry sequence: ``{sequence: ate_over_snippets result}``."""
     results = {}
     for sequence in sequences:
-        frames, poses, _ = load_odometry_sequence(root, sequence, height, width, progress)
+        frames, poses = load_odometry_sequence(root, sequence, height, width, progress)
         results[sequence] = evaluate_pose_snippets(
             pose_net, frames, poses, seq_length, height, width, device, batch_size, progress
         )

@@ -26,7 +26,7 @@ from vid2depth.eval.pose import (
     write_kitti_poses,
     write_tum_trajectory,
 )
-from vid2depth.eval.visualize import colorize_depth, plot_trajectory, write_ply, write_video
+from vid2depth.eval.visualize import colorize_depth, disparity_vmax, plot_trajectory, write_ply, write_video
 from vid2depth.geometry.camera import backproject, intrinsics_from_hfov, invert_intrinsics, make_intrinsics, scale_intrinsics
 from vid2depth.models import disp_to_depth
 
@@ -266,7 +266,7 @@ def infer_to_files(
     Writes to `output_dir`:
 
     - ``depth/NAME.npy`` float32 depth at the model size (up to scale), ``depth/NAME.png`` its
-      colour map (near is bright);
+      colour map (near is bright; one colour scale for all frames of the input);
     - for a video: ``depth.mp4``, the resized input above its colour-mapped depth;
     - for `num_frames` frames or more: ``trajectory_kitti.txt`` (KITTI odometry format),
       ``trajectory_tum.txt`` (TUM format; timestamps from the video's frame rate, else `fps`,
@@ -284,10 +284,12 @@ def infer_to_files(
         if not 0 <= index < len(frames):
             raise ValueError(f"point-cloud frame {index} is out of range: the input has {len(frames)} frames")
     depths = predict_depth(depth_net, frames, height, width, device, batch_size, progress)
+    # One colour scale for the whole input, so that frames of a sequence compare.
+    vmax = disparity_vmax(depths)
     colored = []
     for name, depth in zip(names, depths):
         np.save(depth_dir / f"{name}.npy", depth.astype(np.float32))
-        color = colorize_depth(depth)
+        color = colorize_depth(depth, vmax=vmax)
         Image.fromarray(color).save(depth_dir / f"{name}.png")
         colored.append(color)
     summary: dict = {"input": str(input_path), "frames": len(frames), "model_size": [height, width], "outputs": {}}

@@ -1,8 +1,8 @@
 """KITTI odometry sequences for the ego-motion evaluation.
 
 Layout (the benchmark's download): ``ROOT/sequences/SS/image_2/NNNNNN.png`` (the left colour
-camera), ``ROOT/sequences/SS/times.txt`` and ``ROOT/poses/SS.txt`` (ground truth, one 3x4
-camera-to-world matrix per frame, for sequences 00-10). The ground truth is the pose of the
+camera) and ``ROOT/poses/SS.txt`` (ground truth, one 3x4 camera-to-world matrix per frame, for
+sequences 00-10). The ground truth is the pose of the
 rectified left camera; rectified cameras share their orientation, so the relative motions of
 camera 2 equal camera 0's up to its fixed baseline offset, which the evaluation ignores as the
 field's code does.
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vid2depth.eval.infer import IMAGE_SUFFIXES, images_to_tensor, read_image
+from vid2depth.eval.infer import IMAGE_SUFFIXES, read_image, resized_uint8
 from vid2depth.data.kitti_odometry import read_poses
 
 DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
@@ -24,12 +24,12 @@ DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
 
 def load_odometry_sequence(
     root: str | Path, sequence: str, height: int, width: int, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Frames of one sequence resized to the model size, ground-truth poses and timestamps.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of one sequence resized to the model size, and its ground-truth poses.
 
     Returns:
-        frames `(N, height, width, 3)` uint8 (stored as the training images are), poses
-        `(N, 4, 4)` camera-to-world, timestamps `(N,)` seconds (frame indices if times.txt is absent).
+        frames `(N, height, width, 3)` uint8 (stored as the training images are) and poses
+        `(N, 4, 4)` camera-to-world.
     """
     root = Path(root)
     image_dir = root / "sequences" / sequence / "image_2"
@@ -41,10 +41,5 @@ def load_odometry_sequence(
         raise ValueError(f"sequence {sequence}: {len(files)} images in {image_dir} but {len(poses)} poses")
     frames = np.empty((len(files), height, width, 3), dtype=np.uint8)
     for i, path in enumerate(tqdm(files, desc=f"sequence {sequence}", disable=not progress)):
-        resized = images_to_tensor([read_image(path)], height, width)[0]
-        frames[i] = (resized.permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
-    times_path = root / "sequences" / sequence / "times.txt"
-    timestamps = np.loadtxt(times_path, ndmin=1) if times_path.is_file() else np.arange(len(files), dtype=float)
-    if timestamps.shape != (len(files),):
-        raise ValueError(f"{times_path}: {timestamps.size} timestamps for {len(files)} frames")
-    return frames, poses, timestamps
+        frames[i] = resized_uint8([read_image(path)], height, width)[0]
+    return frames, poses

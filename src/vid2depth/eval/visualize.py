@@ -16,11 +16,22 @@ DISPARITY_PERCENTILE = 95.0
 so a few very near pixels do not wash out the rest."""
 
 
+def disparity_vmax(depth: np.ndarray) -> float:
+    """The colour-scale top for depth of any shape: the `DISPARITY_PERCENTILE` of its disparity.
+
+    Computed over a whole sequence it keeps the colours of all frames comparable (no flicker).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)
+    vmax = float(np.percentile(1.0 / depth[valid], DISPARITY_PERCENTILE)) if valid.any() else 1.0
+    return vmax if vmax > 0 else 1.0
+
+
 def colorize_depth(depth: np.ndarray, cmap: str = "magma", vmax: float | None = None) -> np.ndarray:
     """Colour-map a depth map `(H, W)` to an RGB image `(H, W, 3)` uint8 (near = bright).
 
-    The colours follow disparity ``1 / depth``, scaled to ``[0, vmax]``; `vmax` defaults to the
-    `DISPARITY_PERCENTILE` of the image's disparity. Non-positive or non-finite depth is black.
+    The colours follow disparity ``1 / depth``, scaled to ``[0, vmax]``; `vmax` defaults to
+    `disparity_vmax` of this image. Non-positive or non-finite depth is black.
     """
     depth = np.asarray(depth, dtype=np.float64)
     if depth.ndim != 2:
@@ -28,9 +39,7 @@ def colorize_depth(depth: np.ndarray, cmap: str = "magma", vmax: float | None = 
     valid = np.isfinite(depth) & (depth > 0)
     disp = np.zeros_like(depth)
     disp[valid] = 1.0 / depth[valid]
-    if vmax is None:
-        vmax = float(np.percentile(disp[valid], DISPARITY_PERCENTILE)) if valid.any() else 1.0
-    vmax = vmax if vmax > 0 else 1.0
+    vmax = disparity_vmax(depth) if vmax is None else vmax
     rgba = colormaps[cmap](np.clip(disp / vmax, 0.0, 1.0))
     rgb = (rgba[..., :3] * 255.0 + 0.5).astype(np.uint8)
     rgb[~valid] = 0
