@@ -137,3 +137,21 @@ def test_shipped_lists():
     assert {f.split("/")[1][: -len("_sync")] for f in files} == scenes
     static = static_frames()
     assert len(static) == 8044 and "2011_09_26 2011_09_26_drive_0011_sync 0000000117" in static
+
+
+def test_date_folder_as_input_and_every(raw, tmp_path):
+    out = tmp_path / "out"
+    prepare_kitti_raw(raw.root / "2011_09_26", out, SETTINGS, every=2, cameras=(2,))
+    ids = {r.folder: [] for r in _refs(out)}
+    for r in _refs(out):
+        ids[r.folder].append(r.frame_id)
+    # 0001: frames 0, 2, 4 -> one example; 0011: kept 112..116 -> 112, 114, 116 -> one.
+    assert ids == {"2011_09_26_drive_0001_sync_02": ["0000000002"], "2011_09_26_drive_0011_sync_02": ["0000000114"]}
+
+
+def test_no_date_folders_is_an_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no KITTI raw date folders"):
+        prepare_kitti_raw(tmp_path / "empty", tmp_path / "out", SETTINGS)
+    with pytest.raises(FileNotFoundError, match="KITTI raw folder does not exist"):
+        prepare_kitti_raw(tmp_path / "missing", tmp_path / "out", SETTINGS)
