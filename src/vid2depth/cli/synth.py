@@ -34,6 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--video", action="store_true", help="also write sequences/<scene>/video.mp4")
     parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg",
                         help="image format of the training examples (default: jpg)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="scenes rendered in parallel processes (default: 1; one per CPU core is fastest)")
     parser.add_argument("--overwrite", action="store_true",
                         help="write into a non-empty folder that is not a dataset with these settings")
     parser.set_defaults(func=run)
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     manifest = generate_dataset(
         args.out, settings, num_scenes=args.scenes, frames_per_scene=args.frames, seed=args.seed,
         num_val_scenes=args.val_scenes, num_test_scenes=args.test_scenes, write_videos=args.video,
-        overwrite=args.overwrite, image_format=args.image_format,
+        overwrite=args.overwrite, image_format=args.image_format, workers=args.workers,
     )
     print(f"wrote {args.out}: {json.dumps(manifest['counts'])} examples")
     return 0

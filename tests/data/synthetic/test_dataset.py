@@ -101,6 +101,17 @@ class TestDeterminism:
         np.testing.assert_array_equal(a.frames, b.frames)
         assert not (tmp_path / "one" / "test.txt").exists()
 
+    def test_parallel_workers_write_the_same_dataset(self, tmp_path):
+        kwargs = dict(num_scenes=2, frames_per_scene=3, seed=2, num_test_scenes=0, progress=False)
+        generate_dataset(tmp_path / "serial", TINY, workers=1, **kwargs)
+        generate_dataset(tmp_path / "parallel", TINY, workers=2, **kwargs)
+        for name in ("train_000", "train_001", "val_000"):
+            a = load_sequence(tmp_path / "serial" / "sequences" / name)
+            b = load_sequence(tmp_path / "parallel" / "sequences" / name)
+            np.testing.assert_array_equal(a.frames, b.frames)
+            np.testing.assert_array_equal(a.depths, b.depths)
+        assert read_split(tmp_path / "serial", "train") == read_split(tmp_path / "parallel", "train")
+
     def test_exposure_jitter_changes_brightness_not_geometry(self):
         plain = render_sequence(TINY, 4, seed=2)
         jittered = render_sequence(SynthSettings(kind="street", height=24, width=64, exposure_jitter=0.2), 4, seed=2)
@@ -167,6 +178,7 @@ class TestBadArguments:
         ({"num_scenes": 0}, "training scene"),
         ({"num_val_scenes": 0}, "validation"),
         ({"seed": -1}, "seed"),
+        ({"workers": 0}, "workers"),
     ])
     def test_generate(self, tmp_path, kwargs, match):
         args = {"num_scenes": 1, "frames_per_scene": 3, **kwargs}

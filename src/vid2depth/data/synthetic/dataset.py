@@ -29,6 +29,7 @@ between frames k and k+1 is `inverse(P_k) @ P_{k+1}`.
 from __future__ import annotations
 
 import json
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -252,6 +253,24 @@ def _scene_complete(out: Path, name: str, num_frames: int) -> bool:
     return all(example_is_complete(out, ref, with_depth=True) for ref in refs)
 
 
+def _write_scene(out: Path, settings: SynthSettings, split: str, index: int, seed: int, num_frames: int,
+                 image_format: str, write_videos: bool, progress: tqdm | None = None) -> None:
+    """Render scene `index` of `split` and write its examples and sequence (a worker's job)."""
+    name = f"{split}_{index:03d}"
+    seed_key = (SPLIT_CODES[split], index)
+    sequence = render_sequence(settings, num_frames, np.random.SeedSequence(seed, spawn_key=seed_key), progress)
+    for k in range(1, num_frames - 1):
+        window = slice(k - 1, k + 2)
+        write_example(out, ExampleRef(name, f"{k:06d}"), list(sequence.frames[window]), sequence.K,
+                      depths=list(sequence.depths[window]), image_format=image_format)
+    directory = out / "sequences" / name
+    if write_videos:
+        directory.mkdir(parents=True, exist_ok=True)
+        write_video(sequence.frames, directory / "video.mp4", sequence.fps)
+    write_sequence(directory, sequence, {"kind": settings.kind, "motion": settings.motion, "split": split,
+                                         "seed_key": [seed, *seed_key]})
+
+
 def generate_dataset(
     out: Path,
     settings: SynthSettings = SynthSettings(),
@@ -264,10 +283,12 @@ def generate_dataset(
     overwrite: bool = False,
     image_format: str = "jpg",
     progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """Render scenes and write them as a training dataset with ground truth (layout: module doc).
 
-    Returns the manifest (also written to OUT/manifest.json).
+    Scenes are rendered by `workers` processes in parallel (one scene each at a time); the
+    output does not depend on `workers`. Returns the manifest (also written to OUT/manifest.json).
 
     Raises:
         ValueError: bad counts, or OUT is non-empty and not a dataset with these settings
@@ -280,6 +301,8 @@ def generate_dataset(
     if frames_per_scene < FRAMES_PER_EXAMPLE:
         raise ValueError(f"frames per scene must be >= {FRAMES_PER_EXAMPLE} (one example), got {frames_per_scene}")
     _check_seed(seed)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     if write_videos and (settings.height % 2 or settings.width % 2):
         raise ValueError(f"videos need an even frame size, got {settings.height}x{settings.width}")
     out = Path(out)
@@ -312,26 +335,24 @@ def generate_dataset(
     write_manifest(out, manifest)
 
     splits: dict[str, list[ExampleRef]] = {"train": [], "val": [], "test": []}
-    bar = tqdm(total=len(scenes) * frames_per_scene, desc="synth", unit="frame", disable=not progress)
+    todo = []
     for split, i in scenes:
         name = f"{split}_{i:03d}"
-        refs = [ExampleRef(name, f"{k:06d}") for k in range(1, frames_per_scene - 1)]
-        splits[split].extend(refs)
-        video = out / "sequences" / name / "video.mp4"
-        if resuming and _scene_complete(out, name, frames_per_scene) and (video.is_file() or not write_videos):
-            bar.update(frames_per_scene)
-            continue
-        sequence = render_sequence(settings, frames_per_scene, np.random.SeedSequence(seed, spawn_key=(SPLIT_CODES[split], i)), bar)
-        for k, ref in enumerate(refs, start=1):
-            window = slice(k - 1, k + 2)
-            write_example(out, ref, list(sequence.frames[window]), sequence.K, depths=list(sequence.depths[window]),
-                          image_format=image_format)
-        if write_videos:
-            (out / "sequences" / name).mkdir(parents=True, exist_ok=True)
-            write_video(sequence.frames, video, sequence.fps)
-        write_sequence(out / "sequences" / name, sequence,
-                       {"kind": settings.kind, "motion": settings.motion, "split": split, "seed_key": [seed, SPLIT_CODES[split], i]})
-    bar.close()
+        splits[split].extend(ExampleRef(name, f"{k:06d}") for k in range(1, frames_per_scene - 1))
+        video_done = (out / "sequences" / name / "video.mp4").is_file() or not write_videos
+        if not (resuming and video_done and _scene_complete(out, name, frames_per_scene)):
+            todo.append((out, settings, split, i, seed, frames_per_scene, image_format, write_videos))
+    total = len(scenes) * frames_per_scene
+    with tqdm(total=total, initial=total - len(todo) * frames_per_scene, desc="synth", unit="frame",
+              disable=not progress) as bar:
+        if workers == 1:
+            for job in todo:
+                _write_scene(*job, progress=bar)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for future in as_completed([pool.submit(_write_scene, *job) for job in todo]):
+                    future.result()  # re-raises a worker's error
+                    bar.update(frames_per_scene)
     for split, refs in splits.items():
         if refs:
             write_split(out, split, refs)

@@ -30,6 +30,8 @@ MAX_DEPTH = 250.0
 AMBIENT = 0.35
 """Ambient light for vertical faces; upward-facing faces get up to 0.15 more (light from the sky)."""
 SKY, GROUND = -1, -2
+_DEPTH_BATCHES = 3
+"""Objects are intersected in this many batches, nearest first, to skip occluded ones."""
 
 _BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
 
@@ -103,15 +105,19 @@ class Renderer:
         corner = np.zeros((H + 1, W + 1, 3), dtype=np.float32)
         corner[corner_rows, corner_cols] = self._shade(scene, origin, t_k, ids_k, corner_dirs)
 
-        image = 0.5 * centre
+        image = centre.copy()
+        edge = needed[:-1, :-1] | needed[:-1, 1:] | needed[1:, :-1] | needed[1:, 1:]
+        pi, pj = np.nonzero(edge)
+        own = centre[pi, pj]
+        blend = 0.5 * own
         for di in (0, 1):
             for dj in (0, 1):
-                window = (slice(di, di + H), slice(dj, dj + W))
-                image += 0.125 * np.where(needed[window][..., None], corner[window], centre)
+                blend += 0.125 * np.where(needed[pi + di, pj + dj][:, None], corner[pi + di, pj + dj], own)
+        image[pi, pj] = blend
         return np.clip(image * np.float32(exposure), 0.0, 1.0), depth
 
     def _screen_bounds(self, scene: Scene, R: np.ndarray, origin: np.ndarray):
-        """Objects that may be visible, (n,), and their screen rectangles (u0, u1, v0, v1), (n,) each."""
+        """Objects that may be visible (n,), their screen rectangles (u0, u1, v0, v1) and nearest z."""
         objects = scene.objects
         radius = np.linalg.norm(objects.half, axis=1)
         forward = (objects.center - origin) @ R[:, 2]
@@ -129,8 +135,9 @@ class Renderer:
         v = self.K[1, 1] * points[..., 1] / z + self.K[1, 2]
         u0, u1 = np.where(valid, u, np.inf).min(axis=1), np.where(valid, u, -np.inf).max(axis=1)
         v0, v1 = np.where(valid, v, np.inf).min(axis=1), np.where(valid, v, -np.inf).max(axis=1)
+        nearest = np.where(valid, points[..., 2], np.inf).min(axis=1)
         keep = valid.any(axis=1) & (u1 >= -1) & (u0 <= self.width) & (v1 >= -1) & (v0 <= self.height)
-        return candidates[keep], u0[keep], u1[keep], v0[keep], v1[keep]
+        return candidates[keep], u0[keep], u1[keep], v0[keep], v1[keep], nearest[keep]
 
     def _trace(self, scene: Scene, origin, dirs, bounds, offset: float, grid: tuple[int, int], ray_map):
         """Nearest hit of every ray: t (z-depth, inf on a miss) and id (object index, GROUND or SKY).
@@ -150,24 +157,35 @@ class Renderer:
             t[on_ground] = t_ground[on_ground]
             ids[on_ground] = GROUND
 
-        visible, u0, u1, v0, v1 = bounds
+        visible, u0, u1, v0, v1, nearest = bounds
         c0 = np.clip(np.ceil(u0 - offset - 1e-3), 0, cols).astype(np.int64)
         c1 = np.clip(np.floor(u1 - offset + 1e-3) + 1, 0, cols).astype(np.int64)
         r0 = np.clip(np.ceil(v0 - offset - 1e-3), 0, rows).astype(np.int64)
         r1 = np.clip(np.floor(v1 - offset + 1e-3) + 1, 0, rows).astype(np.int64)
-        slot, row, col = _rect_pairs(r0, r1, c0, c1)
-        ray = row * cols + col if ray_map is None else ray_map[row, col]
-        if ray_map is not None:
-            keep = ray >= 0
+        # Near objects first: a far object's pairs are skipped where a nearer hit is already
+        # closer than the object's nearest point (most of a street's or a park's far objects).
+        order = np.argsort(nearest, kind="stable")
+        for batch in np.array_split(order, _DEPTH_BATCHES):
+            if len(batch) == 0:
+                continue
+            batch = np.sort(batch)  # object order, so each shape's pairs form one run
+            slot, row, col = _rect_pairs(r0[batch], r1[batch], c0[batch], c1[batch])
+            slot = batch[slot]
+            if ray_map is None:
+                ray = row * cols + col
+            else:
+                ray = ray_map[row, col]
+                slot, ray = slot[ray >= 0], ray[ray >= 0]
+            keep = t[ray] > nearest[slot]
             slot, ray = slot[keep], ray[keep]
-        if len(ray) == 0:
-            return t, ids
-        t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
-        closer = t_pair < t[ray]
-        slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
-        np.minimum.at(t, ray, t_pair)
-        won = t_pair == t[ray]
-        ids[ray[won]] = visible[slot[won]]
+            if len(ray) == 0:
+                continue
+            t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
+            closer = t_pair < t[ray]
+            slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
+            np.minimum.at(t, ray, t_pair)
+            won = t_pair == t[ray]
+            ids[ray[won]] = visible[slot[won]]
         return t, ids
 
     def _shade(self, scene: Scene, origin, t, ids, dirs) -> np.ndarray:
@@ -198,8 +216,8 @@ class Renderer:
     def _shade_objects(scene: Scene, origin, t, index, dirs, pixel_angle) -> np.ndarray:
         objects = scene.objects
         offset = t[:, None] * dirs  # hit point relative to the camera
-        point = (origin + offset).astype(np.float32)
-        local = offset - (objects.center[index] - origin).astype(np.float32)  # relative to the centre
+        point = offset + origin.astype(np.float32)
+        local = offset - (objects.center - origin).astype(np.float32)[index]  # relative to the centre
         half = objects.half[index].astype(np.float32)
         shape = objects.shape[index]
         normal = np.empty_like(local)
@@ -210,8 +228,7 @@ class Renderer:
 
         boxes = np.nonzero(shape == ShapeType.BOX)[0]
         if len(boxes):
-            yaw = objects.yaw[index[boxes]]
-            cos, sin = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+            cos, sin = (c[index[boxes]] for c in objects.yaw_cos_sin)
             rel = local[boxes]
             q = np.stack([cos * rel[:, 0] - sin * rel[:, 2], rel[:, 1], sin * rel[:, 0] + cos * rel[:, 2]], axis=1)
             h = half[boxes]
@@ -237,7 +254,8 @@ class Renderer:
         if len(spheres):
             normal[spheres] = local[spheres] / half[spheres, :1]
 
-        cos_incidence = np.abs(np.einsum("pi,pi->p", normal, dirs)) / np.linalg.norm(dirs, axis=1)
+        cos_incidence = np.abs(normal[:, 0] * dirs[:, 0] + normal[:, 1] * dirs[:, 1] + normal[:, 2] * dirs[:, 2])
+        cos_incidence /= np.linalg.norm(dirs, axis=1)
         footprint = t * pixel_angle / np.maximum(cos_incidence, 0.3)
         hits = SurfaceHits(point, local, axis, u, v, footprint, index)
         return object_albedo(scene, hits) * _lighting(normal, scene.sun)
@@ -275,8 +293,7 @@ def _intersect(scene: Scene, origin, visible, slot, dirs) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         run = slice(starts[0], starts[1])
         if run.start < run.stop:
-            yaw = objects.yaw[visible]
-            cos, sin = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+            cos, sin = (c[visible] for c in objects.yaw_cos_sin)
             # The camera (the rays' origin) in each box's frame; slab bounds relative to it.
             o = -np.stack([cos * centre[:, 0] - sin * centre[:, 2], centre[:, 1], sin * centre[:, 0] + cos * centre[:, 2]], 1)
             k = slot[run]
@@ -318,9 +335,9 @@ def _hit_cylinders(d, centre, radius, half_height) -> np.ndarray:
 
 def _hit_spheres(d, centre, radius) -> np.ndarray:
     """Rays `d` (P, 3) from the origin against spheres."""
-    a = np.einsum("pi,pi->p", d, d)
-    b = np.einsum("pi,pi->p", centre, d)
-    c = np.einsum("pi,pi->p", centre, centre) - radius**2
+    a = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    b = centre[:, 0] * d[:, 0] + centre[:, 1] * d[:, 1] + centre[:, 2] * d[:, 2]
+    c = centre[:, 0] * centre[:, 0] + centre[:, 1] * centre[:, 1] + centre[:, 2] * centre[:, 2] - radius**2
     disc = b * b - a * c
     t = (b - np.sqrt(disc)) / a
     return np.where((disc >= 0) & (t > NEAR), t, np.float32(np.inf))

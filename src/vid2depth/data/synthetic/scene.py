@@ -157,6 +157,11 @@ class Objects:
         return len(self.shape)
 
     @functools.cached_property
+    def yaw_cos_sin(self) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of every yaw, (N,) float32 each (computed once, used every frame)."""
+        return np.cos(self.yaw).astype(np.float32), np.sin(self.yaw).astype(np.float32)
+
+    @functools.cached_property
     def corners(self) -> np.ndarray:
         """The 8 corners of every bounding box, (N, 8, 3) world (computed once, used every frame)."""
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
