@@ -252,6 +252,21 @@ class TestIcpPlumbing:
         compute_losses(images, disps, egomotion, K, CFG_2D)
 
 
+@pytest.mark.parametrize("metric, correspondence", [("point_to_plane", "projective"), ("point_to_point", "nearest")])
+def test_with_the_real_icp_module(metric, correspondence):
+    pytest.importorskip("vid2depth.losses.icp")
+    images, disps, egomotion, K = _sliding_scene()
+    disps = [[(d * (1 + 0.3 * torch.rand_like(d))).requires_grad_() for d in frame] for frame in disps]
+    egomotion = egomotion.clone().requires_grad_()
+    cfg = LossConfig(icp_metric=metric, icp_correspondence=correspondence, icp_iterations=3)
+    loss, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+    assert torch.isfinite(loss) and terms["icp"] > 0
+    torch.testing.assert_close(terms["icp"], terms["icp_transform"] + terms["icp_residual"])
+    torch.testing.assert_close(loss.detach(), _weighted_sum(terms, cfg))
+    loss.backward()
+    assert egomotion.grad.abs().sum() > 0
+
+
 def test_gradients_reach_every_disparity_and_the_egomotion():
     images, disps, egomotion, K = _sliding_scene()
     disps = [[(d * 1.2).requires_grad_() for d in frame] for frame in disps]
