@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import torch
 
 from vid2depth.config import Config
@@ -25,3 +26,13 @@ def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0) -> Pat
     return save_checkpoint(
         path, {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
     )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Imported by the test modules: tiny networks gain nothing from intra-op threads, and on a
+    shared, busy CPU the threads of one op wait for each other."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

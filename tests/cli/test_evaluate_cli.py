@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval_cli_checkpoint import write_tiny_checkpoint
+from eval_cli_checkpoint import write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.eval.pose import chain_trajectory, write_kitti_poses
 

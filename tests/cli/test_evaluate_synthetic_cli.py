@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from eval_cli_checkpoint import write_tiny_checkpoint
+from eval_cli_checkpoint import write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
 from vid2depth.eval.evaluate import evaluate_synthetic_depth_predictions, synthetic_sequence_dirs

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint
+from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.models import disp_to_depth
 from vid2depth.training.checkpoint import load_models

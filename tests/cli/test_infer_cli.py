@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint
+from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.eval.infer import read_video
 from vid2depth.data.kitti_odometry import read_poses as read_kitti_poses
