@@ -52,5 +52,10 @@ def init_weights(module: nn.Module) -> None:
 
 
 def normalize_image(image: torch.Tensor) -> torch.Tensor:
-    """Images in `[0, 1]` to the `[-1, 1]` the networks see."""
+    """Images in `[0, 1]` to the `[-1, 1]` the networks see.
+
+    SfMLearner's networks saw `[-1, 1]`; the vid2depth release fed `[0, 1]`. Batch norm right
+    after the first conv removes the offset either way, except at the zero-padded borders, where
+    `-1`-centred inputs make padding look like mid-grey rather than black.
+    """
     return image * 2.0 - 1.0
