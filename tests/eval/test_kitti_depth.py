@@ -113,3 +113,41 @@ class TestEigenProtocol:
         gt = np.full((8, 12), 5.0)
         r = evaluate_depth_arrays([gt], [np.full((4, 6), 1.0)], crop=None)
         assert r["caps"]["80"]["abs_rel"] == pytest.approx(0)
+
+
+def reference_style_depth_map(points, P, height, width):
+    """The reference algorithm step by step (write all, then fix duplicates), as an oracle."""
+    points = points[points[:, 0] >= 0]
+    projected = (P @ points.T).T
+    projected[:, :2] /= projected[:, 2:3]
+    projected[:, 2] = points[:, 0]
+    u = np.round(projected[:, 0]) - 1
+    v = np.round(projected[:, 1]) - 1
+    keep = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    u, v, z = u[keep].astype(int), v[keep].astype(int), projected[keep, 2]
+    depth = np.zeros((height, width))
+    depth[v, u] = z
+    seen = {}
+    for i, key in enumerate(zip(v, u)):
+        seen.setdefault(key, []).append(i)
+    for (row, col), members in seen.items():
+        if len(members) > 1:
+            depth[row, col] = z[members].min()
+    return depth
+
+
+def test_matches_reference_algorithm_on_realistic_calibration():
+    rng = np.random.default_rng(1)
+    # KITTI 2011_09_26 rectified camera 2 and a velodyne-to-camera rotation
+    P_rect = np.array([[721.5377, 0, 609.5593, 44.85728], [0, 721.5377, 172.854, 0.2163791], [0, 0, 1, 0.002745884]])
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    T[:3, 3] = [-0.004, -0.076, -0.27]
+    P = P_rect @ T
+    xyz = np.stack([rng.uniform(-10, 60, 20000), rng.uniform(-20, 20, 20000), rng.uniform(-2, 2, 20000)], 1)
+    xyz[:2000] = np.round(xyz[:2000])  # many exact repeats: duplicate pixels
+    points = np.concatenate([xyz, np.ones((len(xyz), 1))], 1)
+    ours = velodyne_depth_map(points, P, 375, 1242)
+    oracle = reference_style_depth_map(points, P, 375, 1242)
+    assert np.count_nonzero(oracle) > 1000
+    np.testing.assert_allclose(ours, oracle.astype(np.float32))
