@@ -13,6 +13,7 @@ size they meet, so other sizes work in PyTorch, but the exported graph bakes the
 
 from __future__ import annotations
 
+import copy
 import json
 import warnings
 from pathlib import Path
@@ -72,8 +73,9 @@ def export_onnx(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    depth_net = depth_net.to("cpu").eval()
-    pose_net = pose_net.to("cpu").eval()
+    # Copies, so that the caller's networks keep their device and train/eval mode.
+    depth_net = copy.deepcopy(depth_net).to("cpu").eval()
+    pose_net = copy.deepcopy(pose_net).to("cpu").eval()
     paths = {"depth": out_dir / DEPTH_FILE, "pose": out_dir / POSE_FILE, "metadata": out_dir / METADATA_FILE}
     with torch.no_grad():
         _export(DepthOutput(depth_net), torch.rand(1, 3, height, width), paths["depth"], "image", "depth")
