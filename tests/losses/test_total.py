@@ -7,6 +7,7 @@ import torch.nn.functional as F
 
 import vid2depth.losses
 from vid2depth.config import LossConfig
+from vid2depth.geometry.camera import intrinsics_pyramid
 from vid2depth.geometry.pose import invert_pose, pose_vec_to_mat
 from vid2depth.geometry.warp import inverse_warp
 from vid2depth.losses.photometric import SSIM_C1
@@ -166,6 +167,30 @@ class TestReductions:
         assert "total/scale1" not in terms
         _, all_terms, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
         torch.testing.assert_close(terms["total"], all_terms["total/scale0"])
+
+
+    def test_uneven_sizes_scale_the_intrinsics_by_the_actual_factor(self, monkeypatch):
+        # 30x90 halves to 15x45, 8x23, 4x12 in DepthNet; the intrinsics follow each real factor.
+        import vid2depth.losses.total as total
+
+        seen = []
+
+        def recording_warp(src_image, tgt_depth, T_src_tgt, K):
+            seen.append(K)
+            return inverse_warp(src_image, tgt_depth, T_src_tgt, K)
+
+        monkeypatch.setattr(total, "inverse_warp", recording_warp)
+        sizes = [(30, 90), (15, 45), (8, 23), (4, 12)]
+        images = [torch.rand(B, 3, 30, 90) for _ in range(2)]
+        disps = [[torch.full((B, 1, h, w), 0.5) for h, w in sizes] for _ in range(2)]
+        K = torch.tensor([[60.0, 0, 44.5], [0, 60.0, 14.5], [0, 0, 1]]).expand(B, 3, 3)
+        loss, _, _ = compute_losses(images, disps, torch.zeros(B, 1, 6), K, CFG_2D)
+        assert torch.isfinite(loss)
+        K_3 = seen[-1][0]
+        torch.testing.assert_close(K_3[0, 0], torch.tensor(60.0 * 12 / 90))
+        torch.testing.assert_close(K_3[1, 2], torch.tensor((14.5 + 0.5) * 4 / 30 - 0.5))
+        # Where the size divides evenly this is the pyramid's 1 / 2^s.
+        torch.testing.assert_close(seen[2][0], intrinsics_pyramid(K, 2)[0, 1])
 
 
 class TestSwitches:
