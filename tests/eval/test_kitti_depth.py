@@ -151,3 +151,18 @@ def test_matches_reference_algorithm_on_realistic_calibration():
     oracle = reference_style_depth_map(points, P, 375, 1242)
     assert np.count_nonzero(oracle) > 1000
     np.testing.assert_allclose(ours, oracle.astype(np.float32))
+
+
+def test_ground_truth_is_read_lazily(tmp_path):
+    from vid2depth.eval.kitti_depth import VelodyneGroundTruth
+
+    lines = write_kitti_raw(tmp_path, frame_ids=("0000000001", "0000000002"))
+    frames = [parse_test_line(line) for line in lines]
+    frames[1].velodyne_path(tmp_path).unlink()
+    gts = VelodyneGroundTruth(tmp_path, frames)
+    assert len(gts) == 2
+    np.testing.assert_array_equal(gts[0], EXPECTED)
+    with pytest.raises(FileNotFoundError, match="0000000002.bin"):
+        gts[1]
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        VelodyneGroundTruth(tmp_path / "nowhere", frames)

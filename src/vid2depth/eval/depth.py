@@ -9,6 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from vid2depth.eval.metrics import METRIC_NAMES, MIN_DEPTH, average_metrics, compute_depth_metrics
 
@@ -42,11 +43,13 @@ def evaluate_depth_arrays(
     median_scaling: bool = True,
     min_depth: float = MIN_DEPTH,
     names: Sequence[str] | None = None,
+    progress: bool = False,
 ) -> dict:
     """Evaluate predictions against ground truth, image by image, for each depth cap.
 
     Args:
-        gts: ground-truth depth maps `(H_i, W_i)`, 0 where unknown.
+        gts: ground-truth depth maps `(H_i, W_i)`, 0 where unknown; any sequence, read once
+            each in order (so it may generate the maps lazily).
         preds: predicted depth maps `(h_i, w_i)` in the same order, resized to the ground-truth
             size here.
         caps: depth caps (max_depth) to evaluate at.
@@ -68,7 +71,7 @@ def evaluate_depth_arrays(
         raise ValueError("nothing to evaluate: no frames")
     names = [str(i) for i in range(len(gts))] if names is None else list(names)
     per_cap: dict[str, list] = {_cap_key(cap): [] for cap in caps}
-    for gt, pred, name in zip(gts, preds, names):
+    for gt, pred, name in tqdm(zip(gts, preds, names), total=len(names), desc="evaluate", disable=not progress):
         gt = np.asarray(gt)
         if gt.ndim != 2:
             raise ValueError(f"{name}: ground truth must have shape (H, W), got {gt.shape}")

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from vid2depth.data.synthetic import load_sequence
 from vid2depth.eval.depth import DEFAULT_CAPS, evaluate_depth_arrays
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, predict_depth, predict_snippet_motions, read_image, snippet_poses
-from vid2depth.eval.kitti_depth import KittiFrame, load_ground_truth
+from vid2depth.eval.kitti_depth import KittiFrame, VelodyneGroundTruth
 from vid2depth.eval.kitti_odometry import load_odometry_sequence
 from vid2depth.eval.pose import ate_over_snippets, snippet_starts
 
@@ -60,8 +60,10 @@ def evaluate_kitti_depth(
             f"{len(predictions)} predictions for {len(frames)} frames in the test list; a prediction "
             "array must hold one depth map per test frame, in the list's order"
         )
-    gts = load_ground_truth(root, frames, progress)
-    return evaluate_depth_arrays(gts, list(predictions), caps, crop="garg", names=[f.name for f in frames])
+    gts = VelodyneGroundTruth(root, frames)
+    return evaluate_depth_arrays(
+        gts, list(predictions), caps, crop="garg", names=[f.name for f in frames], progress=progress
+    )
 
 
 def evaluate_pose_snippets(

@@ -15,13 +15,13 @@ numbers are comparable with published tables:
 
 from __future__ import annotations
 
+from collections import abc
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from vid2depth.data.kitti_calib import read_calib_file
 
@@ -176,12 +176,22 @@ def generate_depth_map(calib_dir: str | Path, velodyne_path: str | Path, camera:
     return velodyne_depth_map(load_velodyne_points(velodyne_path), P, height, width)
 
 
-def load_ground_truth(root: str | Path, frames: Sequence[KittiFrame], progress: bool = True) -> list[np.ndarray]:
-    """Ground-truth depth of each test frame, in list order; a missing file raises naming it."""
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"KITTI raw root {root} does not exist")
-    return [
-        generate_depth_map(frame.calib_dir(root), frame.velodyne_path(root), frame.camera)
-        for frame in tqdm(frames, desc="velodyne ground truth", disable=not progress)
-    ]
+class VelodyneGroundTruth(abc.Sequence):
+    """Ground-truth depth of each test frame, in list order, generated when read.
+
+    Held all at once, the 697 full-size maps of the Eigen split would take 1.3 GB; evaluation
+    reads them one at a time. A missing file raises when its frame is read, naming the file.
+    """
+
+    def __init__(self, root: str | Path, frames: Sequence[KittiFrame]) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"KITTI raw root {self.root} does not exist")
+        self.frames = list(frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        frame = self.frames[index]
+        return generate_depth_map(frame.calib_dir(self.root), frame.velodyne_path(self.root), frame.camera)
