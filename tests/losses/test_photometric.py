@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 from skimage.metrics import structural_similarity
 
-from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, pool_mask, reconstruction_map, ssim_map
+from vid2depth.losses.photometric import SSIM_C1, pool_mask, reconstruction_map, ssim_map
 
 
 def _smooth_noise(*shape, seed=0, dtype=torch.float32):
