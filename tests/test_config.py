@@ -1,0 +1,215 @@
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vid2depth.config import (
+    Config,
+    DataConfig,
+    LossConfig,
+    ModelConfig,
+    TrainConfig,
+    config_to_yaml,
+    load_config,
+)
+
+
+class TestDefaults:
+    def test_paper_settings(self) -> None:
+        config = Config()
+        assert (config.data.height, config.data.width, config.data.num_frames) == (128, 416, 3)
+        assert config.train.lr == 2e-4
+        assert (config.train.beta1, config.train.beta2) == (0.9, 0.999)
+        assert config.train.batch_size == 4
+        assert config.train.weight_decay == 0.0
+        assert config.data.gamma_range == (0.8, 1.2)
+        assert config.data.brightness_range == (0.5, 2.0)
+        assert config.data.color_range == (0.8, 1.2)
+        assert config.data.scale_range == (1.0, 1.15)
+        assert config.train.device == "auto"
+
+    def test_frozen(self) -> None:
+        config = Config()
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            config.train.lr = 1.0  # type: ignore[misc]
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            config.train = TrainConfig()  # type: ignore[misc]
+
+
+class TestValidation:
+    @pytest.mark.parametrize(
+        "make, match",
+        [
+            (lambda: TrainConfig(lr=0.0), "train.lr"),
+            (lambda: TrainConfig(beta1=1.0), "train.beta1"),
+            (lambda: TrainConfig(batch_size=0), "train.batch_size"),
+            (lambda: TrainConfig(max_steps=0), "train.max_steps"),
+            (lambda: TrainConfig(time_budget_s=-1.0), "train.time_budget_s"),
+            (lambda: TrainConfig(grad_clip_norm=0.0), "train.grad_clip_norm"),
+            (lambda: TrainConfig(device="tpu"), "train.device"),
+            (lambda: TrainConfig(weight_decay=-0.1), "train.weight_decay"),
+            (lambda: TrainConfig(val_min_depth=10.0, val_max_depth=5.0), "val_min_depth"),
+            (lambda: DataConfig(height=0), "data.height"),
+            (lambda: DataConfig(gamma_range=(1.2, 0.8)), "data.gamma_range"),
+            (lambda: DataConfig(brightness_range=(0.0, 1.0)), "data.brightness_range"),
+            (lambda: DataConfig(scale_range=(0.9, 1.1)), "data.scale_range"),
+            (lambda: DataConfig(num_workers=-1), "data.num_workers"),
+            (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),
+            (lambda: Config(data=DataConfig(height=100)), "divisible"),
+            (lambda: Config(model={"width": 1.0}), "Config.model"),  # type: ignore[arg-type]
+        ],
+    )
+    def test_bad_values_name_the_field(self, make, match: str) -> None:
+        with pytest.raises(ValueError, match=match):
+            make()
+
+    def test_cuda_index_accepted(self) -> None:
+        assert TrainConfig(device="cuda:1").device == "cuda:1"
+
+    def test_divisibility_follows_num_scales(self) -> None:
+        Config(data=DataConfig(height=100, width=100), loss=LossConfig(num_scales=3))
+        with pytest.raises(ValueError, match="4"):
+            Config(data=DataConfig(height=102, width=100), loss=LossConfig(num_scales=3))
+
+
+class TestDictRoundTrip:
+    def test_round_trip(self) -> None:
+        config = Config(
+            data=DataConfig(root="/data", height=64, width=208, scale_range=(1.0, 1.1)),
+            model=ModelConfig(width=0.5),
+            loss=LossConfig(icp_weight=0.0, use_ssim=False),
+            train=TrainConfig(lr=1e-3, max_steps=10, grad_clip_norm=5.0),
+        )
+        tree = config.to_dict()
+        assert tree["data"]["scale_range"] == [1.0, 1.1]  # plain builtins, no tuples
+        assert Config.from_dict(tree) == config
+
+    def test_yaml_round_trip(self, tmp_path: Path) -> None:
+        config = Config(train=TrainConfig(seed=7, time_budget_s=30.0))
+        path = tmp_path / "c.yaml"
+        path.write_text(config_to_yaml(config))
+        assert load_config(path) == config
+
+    def test_missing_fields_take_defaults(self) -> None:
+        assert Config.from_dict({"train": {"lr": 0.001}}) == Config(train=TrainConfig(lr=0.001))
+        assert Config.from_dict({}) == Config()
+
+    def test_unknown_group_and_field(self) -> None:
+        with pytest.raises(ValueError, match="optim"):
+            Config.from_dict({"optim": {}})
+        with pytest.raises(ValueError, match="learning_rate"):
+            Config.from_dict({"train": {"learning_rate": 1.0}})
+
+    @pytest.mark.parametrize(
+        "tree, match",
+        [
+            ({"train": {"batch_size": 2.5}}, "train.batch_size must be int"),
+            ({"train": {"batch_size": True}}, "train.batch_size must be int"),
+            ({"train": {"deterministic": "yes"}}, "train.deterministic must be bool"),
+            ({"train": {"lr": "fast"}}, "train.lr must be float"),
+            ({"data": {"gamma_range": [0.8]}}, "data.gamma_range must be a list of 2"),
+            ({"data": {"root": 3}}, "data.root must be str"),
+            ({"train": "lr"}, "group 'train' must be a mapping"),
+        ],
+    )
+    def test_wrong_types(self, tree: dict, match: str) -> None:
+        with pytest.raises(ValueError, match=match):
+            Config.from_dict(tree)
+
+    def test_int_to_float_and_exponent_strings(self) -> None:
+        # PyYAML reads "1e-4" (no dot) as a string; a float field accepts it.
+        config = Config.from_dict(yaml.safe_load("train:\n  lr: 1e-4\n  time_budget_s: 60\n"))
+        assert config.train.lr == pytest.approx(1e-4)
+        assert isinstance(config.train.time_budget_s, float)
+
+
+class TestOverrides:
+    def test_dotted_overrides(self) -> None:
+        config = Config().with_overrides(
+            [
+                "train.lr=1e-3",
+                "train.max_steps=100",
+                "loss.use_ssim=false",
+                "data.scale_range=[1.0, 1.1]",
+                "loss.icp_metric=point_to_point",
+                "train.grad_clip_norm=null",
+            ]
+        )
+        assert config.train.lr == pytest.approx(1e-3)
+        assert config.train.max_steps == 100
+        assert config.loss.use_ssim is False
+        assert config.data.scale_range == (1.0, 1.1)
+        assert config.loss.icp_metric == "point_to_point"
+        assert config.train.grad_clip_norm is None
+
+    def test_later_override_wins_and_original_unchanged(self) -> None:
+        base = Config()
+        config = base.with_overrides(["train.seed=1", "train.seed=2"])
+        assert config.train.seed == 2
+        assert base.train.seed == 0
+
+    def test_string_fields_are_verbatim(self) -> None:
+        config = Config().with_overrides(["data.root=/runs/a: b", "data.train_split=2024"])
+        assert config.data.root == "/runs/a: b"
+        assert config.data.train_split == "2024"
+
+    @pytest.mark.parametrize(
+        "item, match",
+        [
+            ("train.lr", "GROUP.FIELD=VALUE"),
+            ("lr=1", "GROUP.FIELD=VALUE"),
+            ("optim.lr=1", "unknown group"),
+            ("train.learning_rate=1", "unknown field train.learning_rate"),
+            ("train.lr=-1", "train.lr must be > 0"),
+            ("train.batch_size=[1", "not valid YAML"),
+        ],
+    )
+    def test_bad_overrides(self, item: str, match: str) -> None:
+        with pytest.raises(ValueError, match=match):
+            Config().with_overrides([item])
+
+    def test_overrides_validated_as_a_whole(self) -> None:
+        with pytest.raises(ValueError, match="num_frames"):
+            Config().with_overrides(["model.num_frames=5"])
+        config = Config().with_overrides(["model.num_frames=5", "data.num_frames=5"])
+        assert config.model.num_frames == 5
+
+
+class TestLoadConfig:
+    def test_file_then_overrides(self, tmp_path: Path) -> None:
+        path = tmp_path / "c.yaml"
+        path.write_text("train:\n  lr: 0.001\n  seed: 3\nmodel:\n  width: 0.5\n")
+        config = load_config(path, ["train.seed=4"])
+        assert (config.train.lr, config.train.seed, config.model.width) == (0.001, 4, 0.5)
+        assert config.train.batch_size == 4
+
+    def test_file_on_top_of_base(self, tmp_path: Path) -> None:
+        path = tmp_path / "c.yaml"
+        path.write_text("train:\n  epochs: 40\n")
+        base = Config(train=TrainConfig(lr=1e-3, epochs=5))
+        config = load_config(path, base=base)
+        assert (config.train.lr, config.train.epochs) == (1e-3, 40)
+
+    def test_empty_file_is_defaults(self, tmp_path: Path) -> None:
+        path = tmp_path / "c.yaml"
+        path.write_text("")
+        assert load_config(path) == Config()
+
+    def test_errors_name_the_file(self, tmp_path: Path) -> None:
+        with pytest.raises(FileNotFoundError, match="nope.yaml"):
+            load_config(tmp_path / "nope.yaml")
+        bad = tmp_path / "bad.yaml"
+        bad.write_text("train: [1, 2\n")
+        with pytest.raises(ValueError, match="bad.yaml.*YAML"):
+            load_config(bad)
+        wrong = tmp_path / "wrong.yaml"
+        wrong.write_text("train:\n  lr: -1\n")
+        with pytest.raises(ValueError, match="wrong.yaml.*train.lr"):
+            load_config(wrong)
+        scalar = tmp_path / "scalar.yaml"
+        scalar.write_text("3\n")
+        with pytest.raises(ValueError, match="scalar.yaml"):
+            load_config(scalar)
