@@ -5,6 +5,8 @@ from skimage.metrics import structural_similarity
 
 from vid2depth.losses.photometric import SSIM_C1, pool_mask, reconstruction_map, ssim_map
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def _smooth_noise(*shape, seed=0, dtype=torch.float32):
     generator = torch.Generator().manual_seed(seed)

@@ -5,6 +5,8 @@ import torch
 
 from vid2depth.losses.smoothness import smoothness_map
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def test_hand_computed_on_a_flat_image():
     disp = torch.tensor([[[[0.0, 1.0, 3.0], [0.5, 0.5, 0.5]]]])

@@ -16,15 +16,7 @@ from vid2depth.losses.total import compute_losses
 CFG_2D = LossConfig(icp_weight=0.0)
 B, H, W = 2, 32, 96
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tensors this small gain nothing from intra-op threads, and on a shared, busy CPU the
-    # threads of one op wait for each other (tens of times slower).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _disps(depth, num_frames=3, num_scales=4):
