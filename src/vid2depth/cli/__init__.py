@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vid2depth.cli.export",
     "vid2depth.cli.prepare",
     "vid2depth.cli.synth",
+    "vid2depth.cli.demo",
 )
 
 

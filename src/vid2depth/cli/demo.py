@@ -1,0 +1,55 @@
+"""`vid2depth demo`: synthetic data, training, evaluation against ground truth, a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="train and evaluate on the embedded synthetic world, write an HTML report",
+        description="Render a synthetic street dataset, train depth and ego-motion with every loss for a "
+        "wall-clock budget, evaluate against the exact ground truth of held-out scenes, and write a report.",
+    )
+    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default: demo_out)")
+    parser.add_argument("--budget", type=float, default=None, metavar="SECONDS",
+                        help="training seconds per model (default: 390, about 10 minutes in all on 2 CPU cores)")
+    parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
+    parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
+    parser.add_argument("--width-mult", type=float, default=None,
+                        help="network width multiplier (default: 0.5 on CPU, 1.0 on GPU)")
+    parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 6)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument("--workers", type=int, default=2, help="processes rendering scenes")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--ablation", action="store_true",
+                      help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
+    mode.add_argument("--cross-domain", action="store_true",
+                      help="train on the hand-held park world, test on the street world")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vid2depth.demo.pipeline import DemoSettings, run_demo
+
+    defaults = DemoSettings()
+    settings = DemoSettings(
+        out=args.out,
+        train_budget_s=args.budget if args.budget is not None else defaults.train_budget_s,
+        height=args.height,
+        width=args.width,
+        width_mult=args.width_mult,
+        train_scenes=args.scenes if args.scenes is not None else defaults.train_scenes,
+        frames_per_scene=args.frames if args.frames is not None else defaults.frames_per_scene,
+        seed=args.seed,
+        device=args.device,
+        ablation=args.ablation,
+        cross_domain=args.cross_domain,
+        workers=args.workers,
+    )
+    run_demo(settings)
+    return 0

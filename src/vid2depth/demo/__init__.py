@@ -1,0 +1,1 @@
+"""The demo: the whole system on the synthetic world, with a report."""

@@ -1,0 +1,301 @@
+"""`vid2depth demo`: the whole system on the synthetic world, measured against its ground truth.
+
+It renders a street dataset (training, validation and held-out test scenes), trains both
+networks with every loss for a wall-clock budget, evaluates depth on the test scenes against
+their exact depth and ego-motion by snippet ATE on a test sequence, and writes a report folder
+(metrics in JSON and Markdown, pictures, one HTML page). The trivial baseline of the paper's
+Table 1 ("train set mean": one constant depth everywhere) and a constant-motion baseline (the
+mean training motion, like the paper's "Mean Odom.") are measured on the same frames, so that a
+reader sees how much was learned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vid2depth.config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
+from vid2depth.demo import report
+from vid2depth.eval.depth import evaluate_depth_arrays
+from vid2depth.eval.evaluate import evaluate_pose_snippets, synthetic_sequence_dirs
+from vid2depth.eval.infer import predict_depth, predict_trajectory
+from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
+from vid2depth.eval.visualize import plot_trajectory
+from vid2depth.training.checkpoint import load_models
+from vid2depth.training.trainer import train
+
+MAX_DEPTH = 80.0
+"""Depth cap of the demo's evaluation (the standard KITTI cap)."""
+
+ABLATIONS: dict[str, dict] = {
+    "All losses": {},
+    "No ICP loss": {"icp_weight": 0.0},
+    "No SSIM loss": {"use_ssim": False},
+    "No principled masks": {"use_principled_masks": False},
+}
+"""The paper's Table 3 rows: each turns one component of the loss off."""
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo does; the defaults finish in about 10 minutes on 2 CPU cores."""
+
+    out: Path = Path("demo_out")
+    """Folder for the data, the runs and the report."""
+    train_budget_s: float = 390.0
+    """Wall-clock seconds of training per model."""
+    height: int | None = None
+    """Frame height; None picks 64 on CPU and 128 on a GPU."""
+    width: int | None = None
+    """Frame width; None picks 208 on CPU and 416 on a GPU."""
+    width_mult: float | None = None
+    """Network width multiplier; None picks 0.5 on CPU and 1.0 (the paper's) on a GPU."""
+    train_scenes: int = 6
+    frames_per_scene: int = 60
+    seed: int = 0
+    device: str = "auto"
+    ablation: bool = False
+    """Train the paper's ablations (Table 3) on the same data and budget."""
+    cross_domain: bool = False
+    """Train on the hand-held park world and test on the street world (the bike-to-KITTI analogue)."""
+    workers: int = 2
+    """Processes that render scenes in parallel."""
+
+    def __post_init__(self) -> None:
+        if not self.train_budget_s > 0:
+            raise ValueError(f"training budget must be > 0 seconds, got {self.train_budget_s}")
+        if self.train_scenes < 1 or self.frames_per_scene < 8:
+            raise ValueError(
+                f"need >= 1 training scene of >= 8 frames, got {self.train_scenes} x {self.frames_per_scene}"
+            )
+        if self.ablation and self.cross_domain:
+            raise ValueError("choose --ablation or --cross-domain, not both")
+
+    def resolved(self) -> "DemoSettings":
+        """Fill the device-dependent defaults."""
+        gpu = self.device.startswith("cuda") or (self.device == "auto" and torch.cuda.is_available())
+        return dataclasses.replace(
+            self,
+            height=self.height or (128 if gpu else 64),
+            width=self.width or (416 if gpu else 208),
+            width_mult=self.width_mult or (1.0 if gpu else 0.5),
+        )
+
+
+def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
+    root = Path(settings.out) / "data" / f"{kind}_{motion}_{settings.height}x{settings.width}"
+    generate_dataset(
+        root,
+        SynthSettings(kind=kind, motion=motion, height=settings.height, width=settings.width),
+        num_scenes=settings.train_scenes,
+        frames_per_scene=settings.frames_per_scene,
+        seed=settings.seed,
+        num_val_scenes=1,
+        num_test_scenes=1,
+        workers=settings.workers,
+    )
+    return root
+
+
+def _config(settings: DemoSettings, data_root: Path, loss_changes: dict) -> Config:
+    return Config(
+        data=DataConfig(root=str(data_root), height=settings.height, width=settings.width, num_workers=1),
+        model=ModelConfig(width=settings.width_mult),
+        loss=dataclasses.replace(LossConfig(), **loss_changes),
+        train=TrainConfig(
+            time_budget_s=settings.train_budget_s,
+            epochs=1000,
+            seed=settings.seed,
+            device=settings.device,
+            log_every=5,
+            image_log_every=200,
+            checkpoint_every=200,
+        ),
+    )
+
+
+def _test_frames(data_root: Path) -> tuple[np.ndarray, np.ndarray, list]:
+    frames, depths, sequences = [], [], []
+    for directory in synthetic_sequence_dirs(data_root, "test"):
+        sequence = load_sequence(directory)
+        frames.append(sequence.frames)
+        depths.append(sequence.depths)
+        sequences.append(sequence)
+    return np.concatenate(frames), np.concatenate(depths), sequences
+
+
+def train_set_mean_depth(data_root: Path, max_depth: float = MAX_DEPTH) -> float:
+    """Mean ground-truth depth over the valid pixels of every training frame."""
+    total, count = 0.0, 0
+    for directory in synthetic_sequence_dirs(data_root, "train"):
+        depths = load_sequence(directory).depths
+        valid = (depths > 1e-3) & (depths < max_depth)
+        total += float(depths[valid].sum())
+        count += int(valid.sum())
+    return total / max(count, 1)
+
+
+def mean_motion_snippets(data_root: Path, num_frames: int, seq_length: int) -> np.ndarray:
+    """Snippets that repeat the mean training motion: `(S, L, 4, 4)` relative to the first frame.
+
+    The mean of the training set's frame-to-frame motions (translation averaged, rotation taken
+    as identity since turns average out) chained over each snippet.
+    """
+    steps = []
+    for directory in synthetic_sequence_dirs(data_root, "train"):
+        poses = load_sequence(directory).poses
+        steps.extend((invert_rigid(poses[k]) @ poses[k + 1])[:3, 3] for k in range(len(poses) - 1))
+    mean_step = np.eye(4)
+    mean_step[:3, 3] = np.mean(steps, axis=0)
+    snippet = [np.eye(4)]
+    for _ in range(seq_length - 1):
+        snippet.append(snippet[-1] @ mean_step)
+    return np.repeat(np.stack(snippet)[None], len(snippet_starts(num_frames, seq_length)), axis=0)
+
+
+def _evaluate(run_dir: Path, data_root_test: Path, device: str) -> dict:
+    checkpoint = run_dir / "checkpoints" / "best.pt"
+    if not checkpoint.is_file():
+        checkpoint = run_dir / "checkpoints" / "last.pt"
+    depth_net, pose_net, config = load_models(checkpoint, None if device == "auto" else device)
+    height, width = config.data.height, config.data.width
+    frames, gts, sequences = _test_frames(data_root_test)
+    preds = predict_depth(depth_net, frames, height, width, progress=False)
+    depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)
+    sequence = sequences[0]
+    pose = evaluate_pose_snippets(
+        pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, progress=False
+    )
+    trajectory = predict_trajectory(pose_net, sequence.frames, config.model.num_frames, height, width)
+    return {"checkpoint": str(checkpoint), "depth": depth, "pose": pose, "preds": preds, "trajectory": trajectory}
+
+
+def scale_aligned(trajectory: np.ndarray, ground_truth: np.ndarray) -> np.ndarray:
+    """The trajectory `(N, 4, 4)` with its positions scaled by the least-squares factor that best
+    matches the ground truth's (a monocular trajectory is known only up to scale)."""
+    pred, gt = trajectory[:, :3, 3], ground_truth[:, :3, 3] - ground_truth[:1, :3, 3]
+    scale = float((pred * gt).sum() / max((pred**2).sum(), 1e-12))
+    out = trajectory.copy()
+    out[:, :3, 3] *= scale
+    return out
+
+
+def run_demo(settings: DemoSettings) -> Path:
+    """Run the demo and return the path of the report's HTML page."""
+    settings = settings.resolved()
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report_dir = out / "report"
+    report_dir.mkdir(exist_ok=True)
+    started = time.monotonic()
+
+    if settings.cross_domain:
+        train_root = _dataset(settings, "park", "handheld")
+        test_root = _dataset(settings, "street", "drive")
+        experiments = {"All losses (park/hand-held -> street)": {}}
+    else:
+        train_root = test_root = _dataset(settings, "street", "drive")
+        experiments = ABLATIONS if settings.ablation else {"All losses": {}}
+    print(f"data ready in {time.monotonic() - started:.0f} s: {train_root}", flush=True)
+
+    results = {}
+    for name, loss_changes in experiments.items():
+        run_dir = out / "runs" / _slug(name)
+        print(f"training '{name}' for {settings.train_budget_s:.0f} s -> {run_dir}", flush=True)
+        train(_config(settings, train_root, loss_changes), run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+        results[name] = _evaluate(run_dir, test_root, settings.device)
+        results[name]["run_dir"] = run_dir
+
+    frames, gts, sequences = _test_frames(test_root)
+    constant = train_set_mean_depth(train_root)
+    baseline_depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (MAX_DEPTH,), crop=None)
+    seq_length = 3
+    baseline_pose = ate_over_snippets(
+        sequences[0].poses, mean_motion_snippets(train_root, len(sequences[0].poses), seq_length)
+    )
+    return _write_report(settings, report_dir, results, baseline_depth, baseline_pose, frames, gts, sequences,
+                         time.monotonic() - started)
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, frames, gts, sequences, elapsed) -> Path:
+    cap = f"{MAX_DEPTH:g}"
+    train_label = "park/hand-held" if settings.cross_domain else "street"
+    rows = [{"Method": "Train set mean (constant depth)", "Dataset": train_label, "Cap": f"{cap} m",
+             **baseline_depth["caps"][cap]}]
+    for name, result in results.items():
+        rows.append({"Method": name, "Dataset": train_label, "Cap": f"{cap} m", **result["depth"]["caps"][cap]})
+    depth_table = report.metrics_markdown(rows, ("Method", "Dataset", "Cap"))
+
+    pose_lines = [
+        "| Method | Snippets | ATE (SfMLearner; paper Table 2) | ATE (true RMSE) |",
+        "|---|---|---|---|",
+    ]
+    for name, pose in [("Mean training motion", baseline_pose)] + [(n, r["pose"]) for n, r in results.items()]:
+        s, r = pose["ate_sfmlearner"], pose["ate_rmse"]
+        pose_lines.append(f"| {name} | {pose['num_snippets']} | {s['mean']:.4f} ± {s['std']:.4f} | "
+                          f"{r['mean']:.4f} ± {r['std']:.4f} |")
+    pose_table = "\n".join(pose_lines) + "\n"
+
+    first = next(iter(results.values()))
+    picks = np.linspace(0, len(frames) - 1, 4).round().astype(int)
+    report.depth_grid(frames[picks], first["preds"][picks], gts[picks], report_dir / "depth_grid.png", MAX_DEPTH)
+    report.plot_training_curves(first["run_dir"], report_dir / "training_curves.png")
+    gt_poses = sequences[0].poses
+    plot_trajectory(
+        report_dir / "trajectory.png",
+        [gt_poses, scale_aligned(first["trajectory"], gt_poses)],
+        ["ground truth", "predicted (scale-aligned)"],
+        title="Test sequence, top view",
+    )
+
+    metrics = {
+        "settings": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(settings).items()},
+        "elapsed_s": elapsed,
+        "baseline": {"depth": baseline_depth, "pose": baseline_pose},
+        "experiments": {n: {"depth": r["depth"], "pose": r["pose"], "checkpoint": r["checkpoint"]}
+                        for n, r in results.items()},
+    }
+    (report_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+    markdown = (f"# vid2depth demo\n\n{_intro(settings, elapsed)}\n\n## Depth on held-out test scenes\n\n{depth_table}\n"
+                f"## Ego-motion on a held-out test sequence\n\n{pose_table}")
+    (report_dir / "metrics.md").write_text(markdown)
+    page = report.write_html(
+        report_dir,
+        "vid2depth demo",
+        _intro(settings, elapsed),
+        [("Depth on held-out test scenes", depth_table), ("Ego-motion on a held-out test sequence", pose_table)],
+        [("Input, predicted depth, ground truth, error", "depth_grid.png"),
+         ("Training curves", "training_curves.png"),
+         ("Trajectory of a test sequence", "trajectory.png")],
+    )
+    print(markdown)
+    print(f"report: {page.resolve()}")
+    return page
+
+
+def _intro(settings: DemoSettings, elapsed: float) -> str:
+    return (f"Synthetic world, {settings.train_scenes} training scenes of {settings.frames_per_scene} frames at "
+            f"{settings.height}x{settings.width}, width multiplier {settings.width_mult}, "
+            f"{settings.train_budget_s:.0f} s of training per model, seed {settings.seed}; "
+            f"depth is median-scaled per image and capped at {MAX_DEPTH:g} m; total {elapsed:.0f} s.")
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
