@@ -58,7 +58,7 @@ class TestScenes:
         # Crowns sit on trunks and cabins on car bodies; everything else reaches the ground (y = 0).
         grounded = ~np.isin(objects.material, [Material.FOLIAGE, Material.CAR_CABIN])
         bottom = objects.center[:, 1] + objects.half[:, 1]
-        assert np.all(bottom[grounded] >= -1e-9)
+        assert np.all(bottom[grounded] >= -1e-5)  # half-extents are float32
 
 
 def test_unknown_kind():

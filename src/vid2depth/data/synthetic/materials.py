@@ -36,7 +36,6 @@ class SurfaceHits:
     """Hit points on objects, flat over M points."""
 
     point: np.ndarray  # (M, 3) world
-    local: np.ndarray  # (M, 3) in the object's frame, relative to its centre
     axis: np.ndarray  # (M,) face axis of a box hit (0 x, 1 y = top/bottom, 2 z); -1 otherwise
     u: np.ndarray  # (M,) metres along the face
     v: np.ndarray  # (M,) metres, height above the ground on vertical faces
@@ -45,6 +44,11 @@ class SurfaceHits:
 
     def take(self, sel: np.ndarray) -> "SurfaceHits":
         return SurfaceHits(*(getattr(self, f)[sel] for f in self.__dataclass_fields__))
+
+
+def _pattern_offset(scene: Scene, hits: SurfaceHits) -> np.ndarray:
+    """A per-object shift (M,) of noise coordinates, so objects of one material differ."""
+    return np.float32(1000.0) * scene.objects.tag[hits.index]
 
 
 def _rgb(*c) -> np.ndarray:
@@ -152,7 +156,8 @@ def _facade(scene: Scene, hits: SurfaceHits, brick: bool) -> np.ndarray:
     bay, floor, window_w, window_h = (obj.params[hits.index, i] for i in range(4))
     fw = hits.footprint
     u, v = hits.u, hits.v
-    grime = noise.fbm(u + 13.0 * hits.index, v, 0.4, 3, fw)
+    offset = _pattern_offset(scene, hits)
+    grime = noise.fbm(u + offset, v, 0.4, 3, fw)
     if brick:
         row = np.floor(v / BRICK_ROW)
         shifted = u + 0.5 * BRICK_LENGTH * (row.astype(np.int64) & 1)
@@ -162,7 +167,7 @@ def _facade(scene: Scene, hits: SurfaceHits, brick: bool) -> np.ndarray:
         bricks = base * (1.0 + fade * 0.35 * (variation - 0.5))[:, None]
         wall = mix(_rgb(0.72, 0.7, 0.66), bricks, brick_cov)
     else:
-        wall = base * (0.85 + 0.3 * noise.fbm(u, v + 7.0 * hits.index, 1.5, 3, fw))[:, None]
+        wall = base * (0.85 + 0.3 * noise.fbm(u, v - offset, 1.5, 3, fw))[:, None]
     wall = wall * (0.8 + 0.4 * grime)[:, None]
     top = scene.objects.half[hits.index, 1] * 2.0
     in_wall = band(v, WINDOW_SILL - 0.1, top - 0.8, fw)
@@ -195,7 +200,7 @@ def _car_cabin(scene: Scene, hits: SurfaceHits) -> np.ndarray:
     base = obj.color[hits.index]
     fw = hits.footprint
     half = obj.half[hits.index]
-    bottom = -(obj.center[hits.index, 1] + half[:, 1])
+    bottom = -(obj.center[hits.index, 1].astype(np.float32) + half[:, 1])
     length = 2 * half[:, 2]
     height_band = band(hits.v - bottom, 0.06, 2 * half[:, 1] - 0.05, fw)
     # Side windows (x faces, u along the car) have three pillars; the windscreens (z faces, u across) two.
@@ -219,7 +224,7 @@ def _foliage(scene: Scene, hits: SurfaceHits) -> np.ndarray:
 
 def _rough(scene: Scene, hits: SurfaceHits, freq_u: float, freq_v: float, contrast: float) -> np.ndarray:
     base = scene.objects.color[hits.index]
-    grain = scene.noise.fbm(hits.u * (freq_u / freq_v) + 31.0 * hits.index, hits.v, freq_v, 3, hits.footprint)
+    grain = scene.noise.fbm(hits.u * (freq_u / freq_v) + _pattern_offset(scene, hits), hits.v, freq_v, 3, hits.footprint)
     return base * (1.0 - contrast / 2 + contrast * grain)[:, None]
 
 

@@ -202,7 +202,7 @@ class Renderer:
             tg, dg = t[ground], dirs[ground]
             x = origin[0] + tg.astype(np.float64) * dg[:, 0]
             z = origin[2] + tg.astype(np.float64) * dg[:, 2]
-            cos_incidence = dg[:, 1] / np.linalg.norm(dg, axis=1)
+            cos_incidence = dg[:, 1] / np.sqrt(dg[:, 0] ** 2 + dg[:, 1] ** 2 + dg[:, 2] ** 2)
             footprint = tg * pixel_angle / np.maximum(cos_incidence, 0.3)
             light = _lighting(np.array([[0.0, -1.0, 0.0]], dtype=np.float32), scene.sun)
             color[ground] = ground_albedo(scene, x, z, footprint) * light
@@ -257,7 +257,7 @@ class Renderer:
         cos_incidence = np.abs(normal[:, 0] * dirs[:, 0] + normal[:, 1] * dirs[:, 1] + normal[:, 2] * dirs[:, 2])
         cos_incidence /= np.linalg.norm(dirs, axis=1)
         footprint = t * pixel_angle / np.maximum(cos_incidence, 0.3)
-        hits = SurfaceHits(point, local, axis, u, v, footprint, index)
+        hits = SurfaceHits(point, axis, u, v, footprint, index)
         return object_albedo(scene, hits) * _lighting(normal, scene.sun)
 
 

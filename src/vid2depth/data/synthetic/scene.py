@@ -146,7 +146,7 @@ class Objects:
 
     shape: np.ndarray  # (N,) int8 ShapeType
     center: np.ndarray  # (N, 3) float64, world
-    half: np.ndarray  # (N, 3) float64
+    half: np.ndarray  # (N, 3) float32
     yaw: np.ndarray  # (N,) float64, rotation about the world y axis
     material: np.ndarray  # (N,) int8 Material
     color: np.ndarray  # (N, 3) float32 base albedo
@@ -204,7 +204,7 @@ class _ObjectList:
         return Objects(
             shape=np.array(cols[0], dtype=np.int8),
             center=np.array(cols[1], dtype=np.float64),
-            half=np.array(cols[2], dtype=np.float64),
+            half=np.array(cols[2], dtype=np.float32),
             yaw=np.array(cols[3], dtype=np.float64),
             material=np.array(cols[4], dtype=np.int8),
             color=np.array(cols[5], dtype=np.float32),

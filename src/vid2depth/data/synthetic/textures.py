@@ -32,6 +32,10 @@ class ValueNoise:
         # One wrapped row and column, so the 4 lattice neighbours of a cell are at fixed offsets
         # from one flat index.
         self.padded = np.pad(table, ((0, 1), (0, 1)), mode="wrap").reshape(-1)
+        # Each entry paired with its +y neighbour as one complex64, so one gather fetches two
+        # lattice values (gathers dominate the cost of noise).
+        pairs = np.stack([self.padded[:-1], self.padded[1:]], axis=1)
+        self._pairs = np.ascontiguousarray(pairs).view(np.complex64)[:, 0]
 
     def lattice(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
         """The random value at integer lattice points (any integer arrays of one shape), in [0, 1)."""
@@ -48,13 +52,10 @@ class ValueNoise:
         index = (xf.astype(np.int32) & mask) * (self.size + 1) + (yf.astype(np.int32) & mask)
         sx = fx * fx * (3.0 - 2.0 * fx)
         sy = fy * fy * (3.0 - 2.0 * fy)
-        table = self.padded
-        v00 = table[index]
-        v01 = table[index + 1]
-        v10 = table[index + (self.size + 1)]
-        v11 = table[index + (self.size + 2)]
-        top = v00 + sx * (v10 - v00)
-        bottom = v01 + sx * (v11 - v01)
+        low = self._pairs[index]  # (v00, v01)
+        high = self._pairs[index + (self.size + 1)]  # (v10, v11)
+        top = low.real + sx * (high.real - low.real)
+        bottom = low.imag + sx * (high.imag - low.imag)
         return top + sy * (bottom - top)
 
     def fbm(
