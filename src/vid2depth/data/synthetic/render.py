@@ -5,9 +5,10 @@ Anti-aliasing is adaptive quincunx supersampling: a pixel's colour is 1/2 its ce
 1/8 of each of its 4 corner samples (corners are shared between neighbouring pixels, and the
 filter is centred on the pixel centre, so the image stays registered to the intrinsics). A corner
 gets a ray of its own only where the centres around it do not all see the same object, i.e. on
-silhouettes; elsewhere the corner's colour is the centre's, since textures are already filtered
-over the pixel footprint (see `textures.py`). So about 1.1 rays are cast per pixel, and 5 samples
-anti-alias every silhouette.
+silhouettes, and that ray is tested against the ground and the objects those centres see;
+elsewhere the corner's colour is the centre's, since textures are already filtered over the pixel
+footprint (see `textures.py`). So about 1.1 rays are cast per pixel, and 5 samples anti-alias
+every silhouette wider than a pixel.
 
 Ray directions are R K^-1 [u, v, 1], unnormalised, so a ray's parameter t at a hit *is* the hit's
 camera z: depth comes out of the intersection directly. Each primitive is tested only against the
@@ -89,7 +90,7 @@ class Renderer:
         bounds = self._screen_bounds(scene, R, origin)
 
         dirs = _directions(R, self._xn_flat, self._yn_flat)
-        t, ids = self._trace(scene, origin, dirs, bounds, 0.0, (H, W), None)
+        t, ids = self._trace(scene, origin, dirs, bounds)
         centre = self._shade(scene, origin, t, ids, dirs).reshape(H, W, 3)
         depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(H, W)
 
@@ -98,10 +99,12 @@ class Renderer:
         first = around[:-1, :-1]
         needed = ~((first == around[:-1, 1:]) & (first == around[1:, :-1]) & (first == around[1:, 1:]))
         corner_rows, corner_cols = np.nonzero(needed)
-        ray_map = np.full((H + 1, W + 1), -1, dtype=np.int32)
-        ray_map[corner_rows, corner_cols] = np.arange(len(corner_rows), dtype=np.int32)
         corner_dirs = _directions(R, self._xn_corner[corner_cols], self._yn_corner[corner_rows])
-        t_k, ids_k = self._trace(scene, origin, corner_dirs, bounds, -0.5, (H + 1, W + 1), ray_map)
+        # A corner is tested against what its 4 neighbouring centres see: an object seen by none
+        # of them is thinner than a pixel there, and its sliver would alias anyway.
+        candidates = np.stack([a[corner_rows, corner_cols] for a in (first, around[:-1, 1:], around[1:, :-1],
+                                                                      around[1:, 1:])], axis=1)
+        t_k, ids_k = self._trace_candidates(scene, origin, corner_dirs, candidates)
         corner = np.zeros((H + 1, W + 1, 3), dtype=np.float32)
         corner[corner_rows, corner_cols] = self._shade(scene, origin, t_k, ids_k, corner_dirs)
 
@@ -139,29 +142,17 @@ class Renderer:
         keep = valid.any(axis=1) & (u1 >= -1) & (u0 <= self.width) & (v1 >= -1) & (v0 <= self.height)
         return candidates[keep], u0[keep], u1[keep], v0[keep], v1[keep], nearest[keep]
 
-    def _trace(self, scene: Scene, origin, dirs, bounds, offset: float, grid: tuple[int, int], ray_map):
-        """Nearest hit of every ray: t (z-depth, inf on a miss) and id (object index, GROUND or SKY).
+    def _trace(self, scene: Scene, origin, dirs, bounds):
+        """Nearest hit of the pixel-centre rays `dirs` (H*W, 3), row-major.
 
-        The rays `dirs` (n, 3) go through grid positions u = col + offset, v = row + offset of a
-        (rows, cols) grid; `ray_map` (rows, cols) gives each position's ray or -1, None when the
-        rays are the whole grid in row-major order.
+        Returns t (z-depth, inf on a miss) and id (object index, GROUND or SKY), (H*W,) each.
         """
-        rows, cols = grid
-        t = np.full(len(dirs), np.inf, dtype=np.float32)
-        ids = np.full(len(dirs), SKY, dtype=np.int32)
-        height = -float(origin[1])
-        if height > 0:
-            with np.errstate(divide="ignore"):
-                t_ground = np.where(dirs[:, 1] > 0, np.float32(height) / dirs[:, 1], np.float32(np.inf))
-            on_ground = t_ground < MAX_DEPTH
-            t[on_ground] = t_ground[on_ground]
-            ids[on_ground] = GROUND
-
+        t, ids = _ground_hits(origin, dirs)
         visible, u0, u1, v0, v1, nearest = bounds
-        c0 = np.clip(np.ceil(u0 - offset - 1e-3), 0, cols).astype(np.int64)
-        c1 = np.clip(np.floor(u1 - offset + 1e-3) + 1, 0, cols).astype(np.int64)
-        r0 = np.clip(np.ceil(v0 - offset - 1e-3), 0, rows).astype(np.int64)
-        r1 = np.clip(np.floor(v1 - offset + 1e-3) + 1, 0, rows).astype(np.int64)
+        c0 = np.clip(np.ceil(u0 - 1e-3), 0, self.width).astype(np.int64)
+        c1 = np.clip(np.floor(u1 + 1e-3) + 1, 0, self.width).astype(np.int64)
+        r0 = np.clip(np.ceil(v0 - 1e-3), 0, self.height).astype(np.int64)
+        r1 = np.clip(np.floor(v1 + 1e-3) + 1, 0, self.height).astype(np.int64)
         # Near objects first: a far object's pairs are skipped where a nearer hit is already
         # closer than the object's nearest point (most of a street's or a park's far objects).
         order = np.argsort(nearest, kind="stable")
@@ -171,21 +162,21 @@ class Renderer:
             batch = np.sort(batch)  # object order, so each shape's pairs form one run
             slot, row, col = _rect_pairs(r0[batch], r1[batch], c0[batch], c1[batch])
             slot = batch[slot]
-            if ray_map is None:
-                ray = row * cols + col
-            else:
-                ray = ray_map[row, col]
-                slot, ray = slot[ray >= 0], ray[ray >= 0]
+            ray = row * self.width + col
             keep = t[ray] > nearest[slot]
-            slot, ray = slot[keep], ray[keep]
-            if len(ray) == 0:
-                continue
-            t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
-            closer = t_pair < t[ray]
-            slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
-            np.minimum.at(t, ray, t_pair)
-            won = t_pair == t[ray]
-            ids[ray[won]] = visible[slot[won]]
+            _keep_nearest(scene, origin, dirs, visible, slot[keep], ray[keep], t, ids)
+        return t, ids
+
+    @staticmethod
+    def _trace_candidates(scene: Scene, origin, dirs, candidates):
+        """Nearest hit of rays `dirs` (n, 3) among the ground and `candidates` (n, k) object ids."""
+        t, ids = _ground_hits(origin, dirs)
+        ray = np.repeat(np.arange(len(dirs), dtype=np.int32), candidates.shape[1])
+        slot = candidates.reshape(-1)
+        keep = slot >= 0
+        ray, slot = ray[keep], slot[keep]
+        order = np.argsort(slot, kind="stable")  # object order, so each shape's pairs form one run
+        _keep_nearest(scene, origin, dirs, np.arange(len(scene.objects)), slot[order], ray[order], t, ids)
         return t, ids
 
     def _shade(self, scene: Scene, origin, t, ids, dirs) -> np.ndarray:
@@ -259,6 +250,32 @@ class Renderer:
         footprint = t * pixel_angle / np.maximum(cos_incidence, 0.3)
         hits = SurfaceHits(point, axis, u, v, footprint, index)
         return object_albedo(scene, hits) * _lighting(normal, scene.sun)
+
+
+def _ground_hits(origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """t and id (GROUND or SKY) of rays `dirs` (n, 3) against the ground plane y = 0 alone."""
+    t = np.full(len(dirs), np.inf, dtype=np.float32)
+    ids = np.full(len(dirs), SKY, dtype=np.int32)
+    height = -float(origin[1])
+    if height > 0:
+        with np.errstate(divide="ignore"):
+            t_ground = np.where(dirs[:, 1] > 0, np.float32(height) / dirs[:, 1], np.float32(np.inf))
+        on_ground = t_ground < MAX_DEPTH
+        t[on_ground] = t_ground[on_ground]
+        ids[on_ground] = GROUND
+    return t, ids
+
+
+def _keep_nearest(scene: Scene, origin, dirs, visible, slot, ray, t, ids) -> None:
+    """Intersect the pairs (object visible[slot], ray) and keep each ray's nearest hit in t, ids."""
+    if len(ray) == 0:
+        return
+    t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
+    closer = t_pair < t[ray]
+    slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
+    np.minimum.at(t, ray, t_pair)
+    won = t_pair == t[ray]
+    ids[ray[won]] = visible[slot[won]]
 
 
 def _directions(R: np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
