@@ -576,7 +576,8 @@ def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings) -> li
         for stream in streams:
             with tqdm(total=stream.frames.estimated_frames, desc=f"prepare {stream.folder}",
                       unit="frame", disable=None, leave=False) as bar:
-                reports.append(run_stream(stream, root, settings, on_frame=bar.update, threads=settings.workers))
+                # Twice the cores: the writers spend much of their time waiting in fsync.
+                reports.append(run_stream(stream, root, settings, on_frame=bar.update, threads=2 * settings.workers))
         return reports
     # "spawn": the parent may hold torch's thread pools, which do not survive a fork.
     context = multiprocessing.get_context("spawn")
