@@ -584,7 +584,8 @@ def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings) -> li
     workers = min(settings.workers, len(streams))
     reports = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [pool.submit(run_stream, stream, root, settings) for stream in streams]
+        # Two threads a process, so one can resize while the other waits in fsync.
+        futures = [pool.submit(run_stream, stream, root, settings, None, 2) for stream in streams]
         try:
             with tqdm(total=len(futures), desc="prepare", unit="stream", disable=None) as bar:
                 for future in as_completed(futures):
