@@ -75,21 +75,37 @@ class ValueNoise:
         """
         total = np.zeros(np.shape(x), dtype=np.float32)
         norm = sum(gain**octave for octave in range(octaves))
-        cos_r, sin_r = float(np.cos(_OCTAVE_ROTATION)), float(np.sin(_OCTAVE_ROTATION))
         # float32 keeps sub-cell precision (< 1%) for the coordinates of these scenes (< 1 km).
-        u = np.asarray(x, dtype=np.float32) * np.float32(frequency)
-        v = np.asarray(y, dtype=np.float32) * np.float32(frequency)
-        smallest = None if footprint is None else float(np.min(footprint, initial=np.inf))
+        x = np.asarray(x, dtype=np.float32)
+        y = np.asarray(y, dtype=np.float32)
+        # The points still drawing detail; each octave needs a subset of the previous one's, so
+        # the arrays shrink as octaves fade out (far points cost one or two octaves, not all).
+        index = None
+        fp = None if footprint is None else np.asarray(footprint, dtype=np.float32)
+        cos_r, sin_r = np.cos(_OCTAVE_ROTATION), np.sin(_OCTAVE_ROTATION)
+        a, b = frequency, 0.0  # octave coordinates: u = a x - b y, v = b x + a y
         for octave in range(octaves):
             octave_frequency = frequency * _LACUNARITY**octave
-            if smallest is not None and smallest * octave_frequency >= 0.5:
-                break  # this and all finer octaves are filtered out everywhere
-            weight = gain**octave
-            if footprint is not None:
-                weight = weight * np.clip(2.0 - 4.0 * octave_frequency * footprint, 0.0, 1.0)
+            weight = np.float32(gain**octave)
+            if fp is not None:
+                fade = np.clip(2.0 - 4.0 * octave_frequency * fp, 0.0, 1.0)
+                active = fade > 0
+                if not active.all():
+                    if not active.any():
+                        break
+                    keep = np.nonzero(active)[0]
+                    x, y, fp, fade = x[keep], y[keep], fp[keep], fade[keep]
+                    index = keep if index is None else index[keep]
+                weight = weight * fade
+            u = np.float32(a) * x - np.float32(b) * y
+            v = np.float32(b) * x + np.float32(a) * y
             # A per-octave offset decorrelates the octaves, which share one lattice table.
-            total += weight * (self.noise(u + 17.3 * octave, v - 31.1 * octave) - 0.5)
-            u, v = (cos_r * u - sin_r * v) * _LACUNARITY, (sin_r * u + cos_r * v) * _LACUNARITY
+            value = weight * (self.noise(u + np.float32(17.3 * octave), v - np.float32(31.1 * octave)) - 0.5)
+            if index is None:
+                total += value
+            else:
+                total[index] += value
+            a, b = (cos_r * a - sin_r * b) * _LACUNARITY, (sin_r * a + cos_r * b) * _LACUNARITY
         return 0.5 + total / np.float32(norm)
 
 
