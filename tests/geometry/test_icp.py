@@ -246,6 +246,31 @@ class TestDegenerate:
         assert torch.isfinite(result.transform).all()
 
 
+class TestSubsampledSolve:
+    @pytest.mark.parametrize("metric", METRICS)
+    def test_subsampled_solve_agrees_with_the_full_one(self, metric):
+        Q = _surface(2)
+        P, T = _misaligned(Q, VEC.expand(2, 6) * 0.5)
+        full = icp(P, Q, _K(2), metric, iterations=15)
+        half = icp(P, Q, _K(2), metric, iterations=15, min_solve_points=H * W // 4)  # stride 2
+        torch.testing.assert_close(half.transform, full.transform, atol=1e-4, rtol=0)
+        # The output still covers every point: the same matches and residuals as the full solve.
+        assert half.residual.shape == (2, H, W, 3)
+        assert (half.matched != full.matched).float().mean() < 0.01
+        torch.testing.assert_close(half.residual, full.residual, atol=1e-4, rtol=0)
+        if metric == "point_to_plane":
+            assert _errors(half.transform, T)[0] < 1e-4
+
+    def test_stride_rule(self):
+        Q = _surface()
+        P, _ = _misaligned(Q, VEC)
+        # At least H W points asked for: every point, identical to no subsampling.
+        same = icp(P, Q, _K(), min_solve_points=H * W)
+        torch.testing.assert_close(same.transform, icp(P, Q, _K()).transform, atol=0, rtol=0)
+        with pytest.raises(ValueError, match="min_solve_points"):
+            icp(P, Q, _K(), min_solve_points=2)
+
+
 class TestBatchAndMasks:
     @pytest.mark.parametrize("metric", METRICS)
     @pytest.mark.parametrize("correspondence", CORRESPONDENCES)

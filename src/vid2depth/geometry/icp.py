@@ -102,6 +102,7 @@ def icp(
     max_relative_distance: float | None = 0.25,
     max_normal_angle_deg: float = 45.0,
     tolerance: float = 1e-5,
+    min_solve_points: int | None = None,
 ) -> IcpResult:
     """Rigidly align organized cloud `P` to organized cloud `Q` (see the module docstring).
 
@@ -119,6 +120,10 @@ def icp(
             keeps every distance (as PCL's default, which the release used).
         max_normal_angle_deg: point-to-plane only: reject pairs whose normals are farther apart.
         tolerance: early-stop threshold on the update (0 runs all iterations).
+        min_solve_points: None solves on every point of P. Otherwise the iterations use a
+            regular subsample of P that keeps at least this many points (every s-th row and
+            column, `s = floor(sqrt(H W / min_solve_points))`), against all of Q; the final
+            correspondences and residuals still cover every point.
     Returns:
         IcpResult, computed without gradients.
     """
@@ -141,6 +146,8 @@ def icp(
         raise ValueError(f"max_normal_angle_deg must be in (0, 90], got {max_normal_angle_deg}")
     if not tolerance >= 0:
         raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    if min_solve_points is not None and (isinstance(min_solve_points, bool) or min_solve_points < MIN_PAIRS):
+        raise ValueError(f"min_solve_points must be None or an int >= {MIN_PAIRS}, got {min_solve_points!r}")
 
     with torch.no_grad(), torch.autocast(points_p.device.type, enabled=False):
         return _icp(
@@ -154,6 +161,7 @@ def icp(
             max_relative_distance=max_relative_distance,
             min_normal_cos=math.cos(math.radians(max_normal_angle_deg)),
             tolerance=tolerance,
+            min_solve_points=min_solve_points,
         )
 
 
@@ -169,6 +177,7 @@ def _icp(
     max_relative_distance: float | None,
     min_normal_cos: float,
     tolerance: float,
+    min_solve_points: int | None,
 ) -> IcpResult:
     B, H, W, _ = points_p.shape
     N = H * W
@@ -182,15 +191,15 @@ def _icp(
     # isfinite) are an order of magnitude slower than float arithmetic on the CPU.
     P = points_p.detach().to(dtype).reshape(B, N, 3).transpose(1, 2).contiguous()
     Q = points_q.detach().to(dtype).reshape(B, N, 3).transpose(1, 2).contiguous()
-    q_ok = _below(Q.abs().amax(1), math.inf) * _above(Q[:, 2], 0.0)  # finite with z > 0
+    q_ok = _below(_squared_norm(Q), math.inf) * _above(Q[:, 2], 0.0)  # finite with z > 0
     # Scale: the mean valid depth of Q (1 where Q has none).
     count_q = q_ok.sum(-1)
     depth_sum = (Q[:, 2].nan_to_num(0.0, 0.0, 0.0) * q_ok).sum(-1)
     scale = torch.where(count_q > 0, depth_sum / count_q.clamp(min=1), 1).clamp(min=1e-30)  # (B,)
     P = P / scale[:, None, None]
     Q = Q / scale[:, None, None]
-    p_ok = _below(P.abs().amax(1), _MAX_COORDINATE)  # also 0 where non-finite (NaN fails <)
-    q_ok = q_ok * _below(Q.abs().amax(1), _MAX_COORDINATE)
+    p_ok = _below(_squared_norm(P), _MAX_COORDINATE**2)  # also 0 where non-finite (NaN fails <)
+    q_ok = q_ok * _below(_squared_norm(Q), _MAX_COORDINATE**2)
     if valid_p is not None:
         p_ok = p_ok * valid_p.reshape(B, N).to(device=device, dtype=dtype)
     P = P.nan_to_num(0.0, 0.0, 0.0) * p_ok[:, None]
@@ -214,10 +223,33 @@ def _icp(
     p_bad = 1 - p_ok  # (B, N), 1 where P's point is invalid
 
     if correspondence == "projective":
-        associate = _ProjectiveAssociation(K.detach().to(dtype), H, W)
+        K_compute = K.detach().to(dtype)
+
+        def association(num_points: int) -> _ProjectiveAssociation | _NearestAssociation:
+            return _ProjectiveAssociation(K_compute, H, W, num_points)
     else:
-        associate = _NearestAssociation(Q, q_ok)
-    match = _Matcher(P, table, p_bad, associate, normals_p, max_relative_distance, min_normal_cos)
+        nearest = _NearestAssociation(Q, q_ok)
+
+        def association(num_points: int) -> _ProjectiveAssociation | _NearestAssociation:
+            return nearest
+
+    def matcher(stride: int) -> _Matcher:
+        """A matcher over every `stride`-th row and column of P (Q is always used in full)."""
+        if stride == 1:
+            P_s, p_bad_s, normals_p_s = P, p_bad, normals_p
+        else:
+            def grid(x: torch.Tensor) -> torch.Tensor:  # (B, C, H W) -> (B, C, ceil(H/s) ceil(W/s))
+                return x.view(B, x.shape[1], H, W)[:, :, ::stride, ::stride].reshape(B, x.shape[1], -1)
+
+            P_s = grid(P)
+            p_bad_s = grid(p_bad[:, None])[:, 0]
+            normals_p_s = None if normals_p is None else grid(normals_p)
+        return _Matcher(
+            P_s, table, p_bad_s, association(P_s.shape[-1]), normals_p_s, max_relative_distance, min_normal_cos
+        )
+
+    stride = 1 if min_solve_points is None else max(1, math.isqrt(N // min_solve_points))
+    match = matcher(stride)
 
     R = torch.eye(3, dtype=dtype, device=device).repeat(B, 1, 1)
     t = torch.zeros(B, 3, dtype=dtype, device=device)
@@ -226,12 +258,13 @@ def _icp(
     # On an accelerator, reading `done` back stalls the queue: look only every few iterations.
     check_every = 1 if device.type == "cpu" else 4
     iterations_run = 0
+    system = P.new_empty(B, 7, match.P.shape[-1])  # work buffer of the solver's per-point rows
     for iteration in range(iterations):
         p, d, n, weight = match(R, t)
         if plane:
-            dR, dt = _point_to_plane_step(p, d, n, weight)
+            dR, dt = _point_to_plane_step(p, d, n, weight, system)
         else:
-            dR, dt = _point_to_point_step(p, d, weight)
+            dR, dt = _point_to_point_step(p, d, weight, system)
         dR = torch.where(done[:, None, None], eye, dR)
         dt = torch.where(done[:, None], 0, dt)
         R = dR @ R
@@ -242,7 +275,7 @@ def _icp(
         if iterations_run % check_every == 0 and bool(done.all()):
             break
 
-    p, d, n, weight = match(R, t)
+    p, d, n, weight = (match if stride == 1 else matcher(1))(R, t)
     if plane:
         distance = (d * n).sum(1, keepdim=True)  # (B, 1, N)
         line_of_sight = p / (p * p).sum(1, keepdim=True).sqrt().clamp(min=1e-12)
@@ -265,6 +298,12 @@ def _icp(
     )
 
 
+def _squared_norm(points: torch.Tensor) -> torch.Tensor:
+    """`(B, 3, ...)` -> `(B, ...)` squared norms (inf or NaN where a coordinate is not finite)."""
+    x, y, z = points.unbind(1)
+    return torch.mul(x, x).addcmul_(y, y).addcmul_(z, z)
+
+
 def _above(x: torch.Tensor, threshold: float) -> torch.Tensor:
     """`x > threshold` as a float flag in {0, 1} (False for NaN), without a boolean tensor."""
     return torch.gt(x, threshold, out=torch.empty_like(x))
@@ -283,7 +322,7 @@ def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.
     pins the two equal), but about 20x faster on the CPU, because every product and norm runs on
     contiguous planes instead of the last axis of `(B, H, W, 3)`, and without boolean tensors.
     """
-    ok = _below(points.abs().amax(1), math.inf) * _above(points[:, 2], min_depth)  # (B, H, W)
+    ok = _below(_squared_norm(points), math.inf) * _above(points[:, 2], min_depth)  # (B, H, W)
     pts = points.nan_to_num(0.0, 0.0, 0.0) * ok[:, None]
     du = pts[:, :, 1:-1, 2:] - pts[:, :, 1:-1, :-2]  # (B, 3, H-2, W-2): the interior pixels
     dv = pts[:, :, 2:, 1:-1] - pts[:, :, :-2, 1:-1]
@@ -306,24 +345,36 @@ def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.
 class _ProjectiveAssociation:
     """Table columns of the pixels of Q's image that moved points project to (nearest pixel)."""
 
-    def __init__(self, K: torch.Tensor, height: int, width: int) -> None:
-        B = K.shape[0]
+    def __init__(self, K: torch.Tensor, height: int, width: int, num_points: int) -> None:
+        B, N = K.shape[0], num_points
         self.K = K
         self.width = width
-        self.lower = torch.zeros(1, 2, 1, dtype=K.dtype, device=K.device)
-        self.upper = torch.tensor([width - 1, height - 1], dtype=K.dtype, device=K.device).view(1, 2, 1)
+        self.height = height
         self.offsets = (torch.arange(B, device=K.device, dtype=torch.int32) * (height * width))[:, None]
+        # Work buffers reused every iteration (fresh large tensors cost page faults each time).
+        self.homogeneous = K.new_empty(B, 3, N)
+        self.pixel = K.new_empty(B, 2, N)
+        self.clamped = K.new_empty(B, 2, N)
+        self.columns = torch.empty(B, N, dtype=torch.int32, device=K.device)
+        self.score = K.new_empty(B, N)
+        self.scratch = K.new_empty(B, N)
 
-    def __call__(self, P: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Columns `(B, N)` int and a score `(B, N)`, <= 0 where the pixel is valid, for `R P + t`."""
-        homogeneous = torch.baddbmm((self.K @ t[..., None]), self.K @ R, P)  # (B, 3, N): K (R P + t)
+    def __call__(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For moved points `p (B, 3, N)`: table columns `(B, N)` int32 and a score `(B, N)`,
+        <= 0 where `p` is in front of the camera and rounds to a pixel inside the image."""
+        homogeneous = torch.bmm(self.K, p, out=self.homogeneous)  # (B, 3, N): (z u, z v, z)
         z = homogeneous[:, 2]
-        pixel = torch.round(homogeneous[:, :2] / z.clamp(min=MIN_DEPTH)[:, None])  # (B, 2, N) as (u, v)
-        clamped = torch.clamp(pixel, min=self.lower, max=self.upper)
-        # >= 1 pixel away from its clamped copy means outside the image.
-        outside = (pixel - clamped).abs().sum(1) - 0.5
-        columns = torch.add(clamped[:, 0], clamped[:, 1], alpha=self.width).int() + self.offsets
-        return columns, torch.maximum(outside, MIN_DEPTH - z)
+        depth = torch.clamp(z, min=MIN_DEPTH, out=self.scratch)
+        pixel = torch.div(homogeneous[:, :2], depth[:, None], out=self.pixel).round_()  # (u, v)
+        clamped = self.clamped
+        torch.clamp(pixel[:, 0], 0, self.width - 1, out=clamped[:, 0])
+        torch.clamp(pixel[:, 1], 0, self.height - 1, out=clamped[:, 1])
+        columns = torch.add(clamped[:, 0], clamped[:, 1], alpha=self.width, out=self.scratch)  # v W + u
+        self.columns.copy_(columns).add_(self.offsets)
+        # At least one pixel from its clamped copy means outside the image; z <= MIN_DEPTH, behind.
+        outside = torch.sum(pixel.sub_(clamped).abs_(), dim=1, out=self.score).sub_(0.5)
+        behind = torch.mul(z, -1, out=self.scratch).add_(MIN_DEPTH)
+        return self.columns, torch.maximum(outside, behind, out=self.score)
 
 
 class _NearestAssociation:
@@ -334,23 +385,24 @@ class _NearestAssociation:
         self.device = Q.device
         q_cpu = Q.transpose(1, 2).cpu().double().numpy()
         ok_cpu = q_ok.cpu().numpy()
+        self.num_q = N
         # Each element's tree holds only its valid points; `columns` maps tree index -> table column.
         self.trees: list[tuple[cKDTree, np.ndarray] | None] = []
         for b in range(B):
             columns = np.flatnonzero(ok_cpu[b])
             self.trees.append((cKDTree(q_cpu[b, columns]), columns + b * N) if columns.size else None)
-        self.no_score = torch.zeros(B, N, dtype=Q.dtype, device=Q.device)
 
-    def __call__(self, P: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        B, _, N = P.shape
-        p_cpu = torch.baddbmm(t[..., None], R, P).transpose(1, 2).cpu().double().numpy()
+    def __call__(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For moved points `p (B, 3, N)`: table columns `(B, N)` and a score, 0 everywhere."""
+        B, _, N = p.shape
+        p_cpu = p.transpose(1, 2).cpu().double().numpy()
         # Elements without valid Q points point at their own first column, which is invalid.
-        columns = np.repeat(np.arange(B, dtype=np.int64)[:, None] * N, N, axis=1)
+        columns = np.repeat(np.arange(B, dtype=np.int64)[:, None] * self.num_q, N, axis=1)
         for b, tree in enumerate(self.trees):
             if tree is not None:
                 _, index = tree[0].query(p_cpu[b], workers=-1)
                 columns[b] = tree[1][index]
-        return torch.from_numpy(columns).to(self.device), self.no_score
+        return torch.from_numpy(columns).to(self.device), p.new_zeros(B, N)
 
 
 class _Matcher:
@@ -370,48 +422,61 @@ class _Matcher:
         self.normals_p = normals_p
         self.ratio2 = None if max_relative_distance is None else max_relative_distance**2
         self.min_normal_cos = min_normal_cos
+        # Work buffers reused every iteration (fresh large tensors cost page faults each time).
+        self.p = torch.empty_like(P)
+        self.d = torch.empty_like(P)
+        self.gathered = table.new_empty(table.shape[0], P.shape[0] * P.shape[-1])
+        self.score = torch.empty_like(p_bad)
+        self.scratch = torch.empty_like(p_bad)
         self.weight = torch.empty_like(p_bad)
+        self.normals_p_moved = None if normals_p is None else torch.empty_like(normals_p)
 
     def __call__(
         self, R: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
-        """For `p = R P + t`: `p`, `d = q - p` `(B, 3, N)`, `n_q (B, 3, N)|None`, weight `(B, N)` in {0, 1}."""
+        """For `p = R P + t`: `p`, `d = q - p` `(B, 3, N)`, `n_q (B, 3, N)|None`, weight `(B, N)` in {0, 1}.
+
+        The returned tensors are work buffers, overwritten by the next call.
+        """
         B, _, N = self.P.shape
-        p = torch.baddbmm(t[..., None], R, self.P)  # (B, 3, N)
-        columns, score = self.associate(self.P, R, t)
-        gathered = self.table.index_select(1, columns.view(-1)).view(-1, B, N)  # (3 or 6, B, N)
+        p = torch.baddbmm(t[..., None], R, self.P, out=self.p)  # (B, 3, N)
+        columns, score = self.associate(p)
+        gathered = torch.index_select(self.table, 1, columns.view(-1), out=self.gathered).view(-1, B, N)
         q = gathered[:3].transpose(0, 1)  # (B, 3, N) view
-        d = q - p
+        d = torch.sub(q, p, out=self.d)
         # A pair is kept where every score is <= 0 (scores avoid slow boolean tensors).
-        score = torch.maximum(torch.maximum(score, self.p_bad), -gathered[2])
+        score = torch.maximum(score, self.p_bad, out=self.score)
+        scratch = self.scratch
+        score = torch.maximum(score, torch.neg(gathered[2], out=scratch), out=score)  # Q invalid: z = -1
         if self.ratio2 is not None:
-            dist2 = (d * d).sum(1)
-            score = torch.maximum(score, torch.addcmul(dist2, gathered[2], gathered[2], value=-self.ratio2))
+            (dx, dy, dz), q_z = d.unbind(1), gathered[2]
+            excess = torch.mul(dx, dx, out=scratch).addcmul_(dy, dy).addcmul_(dz, dz)
+            score = torch.maximum(score, excess.addcmul_(q_z, q_z, value=-self.ratio2), out=score)
         n = None
         if self.normals_p is not None:
             n = gathered[3:].transpose(0, 1)
-            normals_p = torch.bmm(R, self.normals_p)
-            cos = (normals_p * n).sum(1).abs()
-            score = torch.maximum(score, self.min_normal_cos - cos)
+            (ax, ay, az) = torch.bmm(R, self.normals_p, out=self.normals_p_moved).unbind(1)
+            (bx, by, bz) = n.unbind(1)
+            cos = torch.mul(ax, bx, out=scratch).addcmul_(ay, by).addcmul_(az, bz).abs_()
+            score = torch.maximum(score, cos.neg_().add_(self.min_normal_cos), out=score)
         torch.le(score, 0, out=self.weight)
         return p, d, n, self.weight
 
 
 def _point_to_plane_step(
-    p: torch.Tensor, d: torch.Tensor, n: torch.Tensor, weight: torch.Tensor
+    p: torch.Tensor, d: torch.Tensor, n: torch.Tensor, weight: torch.Tensor, system: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One damped Gauss-Newton step: `(dR (B, 3, 3), dt (B, 3))` bringing `dR p + dt` to the planes.
 
-    Rows of the linear system in `x = (t, w)`: `[n, p x n] . x = n . (q - p)`, with `d = q - p`.
+    Rows of the linear system in `x = (t, w)`: `[n, p x n] . x = n . (q - p)`, with `d = q - p`,
+    built in the work buffer `system (B, 7, N)`.
     """
-    B, _, N = p.shape
-    system = torch.empty(B, 7, N, dtype=p.dtype, device=p.device)
     n_w = torch.mul(n, weight[:, None], out=system[:, :3])  # weighting n masks every row
-    (px, py, pz), (nx, ny, nz) = p.unbind(1), n_w.unbind(1)
-    torch.addcmul(py * nz, pz, ny, value=-1, out=system[:, 3])  # p x n
-    torch.addcmul(pz * nx, px, nz, value=-1, out=system[:, 4])
-    torch.addcmul(px * ny, py, nx, value=-1, out=system[:, 5])
-    torch.sum(d * n_w, dim=1, out=system[:, 6])
+    (px, py, pz), (nx, ny, nz), (dx, dy, dz) = p.unbind(1), n_w.unbind(1), d.unbind(1)
+    torch.mul(py, nz, out=system[:, 3]).addcmul_(pz, ny, value=-1)  # p x n
+    torch.mul(pz, nx, out=system[:, 4]).addcmul_(px, nz, value=-1)
+    torch.mul(px, ny, out=system[:, 5]).addcmul_(py, nx, value=-1)
+    torch.mul(dx, nx, out=system[:, 6]).addcmul_(dy, ny).addcmul_(dz, nz)  # n . (q - p)
     normal = system @ system.transpose(1, 2)  # (B, 7, 7): [A^T A, A^T b; ., .]
     AtA, Atb = normal[:, :6, :6], normal[:, :6, 6:]
     eye6 = torch.eye(6, dtype=p.dtype, device=p.device)
@@ -424,11 +489,16 @@ def _point_to_plane_step(
 
 
 def _point_to_point_step(
-    p: torch.Tensor, d: torch.Tensor, weight: torch.Tensor
+    p: torch.Tensor, d: torch.Tensor, weight: torch.Tensor, system: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Closed-form Kabsch: the rigid `(dR (B, 3, 3), dt (B, 3))` minimising `sum |dR p + dt - q|^2`."""
-    stacked = torch.cat([p, d, torch.ones_like(p[:, :1])], dim=1) * weight[:, None]  # (B, 7, N)
-    moments = stacked @ stacked.transpose(1, 2)  # (B, 7, 7)
+    """Closed-form Kabsch: the rigid `(dR (B, 3, 3), dt (B, 3))` minimising `sum |dR p + dt - q|^2`.
+
+    `system (B, 7, N)` is a work buffer for the weighted `[p, q - p, 1]`.
+    """
+    torch.mul(p, weight[:, None], out=system[:, :3])
+    torch.mul(d, weight[:, None], out=system[:, 3:6])
+    system[:, 6].copy_(weight)
+    moments = system @ system.transpose(1, 2)  # (B, 7, 7)
     count = moments[:, 6, 6]
     sum_p, sum_d = moments[:, :3, 6], moments[:, 3:6, 6]
     mean_p = sum_p / count.clamp(min=1)[:, None]

@@ -37,6 +37,12 @@ from vid2depth.geometry.pose import pose_vec_to_mat
 from vid2depth.geometry.shapes import check_shape
 
 
+SOLVE_POINTS = 12_000
+"""ICP's iterations run on a regular subsample of P with at least this many points (at 128x416
+every 2nd row and column, 13k of 53k points; smaller scales use every point), which halves the
+loss's cost and moves T' by far less than its noise; the residuals always cover every point."""
+
+
 class _ApproximateIcp(torch.autograd.Function):
     """`(P, ego-motion, Q, K) -> (T' (B, 6), r (B, H, W, 3))` with the paper's approximate gradients."""
 
@@ -57,6 +63,7 @@ class _ApproximateIcp(torch.autograd.Function):
                 correspondence=correspondence,
                 iterations=iterations,
                 valid_p=P[..., 2] > 0,
+                min_solve_points=SOLVE_POINTS,
             )
         return result.transform_vec.to(egomotion_vec.dtype), result.residual.to(points_tgt.dtype)
 
