@@ -59,7 +59,7 @@ class TestLayout:
         out, _ = tiny_dataset
         sequence = load_sequence(out / "sequences" / "test_000")
         assert sequence.frames.shape == (5, 24, 64, 3) and sequence.depths.shape == (5, 24, 64)
-        np.testing.assert_allclose(sequence.poses[0], np.eye(4), atol=1e-12)  # world = first camera
+        np.testing.assert_array_equal(sequence.poses[0], np.eye(4))  # world = first camera
         assert np.all(sequence.poses[1:, 2, 3] > 0)  # driving forward along +z
         valid = sequence.depths[sequence.depths > 0]
         assert (sequence.depths == 0).any() and valid.min() > 1.0  # sky is invalid, road is not

@@ -148,6 +148,7 @@ def render_sequence(
         if progress is not None:
             progress.update(1)
     relative = np.linalg.inv(poses[0]) @ poses
+    relative[0] = np.eye(4)  # exactly, rather than up to rounding
     return Sequence(frames, depths, relative, K, motion.fps)
 
 
@@ -318,7 +319,7 @@ def generate_dataset(
     resuming = previous is not None and previous.get("synthetic") == config
     if out.is_dir() and any(out.iterdir()) and not resuming and not overwrite:
         raise ValueError(f"{out} is not empty and holds no synthetic dataset with these settings; "
-                         "choose another output folder or overwrite it")
+                         "choose another output folder or pass --overwrite (overwrite=True)")
     scenes = [(split, i) for split, count in (("train", num_scenes), ("val", num_val_scenes), ("test", num_test_scenes))
               for i in range(count)]
     manifest = {
