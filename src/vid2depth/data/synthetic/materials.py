@@ -92,7 +92,7 @@ def _street_ground(scene: Scene, x, z, footprint) -> np.ndarray:
     def road(i):
         fw = footprint[i]
         grain = noise.fbm(x[i], z[i], 6.0, 3, fw)
-        patches = noise.fbm(x[i] + 100.0, z[i], 0.35, 3, fw)
+        patches = noise.fbm(x[i] + 100.0, z[i], 0.35, 2, fw)
         parking = band(side[i], LANE_EDGE, np.inf, fw)
         asphalt = _rgb(0.26, 0.26, 0.27) * ((0.7 + 0.35 * grain + 0.5 * (patches - 0.5)) * (1.0 + 0.1 * parking))[:, None]
         centre = band(lateral[i], -LINE_HALF_WIDTH, LINE_HALF_WIDTH, fw)
@@ -109,7 +109,7 @@ def _street_ground(scene: Scene, x, z, footprint) -> np.ndarray:
         joints = 1.0 - pulse(s[i], 1.0, 0.96, fw) * pulse(side[i], 1.0, 0.96, fw)
         slab = noise.lattice(np.floor(s[i]).astype(np.int64), np.floor(side[i]).astype(np.int64) + 91)
         fade = np.clip(2.0 - 4.0 * fw, 0.0, 1.0)
-        concrete = noise.fbm(x[i] - 50.0, z[i], 2.0, 3, fw)
+        concrete = noise.fbm(x[i] - 50.0, z[i], 2.0, 2, fw)
         shade = (1.0 + fade * 0.3 * (slab - 0.5)) * (0.8 + 0.35 * concrete) - 0.25 * joints
         return _rgb(0.62, 0.6, 0.57) * shade[:, None]
 
@@ -157,7 +157,7 @@ def _facade(scene: Scene, hits: SurfaceHits, brick: bool) -> np.ndarray:
     fw = hits.footprint
     u, v = hits.u, hits.v
     offset = _pattern_offset(scene, hits)
-    grime = noise.fbm(u + offset, v, 0.4, 3, fw)
+    grime = noise.fbm(u + offset, v, 0.4, 2, fw)
     if brick:
         row = np.floor(v / BRICK_ROW)
         shifted = u + 0.5 * BRICK_LENGTH * (row.astype(np.int64) & 1)
