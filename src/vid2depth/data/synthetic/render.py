@@ -148,6 +148,7 @@ class Renderer:
         Returns t (z-depth, inf on a miss) and id (object index, GROUND or SKY), (H*W,) each.
         """
         t, ids = _ground_hits(origin, dirs)
+        components = np.ascontiguousarray(dirs.T)  # (3, n): the pair loops read rows contiguously
         visible, u0, u1, v0, v1, nearest = bounds
         c0 = np.clip(np.ceil(u0 - 1e-3), 0, self.width).astype(np.int64)
         c1 = np.clip(np.floor(u1 + 1e-3) + 1, 0, self.width).astype(np.int64)
@@ -164,7 +165,7 @@ class Renderer:
             slot = batch[slot]
             ray = row * self.width + col
             keep = t[ray] > nearest[slot]
-            _keep_nearest(scene, origin, dirs, visible, slot[keep], ray[keep], t, ids)
+            _keep_nearest(scene, origin, components, visible, slot[keep], ray[keep], t, ids)
         return t, ids
 
     @staticmethod
@@ -176,7 +177,8 @@ class Renderer:
         keep = slot >= 0
         ray, slot = ray[keep], slot[keep]
         order = np.argsort(slot, kind="stable")  # object order, so each shape's pairs form one run
-        _keep_nearest(scene, origin, dirs, np.arange(len(scene.objects)), slot[order], ray[order], t, ids)
+        components = np.ascontiguousarray(dirs.T)
+        _keep_nearest(scene, origin, components, np.arange(len(scene.objects)), slot[order], ray[order], t, ids)
         return t, ids
 
     def _shade(self, scene: Scene, origin, t, ids, dirs) -> np.ndarray:
@@ -266,11 +268,14 @@ def _ground_hits(origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.n
     return t, ids
 
 
-def _keep_nearest(scene: Scene, origin, dirs, visible, slot, ray, t, ids) -> None:
-    """Intersect the pairs (object visible[slot], ray) and keep each ray's nearest hit in t, ids."""
+def _keep_nearest(scene: Scene, origin, components, visible, slot, ray, t, ids) -> None:
+    """Intersect the pairs (object visible[slot], ray) and keep each ray's nearest hit in t, ids.
+
+    `components` (3, n) are the rays' directions, component-major.
+    """
     if len(ray) == 0:
         return
-    t_pair = _intersect(scene, origin, visible, slot, dirs[ray])
+    t_pair = _intersect(scene, origin, visible, slot, components[:, ray])
     closer = t_pair < t[ray]
     slot, ray, t_pair = slot[closer], ray[closer], t_pair[closer]
     np.minimum.at(t, ray, t_pair)
@@ -296,14 +301,15 @@ def _rect_pairs(r0, r1, c0, c1):
     return slot, np.repeat(r0.astype(np.int32), area) + row, np.repeat(c0.astype(np.int32), area) + col
 
 
-def _intersect(scene: Scene, origin, visible, slot, dirs) -> np.ndarray:
+def _intersect(scene: Scene, origin, visible, slot, d) -> np.ndarray:
     """t (P,) of the first hit of each (object, ray) pair, inf on a miss; rays start at `origin`.
 
-    Objects are sorted by shape, so the pairs of each shape form one contiguous run.
+    `d` (3, P) are the pairs' ray directions. Objects are sorted by shape, so the pairs of each
+    shape form one contiguous run. Arrays are component-major, (3, ...), for contiguous rows.
     """
     objects = scene.objects
-    centre = (objects.center[visible] - origin).astype(np.float32)  # (n, 3) relative to the camera
-    half = objects.half[visible].astype(np.float32)
+    centre = (objects.center[visible] - origin).T.astype(np.float32)  # (3, n) relative to the camera
+    half = objects.half[visible].T.astype(np.float32)
     shape = objects.shape[visible][slot]
     starts = np.searchsorted(shape, [ShapeType.BOX, ShapeType.CYLINDER, ShapeType.SPHERE, len(ShapeType)])
     t = np.empty(len(slot), dtype=np.float32)
@@ -312,49 +318,50 @@ def _intersect(scene: Scene, origin, visible, slot, dirs) -> np.ndarray:
         if run.start < run.stop:
             cos, sin = (c[visible] for c in objects.yaw_cos_sin)
             # The camera (the rays' origin) in each box's frame; slab bounds relative to it.
-            o = -np.stack([cos * centre[:, 0] - sin * centre[:, 2], centre[:, 1], sin * centre[:, 0] + cos * centre[:, 2]], 1)
+            o = -np.stack([cos * centre[0] - sin * centre[2], centre[1], sin * centre[0] + cos * centre[2]])
             k = slot[run]
-            t[run] = _hit_boxes(dirs[run], cos[k], sin[k], (-half - o)[k], (half - o)[k])
+            t[run] = _hit_boxes(d[:, run], cos[k], sin[k], (-half - o)[:, k], (half - o)[:, k])
         run = slice(starts[1], starts[2])
         if run.start < run.stop:
             k = slot[run]
-            t[run] = _hit_cylinders(dirs[run], centre[k], half[k, 0], half[k, 1])
+            t[run] = _hit_cylinders(d[:, run], centre[:, k], half[0, k], half[1, k])
         run = slice(starts[2], starts[3])
         if run.start < run.stop:
             k = slot[run]
-            t[run] = _hit_spheres(dirs[run], centre[k], half[k, 0])
+            t[run] = _hit_spheres(d[:, run], centre[:, k], half[0, k])
     return t
 
 
 def _hit_boxes(d, cos, sin, low, high) -> np.ndarray:
-    """Slab test: rays `d` (P, 3) from the box's frame origin offset; `low`/`high` (P, 3) slabs."""
-    local = (cos * d[:, 0] - sin * d[:, 2], d[:, 1], sin * d[:, 0] + cos * d[:, 2])
-    near = np.full(len(d), -np.inf, dtype=np.float32)
-    far = np.full(len(d), np.inf, dtype=np.float32)
+    """Slab test of rays `d` (3, P) against boxes; `low`/`high` (3, P) are the slabs relative to the
+    camera in each box's frame, rotated by `cos`/`sin` of its yaw."""
+    local = (cos * d[0] - sin * d[2], d[1], sin * d[0] + cos * d[2])
+    near = np.full(d.shape[1], -np.inf, dtype=np.float32)
+    far = np.full(d.shape[1], np.inf, dtype=np.float32)
     for axis in range(3):
         inverse = 1.0 / local[axis]
-        a, b = low[:, axis] * inverse, high[:, axis] * inverse
+        a, b = low[axis] * inverse, high[axis] * inverse
         np.maximum(near, np.minimum(a, b), out=near)
         np.minimum(far, np.maximum(a, b), out=far)
     return np.where((near <= far) & (near > NEAR), near, np.float32(np.inf))
 
 
 def _hit_cylinders(d, centre, radius, half_height) -> np.ndarray:
-    """Rays `d` (P, 3) from the origin against the sides of vertical cylinders."""
-    a = d[:, 0] ** 2 + d[:, 2] ** 2
-    b = centre[:, 0] * d[:, 0] + centre[:, 2] * d[:, 2]  # minus half the linear coefficient
-    c = centre[:, 0] ** 2 + centre[:, 2] ** 2 - radius**2
+    """Rays `d` (3, P) from the origin against the sides of vertical cylinders at `centre` (3, P)."""
+    a = d[0] * d[0] + d[2] * d[2]
+    b = centre[0] * d[0] + centre[2] * d[2]  # minus half the linear coefficient
+    c = centre[0] * centre[0] + centre[2] * centre[2] - radius * radius
     disc = b * b - a * c
     t = (b - np.sqrt(disc)) / a
-    ok = (disc >= 0) & (t > NEAR) & (np.abs(t * d[:, 1] - centre[:, 1]) <= half_height)
+    ok = (disc >= 0) & (t > NEAR) & (np.abs(t * d[1] - centre[1]) <= half_height)
     return np.where(ok, t, np.float32(np.inf))
 
 
 def _hit_spheres(d, centre, radius) -> np.ndarray:
-    """Rays `d` (P, 3) from the origin against spheres."""
-    a = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
-    b = centre[:, 0] * d[:, 0] + centre[:, 1] * d[:, 1] + centre[:, 2] * d[:, 2]
-    c = centre[:, 0] * centre[:, 0] + centre[:, 1] * centre[:, 1] + centre[:, 2] * centre[:, 2] - radius**2
+    """Rays `d` (3, P) from the origin against spheres at `centre` (3, P)."""
+    a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    b = centre[0] * d[0] + centre[1] * d[1] + centre[2] * d[2]
+    c = centre[0] * centre[0] + centre[1] * centre[1] + centre[2] * centre[2] - radius * radius
     disc = b * b - a * c
     t = (b - np.sqrt(disc)) / a
     return np.where((disc >= 0) & (t > NEAR), t, np.float32(np.inf))
