@@ -157,18 +157,17 @@ def _facade(scene: Scene, hits: SurfaceHits, brick: bool) -> np.ndarray:
     fw = hits.footprint
     u, v = hits.u, hits.v
     offset = _pattern_offset(scene, hits)
-    grime = noise.fbm(u + offset, v, 0.4, 2, fw)
+    shade = 0.8 + 0.4 * noise.fbm(u + offset, v, 0.4, 2, fw)  # large-scale grime
     if brick:
         row = np.floor(v / BRICK_ROW)
         shifted = u + 0.5 * BRICK_LENGTH * (row.astype(np.int64) & 1)
         brick_cov = pulse(shifted, BRICK_LENGTH, 1 - MORTAR / BRICK_LENGTH, fw) * pulse(v, BRICK_ROW, 1 - MORTAR / BRICK_ROW, fw)
         variation = noise.lattice(np.floor(shifted / BRICK_LENGTH).astype(np.int64), row.astype(np.int64))
         fade = np.clip(2.0 - 4.0 * fw / BRICK_ROW, 0.0, 1.0)
-        bricks = base * (1.0 + fade * 0.35 * (variation - 0.5))[:, None]
-        wall = mix(_rgb(0.72, 0.7, 0.66), bricks, brick_cov)
+        bricks = base * (shade * (1.0 + fade * 0.35 * (variation - 0.5)))[:, None]
+        wall = mix(_rgb(0.72, 0.7, 0.66) * shade[:, None], bricks, brick_cov)
     else:
-        wall = base * (0.85 + 0.3 * noise.fbm(u, v - offset, 1.5, 3, fw))[:, None]
-    wall = wall * (0.8 + 0.4 * grime)[:, None]
+        wall = base * (shade * (0.85 + 0.3 * noise.fbm(u, v - offset, 1.5, 3, fw)))[:, None]
     top = scene.objects.half[hits.index, 1] * 2.0
     in_wall = band(v, WINDOW_SILL - 0.1, top - 0.8, fw)
     frame_u = pulse(u - 0.5 * bay * (1 - window_w) + 0.08, bay, window_w + 0.16 / bay, fw)
