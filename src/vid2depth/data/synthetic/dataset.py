@@ -18,8 +18,9 @@ Dataset layout written by `generate_dataset(out, ...)`:
 
 Scenes are named `train_000`, `val_000`, `test_000`, ...: validation and test scenes are
 separate scenes (not frames held out of a training scene), so nothing leaks between splits. A
-scene's content depends only on (seed, split, index), so adding scenes never changes existing
-ones. Re-running with the same settings resumes: complete scenes are skipped.
+scene's content depends only on the settings and (seed, split, index), so adding scenes never
+changes existing ones, and `workers` never changes the output. Re-running with the same
+settings resumes: complete scenes are skipped.
 
 Depth is z-depth (the camera z of the surface point), as `backproject` in the geometry core
 expects; the sky is 0 (invalid). Poses follow docs/conventions.md: `T_world_cam`, so the motion
