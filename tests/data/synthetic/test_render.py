@@ -91,6 +91,52 @@ class TestDepth:
         assert depth.min() == pytest.approx(10.0, rel=1e-6) and depth.max() == pytest.approx(10.0, rel=1e-6)
 
 
+class TestCulling:
+    """Screen-rectangle culling, near-plane clipping and occlusion batches change nothing."""
+
+    @pytest.mark.parametrize("kind,motion", [("street", "drive"), ("park", "handheld")])
+    def test_depth_matches_brute_force(self, kind, motion):
+        from vid2depth.data.synthetic.render import _directions, _ground_hits, _intersect
+        from vid2depth.data.synthetic.scene import TRAVEL_LATERAL, make_scene
+        from vid2depth.data.synthetic.trajectory import MOTIONS, camera_poses, travel_distances
+
+        rng = np.random.default_rng(4)
+        distances = travel_distances(MOTIONS[motion], 6, rng)
+        scene = make_scene(kind, rng, float(distances[-1]))
+        poses = camera_poses(scene.route, MOTIONS[motion], distances, TRAVEL_LATERAL[kind][motion], rng)
+        K = SynthSettings(motion=motion, height=24, width=80).intrinsics()
+        renderer = Renderer(24, 80, K)
+        for T in poses[::2]:
+            _, depth = renderer.render(scene, T)
+            dirs = _directions(T[:3, :3], renderer._xn_flat, renderer._yn_flat)  # the renderer's own rays
+            t, _ = _ground_hits(T[:3, 3], dirs)
+            n = len(scene.objects)  # every object against every ray, in object order
+            slot = np.repeat(np.arange(n), len(dirs))
+            ray = np.tile(np.arange(len(dirs)), n)
+            t_all = _intersect(scene, T[:3, 3], np.arange(n), slot, np.ascontiguousarray(dirs.T)[:, ray])
+            np.minimum.at(t, ray, t_all)
+            expected = np.where(np.isfinite(t), t, 0.0).reshape(24, 80)
+            np.testing.assert_array_equal(depth, expected)
+
+    def test_wall_reaching_behind_the_camera_is_drawn(self):
+        # A wall beside the camera from 20 m behind to 20 m ahead: its bounding box straddles the
+        # near plane, so only its clipped part may be projected to find its screen rectangle.
+        objects = _ObjectList()
+        objects.add(ShapeType.BOX, 3.5, -5.0, 0.0, (0.5, 5.0, 20.0), 0.0, Material.PLASTER, (0.8, 0.8, 0.8),
+                    (3.0, 3.0, 0.5, 0.5))
+        renderer = Renderer(48, 96, K_SMALL)
+        _, depth = renderer.render(_scene(objects), _pose())
+        d = _rays(K_SMALL, 48, 96, np.eye(3))
+        t_wall = 3.0 / d[..., 0]  # the wall's face is the plane x = 3
+        hit = t_wall[..., None] * d + np.array([0.0, -1.65, 0.0])
+        on_wall = (d[..., 0] > 0) & (hit[..., 1] > -10) & (hit[..., 2] < 20) & (t_wall > 0)
+        with np.errstate(divide="ignore"):
+            t_ground = np.where(d[..., 1] > 0, 1.65 / d[..., 1], np.inf)
+        expected = np.where(on_wall & (t_wall < t_ground), t_wall, np.where(np.isfinite(t_ground), t_ground, 0.0))
+        assert (on_wall & (t_wall < t_ground)).mean() > 0.2
+        np.testing.assert_allclose(depth, expected, rtol=1e-5)
+
+
 class TestImage:
     def test_range_dtype_and_shape(self):
         seq = render_sequence(SynthSettings(kind="street", height=32, width=64), 2, seed=3)
