@@ -148,7 +148,8 @@ class TrainConfig:
     max_steps: int | None = None
     """Stop after this many optimizer steps in total (None: run all epochs)."""
     time_budget_s: float | None = None
-    """Stop, validate and checkpoint once one call of `train` has run this many seconds."""
+    """Stop, validate and checkpoint once one call of `train` has run this many seconds (it
+    always takes at least one step)."""
     seed: int = 0
     """Seeds weight initialization, the data order and the augmentations."""
     device: str = "auto"

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from vid2depth.config import Config, load_config
 from vid2depth.data.format import ExampleRef, write_example, write_split
 
 HEIGHT, WIDTH, FRAMES = 32, 96, 3
+TEXTURE_FREQUENCY = 6.0
 FLOOR_Y, CEILING_Y, LEFT_X, RIGHT_X, END_Z = 1.0, -1.5, -2.0, 2.5, 60.0
 
 
@@ -30,7 +32,7 @@ def _texture(a: np.ndarray, b: np.ndarray, plane: int) -> np.ndarray:
     rng = np.random.default_rng(100 + plane)
     out = np.full(a.shape + (3,), 0.5)
     for _ in range(6):
-        fa, fb = rng.uniform(-6.0, 6.0, size=2)
+        fa, fb = rng.uniform(-TEXTURE_FREQUENCY, TEXTURE_FREQUENCY, size=2)
         phase = rng.uniform(0, 2 * np.pi)
         weights = rng.uniform(-0.1, 0.1, size=3)
         out += np.sin(fa * a + fb * b + phase)[..., None] * weights
@@ -75,14 +77,16 @@ def render_frame(camera: np.ndarray, height: int, width: int) -> tuple[np.ndarra
 def write_corridor_dataset(
     root: Path, num_train: int, num_val: int, height: int = HEIGHT, width: int = WIDTH, seed: int = 0
 ) -> Path:
-    """Examples of FRAMES frames, camera moving forward 0.2-0.5 m per frame at random positions."""
+    """Examples of FRAMES frames from random positions, the camera moving 0.1-0.3 m per frame
+    forward and as much sideways (lateral motion gives parallax everywhere in the image, forward
+    motion none near the centre)."""
     rng = np.random.default_rng(seed)
     K = corridor_intrinsics(height, width)
     refs = []
     for i in range(num_train + num_val):
         start = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2), rng.uniform(0.0, 30.0)])
-        step = rng.uniform(0.2, 0.5)
-        frames, depths = zip(*(render_frame(start + [0.0, 0.0, k * step], height, width) for k in range(FRAMES)))
+        step = np.array([rng.uniform(-0.3, 0.3), 0.0, rng.uniform(0.1, 0.3)])
+        frames, depths = zip(*(render_frame(start + k * step, height, width) for k in range(FRAMES)))
         ref = ExampleRef("corridor", f"{i:06d}")
         write_example(root, ref, list(frames), K, depths=list(depths))
         refs.append(ref)
@@ -115,3 +119,12 @@ def tiny_config(root: Path, *overrides: str) -> Config:
 @pytest.fixture(scope="session")
 def corridor_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_corridor_dataset(tmp_path_factory.mktemp("corridor"), num_train=8, num_val=2)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny convolutions on two busy cores run several times faster on one thread than on two."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -553,18 +553,19 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
     val_metrics: dict[str, float] = {}
     validated_at = -1
 
-    def stop_reason() -> str | None:
+    def stop_reason(check_time: bool = True) -> str | None:
         if sigterm.is_set():
             return "sigterm"
         if cfg.max_steps is not None and progress.step >= cfg.max_steps:
             return "max_steps"
         if progress.step >= cfg.epochs * run.steps_per_epoch:
             return "finished"
-        if cfg.time_budget_s is not None and time.monotonic() - started >= cfg.time_budget_s:
+        if check_time and cfg.time_budget_s is not None and time.monotonic() - started >= cfg.time_budget_s:
             return "time_budget"
         return None
 
-    stop = stop_reason()
+    # At least one step runs, whatever the time budget, so that every call leaves a checkpoint.
+    stop = stop_reason(check_time=False)
     bar = tqdm(total=run.total_steps, initial=progress.step, unit="step", disable=not run.info.is_main, dynamic_ncols=True)
     window_start, window_examples = time.monotonic(), 0
     try:

@@ -1,0 +1,99 @@
+"""`vid2depth train` end to end on the tiny corridor, in a temporary folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import vid2depth.training.trainer as trainer_module
+from vid2depth.cli import build_parser, main
+from vid2depth.cli.train import build_config
+from vid2depth.config import load_config
+from vid2depth.training.checkpoint import load_checkpoint
+
+from conftest import HEIGHT, WIDTH, write_corridor_dataset
+
+TINY = [
+    "--height", str(HEIGHT),
+    "--width", str(WIDTH),
+    "--width-mult", "0.125",
+    "--icp-weight", "0",
+    "--batch-size", "2",
+    "--num-workers", "0",
+    "--device", "cpu",
+    "--epochs", "1",
+]  # fmt: skip
+
+
+def test_train_then_resume(corridor_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(corridor_root), "--out", str(run), *TINY, "--max-steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "max_steps at step 2" in out and "best abs_rel" in out
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 2
+    # The run's own config is the base of a resume: no --data or model flags needed.
+    # The saved max_steps=2 holds until overridden.
+    assert main(["train", "--out", str(run), "--resume", "--set", "train.max_steps=null"]) == 0
+    assert "finished at step 4" in capsys.readouterr().out
+    config = load_config(run / "config.yaml")
+    assert config.model.width == 0.125 and config.data.root == str(corridor_root.resolve())
+
+
+def test_flags_config_file_and_set(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  lr: 0.001\n  seed: 5\nloss:\n  use_ssim: false\n")
+    args = build_parser().parse_args(
+        [
+            "train", "--data", "d", "--out", "r", "--config", str(path),
+            "--seed", "6", "--no-use-principled-masks", "--icp-metric", "point_to_point",
+            "--width-mult", "0.5", "--set", "train.seed=7", "--set", "train.grad_clip_norm=10",
+        ]
+    )  # fmt: skip
+    config = build_config(args)
+    assert config.train.lr == 0.001  # from the file
+    assert config.loss.use_ssim is False  # from the file
+    assert config.train.seed == 7  # --set wins over the flag, which wins over the file
+    assert config.loss.use_principled_masks is False
+    assert config.loss.icp_metric == "point_to_point"
+    assert config.model.width == 0.5 and config.train.grad_clip_norm == 10.0
+    assert config.data.root == str(Path("d").resolve())
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--max-steps", "1"], "no data folder: pass --data DIR"),
+        (["--data", "{tmp}/nowhere", "--max-steps", "1"], "nowhere: data folder not found"),
+        (["--data", "{tmp}", "--set", "train.lr=-1"], "train.lr must be > 0"),
+        (["--data", "{tmp}", "--config", "{tmp}/missing.yaml"], "missing.yaml: config file not found"),
+        (["--resume", "--data", "{tmp}"], "nothing to resume"),
+    ],
+)
+def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str], message: str) -> None:
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(["train", "--out", str(tmp_path / "run"), *TINY, *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_bad_data_names_the_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    root = write_corridor_dataset(tmp_path / "data", num_train=4, num_val=1)
+    (root / "corridor" / "000001_cam.txt").write_text("1,2,3\n")
+    argv = ["train", "--data", str(root), "--out", str(tmp_path / "run"), *TINY, "--num-workers", "1"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("vid2depth train: error: ") and "000001_cam.txt: expected 9 numbers" in err[-1]
+
+
+def test_diverged_exit_code(corridor_root: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    original = trainer_module.compute_losses
+
+    def nan_losses(*args):
+        loss, terms, visuals = original(*args)
+        return loss * float("nan"), terms, visuals
+
+    monkeypatch.setattr(trainer_module, "compute_losses", nan_losses)
+    argv = ["train", "--data", str(corridor_root), "--out", str(tmp_path / "run"), *TINY, "--epochs", "2"]
+    assert main(argv) == 3
+    assert "5 steps in a row had a non-finite loss" in capsys.readouterr().err

@@ -1,0 +1,293 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+import vid2depth.training.trainer as trainer_module
+from vid2depth.config import Config, load_config
+from vid2depth.data.dataset import ExampleDataset
+from vid2depth.data.format import FormatError
+from vid2depth.models import build_models
+from vid2depth.training.checkpoint import load_checkpoint, load_models
+from vid2depth.training.trainer import TrainingDiverged, train, train_step, validate
+
+from conftest import HEIGHT, WIDTH, corridor_intrinsics, tiny_config, write_corridor_dataset
+
+HERE = Path(__file__).resolve().parent
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+class TestRun:
+    def test_run_folder(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root)
+        result = train(config, tmp_path / "run")
+        run = tmp_path / "run"
+        # 8 examples, batch 2: one epoch is 4 steps.
+        assert result.step == 4 and result.stop_reason == "finished"
+        assert result.last_checkpoint == run / "checkpoints" / "last.pt"
+        assert result.best_checkpoint == run / "checkpoints" / "best.pt"
+        assert result.best_metric == "abs_rel"
+        assert result.best_value == pytest.approx(result.val_metrics["abs_rel"])
+        assert load_config(run / "config.yaml") == config
+        metrics = read_jsonl(run / "metrics.jsonl")
+        assert [m["step"] for m in metrics] == [4]
+        assert {"loss", "loss/reconstruction", "abs_rel", "rmse", "a1"} <= set(metrics[0]["val"])
+        log = read_jsonl(run / "train_log.jsonl")
+        assert [r["step"] for r in log] == [1, 2, 3, 4]
+        assert {"loss", "reconstruction", "ssim", "smoothness", "grad_norm", "examples_per_s"} <= set(log[0])
+        state = load_checkpoint(result.last_checkpoint)
+        assert state["step"] == 4 and Config.from_dict(state["config"]) == config
+        depth_net, _, loaded = load_models(result.best_checkpoint, device="cpu")
+        assert loaded == config and not depth_net.training
+
+    def test_tensorboard_has_losses_and_images(self, corridor_root: Path, tmp_path: Path) -> None:
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run")
+        events = EventAccumulator(str(tmp_path / "run" / "tensorboard"), size_guidance={"images": 0})
+        events.Reload()
+        scalars, images = set(events.Tags()["scalars"]), set(events.Tags()["images"])
+        assert {"train/loss", "train/reconstruction", "train/ssim", "train/smoothness", "val/loss", "val/abs_rel"} <= scalars
+        assert {"depth/disp_frame0", "warped/1_from_0", "mask/1_from_0", "warped/0_from_1"} <= images
+
+    def test_without_ground_truth_best_is_the_loss(self, tmp_path: Path) -> None:
+        root = write_corridor_dataset(tmp_path / "data", num_train=4, num_val=2)
+        for path in (root / "corridor").glob("*_depth.npy"):
+            path.unlink()
+        result = train(tiny_config(root), tmp_path / "run")
+        assert result.best_metric == "loss" and "abs_rel" not in result.val_metrics
+        assert result.best_value == pytest.approx(result.val_metrics["loss"])
+
+    def test_max_steps_and_time_budget(self, corridor_root: Path, tmp_path: Path) -> None:
+        result = train(tiny_config(corridor_root, "train.max_steps=3", "train.epochs=5"), tmp_path / "a")
+        assert (result.step, result.stop_reason) == (3, "max_steps")
+        # Stopping mid-epoch still validates and checkpoints.
+        assert [m["step"] for m in read_jsonl(tmp_path / "a" / "metrics.jsonl")] == [3]
+        assert load_checkpoint(result.last_checkpoint)["step"] == 3
+        result = train(tiny_config(corridor_root, "train.time_budget_s=0.001", "train.epochs=5"), tmp_path / "b")
+        assert (result.step, result.stop_reason) == (1, "time_budget")
+
+    def test_step_checkpoints(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root, "train.checkpoint_every=2", "train.keep_step_checkpoints=true")
+        train(config, tmp_path / "run")
+        names = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+        assert names == ["best.pt", "last.pt", "step_0000002.pt", "step_0000004.pt"]
+        assert load_checkpoint(tmp_path / "run" / "checkpoints" / "step_0000002.pt")["step"] == 2
+
+
+class TestRunFolder:
+    def test_refuses_to_overwrite_a_run(self, corridor_root: Path, tmp_path: Path) -> None:
+        train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
+        with pytest.raises(ValueError, match="already holds a run.*--resume"):
+            train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
+
+    def test_resume_needs_a_checkpoint(self, corridor_root: Path, tmp_path: Path) -> None:
+        with pytest.raises(FileNotFoundError, match="last.pt: checkpoint not found"):
+            train(tiny_config(corridor_root), tmp_path / "run", resume=True)
+
+    def test_resume_refuses_a_different_experiment(self, corridor_root: Path, tmp_path: Path) -> None:
+        train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
+        with pytest.raises(ValueError, match="different model.width, train.lr"):
+            train(tiny_config(corridor_root, "train.lr=1e-3", "model.width=0.25"), tmp_path / "run", resume=True)
+
+    def test_resume_may_run_longer(self, corridor_root: Path, tmp_path: Path) -> None:
+        train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run")
+        result = train(tiny_config(corridor_root, "train.epochs=2"), tmp_path / "run", resume=True)
+        assert result.step == 8 and result.stop_reason == "finished"
+        assert [m["step"] for m in read_jsonl(tmp_path / "run" / "metrics.jsonl")] == [2, 4, 8]
+        assert [r["step"] for r in read_jsonl(tmp_path / "run" / "train_log.jsonl")] == list(range(1, 9))
+
+    def test_too_few_examples_for_a_batch(self, corridor_root: Path, tmp_path: Path) -> None:
+        with pytest.raises(ValueError, match="8 examples, fewer than train.batch_size=16"):
+            train(tiny_config(corridor_root, "train.batch_size=16"), tmp_path / "run")
+
+    def test_bad_example_surfaces_from_a_worker(self, tmp_path: Path) -> None:
+        root = write_corridor_dataset(tmp_path / "data", num_train=4, num_val=1)
+        path = root / "corridor" / "000002.jpg"
+        path.write_bytes(path.read_bytes()[:200])
+        with pytest.raises(FormatError, match="000002.jpg: cannot read image") as info:
+            train(tiny_config(root, "data.num_workers=1", "data.augment=false"), tmp_path / "run")
+        assert "Traceback" not in str(info.value)
+
+
+def _nan_losses(monkeypatch: pytest.MonkeyPatch, bad_calls: set[int] | None, kind: str = "loss") -> None:
+    """Make `compute_losses` non-finite on the given calls (all when None), in the loss or only
+    in the gradient (a finite loss whose backward pass produces NaN)."""
+    original = trainer_module.compute_losses
+    calls = {"n": 0}
+
+    def patched(images, disps, egomotion, K, cfg):
+        calls["n"] += 1
+        loss, terms, visuals = original(images, disps, egomotion, K, cfg)
+        if bad_calls is None or calls["n"] in bad_calls:
+            if kind == "loss":
+                loss = loss * float("nan")
+            else:
+                # where() passes a zero gradient to sqrt(-x), whose backward then gives 0 * inf = NaN.
+                never = torch.zeros((), dtype=torch.bool)
+                loss = loss + torch.where(never, torch.sqrt(-egomotion.abs().sum() - 1.0), torch.zeros(()))
+        return loss, terms, visuals
+
+    monkeypatch.setattr(trainer_module, "compute_losses", patched)
+
+
+class TestNonFiniteGuard:
+    @pytest.mark.parametrize("kind", ["loss", "gradient"])
+    def test_skipped_step_leaves_everything_untouched(self, monkeypatch: pytest.MonkeyPatch, kind: str) -> None:
+        config = tiny_config(Path("unused"))
+        torch.manual_seed(0)
+        depth_net, pose_net = build_models(config.model)
+        optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
+        images = torch.rand(2, 3, 3, HEIGHT, WIDTH)
+        K = torch.tensor(corridor_intrinsics(HEIGHT, WIDTH), dtype=torch.float32).expand(2, 3, 3)
+        assert train_step(depth_net, pose_net, optimizer, images, K, config).skipped is None
+        before = (
+            {k: v.clone() for k, v in depth_net.state_dict().items()},
+            {k: v.clone() for k, v in pose_net.state_dict().items()},
+            {k: {n: t.clone() for n, t in s.items()} for k, s in optimizer.state_dict()["state"].items()},
+        )
+        _nan_losses(monkeypatch, None, kind)
+        outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+        assert outcome.skipped == kind
+        for saved, module in zip(before[:2], (depth_net, pose_net)):
+            for key, value in module.state_dict().items():
+                assert torch.equal(value, saved[key]), key  # batch-norm statistics included
+        for index, entry in optimizer.state_dict()["state"].items():
+            for name, value in entry.items():
+                assert torch.equal(value, before[2][index][name]), (index, name)
+        assert all(p.grad is None for p in depth_net.parameters())
+
+    def test_isolated_bad_steps_are_logged_and_training_goes_on(
+        self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        _nan_losses(monkeypatch, {2, 3})  # training steps 2 and 3 (validation comes after)
+        result = train(tiny_config(corridor_root), tmp_path / "run")
+        assert result.step == 4
+        skipped = [r for r in read_jsonl(tmp_path / "run" / "train_log.jsonl") if "skipped" in r]
+        assert [r["step"] for r in skipped] == [2, 3]
+        assert all(r["skipped"] == "loss" and len(r["names"]) == 2 for r in skipped)
+        assert all(name.startswith("corridor/") for r in skipped for name in r["names"])
+        assert load_checkpoint(result.last_checkpoint)["nonfinite_streak"] == 0
+
+    def test_stops_after_five_in_a_row(self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        _nan_losses(monkeypatch, None, "gradient")
+        with pytest.raises(TrainingDiverged, match=r"step 5: 5 steps in a row had a non-finite gradient .*corridor/"):
+            train(tiny_config(corridor_root, "train.epochs=3"), tmp_path / "run")
+        skipped = [r for r in read_jsonl(tmp_path / "run" / "train_log.jsonl") if "skipped" in r]
+        assert len(skipped) == 5
+
+
+def _run_child(data: Path, run: Path, delay: float, *args: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, str(HERE / "run_training.py"), str(data), str(run), str(delay), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def _wait_for(path: Path, process: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if process.poll() is not None:
+            raise AssertionError(f"child exited with {process.returncode} before {path} appeared:\n{process.stderr.read()}")
+        if time.monotonic() > deadline:
+            process.kill()
+            raise AssertionError(f"{path} did not appear within {timeout} s")
+        time.sleep(0.02)
+
+
+def _finish(process: subprocess.Popen, timeout: float = 300.0) -> tuple[int, str, str]:
+    out, err = process.communicate(timeout=timeout)
+    return process.returncode, out, err
+
+
+class TestKillAndResume:
+    def test_sigkill_then_resume_is_bit_identical(self, corridor_root: Path, tmp_path: Path) -> None:
+        # 3 epochs of 4 steps, a checkpoint every 2 steps, augmentations on, deterministic mode.
+        reference = tmp_path / "reference"
+        code, _, err = _finish(_run_child(corridor_root, reference, 0.0, "--epochs", "3"))
+        assert code == 0, err
+
+        killed = tmp_path / "killed"
+        child = _run_child(corridor_root, killed, 0.5, "--epochs", "3")
+        _wait_for(killed / "checkpoints" / "last.pt", child)
+        child.send_signal(signal.SIGKILL)
+        code, _, _ = _finish(child)
+        assert code == -signal.SIGKILL
+        interrupted_at = load_checkpoint(killed / "checkpoints" / "last.pt")["step"]
+        assert 2 <= interrupted_at < 12
+
+        code, _, err = _finish(_run_child(corridor_root, killed, 0.0, "--resume", "--epochs", "3"))
+        assert code == 0, err
+        a = load_checkpoint(reference / "checkpoints" / "last.pt")
+        b = load_checkpoint(killed / "checkpoints" / "last.pt")
+        assert a["step"] == b["step"] == 12
+        for part in ("depth_net", "pose_net"):
+            for key in a[part]:
+                assert torch.equal(a[part][key], b[part][key]), (part, key)
+        for index, entry in a["optimizer"]["state"].items():
+            for name, value in entry.items():
+                assert torch.equal(value, b["optimizer"]["state"][index][name]), (index, name)
+        # The logs of the resumed run hold each step once, with the same losses.
+        losses = lambda run: [(r["step"], r["loss"]) for r in read_jsonl(run / "train_log.jsonl")]  # noqa: E731
+        assert losses(killed) == losses(reference)
+        val = lambda run: [(m["step"], m["val"]["abs_rel"]) for m in read_jsonl(run / "metrics.jsonl")]  # noqa: E731
+        assert val(killed) == val(reference)
+
+    def test_sigterm_writes_a_checkpoint_and_exits_cleanly(self, corridor_root: Path, tmp_path: Path) -> None:
+        run = tmp_path / "run"
+        child = _run_child(corridor_root, run, 0.5, "--epochs", "3")
+        _wait_for(run / "checkpoints" / "last.pt", child)
+        child.send_signal(signal.SIGTERM)
+        code, _, err = _finish(child)
+        assert code == 0, err
+        assert "SIGTERM received at step" in err and "--resume" in err
+        stopped_at = int(err.split("SIGTERM received at step ")[1].split(";")[0])
+        assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == stopped_at < 12
+        code, out, err = _finish(_run_child(corridor_root, run, 0.0, "--resume", "--epochs", "3"))
+        assert code == 0, err
+        assert "finished at step 12" in out
+        assert yaml.safe_load((run / "config.yaml").read_text())["train"]["deterministic"] is True
+
+
+@pytest.mark.slow
+def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
+    """The "it learns" test: a short run on the rendered corridor clearly lowers the
+    median-scaled abs rel against ground truth compared with the untrained networks."""
+    height, width = 24, 72
+    root = write_corridor_dataset(tmp_path / "data", num_train=160, num_val=4, height=height, width=width)
+    config = tiny_config(
+        root,
+        f"data.height={height}",
+        f"data.width={width}",
+        "model.width=0.25",
+        "train.batch_size=4",
+        "train.lr=1e-3",
+        "train.max_steps=80",
+        "train.epochs=100",
+        "train.log_every=20",
+        "train.image_log_every=0",
+        "train.checkpoint_every=1000",
+    )
+    torch.manual_seed(config.train.seed)
+    depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
+    val = ExampleDataset(config.data, "val")
+    untrained = validate(depth_net, pose_net, val, config, torch.device("cpu"))["abs_rel"]
+    result = train(config, tmp_path / "run")
+    trained = result.val_metrics["abs_rel"]
+    assert trained < 0.8 * untrained, (untrained, trained)
