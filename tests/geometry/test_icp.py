@@ -311,6 +311,16 @@ class TestBatchAndMasks:
         assert icp(P, Q, _K(), iterations=50).iterations_run < 50
         assert icp(P, Q, _K(), iterations=7, tolerance=0).iterations_run == 7
 
+    def test_inputs_are_not_modified(self):
+        # backproject's output is laid out so that (B, N, 3) -> (B, 3, N) is already contiguous.
+        Q = _surface(2)
+        P, _ = _misaligned(Q, VEC.expand(2, 6))
+        P[0, 2, 3] = float("nan")
+        before = (P.clone(), Q.clone())
+        for metric in METRICS:
+            icp(P, Q, _K(2), metric)
+        assert torch.equal(Q, before[1]) and torch.equal(P.nan_to_num(7.0), before[0].nan_to_num(7.0))
+
     def test_no_gradient_and_autocast(self):
         Q = _surface()
         P, _ = _misaligned(Q, VEC)
@@ -329,7 +339,10 @@ class TestNormals:
         points[1, 9, 2, 2] = -1.0
         points[1, 15:18, 20:23] = points[1, 16, 21]  # duplicate points: degenerate differences
         expected, expected_valid = estimate_normals(points)
-        normals, valid = _normals(points.permute(0, 3, 1, 2).contiguous())
+        # _normals takes what icp() hands it: finite points, invalid ones zeroed.
+        finite = torch.isfinite(points).all(-1, keepdim=True) & (points[..., 2:] > 0)
+        sanitized = torch.where(finite, points, torch.zeros_like(points))
+        normals, valid = _normals(sanitized.permute(0, 3, 1, 2).contiguous())
         assert torch.equal(valid > 0, expected_valid)
         torch.testing.assert_close(normals.permute(0, 2, 3, 1), expected, atol=1e-6, rtol=0)
 

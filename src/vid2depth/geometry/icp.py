@@ -189,37 +189,37 @@ def _icp(
     # array, and elementwise work on those is several times faster than on (B, N, 3) slices.
     # Validity is kept as float flags in {0, 1} throughout: boolean tensor ops (where, all,
     # isfinite) are an order of magnitude slower than float arithmetic on the CPU.
-    P = points_p.detach().to(dtype).reshape(B, N, 3).transpose(1, 2).contiguous()
-    Q = points_q.detach().to(dtype).reshape(B, N, 3).transpose(1, 2).contiguous()
-    q_ok = _below(_squared_norm(Q), math.inf) * _above(Q[:, 2], 0.0)  # finite with z > 0
+    # Always fresh copies (a permuted input can already be contiguous this way): edited in place.
+    P = torch.empty(B, 3, N, dtype=dtype, device=device).copy_(points_p.detach().reshape(B, N, 3).transpose(1, 2))
+    Q = torch.empty(B, 3, N, dtype=dtype, device=device).copy_(points_q.detach().reshape(B, N, 3).transpose(1, 2))
+    norm2_p, norm2_q = _squared_norm(P), _squared_norm(Q)  # inf or NaN where not finite
+    q_ok = _below(norm2_q, math.inf) * _above(Q[:, 2], 0.0)  # finite with z > 0
     # Scale: the mean valid depth of Q (1 where Q has none).
     count_q = q_ok.sum(-1)
     depth_sum = (Q[:, 2].nan_to_num(0.0, 0.0, 0.0) * q_ok).sum(-1)
     scale = torch.where(count_q > 0, depth_sum / count_q.clamp(min=1), 1).clamp(min=1e-30)  # (B,)
-    P = P / scale[:, None, None]
-    Q = Q / scale[:, None, None]
-    p_ok = _below(_squared_norm(P), _MAX_COORDINATE**2)  # also 0 where non-finite (NaN fails <)
-    q_ok = q_ok * _below(_squared_norm(Q), _MAX_COORDINATE**2)
+    bound2 = ((_MAX_COORDINATE * scale) ** 2)[:, None]
+    p_ok = torch.lt(norm2_p, bound2, out=norm2_p)  # also 0 where non-finite (NaN fails <)
+    q_ok = q_ok * torch.lt(norm2_q, bound2, out=norm2_q)
     if valid_p is not None:
         p_ok = p_ok * valid_p.reshape(B, N).to(device=device, dtype=dtype)
-    P = P.nan_to_num(0.0, 0.0, 0.0) * p_ok[:, None]
-    Q = Q.nan_to_num(0.0, 0.0, 0.0) * q_ok[:, None]
+    # Invalid points become 0 (z = 0: no normal, never matched), valid ones are divided by the scale.
+    P.nan_to_num_(0.0, 0.0, 0.0).mul_((p_ok / scale[:, None])[:, None])
+    Q.nan_to_num_(0.0, 0.0, 0.0).mul_((q_ok / scale[:, None])[:, None])
 
+    # One gather table, a row per channel (q, then n_q) and a column per point of the batch.
+    table = Q.new_empty(6 if plane else 3, B, N)
     normals_p = None
-    columns = [Q]
     if plane:
         normals_q, normals_q_ok = _normals(Q.view(B, 3, H, W))
         normals_p, normals_p_ok = _normals(P.view(B, 3, H, W))
         normals_p = normals_p.view(B, 3, N)
         q_ok = q_ok * normals_q_ok.view(B, N)
         p_ok = p_ok * normals_p_ok.view(B, N)
-        columns.append(normals_q.view(B, 3, N))
-    # An invalid Q point gets z = -1 in the table, which the z > 0 test of `_Matcher` rejects.
-    table_q = Q * q_ok[:, None]
-    table_q[:, 2] += q_ok - 1
-    columns[0] = table_q
-    # One gather table, a row per channel (q, then n_q) and a column per point of the batch.
-    table = torch.cat(columns, dim=1).transpose(0, 1).reshape(len(columns) * 3, B * N)
+        table[3:].copy_(normals_q.view(B, 3, N).transpose(0, 1))
+    torch.mul(Q, q_ok[:, None], out=table[:3].transpose(0, 1))
+    table[2].add_(q_ok).sub_(1)  # an invalid Q point gets z = -1, which `_Matcher` rejects
+    table = table.view(-1, B * N)
     p_bad = 1 - p_ok  # (B, N), 1 where P's point is invalid
 
     if correspondence == "projective":
@@ -315,31 +315,37 @@ def _below(x: torch.Tensor, threshold: float) -> torch.Tensor:
 
 
 def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.Tensor, torch.Tensor]:
-    """`estimate_normals` for a components-first cloud: `(B, 3, H, W)` -> normals `(B, 3, H, W)`
-    and validity `(B, H, W)` as a float flag.
+    """`estimate_normals` for a finite, components-first cloud: `(B, 3, H, W)` -> normals
+    `(B, 3, H, W)` and validity `(B, H, W)` as a float flag. Invalid points must have `z <= min_depth`
+    (as `_icp` makes them); estimate_normals also accepts non-finite ones.
 
     The same definition (central differences, facing the camera, the same validity rules; a test
     pins the two equal), but about 20x faster on the CPU, because every product and norm runs on
     contiguous planes instead of the last axis of `(B, H, W, 3)`, and without boolean tensors.
     """
-    ok = _below(_squared_norm(points), math.inf) * _above(points[:, 2], min_depth)  # (B, H, W)
-    pts = points.nan_to_num(0.0, 0.0, 0.0) * ok[:, None]
-    du = pts[:, :, 1:-1, 2:] - pts[:, :, 1:-1, :-2]  # (B, 3, H-2, W-2): the interior pixels
-    dv = pts[:, :, 2:, 1:-1] - pts[:, :, :-2, 1:-1]
+    B, _, H, W = points.shape
+    ok = _above(points[:, 2], min_depth)  # (B, H, W)
+    du = points[:, :, 1:-1, 2:] - points[:, :, 1:-1, :-2]  # (B, 3, H-2, W-2): the interior pixels
+    dv = points[:, :, 2:, 1:-1] - points[:, :, :-2, 1:-1]
     (ux, uy, uz), (vx, vy, vz) = du.unbind(1), dv.unbind(1)
-    normals = torch.stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx], dim=1)
-    norm = (normals * normals).sum(1).sqrt()
-    du_dv = ((du * du).sum(1) * (dv * dv).sum(1)).sqrt().clamp(min=1e-30)
-    valid = ok[:, 1:-1, 1:-1] * ok[:, 1:-1, 2:] * ok[:, 1:-1, :-2] * ok[:, 2:, 1:-1] * ok[:, :-2, 1:-1]
+    normals = torch.zeros_like(points)
+    inner = normals[:, :, 1:-1, 1:-1]  # du x dv, written in place
+    torch.mul(uy, vz, out=inner[:, 0]).addcmul_(uz, vy, value=-1)
+    torch.mul(uz, vx, out=inner[:, 1]).addcmul_(ux, vz, value=-1)
+    torch.mul(ux, vy, out=inner[:, 2]).addcmul_(uy, vx, value=-1)
+    norm = _squared_norm(inner).sqrt_()
+    du_dv = (_squared_norm(du) * _squared_norm(dv)).sqrt_().clamp_(min=1e-30)
+    valid = torch.zeros_like(ok)
+    inner_valid = valid[:, 1:-1, 1:-1]
+    torch.mul(ok[:, 1:-1, 1:-1], ok[:, 1:-1, 2:], out=inner_valid)
+    inner_valid.mul_(ok[:, 1:-1, :-2]).mul_(ok[:, 2:, 1:-1]).mul_(ok[:, :-2, 1:-1])
     # Reject near-parallel differences (grazing edges, duplicate points), as estimate_normals.
-    valid = valid * torch.gt(norm, 1e-6 * du_dv, out=torch.empty_like(norm)) * _above(norm, 0.0)
-    facing = 1 - 2 * _above((normals * pts[:, :, 1:-1, 1:-1]).sum(1), 0.0)  # -1 flips to face the camera
-    normals = normals * (facing * valid / norm.clamp(min=1e-30))[:, None]
-    out = torch.zeros_like(points)
-    out[:, :, 1:-1, 1:-1] = normals
-    out_valid = torch.zeros_like(ok)
-    out_valid[:, 1:-1, 1:-1] = valid
-    return out, out_valid
+    inner_valid.mul_(torch.gt(norm, du_dv.mul_(1e-6), out=du_dv)).mul_(_above(norm, 0.0))
+    (nx, ny, nz), (px, py, pz) = inner.unbind(1), points[:, :, 1:-1, 1:-1].unbind(1)
+    away = _above(torch.mul(nx, px).addcmul_(ny, py).addcmul_(nz, pz), 0.0)  # 1 where n . p > 0
+    factor = away.mul_(-2).add_(1).mul_(inner_valid).div_(norm.clamp_(min=1e-30))  # +-valid/|n|
+    inner.mul_(factor[:, None])
+    return normals, valid
 
 
 class _ProjectiveAssociation:
