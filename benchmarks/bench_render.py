@@ -12,6 +12,7 @@ machine is running.
 
 from __future__ import annotations
 
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -45,7 +46,8 @@ def main() -> list[dict]:
         wall = time.perf_counter() - start
     rows.append({"benchmark": "synth_render", "metric": f"frames/s, {WORKERS} processes (street + park)",
                  "value": FRAMES * WORKERS / wall, "unit": "frames/s",
-                 "notes": f"{HEIGHT}x{WIDTH}, {FRAMES} frames per process, one sequence each"})
+                 "notes": f"{HEIGHT}x{WIDTH}, {FRAMES} frames per process, one sequence each; "
+                          f"load average {os.getloadavg()[0]:.1f} (other processes share the cores)"})
     return rows
 
 
