@@ -129,7 +129,9 @@ def _park_ground(scene: Scene, x, z, footprint) -> np.ndarray:
     edge_distance = np.abs(lateral) - (PARK_PATH_HALF_WIDTH + 0.4 * (noise.fbm(x, z, 0.8, 2) - 0.5))
 
     def gravel(i):
-        return _rgb(0.6, 0.55, 0.45) * (0.65 + 0.7 * noise.fbm(x[i] - 10.0, z[i], 4.0, 3, footprint[i]))[:, None]
+        fine = noise.fbm(x[i] - 10.0, z[i], 4.0, 3, footprint[i])
+        worn = noise.fbm(x[i] + 60.0, z[i], 0.5, 2, footprint[i])  # metre-scale wear, seen from afar
+        return _rgb(0.6, 0.55, 0.45) * ((0.7 + 0.6 * fine) * (0.75 + 0.5 * worn))[:, None]
 
     def grass(i):
         fw = footprint[i]
