@@ -211,7 +211,7 @@ class Renderer:
         offset = t[:, None] * dirs  # hit point relative to the camera
         point = offset + origin.astype(np.float32)
         local = offset - (objects.center - origin).astype(np.float32)[index]  # relative to the centre
-        half = objects.half[index].astype(np.float32)
+        half = objects.half[index]
         shape = objects.shape[index]
         normal = np.empty_like(local)
         axis = np.full(len(index), -1, dtype=np.int64)
@@ -235,7 +235,6 @@ class Renderer:
             top = face == 1  # a box top uses its local (x, z)
             u[boxes] = np.where(face == 0, q[:, 2] + h[:, 2], np.where(top, q[:, 0], q[:, 0] + h[:, 0]))
             v[boxes] = np.where(top, q[:, 2], v[boxes])
-            local[boxes] = q
             axis[boxes] = face
         # Round shapes ignore yaw (they are symmetric about the vertical).
         cylinders = np.nonzero(shape == ShapeType.CYLINDER)[0]
@@ -309,7 +308,7 @@ def _intersect(scene: Scene, origin, visible, slot, d) -> np.ndarray:
     """
     objects = scene.objects
     centre = (objects.center[visible] - origin).T.astype(np.float32)  # (3, n) relative to the camera
-    half = objects.half[visible].T.astype(np.float32)
+    half = objects.half[visible].T
     shape = objects.shape[visible][slot]
     starts = np.searchsorted(shape, [ShapeType.BOX, ShapeType.CYLINDER, ShapeType.SPHERE, len(ShapeType)])
     t = np.empty(len(slot), dtype=np.float32)
