@@ -196,9 +196,9 @@ class _ObjectList:
 
     def freeze(self) -> Objects:
         if not self.rows:
-            empty3 = np.zeros((0, 3))
-            return Objects(np.zeros(0, np.int8), empty3, empty3, np.zeros(0), np.zeros(0, np.int8),
-                           empty3.astype(np.float32), np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+            empty3 = np.zeros((0, 3), np.float32)
+            return Objects(np.zeros(0, np.int8), empty3.astype(np.float64), empty3, np.zeros(0), np.zeros(0, np.int8),
+                           empty3, np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
         # Sorted by shape, so the renderer's (object, ray) pairs come in one run per shape.
         cols = list(zip(*sorted(self.rows, key=lambda row: row[0])))
         return Objects(
