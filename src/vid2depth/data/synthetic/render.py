@@ -31,7 +31,7 @@ MAX_DEPTH = 250.0
 AMBIENT = 0.35
 """Ambient light for vertical faces; upward-facing faces get up to 0.15 more (light from the sky)."""
 SKY, GROUND = -1, -2
-_DEPTH_BATCHES = 6
+_DEPTH_BATCHES = 10
 """Objects are intersected in this many batches, nearest first, to skip occluded ones."""
 
 _BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
