@@ -42,8 +42,10 @@ class TestPrediction:
         t = images_to_tensor(constant_frames(2, 20, 28), 10, 14)
         assert t.shape == (2, 3, 10, 14)
         assert torch.allclose(t[1], torch.full_like(t[1], 1 / 255))
-        with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
+        with pytest.raises(ValueError, match=r"image 0 must be \(H, W, 3\) uint8"):
             images_to_tensor(np.zeros((2, 5, 5)), 4, 4)
+        with pytest.raises(ValueError, match="uint8"):
+            images_to_tensor(np.zeros((1, 5, 5, 3), np.float32), 4, 4)
 
     def test_predict_depth(self):
         depth = predict_depth(ConstantDisp(), constant_frames(5), 8, 12, "cpu", batch_size=2)

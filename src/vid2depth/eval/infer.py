@@ -14,11 +14,11 @@ from pathlib import Path
 import av
 import numpy as np
 import torch
-import torch.nn.functional as F
 from PIL import Image
 from torch import nn
 from tqdm import tqdm
 
+from vid2depth.data.prepare import View, fit_frame
 from vid2depth.eval.pose import (
     chain_trajectory,
     pose_vectors_to_matrices,
@@ -105,19 +105,28 @@ def load_frames(path: str | Path) -> tuple[list[np.ndarray], list[str], float | 
     )
 
 
-def images_to_tensor(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> torch.Tensor:
-    """RGB uint8 images `(N, H, W, 3)` -> float `(N, 3, height, width)` in [0, 1].
+def resize_frames(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> np.ndarray:
+    """RGB uint8 images `(N, H, W, 3)` resized to `(N, height, width, 3)` uint8.
 
-    Antialiased bilinear resizing with half-pixel centres (the pixel-centre rule of
-    docs/conventions.md), so downscaling a large frame does not alias.
+    Exactly as `vid2depth prepare` resizes training frames (`vid2depth.data.prepare.fit_frame`:
+    antialiased, pixel centres mapped by docs/conventions.md), so the networks see test frames
+    as they saw training frames.
     """
-    batch = np.stack([np.asarray(im) for im in images]) if not isinstance(images, np.ndarray) else images
-    if batch.ndim != 4 or batch.shape[-1] != 3:
-        raise ValueError(f"images must have shape (N, H, W, 3), got {batch.shape}")
-    tensor = torch.from_numpy(np.ascontiguousarray(batch)).permute(0, 3, 1, 2).float() / 255.0
-    if tensor.shape[-2:] != (height, width):
-        tensor = F.interpolate(tensor, size=(height, width), mode="bilinear", align_corners=False, antialias=True)
-    return tensor.clamp_(0.0, 1.0)
+    out = []
+    for index, image in enumerate(images):
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image {index} must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+        out.append(fit_frame(image, View("", 0, 0, *image.shape[:2]), height, width))
+    if not out:
+        raise ValueError("no images given")
+    return np.stack(out)
+
+
+def images_to_tensor(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> torch.Tensor:
+    """RGB uint8 images `(N, H, W, 3)` -> float `(N, 3, height, width)` in [0, 1], resized by `resize_frames`."""
+    batch = resize_frames(images, height, width)
+    return torch.from_numpy(batch).permute(0, 3, 1, 2).float() / 255.0
 
 
 @torch.no_grad()
@@ -211,12 +220,6 @@ def predict_trajectory(
     return chain_trajectory(motions)
 
 
-def resized_uint8(images: Sequence[np.ndarray] | np.ndarray, height: int, width: int) -> np.ndarray:
-    """Images resized as the networks see them, back as RGB uint8 `(N, height, width, 3)`."""
-    tensor = images_to_tensor(images, height, width)
-    return (tensor.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-
-
 def point_cloud(depth: np.ndarray, image: np.ndarray, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Coloured point cloud of one frame: depth `(H, W)`, RGB uint8 `(H, W, 3)`, `K` `(3, 3)` of that size.
 
@@ -294,7 +297,7 @@ def infer_to_files(
         colored.append(color)
     summary: dict = {"input": str(input_path), "frames": len(frames), "model_size": [height, width], "outputs": {}}
     summary["outputs"]["depth"] = str(depth_dir)
-    small = resized_uint8(frames, height, width) if (video_fps is not None or ply_frames) else None
+    small = resize_frames(frames, height, width) if (video_fps is not None or ply_frames) else None
     if video_fps is not None:
         video_path = output_dir / "depth.mp4"
         write_video(video_path, [np.concatenate([im, c], axis=0) for im, c in zip(small, colored)], video_fps)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vid2depth.eval.infer import IMAGE_SUFFIXES, read_image, resized_uint8
+from vid2depth.eval.infer import IMAGE_SUFFIXES, read_image, resize_frames
 from vid2depth.data.kitti_odometry import read_poses
 
 DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
@@ -41,5 +41,5 @@ def load_odometry_sequence(
         raise ValueError(f"sequence {sequence}: {len(files)} images in {image_dir} but {len(poses)} poses")
     frames = np.empty((len(files), height, width, 3), dtype=np.uint8)
     for i, path in enumerate(tqdm(files, desc=f"sequence {sequence}", disable=not progress)):
-        frames[i] = resized_uint8([read_image(path)], height, width)[0]
+        frames[i] = resize_frames([read_image(path)], height, width)[0]
     return frames, poses
