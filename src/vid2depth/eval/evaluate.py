@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 from torch import nn
 from tqdm import tqdm
 
@@ -29,7 +30,7 @@ def predict_kitti_depth(
     frames: Sequence[KittiFrame],
     height: int,
     width: int,
-    device=None,
+    device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = True,
 ) -> np.ndarray:
@@ -73,7 +74,7 @@ def evaluate_pose_snippets(
     seq_length: int,
     height: int,
     width: int,
-    device=None,
+    device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = True,
 ) -> dict:
@@ -96,7 +97,7 @@ def evaluate_kitti_odometry(
     seq_length: int,
     height: int,
     width: int,
-    device=None,
+    device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = True,
 ) -> dict[str, dict]:
@@ -139,7 +140,7 @@ def evaluate_synthetic_depth(
     height: int,
     width: int,
     caps: Sequence[float] = DEFAULT_CAPS,
-    device=None,
+    device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     split: str = "test",
     progress: bool = True,
@@ -178,7 +179,7 @@ def evaluate_synthetic_pose(
     seq_length: int,
     height: int,
     width: int,
-    device=None,
+    device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     split: str = "test",
     progress: bool = True,
