@@ -83,6 +83,12 @@ class TestATE:
         assert m["ate_sfmlearner"] == pytest.approx(math.sqrt(sq) / 3)
         assert m["ate_rmse"] == pytest.approx(math.sqrt(sq / 3))
 
+    def test_no_predicted_motion_is_scored_as_is(self):
+        gt = np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 2.0]])
+        m = snippet_ate(gt, np.zeros((3, 3)))
+        assert m["scale"] == 1.0
+        assert m["ate_sfmlearner"] == pytest.approx(math.sqrt(5) / 3)
+
     def test_over_snippets_scaled_truth_is_zero(self):
         gt = random_trajectory(8)
         starts = snippet_starts(8, 3)

@@ -53,6 +53,11 @@ class TestTestList:
         assert len(frames) == 697
         assert frames[0] == KittiFrame("2011_09_26", "2011_09_26_drive_0002_sync", 2, "0000000069")
 
+    def test_monodepth_jpg_pairs(self):
+        line = ("2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.jpg "
+                "2011_09_26/2011_09_26_drive_0002_sync/image_03/data/0000000069.jpg")
+        assert parse_test_line(line) == KittiFrame("2011_09_26", "2011_09_26_drive_0002_sync", 2, "0000000069")
+
     def test_monodepth2_layout(self):
         assert parse_test_line("2011_09_26/2011_09_26_drive_0002_sync 69 l") == KittiFrame(
             "2011_09_26", "2011_09_26_drive_0002_sync", 2, "0000000069"
