@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -16,6 +17,7 @@ import vid2depth.training.trainer as trainer_module
 from vid2depth.config import Config, load_config
 from vid2depth.data.dataset import ExampleDataset
 from vid2depth.data.format import FormatError
+from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.models import build_models
 from vid2depth.training.checkpoint import load_checkpoint, load_models
 from vid2depth.training.trainer import TrainingDiverged, train, train_step, validate
@@ -268,7 +270,12 @@ class TestKillAndResume:
 @pytest.mark.slow
 def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     """The "it learns" test: a short run on the rendered corridor clearly lowers the
-    median-scaled abs rel against ground truth compared with the untrained networks."""
+    median-scaled abs rel against ground truth, below both the untrained networks and the best
+    constant depth (which an untrained or collapsed network amounts to).
+
+    The smoothness term is off: on unnormalised disparity (the release's form) it makes a run
+    this short collapse to a constant depth, the cheapest way to flatten disparity.
+    """
     height, width = 24, 72
     root = write_corridor_dataset(tmp_path / "data", num_train=160, num_val=4, height=height, width=width)
     config = tiny_config(
@@ -276,11 +283,12 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         f"data.height={height}",
         f"data.width={width}",
         "model.width=0.25",
+        "loss.smoothness_weight=0",
         "train.batch_size=4",
         "train.lr=1e-3",
-        "train.max_steps=80",
+        "train.max_steps=150",
         "train.epochs=100",
-        "train.log_every=20",
+        "train.log_every=50",
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
     )
@@ -288,6 +296,22 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
     val = ExampleDataset(config.data, "val")
     untrained = validate(depth_net, pose_net, val, config, torch.device("cpu"))["abs_rel"]
+    constant = average_metrics(
+        [
+            compute_depth_metrics(gt, np.ones_like(gt), 1e-3, 80.0, crop=None)
+            for sample in (val[i] for i in range(len(val)))
+            for gt in sample["depth"][:, 0].numpy()
+        ]
+    )["abs_rel"]
     result = train(config, tmp_path / "run")
     trained = result.val_metrics["abs_rel"]
-    assert trained < 0.8 * untrained, (untrained, trained)
+    assert trained < 0.8 * untrained and trained < 0.9 * constant, (untrained, constant, trained)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_run_loads_on_cpu(corridor_root: Path, tmp_path: Path) -> None:
+    result = train(tiny_config(corridor_root, "train.device=cuda", "train.max_steps=2"), tmp_path / "run")
+    assert result.step == 2 and "abs_rel" in result.val_metrics
+    depth_net, _, config = load_models(result.last_checkpoint, device="cpu")
+    assert config.train.device == "cuda" and next(depth_net.parameters()).device.type == "cpu"

@@ -110,6 +110,8 @@ def build_config(args: argparse.Namespace) -> Config:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here: the trainer pulls in torch and TensorBoard, which `vid2depth --help` and
+    # the other commands should not pay for.
     from vid2depth.training.trainer import TrainingDiverged, train
 
     config = build_config(args)

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from vid2depth.config import Config, LossConfig, config_to_yaml
@@ -106,7 +107,7 @@ class StepOutcome:
     loss: float
     terms: dict[str, float]
     visuals: dict[str, torch.Tensor]
-    disp: torch.Tensor | None
+    disp: torch.Tensor
     """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
     grad_norm: float
     skipped: str | None = None
@@ -446,8 +447,6 @@ class _Run:
             self._open_outputs(resumed=state is not None)
 
     def _open_outputs(self, resumed: bool) -> None:
-        from torch.utils.tensorboard import SummaryWriter
-
         self.paths.checkpoints.mkdir(parents=True, exist_ok=True)
         text = config_to_yaml(self.config)
         atomic_write(self.paths.config, lambda handle: handle.write(text.encode()))
