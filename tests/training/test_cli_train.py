@@ -58,6 +58,8 @@ def test_flags_config_file_and_set(tmp_path: Path) -> None:
     assert config.loss.icp_metric == "point_to_point"
     assert config.model.width == 0.5 and config.train.grad_clip_norm == 10.0
     assert config.data.root == str(Path("d").resolve())
+    five = build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", "--num-frames", "5"]))
+    assert five.data.num_frames == five.model.num_frames == 5
 
 
 @pytest.mark.parametrize(

@@ -14,12 +14,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from vid2depth.config import Config, load_config
+from vid2depth.config import ICP_CORRESPONDENCES, ICP_METRICS, Config, load_config
 
 EXIT_DIVERGED = 3
 
-# Convenience flag -> dotted config field. Each flag is only applied when given.
-FLAG_FIELDS: dict[str, str] = {
+# Convenience flag -> dotted config field(s). Each flag is only applied when given.
+FLAG_FIELDS: dict[str, str | tuple[str, ...]] = {
+    "num_frames": ("data.num_frames", "model.num_frames"),
     "epochs": "train.epochs",
     "batch_size": "train.batch_size",
     "lr": "train.lr",
@@ -68,13 +69,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--time-budget-s", type=float, help="stop (validate, checkpoint) after this many seconds")
     parser.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N"')
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--num-frames", type=int, help="frames per example (data and model)")
     parser.add_argument("--height", type=int, help="frame height of the prepared data")
     parser.add_argument("--width", type=int, help="frame width of the prepared data")
     parser.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     parser.add_argument("--width-mult", type=float, help="channel-width multiplier of both networks")
     parser.add_argument("--icp-weight", type=float, help="weight of the 3D loss (0 turns it off)")
-    parser.add_argument("--icp-metric", choices=("point_to_plane", "point_to_point"))
-    parser.add_argument("--icp-correspondence", choices=("projective", "nearest"))
+    parser.add_argument("--icp-metric", choices=ICP_METRICS)
+    parser.add_argument("--icp-correspondence", choices=ICP_CORRESPONDENCES)
     parser.add_argument("--icp-iterations", type=int)
     parser.add_argument("--use-ssim", action=argparse.BooleanOptionalAction, default=None, help="the SSIM term")
     parser.add_argument(
@@ -99,10 +101,10 @@ def build_config(args: argparse.Namespace) -> Config:
             raise FileNotFoundError(f"{saved}: nothing to resume (no config.yaml in the run folder)")
         base = load_config(saved)
     overrides = [] if args.data is None else [f"data.root={args.data.resolve()}"]
-    for flag, name in FLAG_FIELDS.items():
+    for flag, names in FLAG_FIELDS.items():
         value = getattr(args, flag)
         if value is not None:
-            overrides.append(f"{name}={value}")
+            overrides += [f"{name}={value}" for name in ((names,) if isinstance(names, str) else names)]
     config = load_config(args.config, [*overrides, *args.overrides], base=base)
     if not config.data.root:
         raise ValueError("no data folder: pass --data DIR")
