@@ -50,6 +50,7 @@ class TestValidation:
             (lambda: TrainConfig(time_budget_s=-1.0), "train.time_budget_s"),
             (lambda: TrainConfig(grad_clip_norm=0.0), "train.grad_clip_norm"),
             (lambda: TrainConfig(device="tpu"), "train.device"),
+            (lambda: TrainConfig(seed=-1), "train.seed"),
             (lambda: TrainConfig(weight_decay=-0.1), "train.weight_decay"),
             (lambda: TrainConfig(val_min_depth=10.0, val_max_depth=5.0), "val_min_depth"),
             (lambda: DataConfig(height=0), "data.height"),

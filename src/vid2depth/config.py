@@ -188,6 +188,8 @@ class TrainConfig:
             raise ValueError(f"train.time_budget_s must be > 0 or None, got {self.time_budget_s}")
         if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
             raise ValueError(f"train.grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
+        if self.seed < 0:
+            raise ValueError(f"train.seed must be >= 0 (it seeds numpy generators), got {self.seed}")
         if self.image_log_every < 0:
             raise ValueError(f"train.image_log_every must be >= 0, got {self.image_log_every}")
         if not (self.device in DEVICES or re.fullmatch(r"cuda:\d+", self.device)):
