@@ -18,7 +18,7 @@ Rows:
 - the share of a full training step (DepthNet + PoseNet + all losses + backward + Adam) that the
   3D loss adds, from steps with `icp_weight` 0 and 0.1 alternated.
 
-    .venv/bin/python benchmarks/bench_icp.py [--threads 2] [--repeats 5] [--model-width 1.0] [--skip-step]
+    .venv/bin/python benchmarks/bench_icp.py [--threads 2] [--repeats 15] [--model-width 1.0] [--skip-step]
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ _STREET = [((0.0, 1.0, 0.0), 1.65), ((0.0, -1.0, 0.0), 12.0), ((1.0, 0.0, 0.0), 
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    parser.add_argument("--repeats", type=int, default=5, help="timed calls per figure (the minimum is kept)")
+    parser.add_argument("--repeats", type=int, default=15, help="timed calls per figure (the minimum is kept)")
     parser.add_argument("--model-width", type=float, default=1.0, help="network width for the step share")
     parser.add_argument("--skip-step", action="store_true", help="skip the full training-step comparison")
     return parser.parse_args(list(argv))
@@ -226,9 +226,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     args = _parse(argv or [])
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
-    rows = _icp_rows(args.repeats) + _loss_rows(args.repeats)
+    rows = _icp_rows(args.repeats) + _loss_rows(max(3, args.repeats // 3))
     if not args.skip_step:
-        rows += _step_rows(max(2, args.repeats // 2), args.model_width)
+        rows += _step_rows(max(2, args.repeats // 5), args.model_width)
     for row in rows:
         row["notes"] += f"; {torch.get_num_threads()} threads, load average {load:.1f} at start"
     return rows

@@ -20,8 +20,8 @@ Per iteration, with `T'` the correction so far and `p = T' P`:
    they are more than `max_normal_angle_deg` apart (orientation-free, `|n_p . n_q|`).
 3. **Solve.** `"point_to_plane"` (the paper's text): the linearised least squares
    `min sum ((R p + t - q) . n_q)^2` with `R ~ I + [w]x`, i.e. the 6x6 normal equations in
-   `(t, w)`, with Levenberg damping `1e-4 * trace / 6` that keeps planar (rank-deficient) scenes
-   finite, the update applied exactly through `so3_exp(w)`. `"point_to_point"` (the release):
+   `(t, w)`, with Levenberg damping of `1e-4` times their mean diagonal that keeps planar
+   (rank-deficient) scenes finite, the update applied exactly through `so3_exp(w)`. `"point_to_point"` (the release):
    closed-form Kabsch via a batched 3x3 SVD, with the reflection guarded and a translation-only
    update where the matched points are (nearly) collinear. Fewer than `MIN_PAIRS` pairs, a failed
    factorisation or a non-finite update give the identity update.
@@ -30,7 +30,21 @@ Per iteration, with `T'` the correction so far and `p = T' P`:
    are. Freezing keeps batch elements independent: each aligns exactly as it would alone.
 
 Both clouds are divided by the mean valid depth of `Q` before solving (so damping, tolerance and
-conditioning do not depend on the depth scale) and the results scaled back.
+conditioning do not depend on the depth scale) and the results scaled back. Normals (of `Q` for
+the metric, of both for the angle test) follow `vid2depth.geometry.normals.estimate_normals`
+exactly (a test pins them equal), computed in this module's faster layout. With
+`min_solve_points`, the iterations use a regular subsample of `P` (against all of `Q`); the
+final correspondences and residuals always cover every point.
+
+Point-to-point with projective pairs corrects mostly along lines of sight: it converges from near
+the solution, but from farther, or on coarse grids (where half a pixel on a road seen at a
+grazing angle is a large depth step), it settles on a biased `T'`. The release's point-to-point
+used nearest neighbours; point-to-plane is the natural partner of projective association.
+
+Speed (CPU): points are stored components-first `(B, 3, N)` so that every per-point quantity is
+a contiguous `(B, N)` plane; validity is a float flag, never a boolean tensor (whose ops are an
+order of magnitude slower); one gather per iteration fetches `q` and `n_q` from a table; large
+work buffers are allocated once per call and reused by every iteration.
 
 Residuals (zero where unmatched), for the final `T'` and correspondences re-associated with it:
 - point-to-point: `r = q - T' P`, as in the release.
@@ -276,14 +290,17 @@ def _icp(
             break
 
     p, d, n, weight = (match if stride == 1 else matcher(1))(R, t)
+    residual = torch.empty(B, N, 3, dtype=dtype, device=device)  # written through its (B, 3, N) view
+    factor = weight * scale[:, None]  # (B, N): zero where unmatched, back to the input's units
     if plane:
-        distance = (d * n).sum(1, keepdim=True)  # (B, 1, N)
-        line_of_sight = p / (p * p).sum(1, keepdim=True).sqrt().clamp(min=1e-12)
-        toward = torch.sign((n * line_of_sight).sum(1, keepdim=True))
-        residual = distance * toward * line_of_sight
+        # r = ((q - p) . n) sign(n . p) p / |p|, as one factor per point times p.
+        (dx, dy, dz), (nx, ny, nz), (px, py, pz) = d.unbind(1), n.unbind(1), p.unbind(1)
+        distance = torch.mul(dx, nx).addcmul_(dy, ny).addcmul_(dz, nz)
+        toward = torch.mul(nx, px).addcmul_(ny, py).addcmul_(nz, pz).sign_()
+        factor.mul_(distance).mul_(toward).div_(_squared_norm(p).sqrt_().clamp_(min=1e-12))
+        torch.mul(p, factor[:, None], out=residual.transpose(1, 2))
     else:
-        residual = d
-    residual = residual * (weight * scale[:, None])[:, None]  # (B, 3, N), zero where unmatched
+        torch.mul(d, factor[:, None], out=residual.transpose(1, 2))
 
     transform = torch.zeros(B, 4, 4, dtype=dtype, device=device)
     transform[:, :3, :3] = R
@@ -292,7 +309,7 @@ def _icp(
     return IcpResult(
         transform=transform,
         transform_vec=mat_to_pose_vec(transform),
-        residual=residual.transpose(1, 2).reshape(B, H, W, 3),
+        residual=residual.view(B, H, W, 3),
         matched=(weight > 0).view(B, H, W),
         iterations_run=iterations_run,
     )
@@ -320,7 +337,7 @@ def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.
     (as `_icp` makes them); estimate_normals also accepts non-finite ones.
 
     The same definition (central differences, facing the camera, the same validity rules; a test
-    pins the two equal), but about 20x faster on the CPU, because every product and norm runs on
+    pins the two equal), but over 10x faster on the CPU, because every product and norm runs on
     contiguous planes instead of the last axis of `(B, H, W, 3)`, and without boolean tensors.
     """
     B, _, H, W = points.shape
@@ -328,7 +345,9 @@ def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.
     du = points[:, :, 1:-1, 2:] - points[:, :, 1:-1, :-2]  # (B, 3, H-2, W-2): the interior pixels
     dv = points[:, :, 2:, 1:-1] - points[:, :, :-2, 1:-1]
     (ux, uy, uz), (vx, vy, vz) = du.unbind(1), dv.unbind(1)
-    normals = torch.zeros_like(points)
+    normals = torch.empty_like(points)
+    for border in (normals[:, :, 0], normals[:, :, -1], normals[:, :, :, 0], normals[:, :, :, -1]):
+        border.zero_()
     inner = normals[:, :, 1:-1, 1:-1]  # du x dv, written in place
     torch.mul(uy, vz, out=inner[:, 0]).addcmul_(uz, vy, value=-1)
     torch.mul(uz, vx, out=inner[:, 1]).addcmul_(ux, vz, value=-1)
