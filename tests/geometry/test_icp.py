@@ -248,11 +248,12 @@ class TestDegenerate:
 
 class TestSubsampledSolve:
     @pytest.mark.parametrize("metric", METRICS)
-    def test_subsampled_solve_agrees_with_the_full_one(self, metric):
+    @pytest.mark.parametrize("correspondence", CORRESPONDENCES)
+    def test_subsampled_solve_agrees_with_the_full_one(self, metric, correspondence):
         Q = _surface(2)
         P, T = _misaligned(Q, VEC.expand(2, 6) * 0.5)
-        full = icp(P, Q, _K(2), metric, iterations=15)
-        half = icp(P, Q, _K(2), metric, iterations=15, min_solve_points=H * W // 4)  # stride 2
+        full = icp(P, Q, _K(2), metric, correspondence, iterations=15)
+        half = icp(P, Q, _K(2), metric, correspondence, iterations=15, min_solve_points=H * W // 4)  # stride 2
         torch.testing.assert_close(half.transform, full.transform, atol=1e-4, rtol=0)
         # The output still covers every point: the same matches and residuals as the full solve.
         assert half.residual.shape == (2, H, W, 3)

@@ -39,8 +39,9 @@ from vid2depth.geometry.shapes import check_shape
 
 SOLVE_POINTS = 12_000
 """ICP's iterations run on a regular subsample of P with at least this many points (at 128x416
-every 2nd row and column, 13k of 53k points; smaller scales use every point), which halves the
-loss's cost and moves T' by far less than its noise; the residuals always cover every point."""
+every 2nd row and column, 13k of 53k points; smaller scales use every point). On the benchmark's
+street scene this cuts the time per pair by a third to a half and moves T' by 1% of its size
+(3.6e-4 against 0.035); the residuals always cover every point."""
 
 
 class _ApproximateIcp(torch.autograd.Function):
