@@ -36,7 +36,7 @@ import vid2depth.losses.total as total
 from vid2depth.config import LossConfig, ModelConfig
 from vid2depth.geometry.camera import backproject, invert_intrinsics, scale_intrinsics, transform_points
 from vid2depth.geometry.icp import icp
-from vid2depth.geometry.pose import euler_to_rotation, invert_pose, mat_to_pose_vec, pose_vec_to_mat
+from vid2depth.geometry.pose import euler_to_rotation, mat_to_pose_vec, pose_vec_to_mat
 from vid2depth.losses.icp import SOLVE_POINTS, icp_loss
 from vid2depth.models import build_models
 
