@@ -10,15 +10,14 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 import vid2depth.training.trainer as trainer
 from vid2depth.cli import main
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import HEIGHT, WIDTH  # noqa: E402
+# Run as a script, so this folder is on sys.path.
+from corridor_world import HEIGHT, WIDTH
 
 TINY_ARGS = [
     "--height", str(HEIGHT),
@@ -48,6 +47,6 @@ def slowed(step):
 
 if __name__ == "__main__":
     data, run, _, *rest = sys.argv[1:]
-    torch.set_num_threads(1)  # as the in-process tests (conftest.one_thread)
+    torch.set_num_threads(1)  # as the in-process tests (the one_thread fixture in conftest.py)
     trainer.train_step = slowed(trainer.train_step)
     sys.exit(main(["train", "--data", data, "--out", run, *TINY_ARGS, *rest]))

@@ -12,7 +12,7 @@ from vid2depth.cli.train import build_config
 from vid2depth.config import load_config
 from vid2depth.training.checkpoint import load_checkpoint
 
-from conftest import HEIGHT, WIDTH, write_corridor_dataset
+from corridor_world import HEIGHT, WIDTH, write_corridor_dataset
 
 TINY = [
     "--height", str(HEIGHT),

@@ -22,7 +22,7 @@ from vid2depth.models import build_models
 from vid2depth.training.checkpoint import load_checkpoint, load_models
 from vid2depth.training.trainer import TrainingDiverged, train, train_step, validate
 
-from conftest import HEIGHT, WIDTH, corridor_intrinsics, tiny_config, write_corridor_dataset
+from corridor_world import HEIGHT, WIDTH, corridor_intrinsics, tiny_config, write_corridor_dataset
 
 HERE = Path(__file__).resolve().parent
 
