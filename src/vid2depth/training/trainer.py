@@ -611,10 +611,11 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     break
     finally:
         bar.close()
-    if run.info.is_main and progress.step > first_step:
+    if run.info.is_main:
         if stop == "sigterm":
+            # Even before the first step, so that the message "checkpoint written" holds.
             run.save()
-        elif validated_at != progress.step:
+        elif progress.step > first_step and validated_at != progress.step:
             val_metrics = run.validate_and_record()
     return TrainResult(
         run_dir=run.paths.root,
