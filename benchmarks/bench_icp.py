@@ -203,21 +203,26 @@ def _step_rows(repeats: int, model_width: float) -> list[dict]:
         loss.backward()
         optimizer.step()
 
-    seconds: dict[str, list[float]] = {"off": [], "on": []}
+    wall: dict[str, list[float]] = {"off": [], "on": []}
+    cpu: dict[str, list[float]] = {"off": [], "on": []}
     for name in configs:
         step(configs[name])  # warm-up
     for _ in range(repeats):
         for name, cfg in configs.items():
-            start = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.process_time()
             step(cfg)
-            seconds[name].append(time.perf_counter() - start)
-    off, on = min(seconds["off"]), min(seconds["on"])
+            wall[name].append(time.perf_counter() - w0)
+            cpu[name].append(time.process_time() - c0)
+    off, on = min(wall["off"]), min(wall["on"])
+    cpu_off, cpu_on = min(cpu["off"]), min(cpu["on"])
     setting = f"128x416, batch 4, 3 frames, width {model_width:g}, min of {repeats} alternated steps"
     return [
-        dict(benchmark="icp_step", metric="step without 3D loss", value=off, unit="s", notes=setting),
-        dict(benchmark="icp_step", metric="step with 3D loss", value=on, unit="s", notes=setting),
+        dict(benchmark="icp_step", metric="step without 3D loss", value=off, unit="s",
+             notes=f"{setting}; CPU time {cpu_off:.2f} s"),
+        dict(benchmark="icp_step", metric="step with 3D loss", value=on, unit="s",
+             notes=f"{setting}; CPU time {cpu_on:.2f} s"),
         dict(benchmark="icp_step", metric="3D loss share of the step", value=100 * (on - off) / on, unit="%",
-             notes="(with - without) / with"),
+             notes=f"(with - without) / with, wall clock; from CPU time: {100 * (cpu_on - cpu_off) / cpu_on:.1f} %"),
     ]
 
 
