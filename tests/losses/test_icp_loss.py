@@ -167,3 +167,25 @@ def test_frame_direction_matches_the_warp_convention():
     reverse, _ = icp_loss(Q, mat_to_pose_vec(T_j_i), P, _K(), iterations=20)
     wrong, _ = icp_loss(Q, ego_true, P, _K(), iterations=20)
     assert reverse < 2e-3 and wrong > 10 * reverse
+
+
+def test_training_objective_with_the_real_3d_loss():
+    # compute_losses with the 3D loss on: every scale and ordered pair runs the real ICP, and
+    # the gradient reaches every disparity map and the ego-motion, finite.
+    from vid2depth.config import LossConfig
+    from vid2depth.losses.total import compute_losses
+
+    generator = torch.Generator().manual_seed(0)
+    B, N, h, w = 2, 3, 32, 64
+    images = [torch.rand(B, 3, h, w, generator=generator) for _ in range(N)]
+    disps = [
+        [(0.2 + 0.05 * torch.rand(B, 1, h >> s, w >> s, generator=generator)).requires_grad_(True) for s in range(4)]
+        for _ in range(N)
+    ]
+    egomotion = (0.01 * torch.randn(B, N - 1, 6, generator=generator)).requires_grad_(True)
+    K = torch.tensor([[0.58 * w, 0, (w - 1) / 2], [0, 1.92 * h, (h - 1) / 2], [0, 0, 1.0]]).expand(B, 3, 3)
+    loss, terms, _ = compute_losses(images, disps, egomotion, K, LossConfig(icp_weight=0.1))
+    assert torch.isfinite(loss) and terms["icp"] > 0
+    torch.testing.assert_close(terms["icp"], terms["icp_transform"] + terms["icp_residual"])
+    grads = torch.autograd.grad(loss, [egomotion, *(d for frame in disps for d in frame)])
+    assert all(torch.isfinite(g).all() and (g != 0).any() for g in grads)
