@@ -134,7 +134,8 @@ def _icp_rows(repeats: int) -> list[dict]:
                 value=1e3 * wall / batch,
                 unit="ms",
                 notes=(
-                    f"128x416, 10 iterations, normals included, batch {batch}; {note}; "
+                    f"128x416, 10 iterations, batch {batch}, "
+                    f"{'normals of both clouds included' if metric == 'point_to_plane' else 'no normals'}; {note}; "
                     f"CPU time {1e3 * cpu / batch:.1f} ms; |T'| = {result.transform_vec.abs().mean():.4f}"
                 ),
             )
