@@ -299,12 +299,25 @@ class TestBatchAndMasks:
         assert loose.matched[0, 7, 7]
 
     def test_point_to_plane_rejects_distant_normals(self):
-        Q = _surface()
-        strict = icp(Q.clone(), Q, _K(), "point_to_plane", max_normal_angle_deg=1e-3)
-        normal = icp(Q.clone(), Q, _K(), "point_to_plane")
-        assert strict.matched.sum() <= normal.matched.sum()
+        # P: Q's plane turned by 20 degrees about a vertical axis through its centre.
+        Q = backproject(torch.full((1, 1, H, W), 4.0), invert_intrinsics(_K()))
+        turn = pose_vec_to_mat(torch.tensor([[0.0, 0.0, 0.0, 0.0, math.radians(20), 0.0]]))
+        centre = torch.eye(4)[None].clone()
+        centre[0, 2, 3] = 4.0
+        P = transform_points(centre @ turn @ invert_pose(centre), Q)
+        strict = icp(P, Q, _K(), "point_to_plane", max_relative_distance=None, max_normal_angle_deg=10.0)
+        loose = icp(P, Q, _K(), "point_to_plane", max_relative_distance=None)
+        assert not strict.matched.any() and strict.iterations_run == 1
+        assert loose.matched.any() and abs(loose.transform_vec[0, 4].item() + math.radians(20)) < 1e-3
         # Point-to-plane needs Q's normals: the border pixels, which have none, are never matched.
-        assert not normal.matched[:, 0].any() and not normal.matched[:, :, -1].any()
+        assert not loose.matched[:, 0].any() and not loose.matched[:, :, -1].any()
+
+    def test_points_behind_the_camera_are_not_matched(self):
+        Q = _surface()
+        P = Q.clone()
+        P[0, :, : W // 2, 2] *= -1  # the left half behind Q's camera
+        result = icp(P, Q, _K(), "point_to_point", iterations=1, tolerance=1e9)
+        assert not result.matched[0, :, : W // 2].any() and result.matched[0, :, W // 2 :].any()
 
     def test_early_stop_and_fixed_count(self):
         Q = _surface()
