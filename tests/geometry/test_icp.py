@@ -135,6 +135,31 @@ def _reference_point_to_plane(P, Q, K, normals_q, normals_p, iterations, ratio=0
     return R, t
 
 
+class TestHandComputed:
+    def test_one_point_to_plane_step_between_parallel_planes(self):
+        # Planes z = 3.9 and z = 4: the linearised step is exact, tz = 0.1, up to the damping
+        # (1e-4 of the mean diagonal, here a relative shrink of about 2e-5).
+        Q = backproject(torch.full((1, 1, H, W), 4.0, dtype=torch.float64), invert_intrinsics(_K(dtype=torch.float64)))
+        P = Q.clone()
+        P[..., 2] -= 0.1
+        result = icp(P, Q, _K(dtype=torch.float64), "point_to_plane", iterations=1)
+        expected = torch.tensor([[0.0, 0.0, 0.1, 0.0, 0.0, 0.0]], dtype=torch.float64)
+        torch.testing.assert_close(result.transform_vec, expected, atol=1e-5, rtol=0)
+
+    def test_one_kabsch_step_recovers_a_rigid_motion_of_separated_points(self):
+        # Points far apart compared with the motion: each one's nearest neighbour is its own
+        # image, so one closed-form step is exact.
+        generator = torch.Generator().manual_seed(3)
+        Q = backproject(4 + 3 * torch.rand(1, 1, 6, 8, generator=generator, dtype=torch.float64),
+                        invert_intrinsics(make_intrinsics(2.0, 2.0, 3.5, 2.5, dtype=torch.float64)[None]))
+        vec = torch.tensor([[0.01, -0.02, 0.015, 0.004, -0.003, 0.002]], dtype=torch.float64)
+        P, T = _misaligned(Q, vec)
+        K = make_intrinsics(2.0, 2.0, 3.5, 2.5, dtype=torch.float64)[None]
+        result = icp(P, Q, K, "point_to_point", "nearest", iterations=1, max_relative_distance=None)
+        torch.testing.assert_close(result.transform, T, atol=1e-12, rtol=0)
+        assert result.residual.abs().max() < 1e-12
+
+
 class TestAgainstReferences:
     def test_point_to_point_nearest_matches_numpy_kabsch_over_scipy(self):
         generator = torch.Generator().manual_seed(0)
