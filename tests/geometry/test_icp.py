@@ -15,6 +15,16 @@ METRICS = ("point_to_plane", "point_to_point")
 CORRESPONDENCES = ("projective", "nearest")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Clouds this small gain nothing from intra-op threads, and on a busy CPU one op's threads
+    # wait for each other (tens of times slower), as tests/losses/conftest.py notes.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _K(batch=1, dtype=torch.float32):
     return make_intrinsics(30.0, 30.0, (W - 1) / 2, (H - 1) / 2, dtype=dtype).expand(batch, 3, 3).clone()
 

@@ -7,6 +7,8 @@ from vid2depth.geometry.camera import backproject, invert_intrinsics, make_intri
 from vid2depth.geometry.pose import euler_to_rotation, invert_pose, mat_to_pose_vec
 from vid2depth.losses.icp import approximate_icp, icp_loss
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 H, W = 60, 88
 METRICS = ("point_to_plane", "point_to_point")
 
