@@ -26,6 +26,8 @@ class ModelConfig:
     """Frames per training example (the ego-motion network sees all of them stacked)."""
     width: float = 1.0
     """Channel-width multiplier for both networks; 1.0 is the paper's widths."""
+    batch_norm: bool = True
+    """Batch norm after every conv but the output layers, as the paper; off gives convs biases."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -48,6 +50,8 @@ class LossConfig:
     """beta: the 3D point-cloud alignment loss (also scaled by 1 / 2^s per scale); 0 turns it off."""
     use_ssim: bool = True
     """Include the SSIM term (the paper's "no SSIM" ablation turns it off)."""
+    normalize_smoothness: bool = False
+    """Divide disparity by its mean before the smoothness term (monodepth2); off is the release."""
     use_principled_masks: bool = True
     """Weight photometric terms by the analytic validity masks (off: every pixel counts)."""
     icp_metric: str = "point_to_plane"
@@ -127,6 +131,7 @@ class DataConfig:
 
 
 DEVICES = ("auto", "cpu", "cuda")
+MIXED_PRECISION = ("no", "bf16")
 
 
 @dataclass(frozen=True)
@@ -142,7 +147,8 @@ class TrainConfig:
     regularizer to its conv layers, never added the regularization losses to the total loss it
     optimized, so its effective weight decay was zero."""
     batch_size: int = 4
-    """Examples per step."""
+    """Examples per step, in all: under torchrun each of the W processes takes batch_size / W of
+    them, so a run trains the same way whatever the number of processes."""
     epochs: int = 20
     """Passes over the training split (the paper trains about 20)."""
     max_steps: int | None = None
@@ -168,6 +174,12 @@ class TrainConfig:
     """Also keep a copy of each periodic checkpoint as `step_XXXXXXX.pt`."""
     max_nonfinite_steps: int = 5
     """Stop when this many steps in a row had a non-finite loss or gradient (each one is skipped)."""
+    mixed_precision: str = "no"
+    """"bf16": run both networks under bfloat16 autocast (meant for CUDA); the geometry, SSIM and
+    ICP always run in float32. "no": float32 throughout."""
+    sync_batch_norm: bool = False
+    """Under torchrun, compute batch-norm statistics over the global batch (SyncBatchNorm, CUDA
+    only); otherwise each process normalises with the statistics of its own share."""
     val_min_depth: float = 1e-3
     """Validation depth metrics: ground truth below this is ignored (metres)."""
     val_max_depth: float = 80.0
@@ -194,6 +206,8 @@ class TrainConfig:
             raise ValueError(f"train.image_log_every must be >= 0, got {self.image_log_every}")
         if not (self.device in DEVICES or re.fullmatch(r"cuda:\d+", self.device)):
             raise ValueError(f"train.device must be one of {DEVICES} or 'cuda:N', got {self.device!r}")
+        if self.mixed_precision not in MIXED_PRECISION:
+            raise ValueError(f"train.mixed_precision must be one of {MIXED_PRECISION}, got {self.mixed_precision!r}")
         if not 0 < self.val_min_depth < self.val_max_depth:
             raise ValueError(
                 f"train.val_min_depth and val_max_depth must satisfy 0 < min < max, "

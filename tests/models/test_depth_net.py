@@ -3,6 +3,7 @@ import torch
 
 from vid2depth.models.blocks import scaled_channels
 from vid2depth.models.depth_net import DISP_SCALE, MIN_DISP, DepthNet, disp_to_depth
+from vid2depth.models.pose_net import PoseNet
 
 WIDTH = 0.125  # 4 .. 64 channels: the architecture of the paper at a size the CPU tests afford
 
@@ -152,3 +153,15 @@ def test_cuda_forward_matches_cpu_in_eval_mode():
         gpu = net.cuda()(image.cuda())
     for c, g in zip(cpu, gpu):
         torch.testing.assert_close(g.cpu(), c, atol=1e-4, rtol=1e-4)
+
+
+def test_without_batch_norm_convs_have_biases_and_outputs_keep_their_shapes():
+    net = DepthNet(width=WIDTH, batch_norm=False)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    convs = [m for m in net.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
+    assert all(c.bias is not None for c in convs)
+    disps = net(torch.rand(2, 3, 64, 208))
+    assert [tuple(d.shape) for d in disps] == [(2, 1, 64 // 2**s, 208 // 2**s) for s in range(4)]
+    pose = PoseNet(3, WIDTH, batch_norm=False)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in pose.modules())
+    assert pose(torch.rand(2, 9, 64, 208)).shape == (2, 2, 6)

@@ -114,6 +114,7 @@ def build_config(args: argparse.Namespace) -> Config:
 def run(args: argparse.Namespace) -> int:
     # Imported here: the trainer pulls in torch and TensorBoard, which `vid2depth --help` and
     # the other commands should not pay for.
+    from vid2depth.training.distributed import env_dist_info
     from vid2depth.training.trainer import TrainingDiverged, train
 
     config = build_config(args)
@@ -122,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
     except TrainingDiverged as error:
         print(f"vid2depth train: {error}", file=sys.stderr)
         return EXIT_DIVERGED
+    if not env_dist_info().is_main:
+        return 0  # under torchrun, rank 0 speaks for the run
     if result.stop_reason == "sigterm":
         print(
             f"vid2depth train: SIGTERM received at step {result.step}; checkpoint written to "

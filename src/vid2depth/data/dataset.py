@@ -153,11 +153,31 @@ class EpochBatchSampler(Sampler[list[int]]):
 
     Args:
         drop_last: drop the final incomplete batch (training keeps the batch size fixed).
+        rank, world_size: under torchrun, process `rank` of `world_size` yields its share
+            `batch[rank::world_size]` of each global batch, so the processes together see exactly
+            the batches a single process would.
     """
 
-    def __init__(self, num_examples: int, batch_size: int, seed: int, shuffle: bool, drop_last: bool) -> None:
+    def __init__(
+        self,
+        num_examples: int,
+        batch_size: int,
+        seed: int,
+        shuffle: bool,
+        drop_last: bool,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
+        if batch_size % world_size:
+            raise ValueError(
+                f"batch size {batch_size} must be divisible by the number of processes ({world_size})"
+            )
+        self.rank = rank
+        self.world_size = world_size
         self.num_examples = num_examples
         self.batch_size = batch_size
         self.seed = seed
@@ -181,7 +201,8 @@ class EpochBatchSampler(Sampler[list[int]]):
     def __iter__(self) -> Iterator[list[int]]:
         order = epoch_order(self.num_examples, self.seed, self.epoch, self.shuffle)
         for batch in range(self.start_batch, len(self)):
-            yield order[batch * self.batch_size : (batch + 1) * self.batch_size].tolist()
+            indices = order[batch * self.batch_size : (batch + 1) * self.batch_size]
+            yield indices[self.rank :: self.world_size].tolist()
 
 
 class _ErrorsAsData(Dataset):

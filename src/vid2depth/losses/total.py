@@ -146,7 +146,7 @@ def compute_losses(
 
         if use_smoothness:
             for frame_disps, image in zip(disps, images_s):
-                smooth_x, smooth_y = smoothness_map(frame_disps[s], image)
+                smooth_x, smooth_y = smoothness_map(frame_disps[s], image, cfg.normalize_smoothness)
                 per_scale["smoothness"] = per_scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
 
         if cfg.use_icp:

@@ -12,4 +12,7 @@ __all__ = ["DepthNet", "PoseNet", "build_models", "disp_to_depth"]
 
 def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
     """Both networks as the model config describes them, freshly initialised."""
-    return DepthNet(width=cfg.width), PoseNet(num_frames=cfg.num_frames, width=cfg.width)
+    return (
+        DepthNet(width=cfg.width, batch_norm=cfg.batch_norm),
+        PoseNet(num_frames=cfg.num_frames, width=cfg.width, batch_norm=cfg.batch_norm),
+    )

@@ -22,22 +22,33 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(1, int(round(channels * width)))
 
 
-def conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int, stride: int) -> nn.Sequential:
-    """A "SAME"-padded conv: with odd kernels the output size is `ceil(input / stride)`."""
+def _norm(channels: int, batch_norm: bool) -> nn.Module:
+    if batch_norm:
+        return nn.BatchNorm2d(channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM)
+    return nn.Identity()
+
+
+def conv_bn_relu(
+    in_channels: int, out_channels: int, kernel_size: int, stride: int, batch_norm: bool = True
+) -> nn.Sequential:
+    """A "SAME"-padded conv: with odd kernels the output size is `ceil(input / stride)`.
+
+    Without batch norm the conv has a bias instead.
+    """
     return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=False),
-        nn.BatchNorm2d(out_channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM),
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=not batch_norm),
+        _norm(out_channels, batch_norm),
         nn.ReLU(inplace=True),
     )
 
 
-def upconv_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
+def upconv_bn_relu(in_channels: int, out_channels: int, batch_norm: bool = True) -> nn.Sequential:
     """3x3 transposed conv with stride 2 that exactly doubles height and width (TF "SAME")."""
     return nn.Sequential(
         nn.ConvTranspose2d(
-            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False
+            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=not batch_norm
         ),
-        nn.BatchNorm2d(out_channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM),
+        _norm(out_channels, batch_norm),
         nn.ReLU(inplace=True),
     )
 

@@ -63,12 +63,14 @@ class DepthNet(nn.Module):
     Args:
         width: channel multiplier for every layer (1.0 is the paper's widths); the heads always
             have one channel.
+        batch_norm: batch norm after every conv but the heads (the paper's); without it the
+            convs have biases.
 
     Any input size works: stride-2 convs give `ceil(H / 2)`, and an upsampled map whose size
     differs from its skip after uneven halving is resized to the skip (nearest, as the release).
     """
 
-    def __init__(self, width: float = 1.0) -> None:
+    def __init__(self, width: float = 1.0, batch_norm: bool = True) -> None:
         super().__init__()
         enc = [scaled_channels(c, width) for c in ENCODER_CHANNELS]
         dec = [scaled_channels(c, width) for c in DECODER_CHANNELS]
@@ -78,7 +80,10 @@ class DepthNet(nn.Module):
         in_ch = 3
         for out_ch, kernel in zip(enc, ENCODER_KERNELS):
             self.encoder.append(
-                nn.Sequential(conv_bn_relu(in_ch, out_ch, kernel, 2), conv_bn_relu(out_ch, out_ch, kernel, 1))
+                nn.Sequential(
+                    conv_bn_relu(in_ch, out_ch, kernel, 2, batch_norm),
+                    conv_bn_relu(out_ch, out_ch, kernel, 1, batch_norm),
+                )
             )
             in_ch = out_ch
 
@@ -91,9 +96,9 @@ class DepthNet(nn.Module):
         self.heads = nn.ModuleList()
         in_ch = enc[-1]
         for i, (out_ch, skip_ch) in enumerate(zip(dec, skips)):
-            self.upconvs.append(upconv_bn_relu(in_ch, out_ch))
+            self.upconvs.append(upconv_bn_relu(in_ch, out_ch, batch_norm))
             coarser_disp = 1 if i > first_head else 0
-            self.iconvs.append(conv_bn_relu(out_ch + skip_ch + coarser_disp, out_ch, 3, 1))
+            self.iconvs.append(conv_bn_relu(out_ch + skip_ch + coarser_disp, out_ch, 3, 1, batch_norm))
             if i >= first_head:
                 self.heads.append(DisparityHead(out_ch))
             in_ch = out_ch

@@ -22,9 +22,10 @@ class PoseNet(nn.Module):
     Args:
         num_frames: frames `N` in the stack (>= 2).
         width: channel multiplier for every conv but the prediction (1.0 is the paper's widths).
+        batch_norm: batch norm after every conv but the prediction (the paper's).
     """
 
-    def __init__(self, num_frames: int = 3, width: float = 1.0) -> None:
+    def __init__(self, num_frames: int = 3, width: float = 1.0, batch_norm: bool = True) -> None:
         super().__init__()
         if num_frames < 2:
             raise ValueError(f"PoseNet needs at least 2 frames, got num_frames={num_frames}")
@@ -33,7 +34,7 @@ class PoseNet(nn.Module):
         in_ch = 3 * num_frames
         for channels, kernel in zip(CHANNELS, KERNELS):
             out_ch = scaled_channels(channels, width)
-            layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2))
+            layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2, batch_norm))
             in_ch = out_ch
         self.convs = nn.Sequential(*layers)
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)

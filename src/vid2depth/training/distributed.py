@@ -86,6 +86,15 @@ def broadcast_flag(flag: bool, info: DistInfo, device: torch.device) -> bool:
     return bool(tensor.item())
 
 
+def max_over_ranks(value: int, info: DistInfo, device: torch.device) -> int:
+    """The largest of every rank's `value` (every rank gets the same answer)."""
+    if not (info.enabled and dist.is_initialized()):
+        return value
+    tensor = torch.tensor([value], device=device)
+    dist.all_reduce(tensor, op=dist.ReduceOp.MAX)
+    return int(tensor.item())
+
+
 def any_rank(flag: bool, info: DistInfo, device: torch.device) -> bool:
     """True if `flag` is true on any rank (e.g. a non-finite loss somewhere: all ranks skip)."""
     if not (info.enabled and dist.is_initialized()):

@@ -15,9 +15,13 @@ A "step" is one batch taken from the data, including batches skipped for a non-f
 gradient, so the step number alone fixes the position in the data order. The data order is a
 pure function of (seed, epoch), augmentations of (seed, epoch, index), and a checkpoint holds
 the model, optimizer, step and RNG states, so a resumed run continues exactly where the
-checkpoint was written. Side effects (logging, validation, checkpoints) sit behind one
-predicate (`DistInfo.is_main`) and the model and loss are evaluated in one function
-(`forward_losses`), so DistributedDataParallel can later be added by wrapping.
+checkpoint was written.
+
+Under torchrun each process trains on its share of every global batch through
+DistributedDataParallel (which averages the gradients, so W processes take the same steps as one
+process with the whole batch, batch norm aside: see `train.sync_batch_norm`). Side effects
+(logging, validation, checkpoints) happen on rank 0 only, behind `DistInfo.is_main`; decisions
+that must agree (skip a non-finite step, stop) are reduced over the ranks.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
@@ -48,7 +53,16 @@ from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.training.checkpoint import atomic_write, load_checkpoint, save_checkpoint
-from vid2depth.training.distributed import DistInfo, device_for, env_dist_info
+from vid2depth.training.distributed import (
+    DistInfo,
+    any_rank,
+    barrier,
+    cleanup,
+    device_for,
+    env_dist_info,
+    init_distributed,
+    max_over_ranks,
+)
 
 RESUME_MAY_CHANGE = frozenset(
     {
@@ -67,6 +81,10 @@ RESUME_MAY_CHANGE = frozenset(
 )
 """Fields a resumed run may change: where the data lies, how long to run, how much to log.
 Everything else would make the resumed run a different experiment."""
+
+
+STOP_REASONS: tuple[str, ...] = ("finished", "max_steps", "time_budget", "sigterm")
+"""Why a run stops, least to most urgent (ranks that disagree take the most urgent)."""
 
 
 class TrainingDiverged(RuntimeError):
@@ -131,12 +149,17 @@ def forward_losses(
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
     """
     batch, frames, _, height, width = images.shape
-    # All frames of all examples go through the depth net as one batch of B * N images.
-    flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
+    bf16 = config.train.mixed_precision == "bf16"
+    with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
+        # All frames of all examples go through the depth net as one batch of B * N images.
+        flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
+        # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
+        egomotion = pose_net(images.reshape(batch, frames * 3, height, width))
+    # The geometry, the photometric losses and ICP run in float32 whatever the networks ran in.
+    flat_disps = [d.float() for d in flat_disps]
+    egomotion = egomotion.float()
     per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
     disps = [[d[:, i] for d in per_scale] for i in range(frames)]
-    # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
-    egomotion = pose_net(images.reshape(batch, frames * 3, height, width))
     loss, terms, visuals = compute_losses(
         [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
     )
@@ -154,8 +177,13 @@ def train_step(
     images: torch.Tensor,
     K: torch.Tensor,
     config: Config,
+    info: DistInfo = DistInfo(),
 ) -> StepOutcome:
-    """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched."""
+    """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
+
+    Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
+    (gradients, being averaged over the ranks, are the same everywhere after backward).
+    """
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
@@ -164,7 +192,7 @@ def train_step(
     disp = disps[0][0].detach()
     skipped = None
     grad_norm = float("nan")
-    if not torch.isfinite(loss):
+    if any_rank(not bool(torch.isfinite(loss)), info, images.device):
         skipped = "loss"
     else:
         loss.backward()
@@ -380,10 +408,10 @@ def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
 class _Run:
     """The state of one call of `train`; `train` below is its only user."""
 
-    def __init__(self, config: Config, out_dir: Path, resume: bool, info: DistInfo) -> None:
+    def __init__(self, config: Config, out_dir: Path, resume: bool, info: DistInfo, device: torch.device) -> None:
         self.paths = RunPaths(out_dir)
         self.info = info
-        self.device = device_for(info, config.train.device)
+        self.device = device
         state = None
         if resume:
             state = load_checkpoint(self.paths.last, map_location="cpu")
@@ -412,7 +440,8 @@ class _Run:
                 f"fewer than train.batch_size={train_cfg.batch_size}"
             )
         self.sampler = EpochBatchSampler(
-            len(self.train_set), train_cfg.batch_size, train_cfg.seed, shuffle=True, drop_last=True
+            len(self.train_set), train_cfg.batch_size, train_cfg.seed, shuffle=True, drop_last=True,
+            rank=info.rank, world_size=info.world_size,
         )
         self.steps_per_epoch = len(self.sampler)
         self.total_steps = train_cfg.epochs * self.steps_per_epoch
@@ -441,6 +470,16 @@ class _Run:
             self.optimizer.load_state_dict(state["optimizer"])
             self.progress = _Progress(state["step"], state["best_value"], state["nonfinite_streak"])
             _set_rng_state(state["rng"])
+        # The networks as the training step calls them: under torchrun wrapped in DDP, which
+        # averages gradients over the ranks; state, validation and export use the plain modules.
+        self.step_depth_net, self.step_pose_net = self.depth_net, self.pose_net
+        if info.enabled:
+            if train_cfg.sync_batch_norm:
+                self.depth_net = nn.SyncBatchNorm.convert_sync_batchnorm(self.depth_net)
+                self.pose_net = nn.SyncBatchNorm.convert_sync_batchnorm(self.pose_net)
+            device_ids = [self.device.index] if self.device.type == "cuda" else None
+            self.step_depth_net = DistributedDataParallel(self.depth_net, device_ids=device_ids)
+            self.step_pose_net = DistributedDataParallel(self.pose_net, device_ids=device_ids)
         self.best_metric = "abs_rel" if self.val_set.has_depth else "loss"
         self.writer = None
         if info.is_main:
@@ -531,18 +570,27 @@ def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainRes
         TrainingDiverged: `train.max_nonfinite_steps` steps in a row were non-finite.
     """
     info = env_dist_info()
+    device = device_for(info, config.train.device)
     if info.enabled:
-        raise ValueError(
-            f"distributed training (WORLD_SIZE={info.world_size}) is not supported yet; run one process"
-        )
+        if config.train.batch_size % info.world_size:
+            raise ValueError(
+                f"train.batch_size={config.train.batch_size} (the global batch) must be divisible by the "
+                f"number of processes, {info.world_size}"
+            )
+        if config.train.sync_batch_norm and device.type != "cuda":
+            raise ValueError("train.sync_batch_norm needs CUDA devices (PyTorch's SyncBatchNorm has no CPU kernel)")
     started = time.monotonic()
-    with _deterministic(config.train.deterministic), _sigterm_flag() as sigterm:
-        run = _Run(config, Path(out_dir), resume, info)
-        try:
-            return _loop(run, sigterm, started)
-        finally:
-            if run.writer is not None:
-                run.writer.close()
+    init_distributed(device)
+    try:
+        with _deterministic(config.train.deterministic), _sigterm_flag() as sigterm:
+            run = _Run(config, Path(out_dir), resume, info, device)
+            try:
+                return _loop(run, sigterm, started)
+            finally:
+                if run.writer is not None:
+                    run.writer.close()
+    finally:
+        cleanup(info)
 
 
 def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
@@ -563,8 +611,13 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
             return "time_budget"
         return None
 
+    def agreed(reason: str | None) -> str | None:
+        """The same stop decision on every rank: the most urgent reason any rank has."""
+        code = max_over_ranks(STOP_REASONS.index(reason) + 1 if reason else 0, run.info, run.device)
+        return STOP_REASONS[code - 1] if code else None
+
     # At least one step runs, whatever the time budget, so that every call leaves a checkpoint.
-    stop = stop_reason(check_time=False)
+    stop = agreed(stop_reason(check_time=False))
     bar = tqdm(total=run.total_steps, initial=progress.step, unit="step", disable=not run.info.is_main, dynamic_ncols=True)
     window_start, window_examples = time.monotonic(), 0
     try:
@@ -576,10 +629,12 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 raise_batch_errors(batch)
                 images = batch["images"].to(run.device, non_blocking=True)
                 K = batch["K"].to(run.device, non_blocking=True)
-                outcome = train_step(run.depth_net, run.pose_net, run.optimizer, images, K, run.config)
+                outcome = train_step(
+                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.info
+                )
                 progress.step += 1
                 bar.update(1)
-                window_examples += images.shape[0]
+                window_examples += images.shape[0] * run.info.world_size
                 examples_per_s = None
                 if progress.step % cfg.log_every == 0:
                     now = time.monotonic()
@@ -606,7 +661,9 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                         run.save()
                     if cfg.keep_step_checkpoints and progress.step % cfg.checkpoint_every == 0:
                         save_checkpoint(run.paths.step_checkpoint(progress.step), run.state())
-                stop = stop_reason()
+                if progress.step % run.steps_per_epoch == 0:
+                    barrier(run.info)  # the other ranks wait while rank 0 validates
+                stop = agreed(stop_reason())
                 if stop is not None:
                     break
     finally:
@@ -617,6 +674,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
             run.save()
         elif progress.step > first_step and validated_at != progress.step:
             val_metrics = run.validate_and_record()
+    barrier(run.info)
     return TrainResult(
         run_dir=run.paths.root,
         step=progress.step,

@@ -1,0 +1,97 @@
+"""torchrun with DistributedDataParallel on CPU (gloo): two processes train like one.
+
+Two processes with 2 examples each must take the same steps as one process with the whole batch
+of 4: the data order is sharded batch by batch and DDP averages the gradients. Batch norm is off
+in these runs because each process normalises with the statistics of its own share (SyncBatchNorm
+has no CPU kernel); everything else, the 3D loss included, is the real training step.
+
+Tolerance: float32 sums in a different order (two half-batch means averaged vs one mean) differ
+in the last bits, and Adam divides by the gradient's running size, so a parameter whose gradient
+is near zero can move by up to lr per step either way. Four steps at lr 2e-4 therefore bound any
+difference by 8e-4; we require the largest difference to stay below 2e-4 and nearly all
+parameters to agree to 1e-6.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from corridor_world import HEIGHT, WIDTH
+
+from vid2depth.training.checkpoint import load_checkpoint
+
+ARGS = [
+    "--height", str(HEIGHT),
+    "--width", str(WIDTH),
+    "--width-mult", "0.125",
+    "--batch-size", "4",
+    "--num-workers", "0",
+    "--device", "cpu",
+    "--icp-weight", "0.1",
+    "--set", "model.batch_norm=false",
+    "--set", "train.log_every=1",
+    "--set", "train.image_log_every=0",
+]  # fmt: skip
+
+
+def _train(data: Path, out: Path, processes: int, *extra: str) -> None:
+    command = ["-m", "vid2depth", "train", "--data", str(data), "--out", str(out), *ARGS, *extra]
+    if processes > 1:
+        launcher = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}"]
+        command = launcher + command
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, *command], capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+
+
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert state["step"] == 4
+    return {f"{net}.{k}": v.float() for net in ("depth_net", "pose_net") for k, v in state[net].items()}
+
+
+def _assert_close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    diffs = torch.cat([(a[k] - b[k]).abs().flatten() for k in a])
+    assert diffs.max() < 2e-4, f"largest difference {diffs.max():.3g}"
+    assert (diffs < 1e-6).float().mean() > 0.99, f"only {(diffs < 1e-6).float().mean():.3f} agree to 1e-6"
+
+
+@pytest.fixture(scope="module")
+def single_run(corridor_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("single") / "run"
+    _train(corridor_root, out, 1, "--max-steps", "4")
+    return out
+
+
+def test_two_processes_match_one_on_the_same_global_batch(corridor_root: Path, single_run: Path, tmp_path: Path) -> None:
+    _train(corridor_root, tmp_path / "ddp", 2, "--max-steps", "4")
+    _assert_close(_weights(tmp_path / "ddp"), _weights(single_run))
+    # Only rank 0 writes: the same logs as one process (one line per validation, not two), and
+    # no temporary files left behind.
+    lines = (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == len((single_run / "metrics.jsonl").read_text().splitlines()) == 2
+    assert not [p for p in (tmp_path / "ddp" / "checkpoints").iterdir() if p.suffix == ".tmp"]
+
+
+def test_resume_under_torchrun(corridor_root: Path, single_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ddp"
+    _train(corridor_root, out, 2, "--max-steps", "2")
+    assert load_checkpoint(out / "checkpoints" / "last.pt")["step"] == 2
+    _train(corridor_root, out, 2, "--max-steps", "4", "--resume")
+    _assert_close(_weights(out), _weights(single_run))
+
+
+def test_batch_must_split_evenly(corridor_root: Path, tmp_path: Path) -> None:
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+               "-m", "vid2depth", "train", "--data", str(corridor_root), "--out", str(tmp_path / "r"), *ARGS,
+               "--batch-size", "3", "--max-steps", "1"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode != 0
+    assert "divisible by the number of processes" in result.stderr
