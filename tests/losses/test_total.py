@@ -102,10 +102,12 @@ class TestSyntheticScene:
         _, _, visuals = compute_losses(images, [f[:1] for f in disps], egomotion, K, replace(CFG_2D, num_scales=1))
         assert set(visuals) == {"warped/1_from_0", "mask/1_from_0", "warped/0_from_1", "mask/0_from_1"}
         T = pose_vec_to_mat(egomotion[:, 0])
-        assert len(seen) == 2
-        torch.testing.assert_close(seen[0], T)
-        torch.testing.assert_close(seen[1], invert_pose(T))
-        assert not torch.allclose(seen[1], pose_vec_to_mat(-egomotion[:, 0]), atol=1e-3)
+        # One warp per scale, the ordered pairs stacked on the batch axis: (1 <- 0), then (0 <- 1).
+        assert len(seen) == 1 and seen[0].shape == (2 * B, 4, 4)
+        forward, backward = seen[0][:B], seen[0][B:]
+        torch.testing.assert_close(forward, T)
+        torch.testing.assert_close(backward, invert_pose(T))
+        assert not torch.allclose(backward, pose_vec_to_mat(-egomotion[:, 0]), atol=1e-3)
 
 
 class TestReductions:
@@ -182,7 +184,7 @@ class TestReductions:
         torch.testing.assert_close(K_3[0, 0], torch.tensor(60.0 * 12 / 90))
         torch.testing.assert_close(K_3[1, 2], torch.tensor((14.5 + 0.5) * 4 / 30 - 0.5))
         # Where the size divides evenly this is the pyramid's 1 / 2^s.
-        torch.testing.assert_close(seen[2][0], intrinsics_pyramid(K, 2)[0, 1])
+        torch.testing.assert_close(seen[1][0], intrinsics_pyramid(K, 2)[0, 1])  # one warp per scale
 
 
 class TestSwitches:
@@ -239,23 +241,27 @@ class TestIcpPlumbing:
         cfg = LossConfig(icp_weight=0.1, icp_metric="point_to_point", icp_correspondence="nearest", icp_iterations=3)
         loss, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
 
-        assert len(fake_icp.calls) == 4 * 4  # scales x ordered pairs
+        # One call per scale, the 4 ordered pairs stacked on the batch axis.
+        assert len(fake_icp.calls) == 4
         assert {(c["metric"], c["correspondence"], c["iterations"]) for c in fake_icp.calls} == {
             ("point_to_point", "nearest", 3)
         }
-        forward, backward = fake_icp.calls[0], fake_icp.calls[1]  # frame 1 from 0, frame 0 from 1
+        first = fake_icp.calls[0]
+        assert first["points_tgt"].shape == (4 * B, H, W, 3)
+        # Pair 0 rebuilds frame 1 from frame 0, pair 1 frame 0 from frame 1.
+        forward = {k: v[:B] for k, v in first.items() if isinstance(v, torch.Tensor)}
+        backward = {k: v[B : 2 * B] for k, v in first.items() if isinstance(v, torch.Tensor)}
         # points_tgt is the cloud of the frame being rebuilt, points_src that of the source frame.
         assert forward["points_tgt"][..., 2].unique().tolist() == [3.0]
         assert forward["points_src"][..., 2].unique().tolist() == [2.0]
         assert backward["points_tgt"][..., 2].unique().tolist() == [2.0]
-        assert forward["points_tgt"].shape == (B, H, W, 3)
-        assert fake_icp.calls[-1]["points_tgt"].shape == (B, H // 8, W // 8, 3)
+        assert fake_icp.calls[-1]["points_tgt"].shape == (4 * B, H // 8, W // 8, 3)
         torch.testing.assert_close(forward["egomotion_vec"], egomotion[:, 0])
         torch.testing.assert_close(
             pose_vec_to_mat(backward["egomotion_vec"]), invert_pose(pose_vec_to_mat(egomotion[:, 0]))
         )
         torch.testing.assert_close(forward["K"][:, 0, 0], K[:, 0, 0])
-        torch.testing.assert_close(fake_icp.calls[-1]["K"][:, 0, 0], K[:, 0, 0] / 8)
+        torch.testing.assert_close(fake_icp.calls[-1]["K"][:, 0, 0], K.repeat(4, 1, 1)[:, 0, 0] / 8)
 
         icp = 4 * 3 * (1 + 1 / 2 + 1 / 4 + 1 / 8)  # 4 pairs, transform 1 + residual 2, per scale
         assert terms["icp"].item() == pytest.approx(icp)

@@ -153,32 +153,39 @@ def compute_losses(
             K_inv_s = invert_intrinsics(K_s)
             points_s = [backproject(depth, K_inv_s) for depth in depths_s]  # (B, h, w, 3) each
 
-        for pair in pairs:
-            source, target = images_s[pair.source], images_s[pair.target]
-            warped, mask = inverse_warp(source, depths_s[pair.target], pair.T_src_tgt, K_s)
-            if not cfg.use_principled_masks:
-                mask = torch.ones_like(mask)
-            per_scale["reconstruction"] = per_scale["reconstruction"] + reconstruction_map(warped, target, mask).mean()
-            if use_ssim:
-                per_scale["ssim"] = per_scale["ssim"] + ssim_map(warped, target, mask).mean()
-            if cfg.use_icp:
-                # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
-                # that the warp used, then aligned to Q = cloud of the source frame i.
-                transform_loss, residual_loss = icp.icp_loss(
-                    points_tgt=points_s[pair.target],
-                    egomotion_vec=pair.egomotion_vec,
-                    points_src=points_s[pair.source],
-                    K=K_s,
-                    metric=cfg.icp_metric,
-                    correspondence=cfg.icp_correspondence,
-                    iterations=cfg.icp_iterations,
-                )
-                per_scale["icp_transform"] = per_scale["icp_transform"] + transform_loss / 2**s
-                per_scale["icp_residual"] = per_scale["icp_residual"] + residual_loss / 2**s
-            if s == 0:
+        # Every ordered pair at once: the pairs are stacked on the batch axis, (P * B, ...), so
+        # the warp and ICP run once per scale rather than once per pair. Each term is the sum
+        # over pairs of the pair's mean, i.e. P times the mean over the stack.
+        num_pairs, batch = len(pairs), K.shape[0]
+        sources = torch.cat([images_s[pair.source] for pair in pairs])
+        targets = torch.cat([images_s[pair.target] for pair in pairs])
+        T_src_tgt = torch.cat([pair.T_src_tgt for pair in pairs])
+        K_stack = K_s.repeat(num_pairs, 1, 1)
+        warped, mask = inverse_warp(sources, torch.cat([depths_s[pair.target] for pair in pairs]), T_src_tgt, K_stack)
+        if not cfg.use_principled_masks:
+            mask = torch.ones_like(mask)
+        per_scale["reconstruction"] = num_pairs * reconstruction_map(warped, targets, mask).mean()
+        if use_ssim:
+            per_scale["ssim"] = num_pairs * ssim_map(warped, targets, mask).mean()
+        if cfg.use_icp:
+            # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
+            # that the warp used, then aligned to Q = cloud of the source frame i.
+            transform_loss, residual_loss = icp.icp_loss(
+                points_tgt=torch.cat([points_s[pair.target] for pair in pairs]),
+                egomotion_vec=torch.cat([pair.egomotion_vec for pair in pairs]),
+                points_src=torch.cat([points_s[pair.source] for pair in pairs]),
+                K=K_stack,
+                metric=cfg.icp_metric,
+                correspondence=cfg.icp_correspondence,
+                iterations=cfg.icp_iterations,
+            )
+            per_scale["icp_transform"] = num_pairs * transform_loss / 2**s
+            per_scale["icp_residual"] = num_pairs * residual_loss / 2**s
+        if s == 0:
+            for index, pair in enumerate(pairs):
                 key = f"{pair.target}_from_{pair.source}"
-                visuals[f"warped/{key}"] = warped.detach()
-                visuals[f"mask/{key}"] = mask.detach()
+                visuals[f"warped/{key}"] = warped[index * batch : (index + 1) * batch].detach()
+                visuals[f"mask/{key}"] = mask[index * batch : (index + 1) * batch].detach()
 
         per_scale["icp"] = per_scale["icp_transform"] + per_scale["icp_residual"]
         scale_loss = sum((weights[name] * per_scale[name] for name in TERMS), zero)
