@@ -16,18 +16,14 @@ from vid2depth import __version__
 
 # One line per subcommand module; each module registers one top-level command.
 COMMAND_MODULES: tuple[str, ...] = (
+    "vid2depth.cli.synth",
+    "vid2depth.cli.prepare",
     "vid2depth.cli.train",
     "vid2depth.cli.evaluate",
     "vid2depth.cli.infer",
     "vid2depth.cli.export",
-    "vid2depth.cli.prepare",
-    "vid2depth.cli.synth",
     "vid2depth.cli.demo",
 )
-
-
-class UserError(Exception):
-    """An error caused by the user's input: printed as one clear line, no traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (UserError, ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError) as error:
         # Bad input from the user: one clear line naming what is wrong, no traceback.
         print(f"vid2depth {args.command}: error: {error}", file=sys.stderr)
         return 2

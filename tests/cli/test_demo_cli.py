@@ -1,0 +1,77 @@
+"""`vid2depth demo` end to end on a tiny world, and the top-level CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from vid2depth.cli import main
+from vid2depth.demo.pipeline import DemoSettings, scale_aligned
+
+TINY = ["--budget", "2", "--scenes", "1", "--frames", "8", "--height", "32", "--width", "96",
+        "--width-mult", "0.125", "--workers", "1", "--device", "cpu"]  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("synth", "prepare", "train", "evaluate", "infer", "export", "demo"):
+        assert command in out
+
+
+def test_python_dash_m_runs_the_cli():
+    result = subprocess.run([sys.executable, "-m", "vid2depth", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.startswith("vid2depth ")
+
+
+def test_demo_writes_a_complete_report(tmp_path: Path, capsys):
+    assert main(["demo", "--out", str(tmp_path), *TINY]) == 0
+    report = tmp_path / "report"
+    for name in ("index.html", "metrics.json", "metrics.md", "depth_grid.png", "training_curves.png", "trajectory.png"):
+        assert (report / name).is_file() and (report / name).stat().st_size > 0, name
+    page = (report / "index.html").read_text()
+    for picture in ("depth_grid.png", "training_curves.png", "trajectory.png"):
+        assert f"src='{picture}'" in page
+    metrics = json.loads((report / "metrics.json").read_text())
+    model = metrics["experiments"]["All losses"]["depth"]["caps"]["80"]
+    baseline = metrics["baseline"]["depth"]["caps"]["80"]
+    assert 0 < model["abs_rel"] < 10 and 0 < baseline["abs_rel"] < 10
+    assert model["count"] == baseline["count"] > 0
+    assert "Train set mean" in (report / "metrics.md").read_text()
+    assert str(report / "index.html") in capsys.readouterr().out
+
+
+def test_demo_ablation_table_has_the_papers_rows(tmp_path: Path):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "1", "--ablation"]) == 0
+    table = (tmp_path / "report" / "metrics.md").read_text()
+    for row in ("All losses", "No ICP loss", "No SSIM loss", "No principled masks"):
+        assert f"| {row} |" in table
+
+
+def test_bad_settings_are_refused(capsys):
+    assert main(["demo", "--budget", "0"]) == 2
+    assert "budget" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="not both"):
+        DemoSettings(ablation=True, cross_domain=True)
+
+
+def test_scale_alignment_recovers_a_scaled_trajectory():
+    truth = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1).numpy()
+    truth[:, 2, 3] = [0.0, 1.0, 2.0, 3.0, 4.0]
+    shrunk = truth.copy()
+    shrunk[:, :3, 3] *= 0.01
+    assert abs(scale_aligned(shrunk, truth)[:, 2, 3] - truth[:, 2, 3]).max() < 1e-12
