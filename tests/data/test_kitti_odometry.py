@@ -52,7 +52,7 @@ def test_poses_are_read_and_checked(odometry, tmp_path):
     with pytest.raises(ValueError, match=r"poses/01.txt: 3 poses for 4 frames"):
         prepare_kitti_odometry(odometry.root, tmp_path / "out", SETTINGS)
     path.write_text("1 2 3\n")
-    with pytest.raises(ValueError, match=r"01.txt:1: expected 12 numbers"):
+    with pytest.raises(ValueError, match=r"01.txt:1: expected 12 finite numbers"):
         read_poses(path)
 
 

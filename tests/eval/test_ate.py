@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from vid2depth.data.kitti_odometry import read_poses as read_kitti_poses
+from vid2depth.data.format import read_kitti_poses, write_kitti_poses
 from vid2depth.eval.pose import (
     ate_over_snippets,
     chain_trajectory,
@@ -15,7 +15,6 @@ from vid2depth.eval.pose import (
     relative_to_first,
     snippet_ate,
     snippet_starts,
-    write_kitti_poses,
     write_tum_trajectory,
 )
 from vid2depth.geometry.pose import pose_vec_to_mat

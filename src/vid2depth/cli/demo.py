@@ -19,8 +19,9 @@ def register(subparsers) -> None:
     parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
     parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
     parser.add_argument("--width-mult", type=float, default=None,
-                        help="network width multiplier (default: 0.5 on CPU, 1.0 on GPU)")
-    parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 6)")
+                        help="network width multiplier (default: 0.25 on CPU, 1.0 on GPU)")
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-3)")
+    parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 10)")
     parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
@@ -43,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         width=args.width,
         width_mult=args.width_mult,
+        lr=args.lr if args.lr is not None else defaults.lr,
         train_scenes=args.scenes if args.scenes is not None else defaults.train_scenes,
         frames_per_scene=args.frames if args.frames is not None else defaults.frames_per_scene,
         seed=args.seed,

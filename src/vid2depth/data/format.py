@@ -214,6 +214,39 @@ def write_manifest(root: Path, manifest: dict) -> Path:
     return path
 
 
+def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
+    """Write `(N, 4, 4)` poses as KITTI odometry lines: the 12 numbers of each 3x4 `[R | t]`,
+    row-major (the format of `poses/NN.txt`, which evo's `kitti` reader takes)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (N, 4, 4), got {poses.shape}")
+    lines = "".join(" ".join(f"{x:.12e}" for x in pose[:3].reshape(-1)) + "\n" for pose in poses)
+    _atomic_write(Path(path), lambda f: f.write(lines.encode()))
+
+
+def read_kitti_poses(path: Path) -> np.ndarray:
+    """Poses `(N, 4, 4)` float64 from KITTI odometry lines (12 numbers a line, 3x4 row-major)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: poses file is missing")
+    poses = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(x) for x in line.split()]
+        except ValueError:
+            raise FormatError(f"{path}:{number}: poses must be numbers, got {line.strip()!r}") from None
+        if len(values) != 12 or not np.all(np.isfinite(values)):
+            raise FormatError(f"{path}:{number}: expected 12 finite numbers (a 3x4 pose), got {len(values)}")
+        pose = np.eye(4)
+        pose[:3] = np.reshape(values, (3, 4))
+        poses.append(pose)
+    if not poses:
+        raise FormatError(f"{path}: no poses")
+    return np.stack(poses)
+
+
 def read_manifest(root: Path) -> dict | None:
     path = Path(root) / "manifest.json"
     return json.loads(path.read_text()) if path.is_file() else None

@@ -18,8 +18,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 
+from vid2depth.data.format import read_kitti_poses as read_poses
 from vid2depth.data.kitti_calib import read_odometry_projection
 from vid2depth.data.prepare import (
     CameraSpec,
@@ -33,28 +33,6 @@ from vid2depth.data.prepare import (
 
 TRAIN_SEQUENCES: tuple[str, ...] = tuple(f"{i:02d}" for i in range(9))
 HELD_OUT_SEQUENCES: tuple[str, ...] = ("09", "10")
-
-
-def read_poses(path: Path) -> np.ndarray:
-    """Camera-to-world poses `(N, 4, 4)` from an odometry `poses/NN.txt` (12 numbers a line)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: poses file is missing")
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            values = [float(x) for x in line.split()]
-        except ValueError:
-            raise ValueError(f"{path}:{number}: poses must be numbers, got {line.strip()!r}") from None
-        if len(values) != 12:
-            raise ValueError(f"{path}:{number}: expected 12 numbers (a 3x4 pose), got {len(values)}")
-        rows.append(values)
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    if rows:
-        poses[:, :3, :] = np.array(rows).reshape(-1, 3, 4)
-    return poses
 
 
 def parse_sequences(text: str) -> tuple[str, ...]:

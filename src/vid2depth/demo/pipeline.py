@@ -56,8 +56,11 @@ class DemoSettings:
     width: int | None = None
     """Frame width; None picks 208 on CPU and 416 on a GPU."""
     width_mult: float | None = None
-    """Network width multiplier; None picks 0.5 on CPU and 1.0 (the paper's) on a GPU."""
-    train_scenes: int = 6
+    """Network width multiplier; None picks 0.25 on CPU and 1.0 (the paper's) on a GPU."""
+    lr: float = 1e-3
+    """Adam learning rate: five times the paper's 2e-4, because the demo trains for minutes, not
+    20 epochs of KITTI (measured: at 2e-4 a 6-minute CPU run does not get past the constant)."""
+    train_scenes: int = 10
     frames_per_scene: int = 60
     seed: int = 0
     device: str = "auto"
@@ -85,7 +88,7 @@ class DemoSettings:
             self,
             height=self.height or (128 if gpu else 64),
             width=self.width or (416 if gpu else 208),
-            width_mult=self.width_mult or (1.0 if gpu else 0.5),
+            width_mult=self.width_mult or (1.0 if gpu else 0.25),
         )
 
 
@@ -108,8 +111,11 @@ def _config(settings: DemoSettings, data_root: Path, loss_changes: dict) -> Conf
     return Config(
         data=DataConfig(root=str(data_root), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult),
-        loss=dataclasses.replace(LossConfig(), **loss_changes),
+        # Mean-normalised smoothness: with the release's raw disparity, short runs lower the term
+        # by pushing every disparity down at once and settle on a near-constant depth.
+        loss=dataclasses.replace(LossConfig(normalize_smoothness=True), **loss_changes),
         train=TrainConfig(
+            lr=settings.lr,
             time_budget_s=settings.train_budget_s,
             epochs=1000,
             seed=settings.seed,

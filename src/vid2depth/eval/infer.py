@@ -18,14 +18,9 @@ from PIL import Image
 from torch import nn
 from tqdm import tqdm
 
+from vid2depth.data.format import write_kitti_poses
 from vid2depth.data.prepare import View, fit_frame
-from vid2depth.eval.pose import (
-    chain_trajectory,
-    pose_vectors_to_matrices,
-    snippet_starts,
-    write_kitti_poses,
-    write_tum_trajectory,
-)
+from vid2depth.eval.pose import chain_trajectory, pose_vectors_to_matrices, snippet_starts, write_tum_trajectory
 from vid2depth.eval.visualize import colorize_depth, disparity_vmax, plot_trajectory, write_ply, write_video
 from vid2depth.geometry.camera import backproject, intrinsics_from_hfov, invert_intrinsics, make_intrinsics, scale_intrinsics
 from vid2depth.models import disp_to_depth

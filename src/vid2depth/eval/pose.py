@@ -172,13 +172,6 @@ def format_ate(results: dict[str, dict], method: str = "vid2depth") -> str:
     return "\n".join(lines)
 
 
-def write_kitti_poses(path: str | Path, poses: np.ndarray) -> None:
-    """Write `(N, 4, 4)` poses in the KITTI odometry format (evo's ``kitti`` reader)."""
-    poses = _check_poses(poses, "poses")
-    lines = [" ".join(f"{x:.9e}" for x in T[:3, :].reshape(-1)) for T in poses]
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
 def write_tum_trajectory(path: str | Path, poses: np.ndarray, timestamps: Sequence[float] | None = None) -> None:
     """Write `(N, 4, 4)` poses as TUM lines ``t tx ty tz qx qy qz qw`` (evo's ``tum`` reader).
 

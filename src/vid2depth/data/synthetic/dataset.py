@@ -43,9 +43,11 @@ from vid2depth.data.format import (
     FormatError,
     example_is_complete,
     format_intrinsics,
+    read_kitti_poses as read_poses,
     read_intrinsics,
     read_manifest,
     write_example,
+    write_kitti_poses as write_poses,
     write_manifest,
     write_split,
 )
@@ -151,38 +153,6 @@ def render_sequence(
     relative = np.linalg.inv(poses[0]) @ poses
     relative[0] = np.eye(4)  # exactly, rather than up to rounding
     return Sequence(frames, depths, relative, K, motion.fps)
-
-
-def write_poses(path: Path, poses: np.ndarray) -> None:
-    """Write (N, 4, 4) poses as KITTI odometry lines: the 12 numbers of each 3x4 [R | t], row-major."""
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
-        raise ValueError(f"poses must be (N, 4, 4), got {poses.shape}")
-    lines = "".join(" ".join(f"{x:.12e}" for x in pose[:3].reshape(-1)) + "\n" for pose in poses)
-    Path(path).write_text(lines)
-
-
-def read_poses(path: Path) -> np.ndarray:
-    """Read KITTI odometry poses into (N, 4, 4) float64."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: poses file is missing")
-    poses = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            values = [float(x) for x in line.split()]
-        except ValueError:
-            raise FormatError(f"{path}:{number}: poses must be numbers, got {line!r}") from None
-        if len(values) != 12 or not np.all(np.isfinite(values)):
-            raise FormatError(f"{path}:{number}: expected 12 finite numbers, got {len(values)}")
-        pose = np.eye(4)
-        pose[:3] = np.reshape(values, (3, 4))
-        poses.append(pose)
-    if not poses:
-        raise FormatError(f"{path}: no poses")
-    return np.stack(poses)
 
 
 def write_video(frames: np.ndarray, path: Path, fps: float) -> None:
