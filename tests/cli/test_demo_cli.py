@@ -75,3 +75,23 @@ def test_scale_alignment_recovers_a_scaled_trajectory():
     shrunk = truth.copy()
     shrunk[:, :3, 3] *= 0.01
     assert abs(scale_aligned(shrunk, truth)[:, 2, 3] - truth[:, 2, 3]).max() < 1e-12
+
+
+def test_training_curves_plot_the_validation_error(tmp_path: Path, monkeypatch):
+    import vid2depth.demo.report as report
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train_log.jsonl").write_text('{"step": 1, "total": 1.0}\n{"step": 2, "total": 0.5}\n')
+    (run / "metrics.jsonl").write_text('{"step": 2, "val": {"abs_rel": 0.3}}\n{"step": 4, "val": {"abs_rel": 0.2}}\n')
+    plotted = []
+    original = report.plt.Axes.plot
+
+    def recording_plot(self, *args, **kwargs):
+        plotted.append((args, kwargs.get("label")))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(report.plt.Axes, "plot", recording_plot)
+    report.plot_training_curves(run, tmp_path / "curves.png")
+    assert ((2, 4), (0.3, 0.2)) in [(tuple(a[0]), tuple(a[1])) for a, _ in plotted if len(a) == 2]
+    assert (tmp_path / "curves.png").stat().st_size > 0

@@ -58,14 +58,10 @@ def plot_training_curves(run_dir: Path, path: Path) -> Path:
         axes[0].legend(fontsize=8)
     axes[0].set_xlabel("step")
     axes[0].set_title("training loss")
-    shown = False
-    for key in ("abs_rel", "val_abs_rel"):
-        points = [(e["step"], e[key]) for e in evals if key in e]
-        if points:
-            axes[1].plot(*zip(*points), marker="o", label="validation Abs Rel")
-            shown = True
-            break
-    if shown:
+    # metrics.jsonl: {"step": ..., "val": {"abs_rel": ..., "loss": ...}} per validation.
+    points = [(e["step"], e["val"]["abs_rel"]) for e in evals if "abs_rel" in e.get("val", {})]
+    if points:
+        axes[1].plot(*zip(*points), marker="o", label="validation Abs Rel (median-scaled)")
         axes[1].legend(fontsize=8)
     axes[1].set_xlabel("step")
     axes[1].set_title("validation depth error (vs ground truth)")
