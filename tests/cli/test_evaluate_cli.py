@@ -8,7 +8,8 @@ from PIL import Image
 
 from eval_cli_checkpoint import write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
-from vid2depth.eval.pose import chain_trajectory, write_kitti_poses
+from vid2depth.data.format import write_kitti_poses
+from vid2depth.eval.pose import chain_trajectory
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
 from kitti_eval_fixture import DATE, DRIVE, EXPECTED, write_kitti_raw  # noqa: E402

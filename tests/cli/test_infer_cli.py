@@ -7,7 +7,7 @@ from PIL import Image
 from eval_cli_checkpoint import HEIGHT, WIDTH, write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.eval.infer import read_video
-from vid2depth.data.kitti_odometry import read_poses as read_kitti_poses
+from vid2depth.data.format import read_kitti_poses
 from vid2depth.eval.pose import read_tum_trajectory
 from vid2depth.eval.visualize import read_ply, write_video
 
