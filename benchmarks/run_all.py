@@ -58,13 +58,17 @@ def main(argv: list[str] | None = None) -> int:
     paths = sorted(HERE.glob("bench_*.py"))
     if names:
         paths = [p for p in paths if any(n in p.stem for n in names)]
+    import torch
+
+    machine = machine_description()  # before any benchmark changes the thread count
+    threads = torch.get_num_threads()
     rows: list[dict] = []
     for path in paths:
         print(f"== {path.stem}", flush=True)
+        torch.set_num_threads(threads)  # each benchmark starts from the default
         start = time.perf_counter()
         rows.extend(load(path).main())
         print(f"   ({time.perf_counter() - start:.0f} s)", flush=True)
-    machine = machine_description()
     stamp = datetime.date.today().isoformat()
     table = format_table(rows)
     text = f"Measured {stamp} on: {machine}\n\n{table}\n"
