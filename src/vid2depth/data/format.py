@@ -18,14 +18,14 @@ image is written last, so an interrupted writer never leaves an example that loo
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from vid2depth.fileio import atomic_write
 
 IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".png")
 SPLITS: tuple[str, ...] = ("train", "val")
@@ -59,21 +59,6 @@ class ExampleRef:
 
     def name(self) -> str:
         return f"{self.folder}/{self.frame_id}"
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write through `write(file_object)` to a temporary file, fsync, then rename to `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def format_intrinsics(K: np.ndarray) -> str:
@@ -138,16 +123,16 @@ def write_example(
         depth_strip = np.concatenate([np.asarray(d, dtype=np.float32) for d in depths], axis=1)
         if depth_strip.shape != strip.shape[:2]:
             raise ValueError(f"{ref.name()}: depth shape {depth_strip.shape} != image {strip.shape[:2]}")
-        _atomic_write(ref.depth_path(root), lambda f: np.save(f, depth_strip))
+        atomic_write(ref.depth_path(root), lambda f: np.save(f, depth_strip))
     text = format_intrinsics(K)
-    _atomic_write(ref.cam_path(root), lambda f: f.write(text.encode()))
+    atomic_write(ref.cam_path(root), lambda f: f.write(text.encode()))
     image = Image.fromarray(strip)
     if image_format == "jpg":
         path = ref.image_path(root).with_suffix(".jpg")
-        _atomic_write(path, lambda f: image.save(f, format="JPEG", quality=JPEG_QUALITY))
+        atomic_write(path, lambda f: image.save(f, format="JPEG", quality=JPEG_QUALITY))
     elif image_format == "png":
         path = ref.image_path(root).with_suffix(".png")
-        _atomic_write(path, lambda f: image.save(f, format="PNG"))
+        atomic_write(path, lambda f: image.save(f, format="PNG"))
     else:
         raise ValueError(f"image_format must be 'jpg' or 'png', got {image_format!r}")
 
@@ -185,7 +170,7 @@ def read_example_depth(root: Path, ref: ExampleRef, num_frames: int) -> list[np.
 def write_split(root: Path, split: str, refs: Iterable[ExampleRef]) -> Path:
     lines = "".join(f"{r.folder} {r.frame_id}\n" for r in refs)
     path = Path(root) / f"{split}.txt"
-    _atomic_write(path, lambda f: f.write(lines.encode()))
+    atomic_write(path, lambda f: f.write(lines.encode()))
     return path
 
 
@@ -210,7 +195,7 @@ def read_split(root: Path, split: str) -> list[ExampleRef]:
 def write_manifest(root: Path, manifest: dict) -> Path:
     path = Path(root) / "manifest.json"
     text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    _atomic_write(path, lambda f: f.write(text.encode()))
+    atomic_write(path, lambda f: f.write(text.encode()))
     return path
 
 
@@ -221,7 +206,7 @@ def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise ValueError(f"poses must have shape (N, 4, 4), got {poses.shape}")
     lines = "".join(" ".join(f"{x:.12e}" for x in pose[:3].reshape(-1)) + "\n" for pose in poses)
-    _atomic_write(Path(path), lambda f: f.write(lines.encode()))
+    atomic_write(Path(path), lambda f: f.write(lines.encode()))
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:

@@ -10,16 +10,15 @@ naming it, instead of loading wrong weights quietly.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import torch
 from torch import nn
 
 from vid2depth.config import Config
+from vid2depth.fileio import atomic_write
 from vid2depth.models import build_models
 
 FORMAT_VERSION = 1
@@ -55,28 +54,6 @@ def state_digest(state: Mapping[str, Any]) -> str:
     hasher = hashlib.blake2b(digest_size=32)
     _update_digest(hasher, {k: v for k, v in state.items() if k != DIGEST_KEY})
     return hasher.hexdigest()
-
-
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> None:
-    """Write through `write(handle)` to a temporary file in the same folder, flush and fsync it,
-    rename it over `path`, then fsync the folder so that the rename itself is durable."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:

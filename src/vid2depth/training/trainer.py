@@ -52,7 +52,8 @@ from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, make_loade
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
-from vid2depth.training.checkpoint import atomic_write, load_checkpoint, save_checkpoint
+from vid2depth.fileio import atomic_write
+from vid2depth.training.checkpoint import load_checkpoint, save_checkpoint
 from vid2depth.training.distributed import (
     DistInfo,
     any_rank,
