@@ -6,7 +6,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from vid2depth.geometry.camera import backproject, invert_intrinsics, make_intrinsics, transform_points
-from vid2depth.geometry.icp import MIN_PAIRS, IcpResult, _normals, icp
+from vid2depth.geometry.icp import MIN_PAIRS, IcpResult, icp
+from vid2depth.geometry.normals import normals_components_first
 from vid2depth.geometry.normals import estimate_normals
 from vid2depth.geometry.pose import invert_pose, pose_vec_to_mat
 
@@ -391,7 +392,7 @@ class TestNormals:
         # _normals takes what icp() hands it: finite points, invalid ones zeroed.
         finite = torch.isfinite(points).all(-1, keepdim=True) & (points[..., 2:] > 0)
         sanitized = torch.where(finite, points, torch.zeros_like(points))
-        normals, valid = _normals(sanitized.permute(0, 3, 1, 2).contiguous())
+        normals, valid = normals_components_first(sanitized.permute(0, 3, 1, 2).contiguous())
         assert torch.equal(valid > 0, expected_valid)
         torch.testing.assert_close(normals.permute(0, 2, 3, 1), expected, atol=1e-6, rtol=0)
 

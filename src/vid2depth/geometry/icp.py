@@ -67,6 +67,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from vid2depth.geometry.camera import MIN_DEPTH
+from vid2depth.geometry.normals import normals_components_first
 from vid2depth.geometry.pose import mat_to_pose_vec, so3_exp
 from vid2depth.geometry.shapes import check_shape
 
@@ -225,8 +226,8 @@ def _icp(
     table = Q.new_empty(6 if plane else 3, B, N)
     normals_p = None
     if plane:
-        normals_q, normals_q_ok = _normals(Q.view(B, 3, H, W))
-        normals_p, normals_p_ok = _normals(P.view(B, 3, H, W))
+        normals_q, normals_q_ok = normals_components_first(Q.view(B, 3, H, W))
+        normals_p, normals_p_ok = normals_components_first(P.view(B, 3, H, W))
         normals_p = normals_p.view(B, 3, N)
         q_ok = q_ok * normals_q_ok.view(B, N)
         p_ok = p_ok * normals_p_ok.view(B, N)
@@ -329,42 +330,6 @@ def _above(x: torch.Tensor, threshold: float) -> torch.Tensor:
 def _below(x: torch.Tensor, threshold: float) -> torch.Tensor:
     """`x < threshold` as a float flag in {0, 1} (False for NaN), without a boolean tensor."""
     return torch.lt(x, threshold, out=torch.empty_like(x))
-
-
-def _normals(points: torch.Tensor, min_depth: float = MIN_DEPTH) -> tuple[torch.Tensor, torch.Tensor]:
-    """`estimate_normals` for a finite, components-first cloud: `(B, 3, H, W)` -> normals
-    `(B, 3, H, W)` and validity `(B, H, W)` as a float flag. Invalid points must have `z <= min_depth`
-    (as `_icp` makes them); estimate_normals also accepts non-finite ones.
-
-    The same definition (central differences, facing the camera, the same validity rules; a test
-    pins the two equal), but over 10x faster on the CPU, because every product and norm runs on
-    contiguous planes instead of the last axis of `(B, H, W, 3)`, and without boolean tensors.
-    """
-    B, _, H, W = points.shape
-    ok = _above(points[:, 2], min_depth)  # (B, H, W)
-    du = points[:, :, 1:-1, 2:] - points[:, :, 1:-1, :-2]  # (B, 3, H-2, W-2): the interior pixels
-    dv = points[:, :, 2:, 1:-1] - points[:, :, :-2, 1:-1]
-    (ux, uy, uz), (vx, vy, vz) = du.unbind(1), dv.unbind(1)
-    normals = torch.empty_like(points)
-    for border in (normals[:, :, 0], normals[:, :, -1], normals[:, :, :, 0], normals[:, :, :, -1]):
-        border.zero_()
-    inner = normals[:, :, 1:-1, 1:-1]  # du x dv, written in place
-    torch.mul(uy, vz, out=inner[:, 0]).addcmul_(uz, vy, value=-1)
-    torch.mul(uz, vx, out=inner[:, 1]).addcmul_(ux, vz, value=-1)
-    torch.mul(ux, vy, out=inner[:, 2]).addcmul_(uy, vx, value=-1)
-    norm = _squared_norm(inner).sqrt_()
-    du_dv = (_squared_norm(du) * _squared_norm(dv)).sqrt_().clamp_(min=1e-30)
-    valid = torch.zeros_like(ok)
-    inner_valid = valid[:, 1:-1, 1:-1]
-    torch.mul(ok[:, 1:-1, 1:-1], ok[:, 1:-1, 2:], out=inner_valid)
-    inner_valid.mul_(ok[:, 1:-1, :-2]).mul_(ok[:, 2:, 1:-1]).mul_(ok[:, :-2, 1:-1])
-    # Reject near-parallel differences (grazing edges, duplicate points), as estimate_normals.
-    inner_valid.mul_(torch.gt(norm, du_dv.mul_(1e-6), out=du_dv)).mul_(_above(norm, 0.0))
-    (nx, ny, nz), (px, py, pz) = inner.unbind(1), points[:, :, 1:-1, 1:-1].unbind(1)
-    away = _above(torch.mul(nx, px).addcmul_(ny, py).addcmul_(nz, pz), 0.0)  # 1 where n . p > 0
-    factor = away.mul_(-2).add_(1).mul_(inner_valid).div_(norm.clamp_(min=1e-30))  # +-valid/|n|
-    inner.mul_(factor[:, None])
-    return normals, valid
 
 
 class _ProjectiveAssociation:
