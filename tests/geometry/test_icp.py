@@ -432,3 +432,23 @@ def test_cuda_matches_cpu(metric, correspondence):
     assert gpu.transform.is_cuda and gpu.residual.is_cuda
     torch.testing.assert_close(gpu.transform.cpu(), cpu.transform, atol=1e-4, rtol=0)
     torch.testing.assert_close(gpu.residual.cpu(), cpu.residual, atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("metric", METRICS)
+def test_intrinsics_move_to_the_clouds_device(metric):
+    # K on the CPU with clouds elsewhere (here the meta device, a CPU stand-in for CUDA) must
+    # follow the clouds rather than fail on a cross-device product.
+    Q = _surface(2).to("meta")
+    result = icp(Q, Q, _K(2, torch.float64), metric, iterations=3)
+    assert result.transform.device.type == "meta" and result.transform.dtype == torch.float32
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_clouds_with_cpu_intrinsics():
+    Q = _surface(2)
+    P, _ = _misaligned(Q, VEC.expand(2, 6))
+    cpu = icp(P, Q, _K(2), iterations=10)
+    gpu = icp(P.cuda(), Q.cuda(), _K(2), iterations=10)
+    assert gpu.transform.is_cuda
+    torch.testing.assert_close(gpu.transform.cpu(), cpu.transform, atol=1e-4, rtol=0)

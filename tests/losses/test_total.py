@@ -352,19 +352,52 @@ def test_first_disparity_must_be_at_full_resolution():
         compute_losses(images, [f[1:] for f in disps], egomotion, K, replace(CFG_2D, num_scales=3))
 
 
+def _off_the_solution():
+    """The sliding scene with wrong depth and pose, so that every term is far from zero."""
+    images, disps, egomotion, K = _sliding_scene()
+    return images, [[d * 1.3 for d in frame] for frame in disps], egomotion * 0.7 + 0.01, K
+
+
+@pytest.mark.parametrize("cfg", [CFG_2D, LossConfig(icp_iterations=3)], ids=["2d", "with_icp"])
+def test_bf16_autocast_gives_the_float32_loss(cfg):
+    # The loss is a float32 island: a caller's autocast must not run its geometry in bfloat16
+    # (which moved the total by 4.5% at 128x416 before).
+    inputs = _off_the_solution()
+    loss, terms, _ = compute_losses(*inputs, cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss_autocast, terms_autocast, _ = compute_losses(*inputs, cfg)
+    assert loss_autocast.dtype == torch.float32
+    assert loss_autocast.item() == loss.item()
+    assert {k: v.item() for k, v in terms_autocast.items()} == {k: v.item() for k, v in terms.items()}
+
+
+def test_bf16_network_outputs_give_the_loss_of_their_float32_values():
+    images, disps, egomotion, K = _off_the_solution()
+    disps = [[d.bfloat16().requires_grad_() for d in frame] for frame in disps]
+    egomotion = egomotion.bfloat16().requires_grad_()
+    loss, _, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+    expected, _, _ = compute_losses(
+        images, [[d.float() for d in frame] for frame in disps], egomotion.float(), K, CFG_2D
+    )
+    assert loss.dtype == torch.float32 and loss.item() == expected.item()
+    loss.backward()
+    assert egomotion.grad.dtype == torch.bfloat16 and disps[0][0].grad.dtype == torch.bfloat16
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_under_autocast_matches_cpu():
-    images, disps, egomotion, K = _sliding_scene()
-    disps = [[d * 1.3 for d in frame] for frame in disps]
+    images, disps, egomotion, K = _off_the_solution()
     cpu_loss, _, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
     cuda = lambda t: t.cuda()  # noqa: E731
     with torch.autocast("cuda", dtype=torch.float16):
         gpu_loss, terms, _ = compute_losses(
             [cuda(i) for i in images], [[cuda(d) for d in f] for f in disps], cuda(egomotion), cuda(K), CFG_2D
         )
-    assert torch.isfinite(gpu_loss)
-    assert gpu_loss.item() == pytest.approx(cpu_loss.item(), rel=1e-2)
+    assert gpu_loss.dtype == torch.float32
+    # Float32 on both devices (no TF32: the loss has no convolution and matmuls default to full
+    # float32); what is left is summation order and grid_sample's rounding.
+    assert gpu_loss.item() == pytest.approx(cpu_loss.item(), rel=1e-5)
 
 
 def test_a_few_adam_steps_on_the_networks_lower_the_loss():

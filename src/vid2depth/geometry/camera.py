@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 MIN_DEPTH = 1e-3
@@ -138,6 +139,7 @@ def pixel_grid(
     return torch.stack([u, v], dim=-1)
 
 
+@float32_island
 def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     """Organized point cloud from depth: `Q[b, v, u] = depth[b, 0, v, u] * K_inv [u, v, 1]^T`.
 
@@ -155,6 +157,7 @@ def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     return rays * depth.permute(0, 2, 3, 1)
 
 
+@float32_island
 def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Project camera-frame points to pixels.
 
@@ -177,6 +180,7 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
     return pixels.reshape(*points.shape[:-1], 2), in_front.reshape(points.shape[:-1])
 
 
+@float32_island
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply rigid transforms: `p' = R p + t`.
 

@@ -69,6 +69,7 @@ from scipy.spatial import cKDTree
 from vid2depth.geometry.camera import MIN_DEPTH
 from vid2depth.geometry.normals import normals_components_first
 from vid2depth.geometry.pose import mat_to_pose_vec, so3_exp
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 METRICS = ("point_to_plane", "point_to_point")
@@ -105,6 +106,7 @@ class IcpResult:
     """Solver iterations performed (at most `iterations`; fewer after an early stop)."""
 
 
+@float32_island
 def icp(
     points_p: torch.Tensor,
     points_q: torch.Tensor,
@@ -164,7 +166,7 @@ def icp(
     if min_solve_points is not None and (isinstance(min_solve_points, bool) or min_solve_points < MIN_PAIRS):
         raise ValueError(f"min_solve_points must be None or an int >= {MIN_PAIRS}, got {min_solve_points!r}")
 
-    with torch.no_grad(), torch.autocast(points_p.device.type, enabled=False):
+    with torch.no_grad():
         return _icp(
             points_p,
             points_q,
@@ -238,7 +240,8 @@ def _icp(
     p_bad = 1 - p_ok  # (B, N), 1 where P's point is invalid
 
     if correspondence == "projective":
-        K_compute = K.detach().to(dtype)
+        # K may live elsewhere than the clouds (e.g. on the CPU next to CUDA clouds).
+        K_compute = K.detach().to(device, dtype)
 
         def association(num_points: int) -> _ProjectiveAssociation | _NearestAssociation:
             return _ProjectiveAssociation(K_compute, H, W, num_points)

@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 _SMALL_ANGLE = 1e-4
@@ -56,6 +57,7 @@ def rotation_to_euler(R: torch.Tensor) -> torch.Tensor:
     return torch.stack([rx, ry, rz], dim=-1)
 
 
+@float32_island
 def pose_vec_to_mat(vec: torch.Tensor) -> torch.Tensor:
     """`(B, 6)` pose vectors `(tx, ty, tz, rx, ry, rz)` to `(B, 4, 4)` transforms.
 
@@ -75,6 +77,7 @@ def mat_to_pose_vec(T: torch.Tensor) -> torch.Tensor:
     return torch.cat([T[:, :3, 3], rotation_to_euler(T[:, :3, :3])], dim=-1)
 
 
+@float32_island
 def invert_pose(T: torch.Tensor) -> torch.Tensor:
     """Exact inverse of rigid transforms: `[R | t]^-1 = [R^T | -R^T t]`. `T`: `(B, 4, 4)`."""
     check_shape(T, ("B", 4, 4), "T")
@@ -83,6 +86,7 @@ def invert_pose(T: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, T[:, 3:, :]], dim=1)
 
 
+@float32_island
 def compose_poses(T_a_b: torch.Tensor, T_b_c: torch.Tensor) -> torch.Tensor:
     """`T_a_c = T_a_b @ T_b_c`. Both `(B, 4, 4)`."""
     dims = check_shape(T_a_b, ("B", 4, 4), "T_a_b")
@@ -102,6 +106,7 @@ def _skew(w: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, dim=-2)
 
 
+@float32_island
 def so3_exp(axis_angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula: axis-angle `(B, 3)` (direction = axis, norm = angle) to `(B, 3, 3)`."""
     check_shape(axis_angle, ("B", 3), "axis_angle")

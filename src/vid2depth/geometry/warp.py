@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from vid2depth.geometry.camera import backproject, invert_intrinsics, project, transform_points
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 
@@ -39,6 +40,7 @@ def principled_mask(pixels: torch.Tensor, in_front: torch.Tensor, height: int, w
     return inside.unsqueeze(1).to(pixels.dtype)
 
 
+@float32_island
 def inverse_warp(
     src_image: torch.Tensor, tgt_depth: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

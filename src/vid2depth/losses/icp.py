@@ -34,6 +34,7 @@ import torch
 from vid2depth.geometry.camera import transform_points
 from vid2depth.geometry.icp import icp
 from vid2depth.geometry.pose import pose_vec_to_mat
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 
@@ -50,22 +51,20 @@ class _ApproximateIcp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations):
         ctx.dtypes = (points_tgt.dtype, egomotion_vec.dtype)
-        # The solver runs in at least float32 even under autocast (icp() turns autocast off).
-        compute = torch.float64 if points_tgt.dtype == torch.float64 else torch.float32
-        with torch.autocast(points_tgt.device.type, enabled=False):
-            P = points_tgt.detach().to(compute)
-            T_i_j = pose_vec_to_mat(egomotion_vec.detach().to(compute))
-            # Positive depth in frame j is what makes P's point valid; once moved it is invisible.
-            result = icp(
-                transform_points(T_i_j, P),
-                points_src.detach(),
-                K.detach(),
-                metric=metric,
-                correspondence=correspondence,
-                iterations=iterations,
-                valid_p=P[..., 2] > 0,
-                min_solve_points=SOLVE_POINTS,
-            )
+        # approximate_icp is a float32 island: the inputs are float32 or float64 here.
+        P = points_tgt.detach()
+        T_i_j = pose_vec_to_mat(egomotion_vec.detach().to(P.dtype))
+        # Positive depth in frame j is what makes P's point valid; once moved it is invisible.
+        result = icp(
+            transform_points(T_i_j, P),
+            points_src.detach(),
+            K.detach(),
+            metric=metric,
+            correspondence=correspondence,
+            iterations=iterations,
+            valid_p=P[..., 2] > 0,
+            min_solve_points=SOLVE_POINTS,
+        )
         return result.transform_vec.to(egomotion_vec.dtype), result.residual.to(points_tgt.dtype)
 
     @staticmethod
@@ -76,6 +75,7 @@ class _ApproximateIcp(torch.autograd.Function):
         return grad_points, grad_egomotion, None, None, None, None, None
 
 
+@float32_island
 def approximate_icp(
     points_tgt: torch.Tensor,
     egomotion_vec: torch.Tensor,

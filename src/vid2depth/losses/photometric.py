@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 SSIM_C1 = 0.01**2
@@ -15,6 +16,7 @@ SSIM_C2 = 0.03**2
 """SSIM stabilisers `(K * L)^2` for images of dynamic range `L = 1`, K1 = 0.01, K2 = 0.03."""
 
 
+@float32_island
 def reconstruction_map(
     warped: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -46,13 +48,14 @@ def pool_mask(mask: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(mask, kernel_size=3, stride=1)
 
 
+@float32_island
 def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Structural dissimilarity `clip((1 - SSIM) / 2, 0, 1)` over 3x3 windows, channel-averaged.
 
     Means, variances and the covariance come from 3x3 mean pooling without padding ("VALID"),
-    with population (biased) statistics, as the release. Computed in at least float32, also
-    under autocast: the variance terms are differences of nearly equal squares, which half
-    precision loses.
+    with population (biased) statistics, as the release. A float32 island
+    (`vid2depth.geometry.precision`): the variance terms are differences of nearly equal squares,
+    which half precision loses.
 
     Args:
         x, y: `(B, C, H, W)` images in `[0, 1]`, `H, W >= 3`.
@@ -67,17 +70,14 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None)
         raise ValueError(f"ssim_map needs images of at least 3x3 pixels, got {dims['H']}x{dims['W']}")
     if mask is not None:
         check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
-    dtype = torch.promote_types(torch.promote_types(x.dtype, y.dtype), torch.float32)
-    with torch.autocast(device_type=x.device.type, enabled=False):
-        x, y = x.to(dtype), y.to(dtype)
-        mu_x = F.avg_pool2d(x, 3, 1)
-        mu_y = F.avg_pool2d(y, 3, 1)
-        sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
-        sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
-        sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
-        numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
-        denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
-        dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
-        if mask is None:
-            return dissimilarity
-        return dissimilarity * pool_mask(mask.to(dtype))
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+    if mask is None:
+        return dissimilarity
+    return dissimilarity * pool_mask(mask)

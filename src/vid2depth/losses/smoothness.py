@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import torch
 
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 
 
+@float32_island
 def smoothness_map(
     disp: torch.Tensor, image: torch.Tensor, normalize: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from vid2depth.config import LossConfig
 from vid2depth.geometry.camera import backproject, invert_intrinsics, scale_intrinsics
 from vid2depth.geometry.pose import invert_pose, mat_to_pose_vec, pose_vec_to_mat
+from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 from vid2depth.geometry.warp import inverse_warp
 from vid2depth.losses.photometric import reconstruction_map, ssim_map
@@ -85,6 +86,7 @@ def _check_inputs(
     return dims
 
 
+@float32_island
 def compute_losses(
     images: list[torch.Tensor],
     disps: list[list[torch.Tensor]],
