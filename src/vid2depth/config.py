@@ -161,7 +161,9 @@ class TrainConfig:
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     deterministic: bool = False
-    """Deterministic kernels, so that a resumed run matches an uninterrupted one bit for bit."""
+    """Deterministic kernels, so that a resumed run matches an uninterrupted one bit for bit.
+    CPU only: a run that would train on CUDA is refused (PyTorch has no deterministic CUDA
+    backward for grid_sample and bilinear upsampling)."""
     grad_clip_norm: float | None = None
     """Clip the global gradient norm to this value (None: no clipping, as in the release)."""
     log_every: int = 10

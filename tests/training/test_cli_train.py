@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 import vid2depth.training.trainer as trainer_module
 from vid2depth.cli import build_parser, main
@@ -99,3 +100,18 @@ def test_diverged_exit_code(corridor_root: Path, tmp_path: Path, capsys, monkeyp
     argv = ["train", "--data", str(corridor_root), "--out", str(tmp_path / "run"), *TINY, "--epochs", "2"]
     assert main(argv) == 3
     assert "5 steps in a row had a non-finite loss" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("device", ["auto", "cuda:0"])
+def test_deterministic_on_cuda_is_refused(
+    corridor_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, device: str
+) -> None:
+    # A machine with one GPU, faked: the refusal comes before anything touches the device.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(corridor_root), "--out", str(run), *TINY, "--device", device]
+    assert main([*argv, "--set", "train.deterministic=true"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "train.deterministic needs train.device=cpu" in err and "CPU guarantee" in err
+    assert len(err.splitlines()) == 1 and not run.exists()

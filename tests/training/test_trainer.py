@@ -315,3 +315,34 @@ def test_cuda_run_loads_on_cpu(corridor_root: Path, tmp_path: Path) -> None:
     assert result.step == 2 and "abs_rel" in result.val_metrics
     depth_net, _, config = load_models(result.last_checkpoint, device="cpu")
     assert config.train.device == "cuda" and next(depth_net.parameters()).device.type == "cpu"
+
+
+def test_resume_restores_only_the_gpus_that_exist(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A checkpoint written on 8 GPUs, resumed where one is visible (faked: no GPU here).
+    state = trainer_module._rng_state()
+    state["cuda"] = [torch.full((16,), index, dtype=torch.uint8) for index in range(8)]
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, device="cuda": restored.append((int(s[0]), device)))
+    trainer_module._set_rng_state(state)
+    assert restored == [(0, 0)]
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_resume_from_a_run_with_more_gpus() -> None:
+    state = trainer_module._rng_state()
+    saved = torch.cuda.get_rng_state(0)
+    state["cuda"] = [saved] * (torch.cuda.device_count() + 7)
+    torch.cuda.manual_seed_all(123)
+    trainer_module._set_rng_state(state)
+    assert torch.equal(torch.cuda.get_rng_state(0), saved)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_deterministic_is_refused(corridor_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="CPU guarantee"):
+        train(tiny_config(corridor_root, "train.device=cuda", "train.deterministic=true"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()

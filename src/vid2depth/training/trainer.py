@@ -342,7 +342,10 @@ def _rng_state() -> dict[str, Any]:
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        # Only the devices this process sees: a run saved on 8 GPUs may resume on 1, or under
+        # per-rank CUDA_VISIBLE_DEVICES.
+        for index, cuda_state in enumerate(state["cuda"][: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(cuda_state, index)
     n = state["numpy"]
     np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
     p = state["python"]
@@ -572,6 +575,12 @@ def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainRes
     """
     info = env_dist_info()
     device = device_for(info, config.train.device)
+    if config.train.deterministic and device.type != "cpu":
+        # grid_sample's and bilinear upsampling's CUDA backward have no deterministic kernel.
+        raise ValueError(
+            f"train.deterministic needs train.device=cpu, got {device}: bit-exact resume is a CPU "
+            f"guarantee (warping and upsampling have no deterministic CUDA backward)"
+        )
     if info.enabled:
         if config.train.batch_size % info.world_size:
             raise ValueError(
