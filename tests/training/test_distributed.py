@@ -25,6 +25,7 @@ import torch
 from corridor_world import HEIGHT, WIDTH
 
 from vid2depth.training.checkpoint import load_checkpoint
+from vid2depth.training.distributed import DistInfo, device_for
 
 ARGS = [
     "--height", str(HEIGHT),
@@ -95,3 +96,43 @@ def test_batch_must_split_evenly(corridor_root: Path, tmp_path: Path) -> None:
     result = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert result.returncode != 0
     assert "divisible by the number of processes" in result.stderr
+
+
+class TestDeviceFor:
+    """Which device a process trains on (GPUs faked: the CUDA calls are monkeypatched)."""
+
+    @pytest.fixture
+    def four_gpus(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+
+    RANK_5 = DistInfo(rank=5, local_rank=1, world_size=8)
+
+    @pytest.mark.usefixtures("four_gpus")
+    @pytest.mark.parametrize("requested", ["auto", "cuda"])
+    def test_torchrun_takes_the_local_rank(self, requested: str) -> None:
+        assert device_for(self.RANK_5, requested) == torch.device("cuda", 1)
+
+    @pytest.mark.usefixtures("four_gpus")
+    def test_torchrun_refuses_an_explicit_index(self) -> None:
+        with pytest.raises(ValueError, match=r"train.device=cuda:0 would put all 8 torchrun processes on one GPU"):
+            device_for(self.RANK_5, "cuda:0")
+
+    @pytest.mark.usefixtures("four_gpus")
+    def test_one_process_keeps_its_index(self) -> None:
+        assert device_for(DistInfo(), "cuda:3") == torch.device("cuda", 3)
+        assert device_for(DistInfo(), "cuda") == torch.device("cuda", 0)
+        with pytest.raises(ValueError, match="cuda:4, but this machine has 4 CUDA device"):
+            device_for(DistInfo(), "cuda:4")
+
+    def test_cpu(self) -> None:
+        assert device_for(self.RANK_5, "cpu") == torch.device("cpu")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_device_for_local_rank() -> None:
+    info = DistInfo(rank=1, local_rank=1, world_size=2)
+    assert device_for(info, "cuda") == torch.device("cuda", 1 % torch.cuda.device_count())
+    with pytest.raises(ValueError, match="LOCAL_RANK"):
+        device_for(info, "cuda:0")

@@ -58,7 +58,11 @@ def init_distributed(device: torch.device) -> DistInfo:
 
 
 def device_for(info: DistInfo, requested: str) -> torch.device:
-    """The device for this process: "auto" picks this rank's GPU where there is one, else the CPU."""
+    """The device for this process: "auto" picks this rank's GPU where there is one, else the CPU.
+
+    Under torchrun every process takes the GPU of its LOCAL_RANK; an explicit index there would
+    put every process on one GPU (NCCL: "Duplicate GPU"), so it is refused.
+    """
     if requested == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda", info.local_rank % torch.cuda.device_count())
@@ -67,8 +71,16 @@ def device_for(info: DistInfo, requested: str) -> torch.device:
     if device.type == "cuda":
         if not torch.cuda.is_available():
             raise ValueError("train.device is 'cuda' but no CUDA device is available")
+        count = torch.cuda.device_count()
         if device.index is None:
-            device = torch.device("cuda", info.local_rank % torch.cuda.device_count())
+            device = torch.device("cuda", info.local_rank % count)
+        elif info.enabled:
+            raise ValueError(
+                f"train.device={requested} would put all {info.world_size} torchrun processes on one GPU; "
+                f"use train.device=cuda (or auto): each process takes the GPU of its LOCAL_RANK"
+            )
+        elif device.index >= count:
+            raise ValueError(f"train.device={requested}, but this machine has {count} CUDA device(s)")
     return device
 
 
