@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from vid2depth.cli import main
+from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, scale_aligned
 
 TINY = ["--budget", "2", "--scenes", "1", "--frames", "8", "--height", "32", "--width", "96",
@@ -38,7 +39,17 @@ def test_python_dash_m_runs_the_cli():
     assert result.returncode == 0 and result.stdout.startswith("vid2depth ")
 
 
-def test_demo_writes_a_complete_report(tmp_path: Path, capsys):
+def test_demo_writes_a_complete_report(tmp_path: Path, capsys, monkeypatch):
+    # The evaluation runs as on a machine with CUDA (faked): `--device cpu` must keep every
+    # tensor on the CPU, which this CPU build of torch would otherwise refuse.
+    evaluate = pipeline._evaluate
+
+    def evaluate_with_cuda_present(*args):
+        with monkeypatch.context() as patch:
+            patch.setattr(torch.cuda, "is_available", lambda: True)
+            return evaluate(*args)
+
+    monkeypatch.setattr(pipeline, "_evaluate", evaluate_with_cuda_present)
     assert main(["demo", "--out", str(tmp_path), *TINY]) == 0
     report = tmp_path / "report"
     for name in ("index.html", "metrics.json", "metrics.md", "depth_grid.png", "training_curves.png", "trajectory.png"):

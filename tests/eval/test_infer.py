@@ -102,18 +102,53 @@ class TestLoadFrames:
             load_frames(tmp_path / "bad.mp4")
 
 
-@pytest.mark.cuda
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_matches_cpu():
+def _small_models():
     from vid2depth.config import ModelConfig
     from vid2depth.models import build_models
 
     torch.manual_seed(0)
-    depth_net, pose_net = (m.eval() for m in build_models(ModelConfig(3, 0.25)))
-    frames = [np.random.default_rng(k).integers(0, 256, (32, 64, 3), dtype=np.uint8) for k in range(4)]
+    return tuple(m.eval() for m in build_models(ModelConfig(3, 0.125)))
+
+
+def _random_frames(n=4):
+    return [np.random.default_rng(k).integers(0, 256, (32, 64, 3), dtype=np.uint8) for k in range(n)]
+
+
+def test_helpers_run_where_the_model_is(monkeypatch):
+    # A machine with CUDA (faked) and models on the CPU (`demo --device cpu`): without a device
+    # argument nothing may move to CUDA, which this CPU build would refuse.
+    from vid2depth.eval.evaluate import evaluate_pose_snippets
+
+    depth_net, pose_net = _small_models()
+    frames = _random_frames()
+    expected_depth = predict_depth(depth_net, frames, 32, 64, "cpu")
+    expected_trajectory = predict_trajectory(pose_net, frames, 3, 32, 64, "cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    np.testing.assert_array_equal(predict_depth(depth_net, frames, 32, 64), expected_depth)
+    np.testing.assert_array_equal(predict_trajectory(pose_net, frames, 3, 32, 64), expected_trajectory)
+    ate = evaluate_pose_snippets(pose_net, frames, expected_trajectory, 3, 32, 64, progress=False)
+    assert ate["num_snippets"] == 2 and np.isfinite(ate["ate_rmse"]["mean"])
+    # A model without parameters runs on the CPU.
+    assert predict_depth(ConstantDisp(), frames, 32, 64).shape == (4, 32, 64)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu(no_tf32):
+    depth_net, pose_net = _small_models()
+    frames = _random_frames()
     cpu = predict_depth(depth_net, frames, 32, 64, "cpu")
-    gpu = predict_depth(depth_net.cuda(), frames, 32, 64, "cuda")
-    np.testing.assert_allclose(gpu, cpu, rtol=1e-2)  # cuDNN may use TF32 convolutions
     cpu_traj = predict_trajectory(pose_net, frames, 3, 32, 64, "cpu")
-    gpu_traj = predict_trajectory(pose_net.cuda(), frames, 3, 32, 64, "cuda")
-    np.testing.assert_allclose(gpu_traj, cpu_traj, atol=1e-4)
+    # Without a device argument the helpers follow the models onto the GPU.
+    gpu = predict_depth(depth_net.cuda(), frames, 32, 64)
+    gpu_traj = predict_trajectory(pose_net.cuda(), frames, 3, 32, 64)
+    # TF32 off (no_tf32): float32 on both sides, differing in summation order only.
+    np.testing.assert_allclose(gpu, cpu, rtol=1e-4)
+    np.testing.assert_allclose(gpu_traj, cpu_traj, atol=1e-5)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_machine_with_models_on_the_cpu():
+    depth_net, _ = _small_models()
+    assert predict_depth(depth_net, _random_frames(), 32, 64).shape == (4, 32, 64)

@@ -170,16 +170,17 @@ def _evaluate(run_dir: Path, data_root_test: Path, device: str) -> dict:
     checkpoint = run_dir / "checkpoints" / "best.pt"
     if not checkpoint.is_file():
         checkpoint = run_dir / "checkpoints" / "last.pt"
-    depth_net, pose_net, config = load_models(checkpoint, None if device == "auto" else device)
+    where = None if device == "auto" else device
+    depth_net, pose_net, config = load_models(checkpoint, where)
     height, width = config.data.height, config.data.width
     frames, gts, sequences = _test_frames(data_root_test)
-    preds = predict_depth(depth_net, frames, height, width, progress=False)
+    preds = predict_depth(depth_net, frames, height, width, where, progress=False)
     depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)
     sequence = sequences[0]
     pose = evaluate_pose_snippets(
-        pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, progress=False
+        pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, where, progress=False
     )
-    trajectory = predict_trajectory(pose_net, sequence.frames, config.model.num_frames, height, width)
+    trajectory = predict_trajectory(pose_net, sequence.frames, config.model.num_frames, height, width, where)
     return {"checkpoint": str(checkpoint), "depth": depth, "pose": pose, "preds": preds, "trajectory": trajectory}
 
 

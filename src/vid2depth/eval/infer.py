@@ -7,6 +7,7 @@ Depth is the network's, up to an unknown global scale (monocular training).
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,11 +34,17 @@ DEFAULT_HFOV_DEG = 50.9
 camera of the paper's bike videos (principal point at the image centre)."""
 
 
-def select_device(device: str | torch.device | None = None) -> torch.device:
-    """The given device, or CUDA when available, else the CPU."""
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+def model_device(model: nn.Module, device: str | torch.device | None = None) -> torch.device:
+    """The given device, else the one the model's parameters (or buffers) are on; the CPU for a
+    model that has neither.
+
+    Following the model rather than "CUDA when available" keeps a model loaded on the CPU or on
+    `cuda:1` working on a machine whose first GPU is elsewhere.
+    """
+    if device is not None:
+        return torch.device(device)
+    tensor = next(itertools.chain(model.parameters(), model.buffers()), None)
+    return torch.device("cpu") if tensor is None else tensor.device
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -134,8 +141,10 @@ def predict_depth(
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = False,
 ) -> np.ndarray:
-    """Depth `(N, height, width)` float32 for RGB uint8 images `(N, H, W, 3)`, at the model's size."""
-    device = select_device(device)
+    """Depth `(N, height, width)` float32 for RGB uint8 images `(N, H, W, 3)`, at the model's size.
+
+    `device` None runs where `depth_net` is (`model_device`), as every helper here."""
+    device = model_device(depth_net, device)
     depth_net.eval()
     out = []
     for start in tqdm(range(0, len(images), batch_size), desc="depth", disable=not progress):
@@ -164,7 +173,7 @@ def predict_snippet_motions(
     Returns:
         `(S, seq_length - 1, 4, 4)` float64; entry ``[i, k]`` is ``T_k_{k+1}`` inside snippet i.
     """
-    device = select_device(device)
+    device = model_device(pose_net, device)
     pose_net.eval()
     out = []
     for begin in tqdm(range(0, len(starts), batch_size), desc="ego-motion", disable=not progress):
