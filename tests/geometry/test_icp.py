@@ -424,7 +424,7 @@ class TestBadInput:
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize("correspondence", CORRESPONDENCES)
-def test_cuda_matches_cpu(metric, correspondence):
+def test_cuda_matches_cpu(metric, correspondence, no_tf32):
     Q = _surface(2)
     P, _ = _misaligned(Q, VEC.expand(2, 6))
     cpu = icp(P, Q, _K(2), metric, correspondence, iterations=10)
@@ -445,7 +445,7 @@ def test_intrinsics_move_to_the_clouds_device(metric):
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_clouds_with_cpu_intrinsics():
+def test_cuda_clouds_with_cpu_intrinsics(no_tf32):
     Q = _surface(2)
     P, _ = _misaligned(Q, VEC.expand(2, 6))
     cpu = icp(P, Q, _K(2), iterations=10)

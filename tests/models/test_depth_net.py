@@ -142,9 +142,35 @@ def test_bad_input_shape_raises(net, shape):
         net(torch.rand(*shape))
 
 
+def _round_to_tf32(x: torch.Tensor) -> torch.Tensor:
+    """Float32 rounded to TF32's 10 mantissa bits (of float32's 23): what a TF32 convolution
+    multiplies, before it accumulates in float32."""
+    bits = x.contiguous().view(torch.int32)
+    return ((bits + 0x1000) & ~0x1FFF).view(torch.float32)
+
+
+def test_tf32_convolutions_exceed_a_float32_tolerance():
+    # Why the CUDA comparison below turns TF32 off: emulated on the CPU, TF32 convolutions move
+    # the outputs well past its 1e-4 tolerance (by 4.2e-3 at scale 0, 255 of 6144 values).
+    torch.manual_seed(2)
+    net = DepthNet(width=WIDTH).eval()
+    image = torch.rand(2, 3, 32, 96)
+    with torch.no_grad():
+        exact = net(image)
+        for conv in (m for m in net.modules() if isinstance(m, torch.nn.Conv2d)):
+            conv.weight.copy_(_round_to_tf32(conv.weight))
+            conv.register_forward_pre_hook(lambda module, inputs: tuple(_round_to_tf32(x) for x in inputs))
+        tf32 = net(image)
+    assert max(float((a - b).abs().max()) for a, b in zip(exact, tf32)) > 1e-4
+
+
+def test_no_tf32_fixture_turns_tf32_off(no_tf32):
+    assert not torch.backends.cudnn.allow_tf32 and not torch.backends.cuda.matmul.allow_tf32
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_forward_matches_cpu_in_eval_mode():
+def test_cuda_forward_matches_cpu_in_eval_mode(no_tf32):
     torch.manual_seed(2)
     net = DepthNet(width=WIDTH).eval()
     image = torch.rand(2, 3, 32, 96)
