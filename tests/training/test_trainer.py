@@ -191,6 +191,96 @@ class TestNonFiniteGuard:
         assert len(skipped) == 5
 
 
+def _small_step_inputs(config: Config):
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
+    images = torch.rand(2, 3, 3, HEIGHT, WIDTH)
+    K = torch.tensor(corridor_intrinsics(HEIGHT, WIDTH), dtype=torch.float32).expand(2, 3, 3)
+    return depth_net, pose_net, optimizer, images, K
+
+
+class TestDeviceReads:
+    """On an accelerator every value read back stalls its queue: a step reads one (CPU stand-in:
+    the Python-level reads of tensors are counted)."""
+
+    def test_a_step_reads_one_value(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        config = tiny_config(Path("unused"))
+        depth_net, pose_net, optimizer, images, K = _small_step_inputs(config)
+        train_step(depth_net, pose_net, optimizer, images, K, config)
+        # Adam's step counters live on the CPU whatever the device of the weights.
+        counters = {id(state["step"]) for state in optimizer.state.values()}
+        reads = []
+        for name in ("__float__", "__bool__", "__int__", "__format__", "item", "tolist"):
+            original = getattr(torch.Tensor, name)
+
+            def counted(self, *args, _original=original, _name=name, **kwargs):
+                if id(self) not in counters:
+                    reads.append(_name)
+                return _original(self, *args, **kwargs)
+
+            monkeypatch.setattr(torch.Tensor, name, counted)
+        outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+        assert reads == ["tolist"]  # the combined non-finite flag
+        scalars = outcome.scalars()
+        assert len(reads) == 2 and set(scalars) == {"loss", "grad_norm", *outcome.terms}
+        assert scalars["loss"] == scalars["total"] > 0 and scalars["grad_norm"] > 0
+
+    def test_ranks_agree_on_stopping_every_few_steps(self, corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
+        # A torchrun process faked: rank 0 of 2, no process group; the agreements are recorded.
+        steps = {"done": 0}
+        agreements = []
+        step = trainer_module.train_step
+
+        def counted_step(*args):
+            steps["done"] += 1
+            return step(*args)
+
+        def recorded_agreement(value, info, device):
+            agreements.append(steps["done"])
+            return value
+
+        monkeypatch.setattr(trainer_module, "env_dist_info", lambda: trainer_module.DistInfo(0, 0, 2))
+        monkeypatch.setattr(trainer_module, "init_distributed", lambda device: None)
+        monkeypatch.setattr(trainer_module, "DistributedDataParallel", lambda module, device_ids: module)
+        monkeypatch.setattr(trainer_module, "train_step", counted_step)
+        monkeypatch.setattr(trainer_module, "max_over_ranks", recorded_agreement)
+        every = 3
+        monkeypatch.setattr(trainer_module, "STOP_AGREEMENT_EVERY", every)
+        overrides = ("train.epochs=100", "train.log_every=2", "train.image_log_every=0", "train.batch_size=4")
+        result = train(tiny_config(corridor_root, *overrides, f"train.max_steps={every + 2}"), tmp_path / "a")
+        assert (result.step, result.stop_reason) == (every + 2, "max_steps")
+        assert agreements == [0, every, every + 2]  # before the first step, every N, the limit
+        # A spent time budget on a rank stops every rank together, at the next agreement.
+        agreements.clear()
+        steps["done"] = 0
+        result = train(tiny_config(corridor_root, *overrides, "train.time_budget_s=1e-9"), tmp_path / "b")
+        assert (result.step, result.stop_reason) == (every, "time_budget") and agreements == [0, every]
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_step_synchronises_once() -> None:
+    config = tiny_config(Path("unused"), "train.device=cuda")
+    depth_net, pose_net, optimizer, images, K = _small_step_inputs(config)
+    depth_net.cuda(), pose_net.cuda()
+    optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
+    images, K = images.cuda(), K.cuda()
+    train_step(depth_net, pose_net, optimizer, images, K, config)  # warm-up: lazy initialisations
+    torch.cuda.synchronize()
+    import warnings
+
+    torch.cuda.set_sync_debug_mode("warn")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    syncs = [w for w in caught if "synchroniz" in str(w.message)]
+    assert outcome.skipped is None and len(syncs) <= 1, [str(w.message) for w in syncs]
+
+
 def _run_child(data: Path, run: Path, delay: float, *args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(

@@ -498,6 +498,8 @@ def _point_to_point_step(
     mean_q = mean_p + sum_d / count.clamp(min=1)[:, None]
     # Cross-covariance sum (p - mean_p)(q - mean_q)^T with q = p + d, from the raw moments.
     cov = moments[:, :3, :3] + moments[:, :3, 3:6] - sum_p[:, :, None] * mean_q[:, None, :]
+    # On CUDA torch.linalg.svd synchronises with the host (it checks convergence), once per
+    # iteration; point-to-plane, the default, has no such sync (cholesky_ex does not check).
     U, S, Vh = torch.linalg.svd(cov)
     V = Vh.transpose(1, 2)
     # Reflection guard: flip the axis of the smallest singular value when det(V U^T) < 0.

@@ -107,13 +107,13 @@ def max_over_ranks(value: int, info: DistInfo, device: torch.device) -> int:
     return int(tensor.item())
 
 
-def any_rank(flag: bool, info: DistInfo, device: torch.device) -> bool:
-    """True if `flag` is true on any rank (e.g. a non-finite loss somewhere: all ranks skip)."""
-    if not (info.enabled and dist.is_initialized()):
-        return flag
-    tensor = torch.tensor([1 if flag else 0], device=device)
-    dist.all_reduce(tensor, op=dist.ReduceOp.MAX)
-    return bool(tensor.item())
+def any_rank(flags: torch.Tensor, info: DistInfo) -> list[bool]:
+    """Per entry of the bool tensor `flags` (on this rank's device), True if it is True on any
+    rank (e.g. a non-finite loss somewhere: all ranks skip). One read from the device."""
+    if info.enabled and dist.is_initialized():
+        flags = flags.to(torch.int32)  # MAX over bool is not reduced by every backend
+        dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+    return [bool(flag) for flag in flags.tolist()]
 
 
 def cleanup(info: DistInfo) -> None:

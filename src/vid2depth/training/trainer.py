@@ -87,6 +87,11 @@ Everything else would make the resumed run a different experiment."""
 STOP_REASONS: tuple[str, ...] = ("finished", "max_steps", "time_budget", "sigterm")
 """Why a run stops, least to most urgent (ranks that disagree take the most urgent)."""
 
+STOP_AGREEMENT_EVERY = 10
+"""Under torchrun the ranks agree whether to stop (a collective, and a read from the device)
+every this many steps and when the step limit is reached, the same steps on every rank. So a
+SIGTERM or a spent time budget stops every rank at the same step, at most this many steps late."""
+
 
 class TrainingDiverged(RuntimeError):
     """Too many steps in a row had a non-finite loss or gradient."""
@@ -121,16 +126,26 @@ class _Progress:
 
 @dataclass(frozen=True)
 class StepOutcome:
-    """One optimizer step, or the reason it was skipped."""
+    """One optimizer step, or the reason it was skipped.
 
-    loss: float
-    terms: dict[str, float]
+    The loss, its terms and the gradient norm stay on the device: reading them stalls an
+    accelerator's queue, so `scalars` reads them all at once, on the steps that log.
+    """
+
+    loss: torch.Tensor
+    terms: dict[str, torch.Tensor]
     visuals: dict[str, torch.Tensor]
     disp: torch.Tensor
     """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
-    grad_norm: float
+    grad_norm: torch.Tensor
     skipped: str | None = None
     """None, "loss" or "gradient": what was non-finite."""
+
+    def scalars(self) -> dict[str, float]:
+        """`loss`, `grad_norm` and every term as floats, in one transfer from the device."""
+        names = ["loss", "grad_norm", *self.terms]
+        values = torch.stack([self.loss, self.grad_norm.to(self.loss.dtype), *self.terms.values()]).tolist()
+        return dict(zip(names, values))
 
 
 def forward_losses(
@@ -184,35 +199,32 @@ def train_step(
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
+
+    The step reads one value back from the device, the combined non-finite flag: backward runs
+    before the loss is known to be finite (a non-finite loss is rare, and its gradients are
+    discarded), so both checks are one read.
     """
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
     loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config)
-    scalars = {name: float(value) for name, value in terms.items()}
     disp = disps[0][0].detach()
-    skipped = None
-    grad_norm = float("nan")
-    if any_rank(not bool(torch.isfinite(loss)), info, images.device):
-        skipped = "loss"
+    loss.backward()
+    params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+    grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+    nonfinite = torch.stack([~torch.isfinite(loss.detach()), ~torch.isfinite(grad_norm)])
+    loss_bad, gradient_bad = any_rank(nonfinite, info)
+    skipped = "loss" if loss_bad else "gradient" if gradient_bad else None
+    if skipped is None:
+        if config.train.grad_clip_norm is not None:
+            torch.nn.utils.clip_grads_with_norm_(params, config.train.grad_clip_norm, grad_norm)
+        optimizer.step()
     else:
-        loss.backward()
-        params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
-        grads = [p.grad for p in params]
-        total_norm = torch.nn.utils.get_total_norm(grads)
-        grad_norm = float(total_norm)
-        if not math.isfinite(grad_norm):
-            skipped = "gradient"
-        else:
-            if config.train.grad_clip_norm is not None:
-                torch.nn.utils.clip_grads_with_norm_(params, config.train.grad_clip_norm, total_norm)
-            optimizer.step()
-    if skipped is not None:
         optimizer.zero_grad(set_to_none=True)
         with torch.no_grad():
             for buffer, saved in zip(_buffers(depth_net, pose_net), saved_buffers):
                 buffer.copy_(saved)
-    return StepOutcome(float(loss.detach()), scalars, visuals, disp, grad_norm, skipped)
+    return StepOutcome(loss.detach(), terms, visuals, disp, grad_norm.detach(), skipped)
 
 
 @torch.no_grad()
@@ -538,26 +550,30 @@ class _Run:
         self.save(best=improved)
         return metrics
 
-    def record_step(self, outcome: StepOutcome, names: list[str], examples_per_s: float | None) -> None:
+    def record_step(
+        self, outcome: StepOutcome, names: list[str], examples_per_s: float | None
+    ) -> dict[str, float] | None:
+        """Log a skipped step, or on log steps the step's scalars, which it returns (else None)."""
         step = self.progress.step
         if outcome.skipped is not None:
-            record = {"step": step, "skipped": outcome.skipped, "loss": outcome.loss, "names": names}
+            record = {"step": step, "skipped": outcome.skipped, "loss": float(outcome.loss), "names": names}
             _append_jsonl(self.paths.train_log, record)
             tqdm.write(f"step {step}: non-finite {outcome.skipped}, step skipped; examples: {', '.join(names)}")
-            return
+            return None
+        scalars = None
         if step % self.config.train.log_every == 0:
-            record = {"step": step, "loss": outcome.loss, "grad_norm": outcome.grad_norm, **outcome.terms}
+            scalars = outcome.scalars()
+            record = {"step": step, **scalars}
             if examples_per_s is not None:
                 record["examples_per_s"] = examples_per_s
                 self.writer.add_scalar("train/examples_per_s", examples_per_s, step)
             _append_jsonl(self.paths.train_log, record)
-            self.writer.add_scalar("train/loss", outcome.loss, step)
-            self.writer.add_scalar("train/grad_norm", outcome.grad_norm, step)
-            for name, value in outcome.terms.items():
+            for name, value in scalars.items():
                 self.writer.add_scalar(f"train/{name}", value, step)
         every = self.config.train.image_log_every
         if every and step % every == 0:
             _log_images(self.writer, outcome, step)
+        return scalars
 
 
 def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainResult:
@@ -610,13 +626,20 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
     val_metrics: dict[str, float] = {}
     validated_at = -1
 
-    def stop_reason(check_time: bool = True) -> str | None:
-        if sigterm.is_set():
-            return "sigterm"
+    def step_limit() -> str | None:
+        """The reasons to stop that every rank reaches at the same step."""
         if cfg.max_steps is not None and progress.step >= cfg.max_steps:
             return "max_steps"
         if progress.step >= cfg.epochs * run.steps_per_epoch:
             return "finished"
+        return None
+
+    def stop_reason(check_time: bool = True) -> str | None:
+        if sigterm.is_set():
+            return "sigterm"
+        limit = step_limit()
+        if limit is not None:
+            return limit
         if check_time and cfg.time_budget_s is not None and time.monotonic() - started >= cfg.time_budget_s:
             return "time_budget"
         return None
@@ -650,9 +673,10 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     now = time.monotonic()
                     examples_per_s = window_examples / max(now - window_start, 1e-9)
                     window_start, window_examples = now, 0
-                    bar.set_postfix(loss=f"{outcome.loss:.4f}", ex_s=f"{examples_per_s:.1f}")
                 if run.info.is_main:
-                    run.record_step(outcome, list(batch["name"]), examples_per_s)
+                    logged = run.record_step(outcome, list(batch["name"]), examples_per_s)
+                    if logged is not None:
+                        bar.set_postfix(loss=f"{logged['loss']:.4f}", ex_s=f"{examples_per_s:.1f}")
                 if outcome.skipped is None:
                     progress.nonfinite_streak = 0
                 else:
@@ -673,7 +697,8 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                         save_checkpoint(run.paths.step_checkpoint(progress.step), run.state())
                 if progress.step % run.steps_per_epoch == 0:
                     barrier(run.info)  # the other ranks wait while rank 0 validates
-                stop = agreed(stop_reason())
+                if not run.info.enabled or progress.step % STOP_AGREEMENT_EVERY == 0 or step_limit():
+                    stop = agreed(stop_reason())
                 if stop is not None:
                     break
     finally:
