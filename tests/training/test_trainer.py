@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -417,6 +418,18 @@ def test_resume_restores_only_the_gpus_that_exist(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, device="cuda": restored.append((int(s[0]), device)))
     trainer_module._set_rng_state(state)
     assert restored == [(0, 0)]
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_run_with_icp_and_resume(corridor_root: Path, tmp_path: Path) -> None:
+    overrides = ("train.device=cuda", "loss.icp_weight=0.1", "train.max_steps=2")
+    result = train(tiny_config(corridor_root, *overrides), tmp_path / "run")
+    assert result.step == 2 and math.isfinite(result.val_metrics["loss"])
+    log = read_jsonl(tmp_path / "run" / "train_log.jsonl")
+    assert all("skipped" not in r and math.isfinite(r["icp"]) for r in log)
+    resumed = train(tiny_config(corridor_root, *overrides[:2], "train.max_steps=3"), tmp_path / "run", resume=True)
+    assert resumed.step == 3
 
 
 @pytest.mark.cuda
