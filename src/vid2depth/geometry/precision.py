@@ -1,9 +1,9 @@
 """Float32 islands: code that must not run in half precision, whatever the caller's autocast.
 
 Projection, pose algebra, warping, ICP and the loss reductions lose pixels and percent of the
-loss in float16/bfloat16 (measured at 128x416 under CPU autocast: projected pixels off by 0.25 px
-in float16 and 5 px in bfloat16, the total loss by 4.5%), and autocast would run their matrix
-products in half precision. `float32_island` turns autocast off for the arguments' devices and
+loss in float16/bfloat16 (issue #19, at 128x416 under CPU autocast: projected pixels off by
+0.25 px in float16 and 5 px in bfloat16, the total loss by 4.5%), and autocast would run their
+matrix products in half precision. `float32_island` turns autocast off for the arguments' devices and
 raises half-precision floating arguments to float32; float32 and float64 arguments pass unchanged,
 so float64 gradchecks still run in float64.
 """
