@@ -234,14 +234,9 @@ class Config:
             raise ValueError(
                 f"data.num_frames ({self.data.num_frames}) must equal model.num_frames ({self.model.num_frames})"
             )
-        # Each loss scale s needs the frame size divisible by 2^s, so that every pyramid level
-        # has integer size and the intrinsics pyramid matches it exactly.
-        factor = 2 ** (self.loss.num_scales - 1)
-        if self.data.height % factor or self.data.width % factor:
-            raise ValueError(
-                f"data.height x data.width ({self.data.height}x{self.data.width}) must be divisible by "
-                f"2^(loss.num_scales - 1) = {factor}"
-            )
+        problem = frame_size_problem(self.data.height, self.data.width, self.loss.num_scales)
+        if problem:
+            raise ValueError(problem)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict of builtin types (tuples become lists), safe for YAML and checkpoints."""
@@ -293,6 +288,17 @@ class Config:
             except yaml.YAMLError as error:
                 raise ValueError(f"override {item!r}: value is not valid YAML ({error})") from None
         return Config.from_dict(tree)
+
+
+def frame_size_problem(height: int, width: int, num_scales: int) -> str | None:
+    """Why `height x width` frames cannot be trained with `num_scales` loss scales, or None."""
+    # Each loss scale s needs the frame size divisible by 2^s, so that every pyramid level
+    # has integer size and the intrinsics pyramid matches it exactly.
+    factor = 2 ** (num_scales - 1)
+    if height % factor or width % factor:
+        return (f"data.height x data.width ({height}x{width}) must be divisible by "
+                f"2^(loss.num_scales - 1) = {factor}")
+    return None
 
 
 GROUPS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "loss": LossConfig, "train": TrainConfig}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 from collections.abc import Sequence
 
@@ -46,10 +47,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as error:
-        # Bad input from the user: one clear line naming what is wrong, no traceback.
-        print(f"vid2depth {args.command}: error: {error}", file=sys.stderr)
+    except (ValueError, OSError) as error:
+        # Bad input, or an output that cannot be written (permissions, read-only, disk full):
+        # one clear line naming what is wrong, no traceback.
+        print(f"vid2depth {args.command}: error: {error_line(error)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"vid2depth {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as stop:
+        detail = f" ({stop})" if str(stop) else ""
+        print(f"vid2depth {args.command}: interrupted{detail}", file=sys.stderr)
         return 130
+
+
+def error_line(error: BaseException) -> str:
+    """One line for an error: an OSError as `PATH: reason` (without Python's `[Errno N]`)."""
+    if isinstance(error, OSError) and error.strerror:
+        where = f"{error.filename}: " if error.filename is not None else ""
+        return f"{where}{error.strerror}"
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def intrinsics_arg(text: str) -> tuple[float, float, float, float]:
+    """The `--intrinsics FX,FY,CX,CY` value of every command: four finite numbers, focal lengths > 0."""
+    fields = text.replace(" ", "").split(",")
+    try:
+        values = tuple(float(x) for x in fields)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY numbers, got {text!r}") from None
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"expected 4 numbers FX,FY,CX,CY, got {len(values)}")
+    if not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected finite numbers with FX, FY > 0, got {text!r}")
+    return values
+
+
+def warn_frame_size(height: int, width: int) -> None:
+    """Warn, when writing data, that `train` with the default loss scales will refuse this size."""
+    from vid2depth.config import LossConfig, frame_size_problem
+
+    scales = LossConfig().num_scales
+    problem = frame_size_problem(height, width, scales)
+    if problem:
+        print(f"vid2depth: warning: `train` with its default {scales} loss scales will refuse these frames: "
+              f"{problem} (or train with a smaller --set loss.num_scales=N)", file=sys.stderr)

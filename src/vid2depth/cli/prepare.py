@@ -5,28 +5,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vid2depth.cli import intrinsics_arg, warn_frame_size
+
 SOURCES: tuple[str, ...] = ("kitti-raw", "kitti-odometry", "cityscapes", "video")
-
-
-def _intrinsics(text: str) -> tuple[float, float, float, float]:
-    fields = text.replace(" ", "").split(",")
-    try:
-        values = tuple(float(x) for x in fields)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected fx,fy,cx,cy numbers, got {text!r}") from None
-    if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected 4 numbers fx,fy,cx,cy, got {len(values)}")
-    return values
 
 
 def _common(parser: argparse.ArgumentParser, every_default: int) -> None:
     from vid2depth.data.prepare import default_workers
 
     parser.add_argument("--input", required=True, type=Path, help="dataset root, video file or folder")
-    parser.add_argument("--out", required=True, type=Path, help="output folder (created; re-runs skip finished examples)")
+    parser.add_argument("--out", "--output", dest="out", required=True, type=Path,
+                        help="output folder (created; a re-run with the same settings skips finished examples)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a folder that holds other data or data prepared with other settings, "
+                             "rewriting every example (default: refuse)")
     parser.add_argument("--height", type=int, default=128, help="output frame height (default 128)")
     parser.add_argument("--width", type=int, default=416, help="output frame width (default 416)")
-    parser.add_argument("--seq-length", type=int, default=3, help="frames per example (default 3)")
+    parser.add_argument("--num-frames", "--seq-length", dest="num_frames", type=int, default=3,
+                        help="frames per example (default 3)")
     parser.add_argument("--every", type=int, default=every_default,
                         help=f"use every N-th frame (default {every_default})")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="share of examples in val.txt (default 0.1)")
@@ -55,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     odometry = sources.add_parser("kitti-odometry", help="KITTI odometry sequences (sequences/NN/image_2)")
     _common(odometry, every_default=1)
     odometry.add_argument("--sequences", default="00-08",
-                          help="sequences to prepare, e.g. 00-08 or 00,02 (default 00-08; 09-10 are held out)")
+                          help="sequences to prepare, e.g. 00-08 or 00,02,05-07 (default 00-08; 09-10 are held out)")
 
     cityscapes = sources.add_parser("cityscapes", help="Cityscapes leftImg8bit_sequence with camera JSON",
                                     description="Bottom 25%% (car hood) cropped, every 2nd frame.")
@@ -64,13 +60,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     video = sources.add_parser("video", help="a video file, a folder of videos, or a folder of images")
     _common(video, every_default=1)
-    video.add_argument("--fps", type=float, help="sample frames at this rate by timestamp (instead of --every)")
+    video.add_argument("--fps", type=float,
+                       help="sample frames at this rate by timestamp (default: none, use --every)")
     camera = video.add_mutually_exclusive_group()
-    camera.add_argument("--hfov", type=float, metavar="DEG", help="horizontal field of view; principal point at the centre")
-    camera.add_argument("--cam", type=Path, metavar="FILE", help="file of the 9 numbers of the 3x3 intrinsics")
-    camera.add_argument("--intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY", help="intrinsics of the original frame")
+    camera.add_argument("--hfov", type=float, metavar="DEG",
+                        help="horizontal field of view; principal point at the centre (default: none)")
+    camera.add_argument("--cam", type=Path, metavar="FILE",
+                        help="file of the 9 numbers of the 3x3 intrinsics (default: none)")
+    camera.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
+                        help="intrinsics of the original frame in pixels (default: none; image folders may use "
+                             "the EXIF focal length)")
     video.add_argument("--crops", choices=("none", "three"), default="none",
-                       help="three: the release's upper/middle/lower crops of frames taller than the output aspect")
+                       help="three: the release's upper/middle/lower crops of frames taller than the output aspect "
+                            "(default none)")
     video.add_argument("--static-threshold", type=float, default=None, metavar="T",
                        help="drop frames whose mean absolute difference to the last kept frame is below T "
                             "(intensities in [0,1]; default 0.01; 0 keeps all)")
@@ -79,11 +81,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vid2depth.data.prepare import PrepareSettings
+    from vid2depth.fileio import check_writable
 
     settings = PrepareSettings(
-        height=args.height, width=args.width, seq_length=args.seq_length,
-        val_fraction=args.val_fraction, seed=args.seed, workers=args.workers,
+        height=args.height, width=args.width, seq_length=args.num_frames,
+        val_fraction=args.val_fraction, seed=args.seed, workers=args.workers, overwrite=args.overwrite,
     )
+    if not args.input.exists():
+        raise FileNotFoundError(f"{args.input}: input does not exist")
+    check_writable(args.out, "--out")
+    warn_frame_size(args.height, args.width)
     if args.source == "kitti-raw":
         from vid2depth.data.kitti_raw import prepare_kitti_raw
 

@@ -21,9 +21,15 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import shutil
+import signal
+import sys
+import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -37,10 +43,12 @@ from vid2depth.data.format import (
     ExampleRef,
     example_is_complete,
     parse_intrinsics,
+    read_manifest,
     write_example,
     write_manifest,
     write_split,
 )
+from vid2depth.fileio import remove_stale_temporaries
 
 CROP_MODES: tuple[str, ...] = ("none", "three")
 RESIZE_REDUCING_GAP = 1.0
@@ -68,6 +76,9 @@ class PrepareSettings:
     """Seed of the train/val choice."""
     workers: int = field(default_factory=default_workers)
     """Processes that prepare streams in parallel; 1 runs everything in this process."""
+    overwrite: bool = False
+    """Write into a folder that holds other data or data prepared with other settings, rewriting
+    every example (files of the old data that the new one does not name are left alone)."""
 
     def __post_init__(self) -> None:
         if self.height < 4 or self.width < 4:
@@ -78,6 +89,16 @@ class PrepareSettings:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+    def recorded(self) -> dict:
+        """The settings as manifest.json records them (`overwrite` is how, not what, to write)."""
+        return {k: v for k, v in asdict(self).items() if k != "overwrite"}
+
+
+RUN_ONLY_SETTINGS: tuple[str, ...] = ("workers",)
+"""Recorded settings that do not change the examples, so a re-run may change them."""
+PROGRESS_INTERVAL_S = 5.0
+"""Seconds between progress lines when the progress goes to a log rather than a terminal."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -411,8 +432,12 @@ def _fitted_frames(stream: Stream, settings: PrepareSettings, pool: ThreadPoolEx
 
 
 def run_stream(stream: Stream, root: Path, settings: PrepareSettings,
-               on_frame: Callable[[], None] | None = None, threads: int = 1) -> StreamReport:
-    """Read, fit and write one stream, fitting and writing in `threads` threads."""
+               on_frame: Callable[[], None] | None = None, threads: int = 1,
+               rewrite: bool = False) -> StreamReport:
+    """Read, fit and write one stream, fitting and writing in `threads` threads.
+
+    Examples already complete on disk are kept, unless `rewrite` (they belong to other data).
+    """
     root = Path(root)
     report = StreamReport(stream.folder)
     L = settings.seq_length
@@ -448,7 +473,7 @@ def run_stream(stream: Stream, root: Path, settings: PrepareSettings,
                 if len(window) < L:
                     continue
                 ref = ExampleRef(stream.folder + view.suffix, window[L // 2][0])
-                if example_is_complete(root, ref):
+                if not rewrite and example_is_complete(root, ref):
                     report.existing += 1
                 else:
                     writes.append(pool.submit(write_example, root, ref, [f for _, f in window], K_view))
@@ -519,16 +544,30 @@ def prepare_streams(
         skipped: inputs the source already left out, `{"input", "reason"}` each.
         counts: source-specific counts for the manifest (excluded test scenes, ...).
         extra: further source-specific manifest entries.
+    A folder that holds anything but an earlier run of this command with the same settings is
+    refused unless `settings.overwrite`; an earlier run's examples are kept (a re-run finishes
+    an interrupted one) and the temporary files of a killed one are removed. SIGTERM stops the
+    work like Ctrl-C (KeyboardInterrupt), worker processes included.
+
     Raises:
-        ValueError: no example could be made; the message gives the first skip reasons.
+        ValueError: the output folder holds other data, or no example could be made (the
+            message gives the first skip reasons; the folder is then removed if this call made it).
     """
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    reports = _run_all(list(streams), root, settings)
+    recorded = {**settings.recorded(), **(source_settings or {})}
+    rewrite = _claim_output(root, settings.overwrite, source, input_path, recorded)
+    created = not root.exists()
+    if not created:
+        remove_stale_temporaries(root)
+    write_manifest(root, {"source": source, "input": str(input_path), "settings": recorded, "complete": False})
+    with _signals_interrupt():
+        reports = _run_all(list(streams), root, settings, rewrite)
     reports.sort(key=lambda r: r.folder)
     all_skipped = list(skipped) + [s for r in reports for s in r.skipped]
     refs = [ref for r in reports for ref in r.refs]
     if not refs:
+        if created:
+            shutil.rmtree(root, ignore_errors=True)
         reasons = "; ".join(f"{s['input']}: {s['reason']}" for s in all_skipped[:5])
         detail = f" ({reasons})" if reasons else ""
         raise ValueError(
@@ -541,7 +580,8 @@ def prepare_streams(
     manifest = {
         "source": source,
         "input": str(input_path),
-        "settings": {**asdict(settings), **(source_settings or {})},
+        "settings": recorded,
+        "complete": True,
         "counts": {
             "streams": len(reports),
             "frames_decoded": sum(r.frames_decoded for r in reports),
@@ -568,33 +608,123 @@ def prepare_streams(
                          manifest["counts"]["examples_already_complete"], manifest)
 
 
-def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings) -> list[StreamReport]:
+def _claim_output(root: Path, overwrite: bool, source: str, input_path: Path, recorded: dict) -> bool:
+    """Check that `root` may receive this preparation; True when its examples must be rewritten.
+
+    Raises:
+        ValueError: `root` is non-empty and not an earlier run with these settings (not `overwrite`).
+    """
+    if not root.is_dir() or not any(root.iterdir()):
+        return False
+    try:
+        previous = read_manifest(root)
+    except ValueError:  # an unreadable manifest.json is not ours to trust
+        previous = None
+    if previous is not None and previous.get("source") != source:
+        reason = f"holds a {previous.get('source')!r} dataset, not {source!r}"
+    elif previous is None or "settings" not in previous:
+        reason = "holds files but no manifest.json of `vid2depth prepare`"
+    elif Path(previous.get("input", "")).resolve() != Path(input_path).resolve():
+        reason = f"was prepared from {previous.get('input')}, not {input_path}"
+    else:
+        old = previous["settings"]
+        changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in recorded.items()
+                   if k not in RUN_ONLY_SETTINGS and old.get(k) != v]
+        if not changed:
+            return False
+        reason = f"was prepared with other settings ({', '.join(changed)}), so its examples would be mixed"
+    if not overwrite:
+        raise ValueError(f"{root}: {reason}; choose another --out or pass --overwrite")
+    return True
+
+
+@contextmanager
+def _signals_interrupt() -> Iterator[None]:
+    """Within: SIGTERM raises KeyboardInterrupt, as Ctrl-C does, so that the work stops cleanly."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"{signal.Signals(signum).name}; run the same command again to finish")
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _LogProgress:
+    """tqdm's `update`/`close` for a log: a line every `PROGRESS_INTERVAL_S` seconds and at the end."""
+
+    def __init__(self, total: int | None, desc: str, unit: str) -> None:
+        self.total, self.desc, self.unit = total, desc, unit
+        self.count = 0
+        self.started = self.printed = time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        self.count += n
+        if time.monotonic() - self.printed >= PROGRESS_INTERVAL_S:
+            self._print()
+
+    def _print(self) -> None:
+        self.printed = time.monotonic()
+        of = f"/{self.total}" if self.total else ""
+        print(f"{self.desc}: {self.count}{of} {self.unit}s, {self.printed - self.started:.0f} s",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if time.monotonic() - self.started >= PROGRESS_INTERVAL_S:  # a short job needs no line
+            self._print()
+
+    def __enter__(self) -> _LogProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _progress(total: int | None, desc: str, unit: str, leave: bool = True) -> tqdm | _LogProgress:
+    """A bar on a terminal, progress lines in a log."""
+    if sys.stderr.isatty():
+        return tqdm(total=total, desc=desc, unit=unit, leave=leave)
+    return _LogProgress(total, desc, unit)
+
+
+def _ignore_sigint() -> None:
+    # Ctrl-C reaches the whole process group; the parent alone handles it and stops the pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_stream_job(job: tuple) -> StreamReport:
+    return run_stream(*job)
+
+
+def _run_all(streams: list[Stream], root: Path, settings: PrepareSettings, rewrite: bool = False) -> list[StreamReport]:
     if settings.workers == 1 or len(streams) <= 1:
         # One stream cannot be split across processes (a frame's fate depends on the last kept
         # one), so it runs here with threads for the resizing and writing, and a per-frame bar.
         reports = []
         for stream in streams:
-            with tqdm(total=stream.frames.estimated_frames, desc=f"prepare {stream.folder}",
-                      unit="frame", disable=None, leave=False) as bar:
+            with _progress(stream.frames.estimated_frames, f"prepare {stream.folder}", "frame", leave=False) as bar:
                 # Twice the cores: the writers spend much of their time waiting in fsync.
-                reports.append(run_stream(stream, root, settings, on_frame=bar.update, threads=2 * settings.workers))
+                reports.append(run_stream(stream, root, settings, bar.update, 2 * settings.workers, rewrite))
         return reports
     # "spawn": the parent may hold torch's thread pools, which do not survive a fork.
     context = multiprocessing.get_context("spawn")
     workers = min(settings.workers, len(streams))
     reports = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    # Leaving the pool's `with` on any exception (an error, Ctrl-C, SIGTERM) terminates the
+    # workers, so none outlives this process; what a killed worker was writing stays a
+    # temporary file that the next run removes.
+    with context.Pool(workers, initializer=_ignore_sigint) as pool:
         # Two threads a process, so one can resize while the other waits in fsync.
-        futures = [pool.submit(run_stream, stream, root, settings, None, 2) for stream in streams]
-        try:
-            with tqdm(total=len(futures), desc="prepare", unit="stream", disable=None) as bar:
-                for future in as_completed(futures):
-                    reports.append(future.result())
-                    bar.update()
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+        jobs = [(stream, root, settings, None, 2, rewrite) for stream in streams]
+        with _progress(len(jobs), "prepare", "stream") as bar:
+            for report in pool.imap_unordered(_run_stream_job, jobs):
+                reports.append(report)
+                bar.update()
     return reports
 
 
