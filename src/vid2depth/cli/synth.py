@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from vid2depth.cli import warn_frame_size
 from vid2depth.data.synthetic import MOTION_KINDS, SCENE_KINDS, SynthSettings, generate_dataset
 
 
@@ -17,7 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "format, with ground-truth depth, KITTI-format poses and held-out test scenes. Re-running with "
         "the same settings resumes (complete scenes are skipped).",
     )
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", "--output", dest="out", type=Path, required=True, help="output folder")
     parser.add_argument("--kind", choices=SCENE_KINDS, default="street", help="scene kind (default: street)")
     parser.add_argument("--motion", choices=MOTION_KINDS, default="drive", help="camera motion (default: drive)")
     parser.add_argument("--scenes", type=int, default=4, help="training scenes (default: 4)")
@@ -42,8 +43,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vid2depth.fileio import check_writable
+
+    check_writable(args.out, "--out")
     settings = SynthSettings(kind=args.kind, motion=args.motion, height=args.height, width=args.width,
                              hfov_deg=args.hfov, exposure_jitter=args.exposure_jitter)
+    warn_frame_size(args.height, args.width)
     manifest = generate_dataset(
         args.out, settings, num_scenes=args.scenes, frames_per_scene=args.frames, seed=args.seed,
         num_val_scenes=args.val_scenes, num_test_scenes=args.test_scenes, write_videos=args.video,

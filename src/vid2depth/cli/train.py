@@ -1,7 +1,9 @@
 """`vid2depth train`: learn depth and ego-motion from a prepared data folder.
 
 The config is built once, in this order: defaults (or, with `--resume`, the run's own
-config.yaml), then `--config FILE.yaml`, then the convenience flags, then `--set a.b=c` items.
+config.yaml), then the frame size and count of the data's manifest.json (where neither a flag,
+`--config` nor `--set` gives them), then `--config FILE.yaml`, then the convenience flags, then
+`--set a.b=c` items. `--print-config` prints the result and exits.
 
 Exit codes: 0 when training finished, reached its step or time budget, or stopped on SIGTERM
 after writing a checkpoint (resume it with `--resume`); 2 for bad input (config, data, run
@@ -11,10 +13,13 @@ folder); 3 when training stopped after too many non-finite steps in a row.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
-from vid2depth.config import ICP_CORRESPONDENCES, ICP_METRICS, Config, load_config
+import yaml
+
+from vid2depth.config import ICP_CORRESPONDENCES, ICP_METRICS, Config, config_to_yaml, load_config
 
 EXIT_DIVERGED = 3
 
@@ -41,6 +46,8 @@ FLAG_FIELDS: dict[str, str | tuple[str, ...]] = {
     "augment": "data.augment",
     "deterministic": "train.deterministic",
 }
+# The flags whose value a prepared dataset's manifest.json fixes.
+MANIFEST_FLAGS: tuple[str, ...] = ("num_frames", "height", "width")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,34 +57,39 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train on a prepared data folder (train.txt, val.txt, examples) and write a run folder: "
         "config.yaml, checkpoints/{last,best}.pt, tensorboard/, metrics.jsonl, train_log.jsonl.",
     )
-    parser.add_argument("--data", type=Path, help="prepared data folder (required unless --resume)")
-    parser.add_argument("--out", type=Path, required=True, help="run folder to write (or to resume)")
-    parser.add_argument("--config", type=Path, help="YAML file with config groups data/model/loss/train")
+    parser.add_argument("--data", type=Path,
+                        help="prepared data folder (default: none; required unless --resume)")
+    parser.add_argument("--out", "--output", dest="out", type=Path,
+                        help="run folder to write (or to resume); required unless --print-config")
+    parser.add_argument("--config", type=Path,
+                        help="YAML file with config groups data/model/loss/train (default: none)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the resolved config as YAML and exit without training")
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="GROUP.FIELD=VALUE",
-        help="override one config field, e.g. --set train.lr=1e-4 (repeatable)",
+        help="override one config field, e.g. --set train.lr=1e-4 (repeatable; default: none)",
     )
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--batch-size", type=int)
-    parser.add_argument("--lr", type=float)
-    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--epochs", type=int, help="passes over the training split")
+    parser.add_argument("--batch-size", type=int, help="examples per step (over all processes)")
+    parser.add_argument("--lr", type=float, help="Adam learning rate")
+    parser.add_argument("--max-steps", type=int, help="stop after this many steps")
     parser.add_argument("--time-budget-s", type=float, help="stop (validate, checkpoint) after this many seconds")
     parser.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N"')
-    parser.add_argument("--seed", type=int)
+    parser.add_argument("--seed", type=int, help="seed of the weights, data order and augmentations")
     parser.add_argument("--num-frames", type=int, help="frames per example (data and model)")
     parser.add_argument("--height", type=int, help="frame height of the prepared data")
     parser.add_argument("--width", type=int, help="frame width of the prepared data")
     parser.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     parser.add_argument("--width-mult", type=float, help="channel-width multiplier of both networks")
     parser.add_argument("--icp-weight", type=float, help="weight of the 3D loss (0 turns it off)")
-    parser.add_argument("--icp-metric", choices=ICP_METRICS)
-    parser.add_argument("--icp-correspondence", choices=ICP_CORRESPONDENCES)
-    parser.add_argument("--icp-iterations", type=int)
+    parser.add_argument("--icp-metric", choices=ICP_METRICS, help="residual of the 3D loss")
+    parser.add_argument("--icp-correspondence", choices=ICP_CORRESPONDENCES, help="how the 3D loss pairs points")
+    parser.add_argument("--icp-iterations", type=int, help="ICP iterations per 3D-loss evaluation")
     parser.add_argument("--use-ssim", action=argparse.BooleanOptionalAction, default=None, help="the SSIM term")
     parser.add_argument(
         "--use-principled-masks", action=argparse.BooleanOptionalAction, default=None, help="the validity masks"
@@ -89,7 +101,77 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="deterministic kernels (a resumed run then matches an uninterrupted one bit for bit)",
     )
+    _show_config_defaults(parser)
     parser.set_defaults(func=run)
+
+
+def _show_config_defaults(parser: argparse.ArgumentParser) -> None:
+    """Append to each convenience flag's help the config field it sets and that field's default."""
+    defaults = Config().to_dict()
+    for action in parser._actions:
+        if action.dest not in FLAG_FIELDS:
+            continue
+        field = _fields(action.dest)[0]
+        group, name = field.split(".")
+        where = "the data's manifest.json, else " if action.dest in MANIFEST_FLAGS else ""
+        action.help = f"{action.help} (default: {where}{field} = {defaults[group][name]})"
+
+
+def _fields(flag: str) -> tuple[str, ...]:
+    names = FLAG_FIELDS[flag]
+    return (names,) if isinstance(names, str) else names
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _given_fields(args: argparse.Namespace) -> set[str]:
+    """Dotted config fields the user set: by a flag, by `--set`, or in the `--config` file."""
+    given = {item.partition("=")[0].strip() for item in args.overrides}
+    for flag in FLAG_FIELDS:
+        if getattr(args, flag) is not None:
+            given.update(_fields(flag))
+    if args.config is not None and Path(args.config).is_file():
+        try:
+            tree = yaml.safe_load(Path(args.config).read_text())
+        except yaml.YAMLError:
+            tree = None  # load_config reports it, naming the file
+        if isinstance(tree, dict):
+            given.update(f"{g}.{f}" for g, fields in tree.items() if isinstance(fields, dict) for f in fields)
+    return given
+
+
+def _manifest_shape(root: Path) -> dict[str, int] | None:
+    """`{"num_frames", "height", "width"}` from a dataset's manifest.json (`prepare`'s or `synth`'s),
+    or None for data without one (prepared by the original release's tools)."""
+    from vid2depth.data.format import read_manifest
+
+    try:
+        manifest = read_manifest(root)
+    except ValueError:
+        return None
+    if not isinstance(manifest, dict):
+        return None
+    if isinstance(manifest.get("synthetic"), dict):
+        settings, frames = manifest["synthetic"], manifest.get("frames_per_example")
+    elif isinstance(manifest.get("settings"), dict):
+        settings, frames = manifest["settings"], manifest["settings"].get("seq_length")
+    else:
+        return None
+    shape = {"num_frames": frames, "height": settings.get("height"), "width": settings.get("width")}
+    return shape if all(isinstance(v, int) for v in shape.values()) else None
+
+
+def _with_flag_names(error: ValueError, args: argparse.Namespace) -> ValueError:
+    """The error with each config field the user set by a flag named by that flag too."""
+    text = str(error)
+    for flag in FLAG_FIELDS:
+        if getattr(args, flag) is None:
+            continue
+        for name in _fields(flag):
+            text = re.sub(rf"(?<![\w.]){re.escape(name)}(?![\w])", f"{_flag(flag)} ({name})", text)
+    return ValueError(text)
 
 
 def build_config(args: argparse.Namespace) -> Config:
@@ -101,13 +183,32 @@ def build_config(args: argparse.Namespace) -> Config:
             raise FileNotFoundError(f"{saved}: nothing to resume (no config.yaml in the run folder)")
         base = load_config(saved)
     overrides = [] if args.data is None else [f"data.root={args.data.resolve()}"]
-    for flag, names in FLAG_FIELDS.items():
+    shape = None if args.data is None or args.resume else _manifest_shape(args.data)
+    if shape is not None:
+        given = _given_fields(args)
+        for flag in MANIFEST_FLAGS:
+            names = _fields(flag)
+            if not given.intersection(names):
+                overrides += [f"{name}={shape[flag]}" for name in names]
+    for flag in FLAG_FIELDS:
         value = getattr(args, flag)
         if value is not None:
-            overrides += [f"{name}={value}" for name in ((names,) if isinstance(names, str) else names)]
-    config = load_config(args.config, [*overrides, *args.overrides], base=base)
+            overrides += [f"{name}={value}" for name in _fields(flag)]
+    try:
+        config = load_config(args.config, [*overrides, *args.overrides], base=base)
+    except ValueError as error:
+        raise _with_flag_names(error, args) from None
     if not config.data.root:
         raise ValueError("no data folder: pass --data DIR")
+    if shape is not None:
+        have = {"num_frames": config.data.num_frames, "height": config.data.height, "width": config.data.width}
+        wrong = [f"{_flag(k)} {have[k]}" for k in MANIFEST_FLAGS if have[k] != shape[k]]
+        if wrong:
+            raise ValueError(
+                f"{', '.join(wrong)} does not match the data: {args.data / 'manifest.json'} says "
+                f"{shape['height']}x{shape['width']} frames, {shape['num_frames']} per example "
+                f"(leave these out to use the data's)"
+            )
     return config
 
 
@@ -117,7 +218,17 @@ def run(args: argparse.Namespace) -> int:
     from vid2depth.training.distributed import env_dist_info
     from vid2depth.training.trainer import TrainingDiverged, train
 
+    from vid2depth.fileio import check_writable
+
+    if args.out is None and not args.print_config:
+        raise ValueError("--out RUN_FOLDER is required (unless --print-config)")
+    if args.resume and args.out is None:
+        raise ValueError("--resume needs --out RUN_FOLDER")
     config = build_config(args)
+    if args.print_config:
+        print(config_to_yaml(config), end="")
+        return 0
+    check_writable(args.out, "--out")
     try:
         result = train(config, args.out, resume=args.resume)
     except TrainingDiverged as error:

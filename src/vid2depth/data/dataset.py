@@ -87,6 +87,20 @@ class ExampleDataset(Dataset):
                 f"{self.root / (self.split + '.txt')}: {len(missing)} listed file(s) are missing: {named}{more}"
             )
 
+    def check_every_example(self) -> None:
+        """Read every example once, so that a corrupt file stops the run before it starts.
+
+        Raises:
+            FormatError: naming the first unreadable or malformed file.
+        """
+        for ref in self.refs:
+            self._read(ref)
+
+    def median_intrinsics(self, max_examples: int = 256) -> np.ndarray:
+        """`(3, 3)` element-wise median of the intrinsics of up to `max_examples` evenly spaced examples."""
+        picks = np.unique(np.linspace(0, len(self.refs) - 1, min(max_examples, len(self.refs))).round().astype(int))
+        return np.median(np.stack([read_intrinsics(self.refs[i].cam_path(self.root)) for i in picks]), axis=0)
+
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose augmentations `__getitem__` draws."""
         self.epoch = epoch

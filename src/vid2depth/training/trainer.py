@@ -31,6 +31,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import threading
 import time
@@ -450,6 +451,10 @@ class _Run:
             config.data, config.data.train_split, augment=config.data.augment, seed=train_cfg.seed, load_depth=False
         )
         self.val_set = ExampleDataset(config.data, config.data.val_split, augment=False, seed=train_cfg.seed)
+        # Now rather than at the end of the first epoch, with nothing saved yet.
+        self.val_set.check_every_example()
+        # The camera of the training data, for users of the checkpoint that know no other (infer).
+        self.train_intrinsics = self.train_set.median_intrinsics()
         if len(self.train_set) < train_cfg.batch_size:
             raise ValueError(
                 f"{config.data.root}: the {config.data.train_split} split has {len(self.train_set)} examples, "
@@ -486,6 +491,7 @@ class _Run:
             self.optimizer.load_state_dict(state["optimizer"])
             self.progress = _Progress(state["step"], state["best_value"], state["nonfinite_streak"])
             _set_rng_state(state["rng"])
+        self.first_step = self.progress.step
         # The networks as the training step calls them: under torchrun wrapped in DDP, which
         # averages gradients over the ranks; state, validation and export use the plain modules.
         self.step_depth_net, self.step_pose_net = self.depth_net, self.pose_net
@@ -523,6 +529,7 @@ class _Run:
             "best_metric": self.best_metric,
             "nonfinite_streak": self.progress.nonfinite_streak,
             "rng": _rng_state(),
+            "train_intrinsics": self.train_intrinsics.tolist(),
         }
 
     def save(self, best: bool = False) -> None:
@@ -561,18 +568,25 @@ class _Run:
             tqdm.write(f"step {step}: non-finite {outcome.skipped}, step skipped; examples: {', '.join(names)}")
             return None
         scalars = None
-        if step % self.config.train.log_every == 0:
-            scalars = outcome.scalars()
-            record = {"step": step, **scalars}
-            if examples_per_s is not None:
-                record["examples_per_s"] = examples_per_s
-                self.writer.add_scalar("train/examples_per_s", examples_per_s, step)
-            _append_jsonl(self.paths.train_log, record)
-            for name, value in scalars.items():
-                self.writer.add_scalar(f"train/{name}", value, step)
+        # The first step of each call too, so that a run shorter than log_every has a log.
+        if step % self.config.train.log_every == 0 or step == self.first_step + 1:
+            scalars = self.log_losses(outcome, examples_per_s)
         every = self.config.train.image_log_every
         if every and step % every == 0:
             _log_images(self.writer, outcome, step)
+        return scalars
+
+    def log_losses(self, outcome: StepOutcome, examples_per_s: float | None = None) -> dict[str, float]:
+        """One line of train_log.jsonl and the TensorBoard scalars for the current step; the scalars."""
+        step = self.progress.step
+        scalars = outcome.scalars()
+        record = {"step": step, **scalars}
+        if examples_per_s is not None:
+            record["examples_per_s"] = examples_per_s
+            self.writer.add_scalar("train/examples_per_s", examples_per_s, step)
+        _append_jsonl(self.paths.train_log, record)
+        for name, value in scalars.items():
+            self.writer.add_scalar(f"train/{name}", value, step)
         return scalars
 
 
@@ -606,15 +620,23 @@ def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainRes
         if config.train.sync_batch_norm and device.type != "cuda":
             raise ValueError("train.sync_batch_norm needs CUDA devices (PyTorch's SyncBatchNorm has no CPU kernel)")
     started = time.monotonic()
+    out_dir = Path(out_dir)
+    made_here = info.is_main and not out_dir.exists()
     init_distributed(device)
     try:
         with _deterministic(config.train.deterministic), _sigterm_flag() as sigterm:
-            run = _Run(config, Path(out_dir), resume, info, device)
+            run = _Run(config, out_dir, resume, info, device)
             try:
                 return _loop(run, sigterm, started)
             finally:
                 if run.writer is not None:
                     run.writer.close()
+    except (ValueError, OSError):
+        # Bad data found after the run folder was made, before any checkpoint: the folder
+        # holds nothing to resume from, so it goes, and the same command can run again.
+        if made_here and not RunPaths(out_dir).last.exists():
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
     finally:
         cleanup(info)
 
@@ -651,8 +673,14 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
 
     # At least one step runs, whatever the time budget, so that every call leaves a checkpoint.
     stop = agreed(stop_reason(check_time=False))
-    bar = tqdm(total=run.total_steps, initial=progress.step, unit="step", disable=not run.info.is_main, dynamic_ncols=True)
+    budget = cfg.time_budget_s
+    # Under a time budget alone the step count is no forecast: the bar counts steps and shows
+    # the seconds used of the budget instead of an ETA for all the epochs' steps.
+    bar = tqdm(total=run.total_steps if budget is None or cfg.max_steps is not None else None,
+               initial=progress.step, unit="step", disable=not run.info.is_main, dynamic_ncols=True,
+               desc=None if budget is None else f"train (budget {budget:g} s)")
     window_start, window_examples = time.monotonic(), 0
+    outcome = None
     try:
         while stop is None:
             epoch, start_batch = divmod(progress.step, run.steps_per_epoch)
@@ -676,7 +704,12 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 if run.info.is_main:
                     logged = run.record_step(outcome, list(batch["name"]), examples_per_s)
                     if logged is not None:
-                        bar.set_postfix(loss=f"{logged['loss']:.4f}", ex_s=f"{examples_per_s:.1f}")
+                        postfix = {"loss": f"{logged['loss']:.4f}"}
+                        if examples_per_s is not None:  # None on a call's first step
+                            postfix["ex_s"] = f"{examples_per_s:.1f}"
+                        if budget is not None:
+                            postfix["budget"] = f"{time.monotonic() - started:.0f}/{budget:g}s"
+                        bar.set_postfix(postfix)
                 if outcome.skipped is None:
                     progress.nonfinite_streak = 0
                 else:
@@ -704,6 +737,9 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
     finally:
         bar.close()
     if run.info.is_main:
+        last_logged = progress.step % cfg.log_every == 0 or progress.step == first_step + 1
+        if outcome is not None and outcome.skipped is None and not last_logged:
+            run.log_losses(outcome)  # the last step, so that the log ends where the run did
         if stop == "sigterm":
             # Even before the first step, so that the message "checkpoint written" holds.
             run.save()
