@@ -14,7 +14,8 @@ from vid2depth.training.checkpoint import save_checkpoint
 HEIGHT, WIDTH = 32, 64
 
 
-def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0) -> Path:
+def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0, train_intrinsics=None) -> Path:
+    """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored."""
     torch.manual_seed(seed)
     config = Config.from_dict(
         {
@@ -23,9 +24,10 @@ def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0) -> Pat
         }
     )
     depth_net, pose_net = build_models(config.model)
-    return save_checkpoint(
-        path, {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
-    )
+    state = {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
+    if train_intrinsics is not None:
+        state["train_intrinsics"] = [[float(x) for x in row] for row in train_intrinsics]
+    return save_checkpoint(path, state)
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -28,12 +28,12 @@ def test_single_image(tmp_path, checkpoint):
     Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
     out = tmp_path / "out"
     assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--output", str(out),
-                 "--ply-frame", "0", "--intrinsics", "50", "50", "39.5", "23.5"]) == 0
-    depth = np.load(out / "depth" / "im.npy")
+                 "--ply-frame", "0", "--intrinsics", "50,50,39.5,23.5"]) == 0
+    depth = np.load(out / "depth" / "frame_000000.npy")
     assert depth.shape == (HEIGHT, WIDTH) and depth.dtype == np.float32 and np.all(depth > 0)
-    assert np.asarray(Image.open(out / "depth" / "im.png")).shape == (HEIGHT, WIDTH, 3)
+    assert np.asarray(Image.open(out / "depth" / "frame_000000.png")).shape == (HEIGHT, WIDTH, 3)
     assert not (out / "trajectory_kitti.txt").exists()  # one frame has no ego-motion
-    points, colors = read_ply(out / "cloud_im.ply")
+    points, colors = read_ply(out / "cloud_frame_000000.ply")
     assert points.shape == (HEIGHT * WIDTH, 3) and colors.shape == points.shape
     # z of each point is the predicted depth of its pixel
     np.testing.assert_allclose(points[:, 2], depth.reshape(-1), rtol=1e-5)
@@ -47,7 +47,7 @@ def test_image_folder_trajectory(tmp_path, checkpoint):
     out = tmp_path / "out"
     assert main(["infer", str(tmp_path / "seq"), "--checkpoint", str(checkpoint), "--output", str(out),
                  "--fps", "5"]) == 0
-    assert sorted(p.name for p in (out / "depth").glob("*.npy")) == [f"{i:04d}.npy" for i in range(6)]
+    assert sorted(p.name for p in (out / "depth").glob("*.npy")) == [f"frame_{i:06d}.npy" for i in range(6)]
     poses = read_kitti_poses(out / "trajectory_kitti.txt")
     times, tum = read_tum_trajectory(out / "trajectory_tum.txt")
     assert poses.shape == (6, 4, 4)
@@ -84,3 +84,94 @@ def test_bad_inputs(tmp_path, checkpoint, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["infer", str(tmp_path / "empty"), *args]) == 2
     assert "no images" in capsys.readouterr().err
+
+
+def _sequence(tmp_path, n=6):
+    folder = tmp_path / "seq"
+    folder.mkdir(exist_ok=True)
+    for i, frame in enumerate(moving_frames(n)):
+        Image.fromarray(frame).save(folder / f"{i:04d}.png")
+    return folder
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_earlier_outputs_are_refused_or_all_replaced(tmp_path, checkpoint, capsys):
+    out = tmp_path / "out"
+    args = ["--checkpoint", str(checkpoint), "--out", str(out)]
+    assert main(["infer", str(_sequence(tmp_path)), *args]) == 0
+    capsys.readouterr()
+    before = sorted(p.name for p in out.rglob("*"))
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    assert main(["infer", str(tmp_path / "im.png"), *args]) == 2
+    line = _one_line(capsys)
+    assert "holds an earlier run's outputs" in line and "--overwrite" in line
+    assert sorted(p.name for p in out.rglob("*")) == before
+    assert main(["infer", str(tmp_path / "im.png"), *args, "--overwrite"]) == 0
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["frame_000000.npy", "frame_000000.png"]
+    assert not (out / "trajectory_kitti.txt").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sources"] == {"frame_000000": str(tmp_path / "im.png")}
+
+
+def test_resizing_is_reported(tmp_path, checkpoint, capsys):
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o")]) == 0
+    assert f"input frames of 80x48 were resized to the network's {WIDTH}x{HEIGHT}" in capsys.readouterr().out
+
+
+def _exit_code(argv) -> int:
+    """main's exit code, also where argparse rejects a value (it exits with 2)."""
+    try:
+        return main(argv)
+    except SystemExit as stop:
+        return stop.code
+
+
+@pytest.mark.parametrize("flags", [["--intrinsics", "nan,50,39.5,23.5"], ["--intrinsics", "50,50,39.5"],
+                                   ["--hfov", "0"], ["--fps", "-1"]])
+def test_bad_camera_and_rate_fail_before_writing(tmp_path, checkpoint, flags):
+    out = tmp_path / "out"
+    assert _exit_code(["infer", str(_sequence(tmp_path)), "--checkpoint", str(checkpoint), "--out", str(out),
+                       "--ply-frame", "0", *flags]) == 2
+    assert not out.exists()
+
+
+def test_point_clouds_use_the_training_intrinsics(tmp_path, capsys):
+    K = [[40.0, 0.0, 30.0], [0.0, 36.0, 14.0], [0.0, 0.0, 1.0]]
+    with_K = write_tiny_checkpoint(tmp_path / "k.pt", train_intrinsics=K)
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    out = tmp_path / "out"
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(with_K), "--out", str(out),
+                 "--ply-frame", "0"]) == 0
+    assert "note" not in capsys.readouterr().err
+    points, _ = read_ply(out / "cloud_frame_000000.ply")
+    depth = np.load(out / "depth" / "frame_000000.npy").reshape(-1)
+    u = np.tile(np.arange(WIDTH), HEIGHT)
+    v = np.repeat(np.arange(HEIGHT), WIDTH)
+    np.testing.assert_allclose(points[:, 0], (u - 30.0) * depth / 40.0, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(points[:, 1], (v - 14.0) * depth / 36.0, rtol=1e-4, atol=1e-5)
+    # An older checkpoint without them: today's field of view, said in one line.
+    old = write_tiny_checkpoint(tmp_path / "old.pt")
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(old), "--out", str(tmp_path / "o2"),
+                 "--ply-frame", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "stores no training intrinsics" in err and "50.9 degree" in err
+
+
+def test_truncated_checkpoint_and_unwritable_output_are_one_line(tmp_path, checkpoint, capsys):
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(checkpoint.read_bytes()[:1000])
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(cut), "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys)
+    assert f"{cut}: not a readable checkpoint: truncated or not a checkpoint" in line
+    assert "PytorchStreamReader" not in line and "zip" not in line
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(blocker / "o")]) == 2
+    assert f"{blocker / 'o'}: --out cannot be made" in _one_line(capsys)

@@ -96,7 +96,7 @@ class TestLoadFrames:
     def test_video_and_errors(self, tmp_path):
         write_video(tmp_path / "v.mp4", constant_frames(3, 16, 16), fps=5)
         frames, names, fps = load_frames(tmp_path / "v.mp4")
-        assert len(frames) == 3 and names[0] == "frame_000000" and fps == pytest.approx(5)
+        assert len(frames) == 3 and names[0] == f"{tmp_path / 'v.mp4'}#0" and fps == pytest.approx(5)
         (tmp_path / "bad.mp4").write_bytes(b"not a video")
         with pytest.raises(ValueError, match="bad.mp4"):
             load_frames(tmp_path / "bad.mp4")

@@ -116,3 +116,16 @@ def test_short_runs_are_logged_and_the_budget_is_shown(synth_root, tmp_path, cap
     assert "budget 0.5 s" in err and "budget=" in err
     # No forecast of all the epochs' steps: the bar has no total.
     assert "/1000" not in err and "ETA" not in err
+
+
+def test_checkpoint_stores_the_training_intrinsics(synth_root, tmp_path):
+    import numpy as np
+
+    from vid2depth.data.format import read_intrinsics
+    from vid2depth.training.checkpoint import load_checkpoint
+
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(synth_root), "--out", str(run), *SMALL, "--max-steps", "1"]) == 0
+    stored = np.array(load_checkpoint(run / "checkpoints" / "last.pt")["train_intrinsics"])
+    ref = read_split(synth_root, "train")[0]
+    np.testing.assert_allclose(stored, read_intrinsics(ref.cam_path(synth_root)))

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
+from vid2depth.cli import intrinsics_arg
+from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, infer_to_files
 
 
@@ -14,31 +17,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Run a trained checkpoint on an image, a folder of images (sorted by name, one sequence) "
             "or a video. Depth is up to scale. Sequences of at least the model's frame count also get "
-            "the chained ego-motion trajectory in KITTI and TUM formats (evo reads both) and a plot."
+            "the chained ego-motion trajectory in KITTI and TUM formats (evo reads both) and a plot. "
+            "Frames are named frame_000000, frame_000001, ... for every kind of input; summary.json "
+            "maps each name to its source."
         ),
     )
-    parser.add_argument("input", help="an image, a folder of images, or a video (.mp4, .avi, .mov, .mkv, .webm)")
+    parser.add_argument("input", help=f"an image ({', '.join(IMAGE_SUFFIXES)}), a folder of images, "
+                                      f"or a video ({', '.join(VIDEO_SUFFIXES)})")
     parser.add_argument("--checkpoint", required=True, help="checkpoint written by `vid2depth train`")
-    parser.add_argument("--output", required=True, help="output folder (created)")
+    parser.add_argument("--out", "--output", dest="out", required=True, help="output folder (created)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the outputs of an earlier run in --out (default: refuse to mix them)")
     parser.add_argument("--ply-frame", type=int, action="append", default=[], metavar="INDEX",
-                        help="write a coloured point cloud (PLY) of this frame index; repeatable")
-    parser.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
-                        help="camera intrinsics of the input frames in pixels (point clouds only)")
-    parser.add_argument("--hfov", type=float, default=DEFAULT_HFOV_DEG,
-                        help="horizontal field of view in degrees when --intrinsics is not given "
-                             f"(default {DEFAULT_HFOV_DEG}, the paper's phone camera)")
-    parser.add_argument("--fps", type=float, help="frame rate of an image folder, for TUM timestamps")
-    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
+                        help="write a coloured point cloud (PLY) of this frame index; repeatable (default: none)")
+    parser.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
+                        help="camera intrinsics of the input frames in pixels, for point clouds (default: the "
+                             "checkpoint's training intrinsics)")
+    parser.add_argument("--hfov", type=float, default=None,
+                        help="horizontal field of view in degrees, for point clouds when --intrinsics is not given "
+                             f"(default: the checkpoint's training intrinsics, else {DEFAULT_HFOV_DEG}, the "
+                             "paper's phone camera)")
+    parser.add_argument("--fps", type=float,
+                        help="frame rate of an image folder, for TUM timestamps (default: the frame index)")
+    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE,
+                        help=f"frames per network call (default {DEFAULT_BATCH_SIZE})")
     parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from vid2depth.training.checkpoint import load_models
+    from vid2depth.fileio import check_writable
+    from vid2depth.training.checkpoint import load_checkpoint, models_from_state
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    depth_net, pose_net, config = load_models(args.checkpoint, args.device)
+    check_writable(args.out, "--out")
+    state = load_checkpoint(args.checkpoint)
+    depth_net, pose_net, config = models_from_state(state, args.checkpoint, args.device)
+    train_intrinsics = state.get("train_intrinsics")
+    if args.ply_frame and args.intrinsics is None and args.hfov is None and train_intrinsics is None:
+        print(f"vid2depth infer: note: {args.checkpoint} stores no training intrinsics (an older checkpoint); "
+              f"point clouds assume a {DEFAULT_HFOV_DEG} degree field of view (give --intrinsics or --hfov)",
+              file=sys.stderr)
     summary = infer_to_files(
         depth_net,
         pose_net,
@@ -46,15 +66,20 @@ def run(args: argparse.Namespace) -> int:
         config.data.height,
         config.data.width,
         args.input,
-        args.output,
+        args.out,
         device=args.device,
         batch_size=args.batch_size,
         ply_frames=args.ply_frame,
         intrinsics=args.intrinsics,
         hfov_deg=args.hfov,
         fps=args.fps,
+        train_intrinsics=train_intrinsics,
+        overwrite=args.overwrite,
     )
-    print(f"{summary['frames']} frame(s) -> {args.output}")
+    (in_h, in_w), (h, w) = summary["input_size"], summary["model_size"]
+    if (in_h, in_w) != (h, w):
+        print(f"input frames of {in_w}x{in_h} were resized to the network's {w}x{h}; outputs are at {w}x{h}")
+    print(f"{summary['frames']} frame(s) -> {args.out}")
     for kind, paths in summary["outputs"].items():
         print(f"  {kind}: {paths if isinstance(paths, str) else ', '.join(paths)}")
     return 0

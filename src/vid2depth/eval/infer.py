@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,17 +23,20 @@ from tqdm import tqdm
 
 from vid2depth.data.format import write_kitti_poses
 from vid2depth.data.prepare import View, fit_frame
+from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 from vid2depth.eval.pose import chain_trajectory, pose_vectors_to_matrices, snippet_starts, write_tum_trajectory
 from vid2depth.eval.visualize import colorize_depth, disparity_vmax, plot_trajectory, write_ply, write_video
 from vid2depth.geometry.camera import backproject, intrinsics_from_hfov, invert_intrinsics, make_intrinsics, scale_intrinsics
 from vid2depth.models import disp_to_depth
 
-IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp")
-VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_HFOV_DEG = 50.9
-"""Horizontal field of view assumed for point clouds when no intrinsics are given: the phone
-camera of the paper's bike videos (principal point at the image centre)."""
+"""Horizontal field of view assumed for point clouds when neither the user nor the checkpoint
+gives intrinsics: the phone camera of the paper's bike videos (principal point at the centre)."""
+OUTPUT_PATTERNS: tuple[str, ...] = (
+    "depth", "depth.mp4", "trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png", "cloud_*.ply", "summary.json",
+)
+"""Everything `infer_to_files` may write into its output folder."""
 
 
 def model_device(model: nn.Module, device: str | torch.device | None = None) -> torch.device:
@@ -80,8 +85,8 @@ def load_frames(path: str | Path) -> tuple[list[np.ndarray], list[str], float | 
     """Frames from an image file, a folder of images (sorted by name) or a video file.
 
     Returns:
-        (frames, names, fps) where names are file stems (``frame_000123`` for video) and fps is
-        None unless the input is a video.
+        (frames, sources, fps): `sources` names where each frame came from (the image file, or
+        ``VIDEO#INDEX``); fps is None unless the input is a video.
     """
     path = Path(path)
     if path.is_dir():
@@ -92,15 +97,15 @@ def load_frames(path: str | Path) -> tuple[list[np.ndarray], list[str], float | 
         shapes = {f.shape for f in frames}
         if len(shapes) != 1:
             raise ValueError(f"{path}: the images differ in size: {sorted(shapes)}")
-        return frames, [p.stem for p in files], None
+        return frames, [str(p) for p in files], None
     if not path.exists():
         raise FileNotFoundError(f"input {path} does not exist")
     suffix = path.suffix.lower()
     if suffix in VIDEO_SUFFIXES:
         frames, fps = read_video(path)
-        return frames, [f"frame_{i:06d}" for i in range(len(frames))], fps
+        return frames, [f"{path}#{i}" for i in range(len(frames))], fps
     if suffix in IMAGE_SUFFIXES:
-        return [read_image(path)], [path.stem], None
+        return [read_image(path)], [str(path)], None
     raise ValueError(
         f"{path}: unknown input type {suffix!r}; give an image ({', '.join(IMAGE_SUFFIXES)}), "
         f"a folder of images or a video ({', '.join(VIDEO_SUFFIXES)})"
@@ -235,17 +240,27 @@ def point_cloud(depth: np.ndarray, image: np.ndarray, K: torch.Tensor) -> tuple[
     return points.reshape(-1, 3).numpy(), np.asarray(image, dtype=np.uint8).reshape(-1, 3)
 
 
+def frame_name(index: int) -> str:
+    """The output name of frame `index` of any input (an image, a folder or a video)."""
+    return f"frame_{index:06d}"
+
+
 def frame_intrinsics(
     input_height: int,
     input_width: int,
     height: int,
     width: int,
     intrinsics: Sequence[float] | None = None,
-    hfov_deg: float = DEFAULT_HFOV_DEG,
+    hfov_deg: float | None = None,
+    train_intrinsics: np.ndarray | None = None,
 ) -> torch.Tensor:
-    """`(3, 3)` intrinsics at the model size, from ``(fx, fy, cx, cy)`` of the input image or a field of view."""
+    """`(3, 3)` intrinsics at the model size, from the first given of: ``(fx, fy, cx, cy)`` of the
+    input image, a field of view, the training data's `(3, 3)` intrinsics at the model size, and
+    `DEFAULT_HFOV_DEG`."""
     if intrinsics is None:
-        return intrinsics_from_hfov(width, height, hfov_deg)
+        if hfov_deg is None and train_intrinsics is not None:
+            return torch.as_tensor(np.asarray(train_intrinsics, dtype=np.float32))
+        return intrinsics_from_hfov(width, height, DEFAULT_HFOV_DEG if hfov_deg is None else hfov_deg)
     if len(intrinsics) != 4:
         raise ValueError(f"intrinsics must be fx, fy, cx, cy (4 numbers), got {len(intrinsics)}")
     K = make_intrinsics(*[float(x) for x in intrinsics])
@@ -264,9 +279,11 @@ def infer_to_files(
     batch_size: int = DEFAULT_BATCH_SIZE,
     ply_frames: Sequence[int] = (),
     intrinsics: Sequence[float] | None = None,
-    hfov_deg: float = DEFAULT_HFOV_DEG,
+    hfov_deg: float | None = None,
     fps: float | None = None,
     progress: bool = True,
+    train_intrinsics: np.ndarray | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Depth (and, for sequences, ego-motion) for an image, a folder of images or a video.
 
@@ -278,18 +295,39 @@ def infer_to_files(
     - for `num_frames` frames or more: ``trajectory_kitti.txt`` (KITTI odometry format),
       ``trajectory_tum.txt`` (TUM format; timestamps from the video's frame rate, else `fps`,
       else the frame index) and ``trajectory.png`` (top view); camera-to-first-camera poses;
-    - ``cloud_NAME.ply`` for each frame index in `ply_frames`.
+    - ``cloud_NAME.ply`` for each frame index in `ply_frames`, with `intrinsics`, else
+      `hfov_deg`, else `train_intrinsics` (the checkpoint's), else `DEFAULT_HFOV_DEG`.
+
+    NAME is `frame_name(index)` for every kind of input; ``summary.json`` maps each to its source.
+    A folder that holds an earlier run's outputs is refused, or with `overwrite` emptied of
+    them first, so that outputs of two runs never mix.
 
     Returns:
         a summary dict (also written as ``summary.json``).
     """
-    frames, names, video_fps = load_frames(input_path)
+    if hfov_deg is not None and not 0 < hfov_deg < 180:
+        raise ValueError(f"--hfov must be in (0, 180) degrees, got {hfov_deg}")
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"--fps must be a positive frame rate, got {fps}")
+    if intrinsics is not None:
+        if len(intrinsics) != 4 or not all(math.isfinite(x) for x in intrinsics) or min(intrinsics[:2]) <= 0:
+            raise ValueError(f"--intrinsics must be 4 finite numbers FX,FY,CX,CY with FX, FY > 0, got {intrinsics}")
     output_dir = Path(output_dir)
-    depth_dir = output_dir / "depth"
-    depth_dir.mkdir(parents=True, exist_ok=True)
+    earlier = earlier_outputs(output_dir)
+    if earlier and not overwrite:
+        raise ValueError(
+            f"{output_dir}: holds an earlier run's outputs ({', '.join(p.name for p in earlier[:3])}"
+            f"{', ...' if len(earlier) > 3 else ''}); pass --overwrite to replace them or choose another --out"
+        )
+    frames, sources, video_fps = load_frames(input_path)
+    names = [frame_name(i) for i in range(len(frames))]
     for index in ply_frames:
         if not 0 <= index < len(frames):
             raise ValueError(f"point-cloud frame {index} is out of range: the input has {len(frames)} frames")
+    for path in earlier:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    depth_dir = output_dir / "depth"
+    depth_dir.mkdir(parents=True, exist_ok=True)
     depths = predict_depth(depth_net, frames, height, width, device, batch_size, progress)
     # One colour scale for the whole input, so that frames of a sequence compare.
     vmax = disparity_vmax(depths)
@@ -299,7 +337,8 @@ def infer_to_files(
         color = colorize_depth(depth, vmax=vmax)
         Image.fromarray(color).save(depth_dir / f"{name}.png")
         colored.append(color)
-    summary: dict = {"input": str(input_path), "frames": len(frames), "model_size": [height, width], "outputs": {}}
+    summary: dict = {"input": str(input_path), "frames": len(frames), "input_size": list(frames[0].shape[:2]),
+                     "model_size": [height, width], "sources": dict(zip(names, sources)), "outputs": {}}
     summary["outputs"]["depth"] = str(depth_dir)
     small = resize_frames(frames, height, width) if (video_fps is not None or ply_frames) else None
     if video_fps is not None:
@@ -318,7 +357,7 @@ def infer_to_files(
         ]
     if ply_frames:
         input_height, input_width = frames[0].shape[:2]
-        K = frame_intrinsics(input_height, input_width, height, width, intrinsics, hfov_deg)
+        K = frame_intrinsics(input_height, input_width, height, width, intrinsics, hfov_deg, train_intrinsics)
         summary["outputs"]["point_clouds"] = []
         for index in ply_frames:
             points, colors = point_cloud(depths[index], small[index], K)
@@ -327,3 +366,10 @@ def infer_to_files(
             summary["outputs"]["point_clouds"].append(str(path))
     (output_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def earlier_outputs(output_dir: Path) -> list[Path]:
+    """The files and folders of `OUTPUT_PATTERNS` already in `output_dir`."""
+    if not Path(output_dir).is_dir():
+        return []
+    return sorted(p for pattern in OUTPUT_PATTERNS for p in Path(output_dir).glob(pattern))

@@ -88,8 +88,12 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device | None = 
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # zip, pickle and unpickler-allowlist errors all mean: refuse
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"{path}: not a readable checkpoint (truncated, corrupt or unsafe): {reason}") from None
+        # PyTorch's own words (zip readers, unpickler allowlists) mean nothing to a user.
+        if "weights only" in str(error).lower() or "weights_only" in str(error):
+            reason = "it holds Python objects besides tensors and plain types, which are not loaded for safety"
+        else:
+            reason = "truncated or not a checkpoint"
+        raise ValueError(f"{path}: not a readable checkpoint: {reason}") from None
     if not isinstance(state, dict) or DIGEST_KEY not in state or any(k not in state for k in REQUIRED_KEYS):
         raise ValueError(f"{path}: not a vid2depth checkpoint (missing entries)")
     if state["format_version"] != FORMAT_VERSION:
@@ -111,9 +115,15 @@ def load_models(
     Returns:
         `(depth_net, pose_net, config)`.
     """
+    return models_from_state(load_checkpoint(path, map_location="cpu"), path, device)
+
+
+def models_from_state(
+    state: Mapping[str, Any], path: str | Path, device: str | torch.device | None = None
+) -> tuple[nn.Module, nn.Module, Config]:
+    """`load_models` for a state already read by `load_checkpoint` from `path` (named in errors)."""
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    state = load_checkpoint(path, map_location="cpu")
     try:
         config = Config.from_dict(state["config"])
     except ValueError as error:
