@@ -144,3 +144,21 @@ def test_pose_five_frame_model(tmp_path, capsys):
                  "--sequences", "09", "--seq-length", "5", "--json", str(tmp_path / "ate.json")]) == 0
     results = json.loads((tmp_path / "ate.json").read_text())
     assert (results["09"]["num_snippets"], results["09"]["seq_length"]) == (3, 5)
+
+
+def test_json_folder_is_created_and_an_unwritable_one_fails_first(tmp_path, checkpoint, capsys):
+    write_odometry(tmp_path, "09", 6)
+    write_odometry(tmp_path, "10", 5)
+    base = ["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(tmp_path)]
+    # The prepare syntax for sequence lists, and --num-frames as in prepare and train.
+    out = tmp_path / "new" / "deeper" / "ate.json"
+    assert main([*base, "--sequences", "09-10", "--num-frames", "3", "--json", str(out)]) == 0
+    assert set(json.loads(out.read_text())) >= {"09", "10"}
+    capsys.readouterr()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main([*base, "--sequences", "09", "--json", str(blocker / "ate.json")]) == 2
+    err = capsys.readouterr()
+    assert err.out == ""  # failed before evaluating: no table printed
+    lines = err.err.strip().splitlines()
+    assert len(lines) == 1 and f"{blocker / 'ate.json'}: --json cannot be made" in lines[0]

@@ -175,3 +175,12 @@ def test_truncated_checkpoint_and_unwritable_output_are_one_line(tmp_path, check
     blocker.write_text("")
     assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(blocker / "o")]) == 2
     assert f"{blocker / 'o'}: --out cannot be made" in _one_line(capsys)
+
+
+def test_every_video_type_that_prepare_reads_is_inferred(tmp_path, checkpoint, capsys):
+    """One list of video suffixes serves prepare and infer: .m4v was prepare's only."""
+    write_video(tmp_path / "clip.m4v", moving_frames(3), fps=10)
+    out = tmp_path / "out"
+    assert main(["infer", str(tmp_path / "clip.m4v"), "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
+    assert sorted(p.name for p in (out / "depth").glob("*.npy")) == [f"frame_{i:06d}.npy" for i in range(3)]
+    assert (out / "depth.mp4").is_file()

@@ -7,15 +7,20 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
+    from vid2depth.demo.pipeline import DemoSettings
+
+    defaults = DemoSettings()
     parser = subparsers.add_parser(
         "demo",
         help="train and evaluate on the embedded synthetic world, write an HTML report",
         description="Render a synthetic street dataset, train depth and ego-motion with every loss for a "
         "wall-clock budget, evaluate against the exact ground truth of held-out scenes, and write a report.",
     )
-    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default: demo_out)")
+    parser.add_argument("--out", "--output", dest="out", type=Path, default=Path("demo_out"),
+                        help="output folder (default: demo_out)")
     parser.add_argument("--budget", type=float, default=None, metavar="SECONDS",
-                        help="training seconds per model (default: 390, about 10 minutes in all on 2 CPU cores)")
+                        help=f"training seconds per model (default: {defaults.train_budget_s:.0f}, about "
+                             f"{defaults.expected_minutes():.0f} minutes in all on 2 CPU cores)")
     parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
     parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
     parser.add_argument("--width-mult", type=float, default=None,
@@ -23,9 +28,9 @@ def register(subparsers) -> None:
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-3)")
     parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 10)")
     parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    parser.add_argument("--workers", type=int, default=2, help="processes rendering scenes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the world, the weights and the data order (default: 0)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
+    parser.add_argument("--workers", type=int, default=2, help="processes rendering scenes (default: 2)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--ablation", action="store_true",
                       help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
@@ -36,7 +41,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vid2depth.demo.pipeline import DemoSettings, run_demo
+    from vid2depth.fileio import check_writable
 
+    check_writable(args.out, "--out")
     defaults = DemoSettings()
     settings = DemoSettings(
         out=args.out,

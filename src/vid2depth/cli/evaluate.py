@@ -9,6 +9,7 @@ import numpy as np
 
 from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, write_json
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE
+from vid2depth.data.kitti_odometry import parse_sequences
 from vid2depth.eval.kitti_odometry import DEFAULT_SEQUENCES
 from vid2depth.eval.pose import format_ate
 
@@ -33,15 +34,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     source = depth.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", help="run this checkpoint's depth network")
-    source.add_argument("--predictions", help="a saved .npy array (N, H, W) in test-list order")
+    source.add_argument("--checkpoint", help="run this checkpoint's depth network (this or --predictions is required)")
+    source.add_argument("--predictions", help="a saved .npy array (N, H, W) in test-list order (or --checkpoint)")
     depth.add_argument("--prediction-kind", choices=PREDICTION_KINDS, default="depth",
-                       help="what --predictions holds: depth (SfMLearner's files) or disparity (monodepth2's)")
+                       help="what --predictions holds: depth (SfMLearner's files) or disparity (monodepth2's) "
+                            "(default: depth)")
     data = depth.add_mutually_exclusive_group(required=True)
-    data.add_argument("--kitti-root", help="KITTI raw root (DATE/DRIVE_sync/..., DATE/calib_*.txt)")
-    data.add_argument("--synthetic", help="a synthetic-world dataset or sequence folder")
+    data.add_argument("--kitti-root", help="KITTI raw root (DATE/DRIVE_sync/..., DATE/calib_*.txt); "
+                                           "this or --synthetic is required")
+    data.add_argument("--synthetic", help="a synthetic-world dataset or sequence folder (or --kitti-root)")
     depth.add_argument("--test-files", help="test list (default: the 697-frame Eigen list shipped with vid2depth)")
-    depth.add_argument("--caps", type=float, nargs="+", default=list(DEFAULT_CAPS), help="depth caps in metres")
+    depth.add_argument("--caps", type=float, nargs="+", default=list(DEFAULT_CAPS),
+                       help=f"depth caps in metres (default: {' '.join(f'{c:g}' for c in DEFAULT_CAPS)})")
     _common(depth)
     depth.set_defaults(func=run_depth)
 
@@ -56,21 +60,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     pose.add_argument("--checkpoint", required=True, help="run this checkpoint's ego-motion network")
     data = pose.add_mutually_exclusive_group(required=True)
-    data.add_argument("--kitti-odometry", help="KITTI odometry root (sequences/SS/image_2, poses/SS.txt)")
-    data.add_argument("--synthetic", help="a synthetic-world dataset or sequence folder")
-    pose.add_argument("--sequences", nargs="+", default=list(DEFAULT_SEQUENCES), help="odometry sequences")
-    pose.add_argument("--seq-length", type=int,
+    data.add_argument("--kitti-odometry", help="KITTI odometry root (sequences/SS/image_2, poses/SS.txt); "
+                                               "this or --synthetic is required")
+    data.add_argument("--synthetic", help="a synthetic-world dataset or sequence folder (or --kitti-odometry)")
+    pose.add_argument("--sequences", type=_sequences, default=DEFAULT_SEQUENCES,
+                      help="odometry sequences, as in `prepare kitti-odometry`: e.g. 09-10 or 09,10 "
+                           f"(default: {','.join(DEFAULT_SEQUENCES)})")
+    pose.add_argument("--num-frames", "--seq-length", dest="num_frames", type=int,
                       help="snippet length; must equal the model's frame count (default: the model's)")
     _common(pose)
     pose.set_defaults(func=run_pose)
 
 
+def _sequences(text: str) -> tuple[str, ...]:
+    try:
+        return parse_sequences(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test",
                         help="which scenes of a --synthetic dataset: train, val or test (default: the held-out test scenes)")
-    parser.add_argument("--json", help="also write the results to this JSON file")
-    parser.add_argument("--method", default="vid2depth", help="name in the table's Method column")
-    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
+    parser.add_argument("--json", help="also write the results to this JSON file (folders created; default: none)")
+    parser.add_argument("--method", default="vid2depth", help="name in the table's Method column (default: vid2depth)")
+    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE,
+                        help=f"frames per network call (default {DEFAULT_BATCH_SIZE})")
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
 
 
@@ -94,6 +109,7 @@ def _load_predictions(path: str, kind: str) -> np.ndarray:
 def run_depth(args: argparse.Namespace) -> int:
     from vid2depth.eval import evaluate as ev
 
+    _check_json(args)
     if args.kitti_root is not None:
         from vid2depth.eval.kitti_depth import read_test_files
 
@@ -128,11 +144,12 @@ def run_depth(args: argparse.Namespace) -> int:
 def run_pose(args: argparse.Namespace) -> int:
     from vid2depth.eval import evaluate as ev
 
+    _check_json(args)
     _, pose_net, config = _load(args)
     num_frames = config.model.num_frames
-    if args.seq_length is not None and args.seq_length != num_frames:
+    if args.num_frames is not None and args.num_frames != num_frames:
         raise ValueError(
-            f"--seq-length {args.seq_length} does not match the model, which sees {num_frames} frames"
+            f"--num-frames {args.num_frames} does not match the model, which sees {num_frames} frames"
         )
     size = (num_frames, config.data.height, config.data.width, args.device, args.batch_size)
     if args.kitti_odometry is not None:
@@ -143,6 +160,14 @@ def run_pose(args: argparse.Namespace) -> int:
     if args.json:
         write_json(results, args.json)
     return 0
+
+
+def _check_json(args: argparse.Namespace) -> None:
+    """Fail on an unwritable --json before the evaluation rather than after it."""
+    from vid2depth.fileio import check_writable
+
+    if args.json is not None:
+        check_writable(args.json, "--json")
 
 
 def _load(args: argparse.Namespace):

@@ -1,4 +1,4 @@
-"""`vid2depth export --onnx DIR`: both networks to ONNX with a dynamic batch dimension."""
+"""`vid2depth export --out DIR`: both networks to ONNX with a dynamic batch dimension."""
 
 from __future__ import annotations
 
@@ -18,16 +18,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("--checkpoint", required=True, help="checkpoint written by `vid2depth train`")
-    parser.add_argument("--onnx", required=True, metavar="OUT_DIR", help="output folder (created)")
+    parser.add_argument("--out", "--output", "--onnx", dest="out", required=True, metavar="OUT_DIR",
+                        help="output folder of the ONNX files (created; --onnx is the older name)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from vid2depth.fileio import check_writable
     from vid2depth.training.checkpoint import load_models
 
+    check_writable(args.out, "--out")
     depth_net, pose_net, config = load_models(args.checkpoint, "cpu")
     paths = export_onnx(
-        depth_net, pose_net, args.onnx, config.data.height, config.data.width, config.model.num_frames
+        depth_net, pose_net, args.out, config.data.height, config.data.width, config.model.num_frames
     )
     for key, path in paths.items():
         print(f"{key}: {path}")

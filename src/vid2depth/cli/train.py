@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", type=Path,
                         help="prepared data folder (default: none; required unless --resume)")
     parser.add_argument("--out", "--output", dest="out", type=Path,
-                        help="run folder to write (or to resume); required unless --print-config")
+                        help="run folder to write (or to resume); required unless --print-config (default: none)")
     parser.add_argument("--config", type=Path,
                         help="YAML file with config groups data/model/loss/train (default: none)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")

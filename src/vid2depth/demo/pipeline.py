@@ -43,9 +43,14 @@ ABLATIONS: dict[str, dict] = {
 """The paper's Table 3 rows: each turns one component of the loss off."""
 
 
+DEMO_OTHER_S = 20.0
+"""Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU
+cores: the README's measured 6 min 50 s in all, less its 390 s of training."""
+
+
 @dataclass(frozen=True)
 class DemoSettings:
-    """What the demo does; the defaults finish in about 10 minutes on 2 CPU cores."""
+    """What the demo does; the defaults finish in about `expected_minutes()` minutes on 2 CPU cores."""
 
     out: Path = Path("demo_out")
     """Folder for the data, the runs and the report."""
@@ -70,6 +75,11 @@ class DemoSettings:
     """Train on the hand-held park world and test on the street world (the bike-to-KITTI analogue)."""
     workers: int = 2
     """Processes that render scenes in parallel."""
+
+    def expected_minutes(self) -> float:
+        """Wall-clock minutes of the whole demo on 2 CPU cores: every model's budget plus the rest."""
+        models = len(ABLATIONS) if self.ablation else 1
+        return (models * self.train_budget_s + DEMO_OTHER_S) / 60.0
 
     def __post_init__(self) -> None:
         if not self.train_budget_s > 0:

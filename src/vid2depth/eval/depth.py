@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from vid2depth.eval.metrics import METRIC_NAMES, MIN_DEPTH, average_metrics, compute_depth_metrics
+from vid2depth.fileio import atomic_write
 
 DEFAULT_CAPS: tuple[float, ...] = (80.0, 50.0)
 """The two depth caps of the field's tables, in metres."""
@@ -110,10 +111,9 @@ def format_depth_table(results: dict, method: str = "vid2depth") -> str:
 
 
 def write_json(results: dict, path) -> None:
-    """Write results as JSON (NaN written as null, so every JSON reader accepts it)."""
-    with open(path, "w") as handle:
-        json.dump(_nan_to_none(results), handle, indent=2)
-        handle.write("\n")
+    """Write results as JSON (NaN written as null, so every JSON reader accepts it); folders are created."""
+    text = json.dumps(_nan_to_none(results), indent=2) + "\n"
+    atomic_write(path, lambda handle: handle.write(text.encode()))
 
 
 def _nan_to_none(value):
