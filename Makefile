@@ -21,8 +21,13 @@ $(VENV)/.installed: $(VENV)/.torch pyproject.toml
 	$(PIP) install -q -e .
 	touch $@
 
+# Headless Chromium (Debian's package) for the report page's browser test; installed as root
+# where possible, else that test skips and says why.
 $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
 	$(PIP) install -q -e '.[test]'
+	-command -v chromium >/dev/null || ([ "$$(id -u)" = 0 ] && apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) || \
+		echo "chromium not installed: the report page's browser test will skip"
 	touch $@
 
 install: $(VENV)/.installed
