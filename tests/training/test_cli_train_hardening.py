@@ -77,18 +77,11 @@ def test_errors_name_the_flag(synth_root, tmp_path, capsys):
     assert "--width-mult (model.width) must be > 0" in _one_error_line(capsys)
 
 
-def test_corrupt_validation_image_is_found_before_training(synth_root, tmp_path, capsys):
+@pytest.mark.parametrize("split", ["val", "train"])
+def test_corrupt_image_stops_in_one_line_and_leaves_no_run_folder(synth_root, tmp_path, capsys, split):
+    """A corrupt validation image is found before training starts, not after the first epoch."""
     root = _copy(synth_root, tmp_path)
-    bad = _corrupt(root, "val", -1)
-    run = tmp_path / "run"
-    assert main(["train", "--data", str(root), "--out", str(run), *SMALL, "--epochs", "1"]) == 2
-    assert str(bad) in _one_error_line(capsys)
-    assert not run.exists()
-
-
-def test_bad_training_image_leaves_no_run_folder(synth_root, tmp_path, capsys):
-    root = _copy(synth_root, tmp_path)
-    bad = _corrupt(root, "train", -1)
+    bad = _corrupt(root, split, -1)
     run = tmp_path / "run"
     assert main(["train", "--data", str(root), "--out", str(run), *SMALL, "--epochs", "1"]) == 2
     assert str(bad) in _one_error_line(capsys)
