@@ -94,3 +94,10 @@ def test_export_out_and_its_older_name(tmp_path):
     assert main(["export", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "a")]) == 0
     assert main(["export", "--checkpoint", str(checkpoint), "--onnx", str(tmp_path / "b")]) == 0
     assert (tmp_path / "a" / "depth_net.onnx").is_file() and (tmp_path / "b" / "pose_net.onnx").is_file()
+
+
+def test_synth_warns_of_a_size_that_train_refuses(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "d"), "--scenes", "1", "--frames", "3", "--test-scenes", "0",
+                 "--height", "20", "--width", "36"]) == 0
+    err = capsys.readouterr().err
+    assert "20x36" in err and "2^(loss.num_scales - 1) = 8" in err and "--set loss.num_scales" in err
