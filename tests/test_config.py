@@ -79,7 +79,7 @@ class TestValidation:
 class TestDictRoundTrip:
     def test_round_trip(self) -> None:
         config = Config(
-            data=DataConfig(root="/data", height=64, width=208, scale_range=(1.0, 1.1)),
+            data=DataConfig(roots=("/data",), height=64, width=208, scale_range=(1.0, 1.1)),
             model=ModelConfig(width=0.5),
             loss=LossConfig(icp_weight=0.0, use_ssim=False),
             train=TrainConfig(lr=1e-3, max_steps=10, grad_clip_norm=5.0),
@@ -112,7 +112,7 @@ class TestDictRoundTrip:
             ({"train": {"deterministic": "yes"}}, "train.deterministic must be bool"),
             ({"train": {"lr": "fast"}}, "train.lr must be float"),
             ({"data": {"gamma_range": [0.8]}}, "data.gamma_range must be a list of 2"),
-            ({"data": {"root": 3}}, "data.root must be str"),
+            ({"data": {"root": 3}}, r"data.roots\[0\] must be str"),
             ({"train": "lr"}, "group 'train' must be a mapping"),
         ],
     )
@@ -154,7 +154,7 @@ class TestOverrides:
 
     def test_string_fields_are_verbatim(self) -> None:
         config = Config().with_overrides(["data.root=/runs/a: b", "data.train_split=2024"])
-        assert config.data.root == "/runs/a: b"
+        assert config.data.roots == ("/runs/a: b",)  # the older single-folder field, upgraded
         assert config.data.train_split == "2024"
 
     @pytest.mark.parametrize(

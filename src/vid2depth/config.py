@@ -6,6 +6,7 @@ the whole tree is validated once when built and saved into every checkpoint.
 
 from __future__ import annotations
 
+import math
 import re
 import types
 import typing
@@ -85,8 +86,13 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    root: str = ""
-    """Folder of the prepared training format (train.txt, val.txt, examples); set by `--data`."""
+    roots: tuple[str, ...] = ()
+    """Folders of the prepared training format (train.txt, val.txt, examples), set by `--data`
+    (repeatable): training reads their concatenation, each example with its own intrinsics, and
+    validation reports each folder's val split. Old configs' single `root` is read as one folder."""
+    weights: tuple[float, ...] = ()
+    """Sampling weight of each folder in `roots`: each epoch draws that share of its examples from
+    the folder (a small folder's examples then repeat). Empty: every example once per epoch."""
     height: int = 128
     """Height of one frame in pixels; stored images must have exactly this height."""
     width: int = 416
@@ -111,6 +117,17 @@ class DataConfig:
     """DataLoader worker processes (0 reads in the training process)."""
 
     def __post_init__(self) -> None:
+        if any(not root for root in self.roots):
+            raise ValueError(f"data.roots must hold non-empty folder names, got {list(self.roots)}")
+        if len(set(self.roots)) != len(self.roots):
+            raise ValueError(f"data.roots names a folder twice: {list(self.roots)} (use data.weights to weight one)")
+        if self.weights:
+            if len(self.weights) != len(self.roots):
+                raise ValueError(
+                    f"data.weights needs one weight per folder of data.roots ({len(self.roots)}), got {list(self.weights)}"
+                )
+            if not all(w >= 0 and math.isfinite(w) for w in self.weights) or not sum(self.weights) > 0:
+                raise ValueError(f"data.weights must be finite, >= 0 and not all 0, got {list(self.weights)}")
         if self.height < 1 or self.width < 1:
             raise ValueError(f"data.height and data.width must be >= 1, got {self.height}x{self.width}")
         if self.num_frames < 2:
@@ -158,6 +175,9 @@ class TrainConfig:
     always takes at least one step)."""
     seed: int = 0
     """Seeds weight initialization, the data order and the augmentations."""
+    init_from: str = ""
+    """Checkpoint whose weights start this run (`--init-from`; fine-tuning): both networks are
+    loaded from it, the optimizer and the step start afresh. Empty: random initialization."""
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     deterministic: bool = False
@@ -277,6 +297,11 @@ class Config:
             group, name = parts
             if group not in GROUPS:
                 raise ValueError(f"override {item!r}: unknown group {group!r}; known: {list(GROUPS)}")
+            if f"{group}.{name}" in LEGACY_FIELDS:
+                # Taken verbatim, like the string field it was.
+                name, value = LEGACY_FIELDS[f"{group}.{name}"](text)
+                tree[group][name] = value
+                continue
             if name not in {f.name for f in fields(GROUPS[group])}:
                 raise ValueError(f"override {item!r}: unknown field {group}.{name}")
             if typing.get_type_hints(GROUPS[group])[name] is str:
@@ -324,6 +349,10 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         raise ValueError(errors[0])
     if origin is tuple:
         items = typing.get_args(hint)
+        if len(items) == 2 and items[1] is Ellipsis:
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"{where} must be a list, got {value!r}")
+            return tuple(_coerce(v, items[0], f"{where}[{i}]") for i, v in enumerate(value))
         if not isinstance(value, (list, tuple)) or len(value) != len(items):
             raise ValueError(f"{where} must be a list of {len(items)} values, got {value!r}")
         return tuple(_coerce(v, h, f"{where}[{i}]") for i, (v, h) in enumerate(zip(value, items)))
@@ -351,7 +380,25 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise ValueError(f"{where} must be {getattr(hint, '__name__', hint)}, got {value!r}")
 
 
+LEGACY_FIELDS: dict[str, Any] = {"data.root": lambda root: ("roots", [root] if root else [])}
+"""Fields of older configs and checkpoints, each mapped to `(field, value)` of today's tree."""
+
+
+def _upgrade_legacy(name: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    """`values` of group `name` with legacy fields renamed (refusing one given both ways)."""
+    values = dict(values)
+    for key, upgrade in LEGACY_FIELDS.items():
+        group, old = key.split(".")
+        if group == name and old in values:
+            new, value = upgrade(values.pop(old))
+            if values.get(new):
+                raise ValueError(f"config sets both {key} (the older name) and {group}.{new}; keep {group}.{new}")
+            values[new] = value
+    return values
+
+
 def _group_from_dict(group_cls: type, name: str, values: Mapping[str, Any]) -> Any:
+    values = _upgrade_legacy(name, values)
     hints = typing.get_type_hints(group_cls)
     known = {f.name for f in fields(group_cls)}
     unknown = sorted(set(values) - known)
@@ -386,7 +433,7 @@ def load_config(
         for group, values in tree.items():
             if not isinstance(values, Mapping):
                 raise ValueError(f"{path}: config group {group!r} must be a mapping, got {type(values).__name__}")
-            merged.setdefault(group, {}).update(values)
+            merged.setdefault(group, {}).update(_upgrade_legacy(group, values))
         try:
             config = Config.from_dict(merged)
         except ValueError as error:

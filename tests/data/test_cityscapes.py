@@ -108,5 +108,5 @@ def test_cli_and_trainer_reads(cityscapes, tmp_path):
     out = tmp_path / "out"
     assert main(["prepare", "cityscapes", "--input", str(cityscapes), "--out", str(out),
                  "--height", "12", "--width", "32", "--workers", "1"]) == 0
-    sample = ExampleDataset(DataConfig(root=str(out), height=12, width=32), "val")[0]
+    sample = ExampleDataset(DataConfig(roots=(str(out),), height=12, width=32), "val")[0]
     assert tuple(sample["images"].shape) == (3, 3, 12, 32)

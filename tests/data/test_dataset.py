@@ -36,7 +36,7 @@ def make_dataset(root: Path, num_train: int = 5, num_val: int = 2, depth: bool =
 
 
 def data_config(root: Path, **kwargs) -> DataConfig:
-    return DataConfig(root=str(root), height=H, width=W, num_frames=N, **kwargs)
+    return DataConfig(roots=(str(root),), height=H, width=W, num_frames=N, **kwargs)
 
 
 @pytest.fixture
@@ -98,7 +98,7 @@ class TestBadData:
     def test_missing_root(self, tmp_path: Path) -> None:
         with pytest.raises(FileNotFoundError, match="nowhere"):
             ExampleDataset(data_config(tmp_path / "nowhere"), "train")
-        with pytest.raises(ValueError, match="data.root"):
+        with pytest.raises(ValueError, match="data.roots holds 0 folders"):
             ExampleDataset(DataConfig(height=H, width=W, num_frames=N), "train")
 
     def test_missing_files_caught_at_open(self, root: Path) -> None:
@@ -121,7 +121,7 @@ class TestBadData:
 
     def test_wrong_size_image(self, root: Path) -> None:
         with pytest.raises(FormatError, match=r"0000.png: image is 8x48 but 3 frames of 8x24 need 8x72"):
-            ExampleDataset(DataConfig(root=str(root), height=H, width=24, num_frames=N), "train")
+            ExampleDataset(DataConfig(roots=(str(root),), height=H, width=24, num_frames=N), "train")
 
     def test_malformed_intrinsics(self, root: Path) -> None:
         (root / "seq" / "0002_cam.txt").write_text("1,2,3,4,5,6,7,8\n")

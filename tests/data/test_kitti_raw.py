@@ -117,7 +117,7 @@ def test_cli_prepares_data_the_trainer_reads(raw, tmp_path, capsys):
                  "--height", "16", "--width", "40", "--workers", "1"])
     assert code == 0
     assert "14 examples (13 train, 1 val; 14 written" in capsys.readouterr().out
-    dataset = ExampleDataset(DataConfig(root=str(out), height=16, width=40), "train")
+    dataset = ExampleDataset(DataConfig(roots=(str(out),), height=16, width=40), "train")
     sample = dataset[0]
     assert tuple(sample["images"].shape) == (3, 3, 16, 40)
 

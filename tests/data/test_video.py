@@ -196,7 +196,7 @@ def test_cli_end_to_end_and_rerun(clip, tmp_path, capsys):
     assert "10 examples (9 train, 1 val; 10 written" in capsys.readouterr().out
     assert main(args) == 0
     assert "0 written, 10 already complete" in capsys.readouterr().out
-    sample = ExampleDataset(DataConfig(root=str(out), height=16, width=32), "train")[0]
+    sample = ExampleDataset(DataConfig(roots=(str(out),), height=16, width=32), "train")[0]
     assert tuple(sample["images"].shape) == (3, 3, 16, 32)
 
 

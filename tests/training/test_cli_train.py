@@ -38,7 +38,7 @@ def test_train_then_resume(corridor_root: Path, tmp_path: Path, capsys: pytest.C
     assert main(["train", "--out", str(run), "--resume", "--set", "train.max_steps=null"]) == 0
     assert "finished at step 4" in capsys.readouterr().out
     config = load_config(run / "config.yaml")
-    assert config.model.width == 0.125 and config.data.root == str(corridor_root.resolve())
+    assert config.model.width == 0.125 and config.data.roots == (str(corridor_root.resolve()),)
 
 
 def test_flags_config_file_and_set(tmp_path: Path) -> None:
@@ -58,7 +58,7 @@ def test_flags_config_file_and_set(tmp_path: Path) -> None:
     assert config.loss.use_principled_masks is False
     assert config.loss.icp_metric == "point_to_point"
     assert config.model.width == 0.5 and config.train.grad_clip_norm == 10.0
-    assert config.data.root == str(Path("d").resolve())
+    assert config.data.roots == (str(Path("d").resolve()),)
     five = build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", "--num-frames", "5"]))
     assert five.data.num_frames == five.model.num_frames == 5
 

@@ -3,7 +3,8 @@
 The config is built once, in this order: defaults (or, with `--resume`, the run's own
 config.yaml), then the frame size and count of the data's manifest.json (where neither a flag,
 `--config` nor `--set` gives them), then `--config FILE.yaml`, then the convenience flags, then
-`--set a.b=c` items. `--print-config` prints the result and exits.
+`--set a.b=c` items. `--print-config` prints the result and exits. `--init-from CHECKPOINT`
+(fine-tuning) takes only the weights from the checkpoint, never its config, and excludes `--resume`.
 
 Exit codes: 0 when training finished, reached its step or time budget, or stopped on SIGTERM
 after writing a checkpoint (resume it with `--resume`); 2 for bad input (config, data, run
@@ -13,6 +14,7 @@ folder); 3 when training stopped after too many non-finite steps in a row.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -57,13 +59,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train on a prepared data folder (train.txt, val.txt, examples) and write a run folder: "
         "config.yaml, checkpoints/{last,best}.pt, tensorboard/, metrics.jsonl, train_log.jsonl.",
     )
-    parser.add_argument("--data", type=Path,
-                        help="prepared data folder (default: none; required unless --resume)")
+    parser.add_argument("--data", type=Path, action="append",
+                        help="prepared data folder (default: none; required unless --resume); repeat it to train "
+                        "on several folders (sampling weights: --set data.weights=[...])")
     parser.add_argument("--out", "--output", dest="out", type=Path,
                         help="run folder to write (or to resume); required unless --print-config (default: none)")
     parser.add_argument("--config", type=Path,
                         help="YAML file with config groups data/model/loss/train (default: none)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    start.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
+                       help="start a new run from this checkpoint's weights (fine-tuning: fresh optimizer, step 0, "
+                       "this run's config; the architecture must match) (default: none)")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as YAML and exit without training")
     parser.add_argument(
@@ -182,8 +189,14 @@ def build_config(args: argparse.Namespace) -> Config:
         if not saved.is_file():
             raise FileNotFoundError(f"{saved}: nothing to resume (no config.yaml in the run folder)")
         base = load_config(saved)
-    overrides = [] if args.data is None else [f"data.root={args.data.resolve()}"]
-    shape = None if args.data is None or args.resume else _manifest_shape(args.data)
+    overrides = []
+    if args.data:
+        # A JSON list is a YAML list whatever characters the paths hold.
+        overrides.append(f"data.roots={json.dumps([str(path.resolve()) for path in args.data])}")
+    if args.init_from is not None:
+        overrides.append(f"train.init_from={args.init_from.resolve()}")
+    # The first folder's manifest gives the frame size; the others must match it (MixedDataset).
+    shape = None if not args.data or args.resume else _manifest_shape(args.data[0])
     if shape is not None:
         given = _given_fields(args)
         for flag in MANIFEST_FLAGS:
@@ -198,14 +211,14 @@ def build_config(args: argparse.Namespace) -> Config:
         config = load_config(args.config, [*overrides, *args.overrides], base=base)
     except ValueError as error:
         raise _with_flag_names(error, args) from None
-    if not config.data.root:
+    if not config.data.roots:
         raise ValueError("no data folder: pass --data DIR")
     if shape is not None:
         have = {"num_frames": config.data.num_frames, "height": config.data.height, "width": config.data.width}
         wrong = [f"{_flag(k)} {have[k]}" for k in MANIFEST_FLAGS if have[k] != shape[k]]
         if wrong:
             raise ValueError(
-                f"{', '.join(wrong)} does not match the data: {args.data / 'manifest.json'} says "
+                f"{', '.join(wrong)} does not match the data: {args.data[0] / 'manifest.json'} says "
                 f"{shape['height']}x{shape['width']} frames, {shape['num_frames']} per example "
                 f"(leave these out to use the data's)"
             )

@@ -13,12 +13,13 @@ seeded per (seed, epoch, index), so a resumed run reads exactly the batches it w
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from vid2depth.config import DataConfig
@@ -45,12 +46,13 @@ class ExampleDataset(Dataset):
     0 where unknown) when the split has ground truth and `load_depth` is set.
 
     Args:
-        config: the data group; `root`, `height`, `width`, `num_frames` and the augmentation
-            ranges are read from it.
+        config: the data group; `height`, `width`, `num_frames` and the augmentation ranges are
+            read from it.
         split: name of the split list, e.g. ``"train"``.
         augment: apply the augmentations (seeded per (seed, epoch, index)).
         seed: the run's seed.
         load_depth: read ground-truth depth where the split has it (decided on its first example).
+        root: the folder to read; None: the only folder of `config.roots`.
 
     Raises:
         FormatError: when the split list is missing, malformed or empty, when an example's image
@@ -58,11 +60,21 @@ class ExampleDataset(Dataset):
     """
 
     def __init__(
-        self, config: DataConfig, split: str, augment: bool = False, seed: int = 0, load_depth: bool = True
+        self,
+        config: DataConfig,
+        split: str,
+        augment: bool = False,
+        seed: int = 0,
+        load_depth: bool = True,
+        root: str | Path | None = None,
     ) -> None:
-        if not config.root:
-            raise ValueError("data.root is not set: pass the prepared data folder (--data DIR)")
-        self.root = Path(config.root)
+        if root is None:
+            if len(config.roots) != 1:
+                raise ValueError(
+                    f"data.roots holds {len(config.roots)} folders, not one: pass the prepared data folder (--data DIR)"
+                )
+            root = config.roots[0]
+        self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: data folder not found")
         self.config = config
@@ -143,10 +155,15 @@ class ExampleDataset(Dataset):
         return images, K, depth
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.example(index)
+
+    def example(self, index: int, augment_index: int | None = None) -> dict[str, Any]:
+        """Example `index`, its augmentations drawn for `augment_index` (default: `index`), so
+        that `MixedDataset` can seed them by the example's index in the concatenation."""
         ref = self.refs[index]
         images, K, depth = self._read(ref)
         if self.augment:
-            rng = example_rng(self.seed, self.epoch, index)
+            rng = example_rng(self.seed, self.epoch, index if augment_index is None else augment_index)
             params = sample_augment_params(rng, self.config, self.config.height, self.config.width)
             images, K, depth = augment_example(images, K, params, depth)
         sample: dict[str, Any] = {"images": images, "K": K, "name": ref.name(), "index": index}
@@ -155,11 +172,117 @@ class ExampleDataset(Dataset):
         return sample
 
 
+class MixedDataset(Dataset):
+    """One split of several data folders (`data.roots`), concatenated in their order.
+
+    Index `i` is example `i - offsets[f]` of folder `f`; every example keeps its own folder's
+    intrinsics and its sample ``name`` is prefixed by the folder's label. Folders must hold
+    examples of one size (the same frame size and frame count), checked on their first examples.
+
+    Args:
+        as for `ExampleDataset`, which opens each folder of `config.roots`.
+    Raises:
+        FormatError: two folders hold examples of different sizes (naming both), or as
+            `ExampleDataset`.
+    """
+
+    def __init__(
+        self, config: DataConfig, split: str, augment: bool = False, seed: int = 0, load_depth: bool = True
+    ) -> None:
+        if not config.roots:
+            raise ValueError("data.roots is empty: pass the prepared data folder(s) (--data DIR)")
+        self.labels = folder_labels(config.roots)
+        # Before each folder is checked against the config, so that the message names both folders.
+        sized = [(root, size) for root in config.roots if (size := _first_example_size(Path(root), split))]
+        for root, size in sized[1:]:
+            if size != sized[0][1]:
+                (first, (h0, w0)), (h1, w1) = sized[0], size
+                raise FormatError(
+                    f"data folders {first} and {root} hold examples of different sizes: {h0}x{w0} and {h1}x{w1} "
+                    f"pixels (frames side by side); all folders must share frame size and frame count"
+                )
+        self.parts = [ExampleDataset(config, split, augment, seed, load_depth, root) for root in config.roots]
+        self.sizes = [len(part) for part in self.parts]
+        self.offsets = np.cumsum([0, *self.sizes]).tolist()
+
+    @property
+    def has_depth(self) -> bool:
+        """Every folder's split has ground-truth depth."""
+        return all(part.has_depth for part in self.parts)
+
+    def check_every_example(self) -> None:
+        """`ExampleDataset.check_every_example` of every folder."""
+        for part in self.parts:
+            part.check_every_example()
+
+    def median_intrinsics(self) -> np.ndarray:
+        """`(3, 3)` element-wise median of the folders' `ExampleDataset.median_intrinsics`."""
+        return np.median(np.stack([part.median_intrinsics() for part in self.parts]), axis=0)
+
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.parts:
+            part.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        folder = int(np.searchsorted(self.offsets, index, side="right")) - 1
+        # Augmentations are seeded by the index in the concatenation, so that folders differ.
+        sample = self.parts[folder].example(index - self.offsets[folder], index)
+        sample["index"] = index
+        if len(self.parts) > 1:
+            sample["name"] = f"{self.labels[folder]}:{sample['name']}"
+        return sample
+
+
+def folder_labels(roots: Sequence[str]) -> list[str]:
+    """Short unique labels of data folders for logs: their names, or their paths where names repeat."""
+    names = [Path(root).name or str(root) for root in roots]
+    return [name if names.count(name) == 1 else str(root) for name, root in zip(names, roots)]
+
+
+def _first_example_size(root: Path, split: str) -> tuple[int, int] | None:
+    """(height, width) of the image of the first example of `split` in `root` (all frames side by
+    side), or None where it cannot be read (`ExampleDataset` then says why)."""
+    try:
+        with Image.open(read_split(root, split)[0].image_path(root)) as image:
+            return image.height, image.width
+    except (FormatError, OSError):
+        return None
+
+
 def epoch_order(num_examples: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:
     """The order in which an epoch visits the examples: a pure function of (seed, epoch)."""
     if not shuffle:
         return np.arange(num_examples)
     return np.random.default_rng([seed, epoch]).permutation(num_examples)
+
+
+def weighted_epoch_order(sizes: Sequence[int], weights: Sequence[float], seed: int, epoch: int) -> np.ndarray:
+    """An epoch of `sum(sizes)` indices into the concatenated folders, folder `f` drawn in the
+    share `weights[f] / sum(weights)`: a pure function of (seed, epoch), like `epoch_order`.
+
+    The counts per folder are fixed (largest remainder); each folder's examples are taken in
+    shuffled passes, so none repeats before all have been seen; the draws are then shuffled.
+    """
+    if len(sizes) != len(weights):
+        raise ValueError(f"need one weight per folder, got {len(weights)} weights for {len(sizes)} folders")
+    total = int(sum(sizes))
+    shares = np.asarray(weights, dtype=np.float64) / float(sum(weights)) * total
+    counts = np.floor(shares).astype(np.int64)
+    # Largest remainder, ties to the first folder: the counts always sum to `total`.
+    counts[np.argsort(-(shares - counts), kind="stable")[: total - int(counts.sum())]] += 1
+    rng = np.random.default_rng([seed, epoch])
+    offsets = np.cumsum([0, *sizes])
+    draws = []
+    for folder, (size, count) in enumerate(zip(sizes, counts)):
+        if count and not size:
+            raise ValueError(f"folder {folder} has no examples but weight {weights[folder]}")
+        passes = -(-int(count) // size) if count else 0
+        picked = np.concatenate([rng.permutation(size) for _ in range(passes)])[:count] if passes else []
+        draws.append(offsets[folder] + np.asarray(picked, dtype=np.int64))
+    return rng.permutation(np.concatenate(draws))
 
 
 class EpochBatchSampler(Sampler[list[int]]):
@@ -170,6 +293,8 @@ class EpochBatchSampler(Sampler[list[int]]):
         rank, world_size: under torchrun, process `rank` of `world_size` yields its share
             `batch[rank::world_size]` of each global batch, so the processes together see exactly
             the batches a single process would.
+        folder_sizes, folder_weights: with weights, an epoch is `weighted_epoch_order` over
+            folders of these sizes (summing to `num_examples`) instead of one permutation.
     """
 
     def __init__(
@@ -181,7 +306,18 @@ class EpochBatchSampler(Sampler[list[int]]):
         drop_last: bool,
         rank: int = 0,
         world_size: int = 1,
+        folder_sizes: Sequence[int] = (),
+        folder_weights: Sequence[float] = (),
     ) -> None:
+        if folder_weights and (len(folder_sizes) != len(folder_weights) or sum(folder_sizes) != num_examples):
+            raise ValueError(
+                f"folder_sizes {list(folder_sizes)} and folder_weights {list(folder_weights)} must have one entry "
+                f"per folder and the sizes must sum to num_examples={num_examples}"
+            )
+        if folder_weights and not shuffle:
+            raise ValueError("weighted sampling draws a random epoch: it needs shuffle=True")
+        self.folder_sizes = tuple(folder_sizes)
+        self.folder_weights = tuple(folder_weights)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if not 0 <= rank < world_size:
@@ -213,7 +349,10 @@ class EpochBatchSampler(Sampler[list[int]]):
         return -(-self.num_examples // self.batch_size)
 
     def __iter__(self) -> Iterator[list[int]]:
-        order = epoch_order(self.num_examples, self.seed, self.epoch, self.shuffle)
+        if self.folder_weights:
+            order = weighted_epoch_order(self.folder_sizes, self.folder_weights, self.seed, self.epoch)
+        else:
+            order = epoch_order(self.num_examples, self.seed, self.epoch, self.shuffle)
         for batch in range(self.start_batch, len(self)):
             indices = order[batch * self.batch_size : (batch + 1) * self.batch_size]
             yield indices[self.rank :: self.world_size].tolist()
@@ -222,7 +361,7 @@ class EpochBatchSampler(Sampler[list[int]]):
 class _ErrorsAsData(Dataset):
     """Wraps a dataset so that a read error becomes a sample ``{"error": message}``."""
 
-    def __init__(self, dataset: ExampleDataset) -> None:
+    def __init__(self, dataset: ExampleDataset | MixedDataset) -> None:
         self.dataset = dataset
 
     def __len__(self) -> int:
@@ -250,7 +389,7 @@ def raise_batch_errors(batch: dict[str, Any]) -> None:
 
 
 def make_loader(
-    dataset: ExampleDataset, sampler: EpochBatchSampler, num_workers: int, pin_memory: bool = False
+    dataset: ExampleDataset | MixedDataset, sampler: EpochBatchSampler, num_workers: int, pin_memory: bool = False
 ) -> DataLoader:
     """A DataLoader whose batches come from `sampler`; check each batch with `raise_batch_errors`.
 

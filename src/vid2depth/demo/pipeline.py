@@ -119,7 +119,7 @@ def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
 
 def _config(settings: DemoSettings, data_root: Path, loss_changes: dict) -> Config:
     return Config(
-        data=DataConfig(root=str(data_root), height=settings.height, width=settings.width, num_workers=1),
+        data=DataConfig(roots=(str(data_root),), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult),
         # Mean-normalised smoothness: with the release's raw disparity, short runs lower the term
         # by pushing every disparity down at once and settle on a near-constant depth.

@@ -137,3 +137,31 @@ def models_from_state(
     depth_net.to(device).eval()
     pose_net.to(device).eval()
     return depth_net, pose_net, config
+
+
+def init_weights_from(path: str | Path, config: Config, depth_net: nn.Module, pose_net: nn.Module) -> dict[str, str]:
+    """Load both networks' weights from the checkpoint at `path` into `depth_net` and `pose_net`
+    (built from `config.model`), for a new run that starts from them (`train.init_from`).
+
+    Returns:
+        ``{"path": ..., "digest": ...}`` of the source, for the new run's checkpoints.
+    Raises:
+        FileNotFoundError / ValueError: as `load_checkpoint`; ValueError naming every field of
+            the model group that differs, with both values, when the architectures differ.
+    """
+    state = load_checkpoint(path, map_location="cpu")
+    try:
+        source = Config.from_dict(state["config"]).to_dict()["model"]
+    except ValueError as error:
+        raise ValueError(f"{path}: the stored config is invalid: {error}") from None
+    wanted = config.to_dict()["model"]
+    differences = [
+        f"model.{name} is {source.get(name)!r} there but {wanted.get(name)!r} in this run"
+        for name in sorted(set(source) | set(wanted))
+        if source.get(name) != wanted.get(name)
+    ]
+    if differences:
+        raise ValueError(f"{path}: cannot initialize from a different architecture: {'; '.join(differences)}")
+    depth_net.load_state_dict(state["depth_net"])
+    pose_net.load_state_dict(state["pose_net"])
+    return {"path": str(path), "digest": state[DIGEST_KEY]}

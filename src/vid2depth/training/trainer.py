@@ -49,12 +49,12 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from vid2depth.config import Config, LossConfig, config_to_yaml
-from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, make_loader, raise_batch_errors
+from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.fileio import atomic_write
-from vid2depth.training.checkpoint import load_checkpoint, save_checkpoint
+from vid2depth.training.checkpoint import init_weights_from, load_checkpoint, save_checkpoint
 from vid2depth.training.distributed import (
     DistInfo,
     any_rank,
@@ -68,7 +68,7 @@ from vid2depth.training.distributed import (
 
 RESUME_MAY_CHANGE = frozenset(
     {
-        "data.root",
+        "data.roots",
         "data.num_workers",
         "train.epochs",
         "train.max_steps",
@@ -286,6 +286,28 @@ def validate(
     return metrics
 
 
+def validate_folders(
+    depth_net: nn.Module, pose_net: nn.Module, dataset: MixedDataset, config: Config, device: torch.device
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """`validate` on each folder's split, and their aggregate.
+
+    Returns:
+        `(aggregate, per_folder)`: the aggregate averages each value over the folders that have
+        it, weighted by their numbers of examples (so it is the value over the union of the
+        splits); `per_folder` maps each folder's label to its metrics, empty with one folder.
+    """
+    if len(dataset.parts) == 1:
+        return validate(depth_net, pose_net, dataset.parts[0], config, device), {}
+    per_folder = {
+        label: validate(depth_net, pose_net, part, config, device) for label, part in zip(dataset.labels, dataset.parts)
+    }
+    aggregate = {}
+    for name in {name for metrics in per_folder.values() for name in metrics}:
+        pairs = [(metrics[name], size) for metrics, size in zip(per_folder.values(), dataset.sizes) if name in metrics]
+        aggregate[name] = sum(value * size for value, size in pairs) / sum(size for _, size in pairs)
+    return dict(sorted(aggregate.items())), per_folder
+
+
 @dataclass(frozen=True)
 class RunPaths:
     """Where a run writes its files."""
@@ -447,22 +469,23 @@ class _Run:
         self.config = config
         train_cfg = config.train
 
-        self.train_set = ExampleDataset(
+        self.train_set = MixedDataset(
             config.data, config.data.train_split, augment=config.data.augment, seed=train_cfg.seed, load_depth=False
         )
-        self.val_set = ExampleDataset(config.data, config.data.val_split, augment=False, seed=train_cfg.seed)
+        self.val_set = MixedDataset(config.data, config.data.val_split, augment=False, seed=train_cfg.seed)
         # Now rather than at the end of the first epoch, with nothing saved yet.
         self.val_set.check_every_example()
         # The camera of the training data, for users of the checkpoint that know no other (infer).
         self.train_intrinsics = self.train_set.median_intrinsics()
         if len(self.train_set) < train_cfg.batch_size:
             raise ValueError(
-                f"{config.data.root}: the {config.data.train_split} split has {len(self.train_set)} examples, "
-                f"fewer than train.batch_size={train_cfg.batch_size}"
+                f"{', '.join(config.data.roots)}: the {config.data.train_split} split has {len(self.train_set)} "
+                f"examples, fewer than train.batch_size={train_cfg.batch_size}"
             )
         self.sampler = EpochBatchSampler(
             len(self.train_set), train_cfg.batch_size, train_cfg.seed, shuffle=True, drop_last=True,
             rank=info.rank, world_size=info.world_size,
+            folder_sizes=self.train_set.sizes, folder_weights=config.data.weights,
         )
         self.steps_per_epoch = len(self.sampler)
         self.total_steps = train_cfg.epochs * self.steps_per_epoch
@@ -471,6 +494,12 @@ class _Run:
 
         torch.manual_seed(train_cfg.seed)
         self.depth_net, self.pose_net = build_models(config.model)
+        self.init_source: dict[str, str] | None = None
+        """The checkpoint this run started from (`train.init_from`): its path and digest."""
+        if state is not None:
+            self.init_source = state.get("init_from")
+        elif train_cfg.init_from:
+            self.init_source = init_weights_from(train_cfg.init_from, config, self.depth_net, self.pose_net)
         self.depth_net.to(self.device).train()
         self.pose_net.to(self.device).train()
         self.optimizer = torch.optim.Adam(
@@ -530,6 +559,7 @@ class _Run:
             "nonfinite_streak": self.progress.nonfinite_streak,
             "rng": _rng_state(),
             "train_intrinsics": self.train_intrinsics.tolist(),
+            "init_from": self.init_source,
         }
 
     def save(self, best: bool = False) -> None:
@@ -542,7 +572,7 @@ class _Run:
 
     def validate_and_record(self) -> dict[str, float]:
         """Validate, append to metrics.jsonl, and write best.pt (and last.pt) when it improved."""
-        metrics = validate(self.depth_net, self.pose_net, self.val_set, self.config, self.device)
+        metrics, per_folder = validate_folders(self.depth_net, self.pose_net, self.val_set, self.config, self.device)
         value = metrics.get(self.best_metric, float("nan"))
         improved = math.isfinite(value) and (self.progress.best_value is None or value < self.progress.best_value)
         if improved:
@@ -550,10 +580,14 @@ class _Run:
         step = self.progress.step
         _append_jsonl(
             self.paths.metrics,
-            {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric, "is_best": improved},
+            {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric,
+             "is_best": improved, **({"val_folders": per_folder} if per_folder else {})},
         )
         for name, metric in metrics.items():
             self.writer.add_scalar(f"val/{name}", metric, step)
+        for label, folder_metrics in per_folder.items():
+            for name, metric in folder_metrics.items():
+                self.writer.add_scalar(f"val/{label}/{name}", metric, step)
         self.save(best=improved)
         return metrics
 
@@ -591,11 +625,12 @@ class _Run:
 
 
 def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainResult:
-    """Train both networks on `config.data.root`, writing the run into `out_dir`.
+    """Train both networks on the folders of `config.data.roots`, writing the run into `out_dir`.
 
     Args:
         resume: continue from `out_dir/checkpoints/last.pt` (model, optimizer, step, RNG states
-            and data order); the config may differ only in `RESUME_MAY_CHANGE`.
+            and data order); the config may differ only in `RESUME_MAY_CHANGE`. Otherwise a
+            non-empty `train.init_from` starts both networks from that checkpoint's weights.
 
     Raises:
         ValueError / FormatError: bad config, bad data (naming the file), or a run folder that

@@ -68,7 +68,7 @@ class TestLayout:
 
     def test_training_reader_reads_it(self, tiny_dataset):
         out, _ = tiny_dataset
-        data = ExampleDataset(DataConfig(root=str(out), height=24, width=64), "train")
+        data = ExampleDataset(DataConfig(roots=(str(out),), height=24, width=64), "train")
         sample = data[0]
         assert sample["images"].shape == (3, 3, 24, 64) and sample["depth"].shape == (3, 1, 24, 64)
         assert torch.all(sample["depth"] >= 0)
