@@ -15,8 +15,10 @@ import torch
 from PIL import Image
 
 from vid2depth.cli import main
+from vid2depth.config import Config, load_config
 from vid2depth.demo import pipeline
-from vid2depth.demo.pipeline import DemoSettings, scale_aligned
+from vid2depth.demo.pipeline import DemoSettings, chosen_checkpoint, scale_aligned
+from vid2depth.training.checkpoint import load_checkpoint
 
 TINY = ["--budget", "2", "--scenes", "1", "--frames", "8", "--height", "32", "--width", "96",
         "--width-mult", "0.125", "--workers", "1", "--device", "cpu"]  # fmt: skip
@@ -77,11 +79,33 @@ def test_demo_ablation_table_has_the_papers_rows(tmp_path: Path):
         assert f"| {row} |" in table
 
 
+def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "1", "--finetune"]) == 0
+    table = (tmp_path / "report" / "metrics.md").read_text()
+    rows = {
+        "Park only (pre-training)": "park/hand-held",
+        "Park, then street (fine-tuned)": "park/hand-held + street",
+        "Street only, both budgets": "street",
+        "Street only, fine-tuning budget": "street",
+    }
+    for row, dataset in rows.items():
+        assert f"| {row} | {dataset} |" in table
+    runs = tmp_path / "runs"
+    fine_tuned = load_checkpoint(runs / "park__then_street__fine_tuned" / "checkpoints" / "last.pt")
+    assert fine_tuned["init_from"]["path"] == str(chosen_checkpoint(runs / "park_only__pre_training"))
+    assert Config.from_dict(fine_tuned["config"]).data.roots[0].endswith("street_drive_32x96")
+    budgets = {name: load_config(runs / name / "config.yaml").train.time_budget_s
+               for name in ("street_only__both_budgets", "street_only__fine_tuning_budget")}  # fmt: skip
+    assert budgets == {"street_only__both_budgets": 2.0, "street_only__fine_tuning_budget": 1.0}
+
+
 def test_bad_settings_are_refused(capsys):
     assert main(["demo", "--budget", "0"]) == 2
     assert "budget" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="not both"):
+    with pytest.raises(ValueError, match="choose one of"):
         DemoSettings(ablation=True, cross_domain=True)
+    with pytest.raises(ValueError, match="choose one of"):
+        DemoSettings(cross_domain=True, finetune=True)
 
 
 def test_scale_alignment_recovers_a_scaled_trajectory():

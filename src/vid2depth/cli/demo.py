@@ -36,6 +36,9 @@ def register(subparsers) -> None:
                       help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
     mode.add_argument("--cross-domain", action="store_true",
                       help="train on the hand-held park world, test on the street world")
+    mode.add_argument("--finetune", action="store_true",
+                      help="the paper's CS+K protocol: pre-train on the park world, fine-tune on the street world, "
+                      "against street-only training for both budgets and for the fine-tuning budget: four models")
     parser.set_defaults(func=run)
 
 
@@ -58,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         ablation=args.ablation,
         cross_domain=args.cross_domain,
+        finetune=args.finetune,
         workers=args.workers,
     )
     run_demo(settings)

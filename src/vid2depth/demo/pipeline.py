@@ -73,6 +73,9 @@ class DemoSettings:
     """Train the paper's ablations (Table 3) on the same data and budget."""
     cross_domain: bool = False
     """Train on the hand-held park world and test on the street world (the bike-to-KITTI analogue)."""
+    finetune: bool = False
+    """The paper's CS+K protocol: pre-train on the park world, fine-tune on the street world (each
+    for the budget), against street-only training for both budgets together and for one alone."""
     workers: int = 2
     """Processes that render scenes in parallel."""
 
@@ -88,8 +91,8 @@ class DemoSettings:
             raise ValueError(
                 f"need >= 1 training scene of >= 8 frames, got {self.train_scenes} x {self.frames_per_scene}"
             )
-        if self.ablation and self.cross_domain:
-            raise ValueError("choose --ablation or --cross-domain, not both")
+        if sum((self.ablation, self.cross_domain, self.finetune)) > 1:
+            raise ValueError("choose one of --ablation, --cross-domain and --finetune")
 
     def resolved(self) -> "DemoSettings":
         """Fill the device-dependent defaults."""
@@ -117,16 +120,57 @@ def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
     return root
 
 
-def _config(settings: DemoSettings, data_root: Path, loss_changes: dict) -> Config:
+@dataclass(frozen=True)
+class Experiment:
+    """One trained model of the demo."""
+
+    train_root: Path
+    """Its training data."""
+    dataset: str
+    """What it was trained on, for the tables."""
+    loss_changes: dict = dataclasses.field(default_factory=dict)
+    """Fields of the loss config that differ from the demo's."""
+    budget_s: float | None = None
+    """Training seconds; None: the demo's `train_budget_s`."""
+    init_from: str | None = None
+    """Name of an earlier experiment whose chosen checkpoint starts this one (fine-tuning)."""
+
+
+def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, Path]:
+    """The models to train, in order; the training data of the constant baselines; the data
+    whose test scenes evaluate them all."""
+    if settings.cross_domain:
+        park = _dataset(settings, "park", "handheld")
+        experiments = {"All losses (park/hand-held -> street)": Experiment(park, "park/hand-held")}
+        return experiments, park, _dataset(settings, "street", "drive")
+    street = _dataset(settings, "street", "drive")
+    if settings.finetune:
+        park = _dataset(settings, "park", "handheld")
+        budget = settings.train_budget_s
+        experiments = {
+            "Park only (pre-training)": Experiment(park, "park/hand-held"),
+            "Park, then street (fine-tuned)": Experiment(
+                street, "park/hand-held + street", init_from="Park only (pre-training)"
+            ),
+            "Street only, both budgets": Experiment(street, "street", budget_s=2 * budget),
+            "Street only, fine-tuning budget": Experiment(street, "street"),
+        }
+        return experiments, street, street
+    names = ABLATIONS if settings.ablation else {"All losses": {}}
+    return {name: Experiment(street, "street", changes) for name, changes in names.items()}, street, street
+
+
+def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
     return Config(
-        data=DataConfig(roots=(str(data_root),), height=settings.height, width=settings.width, num_workers=1),
+        data=DataConfig(roots=(str(experiment.train_root),), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult),
         # Mean-normalised smoothness: with the release's raw disparity, short runs lower the term
         # by pushing every disparity down at once and settle on a near-constant depth.
-        loss=dataclasses.replace(LossConfig(normalize_smoothness=True), **loss_changes),
+        loss=dataclasses.replace(LossConfig(normalize_smoothness=True), **experiment.loss_changes),
         train=TrainConfig(
             lr=settings.lr,
-            time_budget_s=settings.train_budget_s,
+            time_budget_s=experiment.budget_s or settings.train_budget_s,
+            init_from="" if init_from is None else str(init_from),
             epochs=1000,
             seed=settings.seed,
             device=settings.device,
@@ -176,10 +220,14 @@ def mean_motion_snippets(data_root: Path, num_frames: int, seq_length: int) -> n
     return np.repeat(np.stack(snippet)[None], len(snippet_starts(num_frames, seq_length)), axis=0)
 
 
+def chosen_checkpoint(run_dir: Path) -> Path:
+    """The checkpoint the demo evaluates (and fine-tunes from): best.pt, else last.pt."""
+    best = run_dir / "checkpoints" / "best.pt"
+    return best if best.is_file() else run_dir / "checkpoints" / "last.pt"
+
+
 def _evaluate(run_dir: Path, data_root_test: Path, device: str) -> dict:
-    checkpoint = run_dir / "checkpoints" / "best.pt"
-    if not checkpoint.is_file():
-        checkpoint = run_dir / "checkpoints" / "last.pt"
+    checkpoint = chosen_checkpoint(run_dir)
     where = None if device == "auto" else device
     depth_net, pose_net, config = load_models(checkpoint, where)
     height, width = config.data.height, config.data.width
@@ -213,22 +261,20 @@ def run_demo(settings: DemoSettings) -> Path:
     report_dir.mkdir(exist_ok=True)
     started = time.monotonic()
 
-    if settings.cross_domain:
-        train_root = _dataset(settings, "park", "handheld")
-        test_root = _dataset(settings, "street", "drive")
-        experiments = {"All losses (park/hand-held -> street)": {}}
-    else:
-        train_root = test_root = _dataset(settings, "street", "drive")
-        experiments = ABLATIONS if settings.ablation else {"All losses": {}}
+    experiments, train_root, test_root = _experiments(settings)
     print(f"data ready in {time.monotonic() - started:.0f} s: {train_root}", flush=True)
 
     results = {}
-    for name, loss_changes in experiments.items():
+    for name, experiment in experiments.items():
         run_dir = out / "runs" / _slug(name)
-        print(f"training '{name}' for {settings.train_budget_s:.0f} s -> {run_dir}", flush=True)
-        train(_config(settings, train_root, loss_changes), run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+        init_from = None if experiment.init_from is None else chosen_checkpoint(out / "runs" / _slug(experiment.init_from))
+        config = _config(settings, experiment, init_from)
+        start = f" from {init_from}" if init_from else ""
+        print(f"training '{name}' for {config.train.time_budget_s:.0f} s{start} -> {run_dir}", flush=True)
+        train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
         results[name] = _evaluate(run_dir, test_root, settings.device)
         results[name]["run_dir"] = run_dir
+        results[name]["dataset"] = experiment.dataset
 
     frames, gts, sequences = _test_frames(test_root)
     constant = train_set_mean_depth(train_root)
@@ -251,7 +297,7 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
     rows = [{"Method": "Train set mean (constant depth)", "Dataset": train_label, "Cap": f"{cap} m",
              **baseline_depth["caps"][cap]}]
     for name, result in results.items():
-        rows.append({"Method": name, "Dataset": train_label, "Cap": f"{cap} m", **result["depth"]["caps"][cap]})
+        rows.append({"Method": name, "Dataset": result["dataset"], "Cap": f"{cap} m", **result["depth"]["caps"][cap]})
     depth_table = report.metrics_markdown(rows, ("Method", "Dataset", "Cap"))
 
     pose_lines = [
@@ -304,7 +350,8 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
 def _intro(settings: DemoSettings, elapsed: float) -> str:
     return (f"Synthetic world, {settings.train_scenes} training scenes of {settings.frames_per_scene} frames at "
             f"{settings.height}x{settings.width}, width multiplier {settings.width_mult}, "
-            f"{settings.train_budget_s:.0f} s of training per model, seed {settings.seed}; "
+            f"{settings.train_budget_s:.0f} s of training per model"
+            f"{' (twice that for street only, both budgets)' if settings.finetune else ''}, seed {settings.seed}; "
             f"depth is median-scaled per image and capped at {MAX_DEPTH:g} m; total {elapsed:.0f} s.")
 
 
