@@ -12,6 +12,7 @@ from vid2depth.data.format import ExampleRef, read_intrinsics, read_split
 from vid2depth.data.kitti_calib import CalibrationError
 from vid2depth.data.kitti_raw import eigen_test_files, eigen_test_scenes, prepare_kitti_raw, static_frames
 from vid2depth.data.prepare import PrepareSettings
+from vid2depth.eval.kitti_depth import generate_depth_map
 
 SETTINGS = PrepareSettings(height=16, width=40, workers=1)
 # 0002 is an Eigen test scene; 0011's frames 117..231 are in the published static list.
@@ -155,3 +156,44 @@ def test_no_date_folders_is_an_error(tmp_path):
         prepare_kitti_raw(tmp_path / "empty", tmp_path / "out", SETTINGS)
     with pytest.raises(FileNotFoundError, match="KITTI raw folder does not exist"):
         prepare_kitti_raw(tmp_path / "missing", tmp_path / "out", SETTINGS)
+
+
+def test_val_examples_get_sparse_velodyne_depth(tmp_path):
+    raw = make_kitti_raw(tmp_path / "raw", drives={"0001": range(8), "0005": range(6)}, height=24, width=80,
+                         velodyne=True)  # fmt: skip
+    out = tmp_path / "out"
+    prepare_kitti_raw(raw.root, out, PrepareSettings(height=16, width=40, workers=1, val_fraction=0.25))
+    val, train = read_split(out, "val"), read_split(out, "train")
+    assert len(val) >= 2 and train
+    assert not any(ref.depth_path(out).exists() for ref in train)
+    for ref in val:
+        strip = np.load(ref.depth_path(out))
+        assert strip.shape == (16, 3 * 40)
+        valid = strip[strip > 0]
+        # The fixture's points lie 5-40 m ahead; many fall outside the image or share a pixel.
+        assert 0 < valid.size < strip.size and valid.min() >= 5 and valid.max() <= 40
+    # The centre frame of the first val example is the one the Eigen projection gives, resized.
+    ref = val[0]
+    drive, camera = ref.folder[: -len("_02")], int(ref.folder[-2:])
+    full = generate_depth_map(raw.root / raw.date, raw.drive_dir(drive[len("2011_09_26_drive_"):-len("_sync")])
+                              / "velodyne_points" / "data" / f"{ref.frame_id}.bin", camera)  # fmt: skip
+    v, u = np.nonzero(full)
+    expected = np.full(16 * 40, np.inf)
+    np.minimum.at(expected, ((v + 0.5) * 16 / 24).astype(int) * 40 + ((u + 0.5) * 40 / 80).astype(int), full[v, u])
+    expected[np.isinf(expected)] = 0
+    np.testing.assert_allclose(np.load(ref.depth_path(out))[:, 40:80], expected.reshape(16, 40), rtol=1e-6)
+    dataset = ExampleDataset(DataConfig(roots=(str(out),), height=16, width=40), "val")
+    assert dataset.has_depth and dataset[0]["depth"].shape == (3, 1, 16, 40)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["val_depth"]["examples"] == len(val)
+
+
+def test_no_val_depth_without_scans(tmp_path):
+    raw = make_kitti_raw(tmp_path / "raw", drives={"0001": range(6)}, height=24, width=80, velodyne=True)
+    scans = sorted((raw.drive_dir("0001") / "velodyne_points" / "data").glob("*.bin"))
+    scans[len(scans) // 2].unlink()
+    out = tmp_path / "out"
+    prepare_kitti_raw(raw.root, out, PrepareSettings(height=16, width=40, workers=1, val_fraction=0.5))
+    assert not list(out.rglob("*_depth.npy"))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["val_depth"]["examples"] == 0 and "velodyne file(s) missing" in manifest["val_depth"]["reason"]

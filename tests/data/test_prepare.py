@@ -16,6 +16,7 @@ from vid2depth.data.prepare import (
     crop_intrinsics_np,
     fit_frame,
     fit_intrinsics,
+    fit_sparse_depth,
     intrinsics_from_hfov_np,
     make_K,
     make_views,
@@ -105,6 +106,35 @@ class TestViews:
         v_in = (np.arange(out_height) + 0.5) * 720 / out_height - 0.5
         np.testing.assert_allclose(out[out_height // 2, 3:-3, 0], (u_in * 255 / 1279)[3:-3], atol=1.5)
         np.testing.assert_allclose(out[3:-3, out_width // 2, 1], (v_in * 255 / 719)[3:-3], atol=1.5)
+
+    def test_sparse_depth_hand_computed(self):
+        # 6x8 -> 3x4 (s = 0.5): input pixel (v, u) lands in output pixel (v // 2, u // 2).
+        depth = np.zeros((6, 8), np.float32)
+        depth[0, 0] = 7.0
+        depth[1, 1] = 5.0  # same output pixel (0, 0): the nearer point wins
+        depth[5, 7] = 9.0  # -> (2, 3)
+        depth[2, 5] = 3.0  # -> (1, 2)
+        out = fit_sparse_depth(depth, View("", 0, 0, 6, 8), 3, 4)
+        expected = np.zeros((3, 4), np.float32)
+        expected[0, 0], expected[2, 3], expected[1, 2] = 5.0, 9.0, 3.0
+        np.testing.assert_array_equal(out, expected)
+        # Crop rows 2..5 and resize 4x8 -> 4x2 (sx = 0.25): u = 5 -> floor(5.5 / 4) = 1.
+        cropped = fit_sparse_depth(depth, View("_lower", 2, 0, 4, 8), 4, 2)
+        assert cropped[0, 1] == 3.0 and cropped[3, 1] == 9.0 and np.count_nonzero(cropped) == 2
+
+    def test_sparse_depth_lines_up_with_the_fitted_intrinsics(self):
+        # A point projected with the full-size K lands where the fitted K projects it (to within
+        # the half output pixel of rounding at each size).
+        K = make_K(70.0, 70.0, 39.5, 11.5)
+        view, (out_h, out_w) = View("", 0, 0, 24, 80), (16, 40)
+        K_out = fit_intrinsics(K, view, out_h, out_w)
+        point = np.array([1.3, -0.4, 6.0])
+        u, v = (K @ point)[:2] / point[2]
+        depth = np.zeros((24, 80), np.float32)
+        depth[int(round(v)), int(round(u))] = 6.0
+        (v_out,), (u_out,) = np.nonzero(fit_sparse_depth(depth, view, out_h, out_w))
+        u_fit, v_fit = (K_out @ point)[:2] / point[2]
+        assert abs(u_out - u_fit) <= 0.5 + 0.5 * out_w / 80 and abs(v_out - v_fit) <= 0.5 + 0.5 * out_h / 24
 
     def test_crop_then_resize_intrinsics(self):
         view = View("_middle", top=10, left=0, height=40, width=80)

@@ -120,10 +120,7 @@ def write_example(
     if depths is not None:
         if len(depths) != len(frames):
             raise ValueError(f"{ref.name()}: {len(depths)} depth maps for {len(frames)} frames")
-        depth_strip = np.concatenate([np.asarray(d, dtype=np.float32) for d in depths], axis=1)
-        if depth_strip.shape != strip.shape[:2]:
-            raise ValueError(f"{ref.name()}: depth shape {depth_strip.shape} != image {strip.shape[:2]}")
-        atomic_write(ref.depth_path(root), lambda f: np.save(f, depth_strip))
+        write_example_depth(root, ref, depths, strip.shape[:2])
     text = format_intrinsics(K)
     atomic_write(ref.cam_path(root), lambda f: f.write(text.encode()))
     image = Image.fromarray(strip)
@@ -135,6 +132,20 @@ def write_example(
         atomic_write(path, lambda f: image.save(f, format="PNG"))
     else:
         raise ValueError(f"image_format must be 'jpg' or 'png', got {image_format!r}")
+
+
+def write_example_depth(
+    root: Path, ref: ExampleRef, depths: Sequence[np.ndarray], strip_shape: tuple[int, int] | None = None
+) -> None:
+    """Write the ground-truth depth of one example: one `(H, W)` map per frame, metres, 0 = unknown.
+
+    Args:
+        strip_shape: `(H, N * W)` of the example's image, checked when given.
+    """
+    depth_strip = np.concatenate([np.asarray(d, dtype=np.float32) for d in depths], axis=1)
+    if strip_shape is not None and depth_strip.shape != tuple(strip_shape):
+        raise ValueError(f"{ref.name()}: depth shape {depth_strip.shape} != image {tuple(strip_shape)}")
+    atomic_write(ref.depth_path(root), lambda f: np.save(f, depth_strip))
 
 
 def read_example_image(root: Path, ref: ExampleRef, num_frames: int) -> list[np.ndarray]:

@@ -11,6 +11,12 @@ folder `DRIVE_sync_02` / `DRIVE_sync_03`; their intrinsics are `P_rect_0X[:3, :3
 the output size; the drives of the Eigen test scenes are left out and the published static
 frames (the car standing still) are removed (both lists ship in `vid2depth/resources/`).
 Frame ids are the file names (`0000000123`).
+
+Validation examples get sparse ground-truth depth from the velodyne scans where the drives have
+them (`velodyne_points/`, `calib_velo_to_cam.txt`), so that validation reports Abs Rel: the
+Eigen protocol's projection at full resolution (`vid2depth.eval.kitti_depth`), then each point
+mapped through the exact resize to the prepared frame. They come from the training drives only
+(the Eigen test scenes are excluded above); training examples get none.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from vid2depth.data.format import ExampleRef, read_split, write_example_depth, write_manifest
 from vid2depth.data.kitti_calib import read_rect_projection
 from vid2depth.data.prepare import (
     CameraSpec,
@@ -26,10 +33,13 @@ from vid2depth.data.prepare import (
     PrepareResult,
     PrepareSettings,
     Stream,
+    fit_sparse_depth,
+    make_views,
     package_list,
     prepare_streams,
     subsample,
 )
+from vid2depth.eval.kitti_depth import KittiFrame, generate_depth_map
 
 CAMERAS: tuple[int, ...] = (2, 3)
 DATE_PATTERN = re.compile(r"^\d{4}_\d{2}_\d{2}$")
@@ -134,4 +144,51 @@ def prepare_kitti_raw(
         source_settings={"every": every, "cameras": list(cameras)},
         skipped=skipped, counts=info["counts"], extra={"excluded_test_scenes": info["excluded"]},
     )
+    result.manifest["val_depth"] = write_val_depth(streams, Path(out), settings)
+    write_manifest(Path(out), result.manifest)
     return result
+
+
+def _kitti_frame(image_path: Path) -> tuple[Path, KittiFrame]:
+    """The KITTI raw root and frame of `ROOT/DATE/DRIVE/image_0C/data/FRAME.png`."""
+    image_dir, drive, date = image_path.parents[1], image_path.parents[2], image_path.parents[3]
+    return date.parent, KittiFrame(date.name, drive.name, int(image_dir.name[-1]), image_path.stem)
+
+
+def example_frames(stream: Stream, ref: ExampleRef, seq_length: int) -> list[Path]:
+    """The image files of example `ref` of `stream`: its `seq_length` consecutive kept frames
+    around the centre frame (an example never spans an unreadable frame, so they are the
+    neighbours in the stream's list)."""
+    ids = stream.frames.frame_ids
+    start = ids.index(ref.frame_id) - seq_length // 2
+    return stream.frames.paths[start : start + seq_length]
+
+
+def write_val_depth(streams: Sequence[Stream], out: Path, settings: PrepareSettings) -> dict:
+    """Sparse velodyne depth `(H, W)` per frame for every example of `out/val.txt`, at the
+    prepared size; removes any depth file a training example holds from an earlier split.
+
+    Written only when every validation frame has its scan and calibration, so that the whole
+    split either has ground truth or has none (`ExampleDataset` decides on its first example).
+    Returns the manifest's ``val_depth`` entry: the number of examples, or why there are none.
+    """
+    for ref in read_split(out, "train"):
+        ref.depth_path(out).unlink(missing_ok=True)
+    by_folder = {stream.folder: stream for stream in streams}
+    val = read_split(out, "val")
+    frames = {ref: [_kitti_frame(path) for path in example_frames(by_folder[ref.folder], ref, settings.seq_length)]
+              for ref in val}  # fmt: skip
+    needed = {root / frame.date / "calib_velo_to_cam.txt" for pairs in frames.values() for root, frame in pairs}
+    needed |= {frame.velodyne_path(root) for pairs in frames.values() for root, frame in pairs}
+    missing = sorted(str(path) for path in needed if not path.is_file())
+    if missing:
+        return {"examples": 0, "reason": f"{len(missing)} velodyne file(s) missing, e.g. {missing[0]}"}
+    for ref, pairs in frames.items():
+        depths = []
+        for root, frame in pairs:
+            full = generate_depth_map(frame.calib_dir(root), frame.velodyne_path(root), frame.camera)
+            # KITTI raw frames are fitted whole (no crops), as the images were.
+            (view,) = make_views(*full.shape, settings.height, settings.width)
+            depths.append(fit_sparse_depth(full, view, settings.height, settings.width))
+        write_example_depth(out, ref, depths, (settings.height, settings.seq_length * settings.width))
+    return {"examples": len(val), "source": "velodyne scans, Eigen projection (x forward, metres), 0 = no point"}

@@ -282,6 +282,27 @@ def fit_frame(image: np.ndarray, view: View, out_height: int, out_width: int) ->
     return np.asarray(resized)
 
 
+def fit_sparse_depth(depth: np.ndarray, view: View, out_height: int, out_width: int) -> np.ndarray:
+    """A sparse depth map `(H, W)` (0 = no point) through `fit_frame`'s crop and resize: each
+    point goes to the output pixel that contains its pixel centre, the nearest point winning
+    where several land on one pixel. Returns `(out_height, out_width)` float32, 0 = no point.
+
+    The output pixel of input pixel `u` is `floor((u - left + 0.5) * out_w / w)`, the same
+    pixel-centre rule as `fit_intrinsics`, so the depth lines up with the fitted intrinsics.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
+    crop = depth[view.top : view.top + view.height, view.left : view.left + view.width]
+    v, u = np.nonzero(crop > 0)
+    u_out = np.floor((u + 0.5) * out_width / view.width).astype(np.int64)
+    v_out = np.floor((v + 0.5) * out_height / view.height).astype(np.int64)
+    out = np.full(out_height * out_width, np.inf)
+    np.minimum.at(out, v_out * out_width + u_out, crop[v, u].astype(np.float64))
+    out[~np.isfinite(out)] = 0
+    return out.reshape(out_height, out_width).astype(np.float32)
+
+
 def fit_intrinsics(K: np.ndarray, view: View, out_height: int, out_width: int) -> np.ndarray:
     """Intrinsics of `fit_frame`'s output: crop, then resize by `(out_w / w, out_h / h)`."""
     cropped = crop_intrinsics_np(K, view.left, view.top)
