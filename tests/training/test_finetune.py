@@ -134,6 +134,18 @@ class TestSeveralFolders:
             # Big examples do not repeat within an epoch while some are unseen.
             assert max(Counter(n for n in names if n.startswith("big")).values()) == 1
 
+    def test_weighted_epochs_are_pure_resumable_and_shard(self) -> None:
+        def batches(epoch: int, start: int = 0, rank: int = 0, world_size: int = 1) -> list[list[int]]:
+            sampler = EpochBatchSampler(10, 4, seed=7, shuffle=True, drop_last=True, rank=rank,
+                                        world_size=world_size, folder_sizes=(8, 2), folder_weights=(1, 1))  # fmt: skip
+            sampler.set_epoch(epoch, start)
+            return list(sampler)
+
+        assert batches(1) == batches(1) and batches(1) != batches(2)
+        assert batches(1, start=1) == batches(1)[1:]
+        shards = zip(batches(1, rank=0, world_size=2), batches(1, rank=1, world_size=2))
+        assert [sorted(a + b) for a, b in shards] == [sorted(batch) for batch in batches(1)]
+
     def test_weights_three_to_one(self, two_folders: tuple[Path, Path]) -> None:
         big, small = two_folders
         config = tiny_config(big, f"data.roots={json.dumps([str(big), str(small)])}", "data.weights=[1, 3]").data
