@@ -8,7 +8,8 @@ Run folder layout:
     RUN/checkpoints/best.pt    the checkpoint with the best validation metric so far
     RUN/checkpoints/step_XXXXXXX.pt   copies of periodic checkpoints (`train.keep_step_checkpoints`)
     RUN/tensorboard/           scalars (each loss term) and images (depth, warped frames, masks)
-    RUN/metrics.jsonl          one line per validation
+    RUN/metrics.jsonl          one line per validation (with several data folders, each
+                               folder's metrics under "val_folders", the aggregate under "val")
     RUN/train_log.jsonl        one line per logged step, and one per skipped step
 
 A "step" is one batch taken from the data, including batches skipped for a non-finite loss or
