@@ -80,7 +80,7 @@ def test_demo_ablation_table_has_the_papers_rows(tmp_path: Path):
 
 
 def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
-    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "1", "--finetune"]) == 0
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "60", "--max-steps", "2", "--finetune"]) == 0
     table = (tmp_path / "report" / "metrics.md").read_text()
     rows = {
         "Park only (pre-training)": "park/hand-held",
@@ -94,9 +94,11 @@ def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
     fine_tuned = load_checkpoint(runs / "park__then_street__fine_tuned" / "checkpoints" / "last.pt")
     assert fine_tuned["init_from"]["path"] == str(chosen_checkpoint(runs / "park_only__pre_training"))
     assert Config.from_dict(fine_tuned["config"]).data.roots[0].endswith("street_drive_32x96")
-    budgets = {name: load_config(runs / name / "config.yaml").train.time_budget_s
-               for name in ("street_only__both_budgets", "street_only__fine_tuning_budget")}  # fmt: skip
-    assert budgets == {"street_only__both_budgets": 2.0, "street_only__fine_tuning_budget": 1.0}
+    steps = {name: load_checkpoint(runs / name / "checkpoints" / "last.pt")["step"] for name in
+             ("park_only__pre_training", "street_only__both_budgets", "street_only__fine_tuning_budget")}  # fmt: skip
+    assert steps == {"park_only__pre_training": 2, "street_only__both_budgets": 4, "street_only__fine_tuning_budget": 2}
+    assert fine_tuned["step"] == 2
+    assert load_config(runs / "street_only__both_budgets" / "config.yaml").train.time_budget_s == 120.0
 
 
 def test_bad_settings_are_refused(capsys):

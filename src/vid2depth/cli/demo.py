@@ -21,6 +21,8 @@ def register(subparsers) -> None:
     parser.add_argument("--budget", type=float, default=None, metavar="SECONDS",
                         help=f"training seconds per model (default: {defaults.train_budget_s:.0f}, about "
                              f"{defaults.expected_minutes():.0f} minutes in all on 2 CPU cores)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="also stop each model after this many steps (a budget that ignores the machine's load)")
     parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
     parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
     parser.add_argument("--width-mult", type=float, default=None,
@@ -51,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
     settings = DemoSettings(
         out=args.out,
         train_budget_s=args.budget if args.budget is not None else defaults.train_budget_s,
+        max_steps=args.max_steps,
         height=args.height,
         width=args.width,
         width_mult=args.width_mult,

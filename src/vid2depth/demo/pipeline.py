@@ -56,6 +56,9 @@ class DemoSettings:
     """Folder for the data, the runs and the report."""
     train_budget_s: float = 390.0
     """Wall-clock seconds of training per model."""
+    max_steps: int | None = None
+    """Also stop each model after this many steps (None: the time budget alone); a budget in
+    steps compares models fairly on a machine whose load changes."""
     height: int | None = None
     """Frame height; None picks 64 on CPU and 128 on a GPU."""
     width: int | None = None
@@ -87,6 +90,8 @@ class DemoSettings:
     def __post_init__(self) -> None:
         if not self.train_budget_s > 0:
             raise ValueError(f"training budget must be > 0 seconds, got {self.train_budget_s}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max steps must be >= 1, got {self.max_steps}")
         if self.train_scenes < 1 or self.frames_per_scene < 8:
             raise ValueError(
                 f"need >= 1 training scene of >= 8 frames, got {self.train_scenes} x {self.frames_per_scene}"
@@ -130,8 +135,8 @@ class Experiment:
     """What it was trained on, for the tables."""
     loss_changes: dict = dataclasses.field(default_factory=dict)
     """Fields of the loss config that differ from the demo's."""
-    budget_s: float | None = None
-    """Training seconds; None: the demo's `train_budget_s`."""
+    budgets: int = 1
+    """How many of the demo's budgets (seconds and steps) it trains for."""
     init_from: str | None = None
     """Name of an earlier experiment whose chosen checkpoint starts this one (fine-tuning)."""
 
@@ -146,13 +151,12 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
     street = _dataset(settings, "street", "drive")
     if settings.finetune:
         park = _dataset(settings, "park", "handheld")
-        budget = settings.train_budget_s
         experiments = {
             "Park only (pre-training)": Experiment(park, "park/hand-held"),
             "Park, then street (fine-tuned)": Experiment(
                 street, "park/hand-held + street", init_from="Park only (pre-training)"
             ),
-            "Street only, both budgets": Experiment(street, "street", budget_s=2 * budget),
+            "Street only, both budgets": Experiment(street, "street", budgets=2),
             "Street only, fine-tuning budget": Experiment(street, "street"),
         }
         return experiments, street, street
@@ -169,7 +173,8 @@ def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | No
         loss=dataclasses.replace(LossConfig(normalize_smoothness=True), **experiment.loss_changes),
         train=TrainConfig(
             lr=settings.lr,
-            time_budget_s=experiment.budget_s or settings.train_budget_s,
+            time_budget_s=experiment.budgets * settings.train_budget_s,
+            max_steps=None if settings.max_steps is None else experiment.budgets * settings.max_steps,
             init_from="" if init_from is None else str(init_from),
             epochs=1000,
             seed=settings.seed,
@@ -350,7 +355,8 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
 def _intro(settings: DemoSettings, elapsed: float) -> str:
     return (f"Synthetic world, {settings.train_scenes} training scenes of {settings.frames_per_scene} frames at "
             f"{settings.height}x{settings.width}, width multiplier {settings.width_mult}, "
-            f"{settings.train_budget_s:.0f} s of training per model"
+            f"{settings.train_budget_s:.0f} s"
+            f"{'' if settings.max_steps is None else f' or {settings.max_steps} steps'} of training per model"
             f"{' (twice that for street only, both budgets)' if settings.finetune else ''}, seed {settings.seed}; "
             f"depth is median-scaled per image and capped at {MAX_DEPTH:g} m; total {elapsed:.0f} s.")
 
