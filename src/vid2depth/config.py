@@ -91,8 +91,9 @@ class DataConfig:
     (repeatable): training reads their concatenation, each example with its own intrinsics, and
     validation reports each folder's val split. Old configs' single `root` is read as one folder."""
     weights: tuple[float, ...] = ()
-    """Sampling weight of each folder in `roots`: each epoch draws that share of its examples from
-    the folder (a small folder's examples then repeat). Empty: every example once per epoch."""
+    """Sampling weight of each folder in `roots`: an epoch (as many examples as all the folders
+    hold) draws the share `weights[f] / sum(weights)` of them from folder `f`, so a small folder's
+    examples repeat. Empty: every example once per epoch."""
     height: int = 128
     """Height of one frame in pixels; stored images must have exactly this height."""
     width: int = 416

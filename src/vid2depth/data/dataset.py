@@ -276,12 +276,11 @@ def weighted_epoch_order(sizes: Sequence[int], weights: Sequence[float], seed: i
     rng = np.random.default_rng([seed, epoch])
     offsets = np.cumsum([0, *sizes])
     draws = []
-    for folder, (size, count) in enumerate(zip(sizes, counts)):
+    for folder, (size, count) in enumerate(zip(sizes, counts.tolist())):
         if count and not size:
             raise ValueError(f"folder {folder} has no examples but weight {weights[folder]}")
-        passes = -(-int(count) // size) if count else 0
-        picked = np.concatenate([rng.permutation(size) for _ in range(passes)])[:count] if passes else []
-        draws.append(offsets[folder] + np.asarray(picked, dtype=np.int64))
+        passes = [rng.permutation(size) for _ in range(-(-count // size) if count else 0)]
+        draws.append(offsets[folder] + np.concatenate([np.empty(0, np.int64), *passes])[:count])
     return rng.permutation(np.concatenate(draws))
 
 
