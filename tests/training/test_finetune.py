@@ -96,6 +96,14 @@ class TestInitFrom:
         assert main(args) == 0
         assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["init_from"]["path"] == str(source_run)
 
+    def test_cli_missing_source_is_one_line(self, corridor_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        missing = tmp_path / "nowhere.pt"
+        args = ["train", "--data", str(corridor_root), "--out", str(tmp_path / "run"), "--init-from", str(missing),
+                "--height", "32", "--width", "96", "--num-workers", "0", "--device", "cpu"]  # fmt: skip
+        assert main(args) == 2
+        assert f"{missing}: checkpoint not found" in capsys.readouterr().err
+        assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+
     def test_old_single_root_checkpoint_still_loads(self, source_run: Path, tmp_path: Path) -> None:
         state = load_checkpoint(source_run)
         config = state["config"]
