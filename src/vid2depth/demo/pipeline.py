@@ -84,8 +84,9 @@ class DemoSettings:
 
     def expected_minutes(self) -> float:
         """Wall-clock minutes of the whole demo on 2 CPU cores: every model's budget plus the rest."""
-        models = len(ABLATIONS) if self.ablation else 1
-        return (models * self.train_budget_s + DEMO_OTHER_S) / 60.0
+        # --finetune: park, fine-tuning, street for two budgets, street for one.
+        budgets = len(ABLATIONS) if self.ablation else 5 if self.finetune else 1
+        return (budgets * self.train_budget_s + DEMO_OTHER_S) / 60.0
 
     def __post_init__(self) -> None:
         if not self.train_budget_s > 0:
