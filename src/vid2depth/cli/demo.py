@@ -22,7 +22,8 @@ def register(subparsers) -> None:
                         help=f"training seconds per model (default: {defaults.train_budget_s:.0f}, about "
                              f"{defaults.expected_minutes():.0f} minutes in all on 2 CPU cores)")
     parser.add_argument("--max-steps", type=int, default=None,
-                        help="also stop each model after this many steps (a budget that ignores the machine's load)")
+                        help="also stop each model after this many steps, a budget that ignores the machine's load "
+                        "(default: none, the time budget alone)")
     parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
     parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
     parser.add_argument("--width-mult", type=float, default=None,
