@@ -19,6 +19,7 @@ import yaml
 
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
+POSE_NORMS = ("batch", "group", "none")
 
 
 @dataclass(frozen=True)
@@ -26,15 +27,32 @@ class ModelConfig:
     num_frames: int = 3
     """Frames per training example (the ego-motion network sees all of them stacked)."""
     width: float = 1.0
-    """Channel-width multiplier for both networks; 1.0 is the paper's widths."""
+    """Channel-width multiplier of the depth network; 1.0 is the paper's widths."""
+    pose_width: float = 1.0
+    """Channel-width multiplier of the ego-motion network, separate from `width` because at full
+    width it costs under 1% of a step; 1.0 is the paper's widths."""
     batch_norm: bool = True
-    """Batch norm after every conv but the output layers, as the paper; off gives convs biases."""
+    """Batch norm after every conv but the output layers of the depth network, as the paper (and
+    of the ego-motion network unless `pose_norm` is set); off gives convs biases."""
+    pose_norm: str | None = None
+    """Normalisation in the ego-motion network: "batch" (the paper's), "group" (per example) or
+    "none"; None follows `batch_norm`."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
             raise ValueError(f"model.num_frames must be >= 2, got {self.num_frames}")
-        if not self.width > 0:
-            raise ValueError(f"model.width must be > 0, got {self.width}")
+        for name in ("width", "pose_width"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"model.{name} must be > 0, got {getattr(self, name)}")
+        if self.pose_norm is not None and self.pose_norm not in POSE_NORMS:
+            raise ValueError(f"model.pose_norm must be one of {POSE_NORMS} or null, got {self.pose_norm!r}")
+
+    @property
+    def pose_norm_resolved(self) -> str:
+        """The ego-motion network's normalisation, `pose_norm` or what `batch_norm` implies."""
+        if self.pose_norm is not None:
+            return self.pose_norm
+        return "batch" if self.batch_norm else "none"
 
 
 @dataclass(frozen=True)
@@ -150,6 +168,7 @@ class DataConfig:
 
 DEVICES = ("auto", "cpu", "cuda")
 MIXED_PRECISION = ("no", "bf16")
+SELECT_BY = ("auto", "abs_rel", "photometric", "loss")
 
 
 @dataclass(frozen=True)
@@ -207,6 +226,18 @@ class TrainConfig:
     """Validation depth metrics: ground truth below this is ignored (metres)."""
     val_max_depth: float = 80.0
     """Validation depth metrics: ground truth above this is ignored and predictions are capped."""
+    select_by: str = "auto"
+    """The validation value that picks `best.pt` (lower is better): "abs_rel" (median-scaled
+    depth error; needs ground truth in the validation split), "photometric" (the weighted
+    reconstruction and SSIM terms, without smoothness, which a shrinking disparity lowers),
+    "loss" (the whole validation loss, smoothness included: the earlier rule), or "auto":
+    abs_rel when the validation split has ground truth, else photometric."""
+    ema_decay: float | None = None
+    """Validate and checkpoint an exponential moving average of the weights with this decay per
+    step (e.g. 0.99); the raw weights are kept in the checkpoint to resume. None: the raw weights."""
+    lr_decay_fraction: float = 0.0
+    """Over this last fraction of the run (of `max_steps`, of all epochs, or of
+    `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""
 
     def __post_init__(self) -> None:
         for name in ("lr", "batch_size", "epochs", "log_every", "checkpoint_every", "max_nonfinite_steps"):
@@ -231,6 +262,12 @@ class TrainConfig:
             raise ValueError(f"train.device must be one of {DEVICES} or 'cuda:N', got {self.device!r}")
         if self.mixed_precision not in MIXED_PRECISION:
             raise ValueError(f"train.mixed_precision must be one of {MIXED_PRECISION}, got {self.mixed_precision!r}")
+        if self.select_by not in SELECT_BY:
+            raise ValueError(f"train.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
+        if self.ema_decay is not None and not 0 < self.ema_decay < 1:
+            raise ValueError(f"train.ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if not 0 <= self.lr_decay_fraction <= 1:
+            raise ValueError(f"train.lr_decay_fraction must be in [0, 1], got {self.lr_decay_fraction}")
         if not 0 < self.val_min_depth < self.val_max_depth:
             raise ValueError(
                 f"train.val_min_depth and val_max_depth must satisfy 0 < min < max, "

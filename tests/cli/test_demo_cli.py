@@ -101,9 +101,18 @@ def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
     assert load_config(runs / "street_only__both_budgets" / "config.yaml").train.time_budget_s == 120.0
 
 
+def test_max_steps_stops_each_model_at_that_many_steps(tmp_path: Path):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--max-steps", "3", "--ablation"]) == 0
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert [e["steps"] for e in metrics["experiments"].values()] == [3, 3, 3, 3]
+    assert "| All losses | street | 80 m | 3 |" in (tmp_path / "report" / "metrics.md").read_text()
+
+
 def test_bad_settings_are_refused(capsys):
     assert main(["demo", "--budget", "0"]) == 2
     assert "budget" in capsys.readouterr().err
+    assert main(["demo", "--max-steps", "0"]) == 2
+    assert "max steps" in capsys.readouterr().err
     with pytest.raises(ValueError, match="choose one of"):
         DemoSettings(ablation=True, cross_domain=True)
     with pytest.raises(ValueError, match="choose one of"):

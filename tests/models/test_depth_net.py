@@ -188,6 +188,7 @@ def test_without_batch_norm_convs_have_biases_and_outputs_keep_their_shapes():
     assert all(c.bias is not None for c in convs)
     disps = net(torch.rand(2, 3, 64, 208))
     assert [tuple(d.shape) for d in disps] == [(2, 1, 64 // 2**s, 208 // 2**s) for s in range(4)]
-    pose = PoseNet(3, WIDTH, batch_norm=False)
+    pose = PoseNet(3, WIDTH, norm="none")
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in pose.modules())
     assert pose(torch.rand(2, 9, 64, 208)).shape == (2, 2, 6)
+

@@ -81,3 +81,25 @@ def test_bad_inputs_raise():
         net(torch.rand(9, 32, 32))
     with pytest.raises(ValueError, match="num_frames"):
         PoseNet(num_frames=1)
+
+
+@pytest.mark.parametrize("norm, layer", [("batch", torch.nn.BatchNorm2d), ("group", torch.nn.GroupNorm), ("none", torch.nn.Identity)])
+def test_norm_choices(norm, layer):
+    net = PoseNet(3, WIDTH, norm=norm)
+    blocks = list(net.convs)
+    assert all(isinstance(block[1], layer) for block in blocks)
+    # A conv has a bias exactly when no normaliser follows it.
+    assert all((block[0].bias is not None) == (norm == "none") for block in blocks)
+    with pytest.raises(ValueError, match="norm must be one of"):
+        PoseNet(3, WIDTH, norm="layer")
+
+
+@pytest.mark.parametrize("norm", ["group", "none"])
+def test_without_batch_norm_training_and_eval_mode_agree(norm):
+    # Per-example normalisation: what a batch of 4 sees in training is what one stack sees at test time.
+    torch.manual_seed(2)
+    net = PoseNet(3, WIDTH, norm=norm)
+    stacks = torch.rand(4, 9, 32, 32)
+    with torch.no_grad():
+        trained = net.train()(stacks)
+        torch.testing.assert_close(net.eval()(stacks[:1]), trained[:1])

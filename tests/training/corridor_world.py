@@ -103,6 +103,7 @@ def tiny_config(root: Path, *overrides: str) -> Config:
             f"data.width={WIDTH}",
             "data.num_workers=0",
             "model.width=0.125",
+            "model.pose_width=0.125",
             "loss.icp_weight=0",
             "train.batch_size=2",
             "train.epochs=1",

@@ -65,13 +65,71 @@ class TestRun:
         assert {"train/loss", "train/reconstruction", "train/ssim", "train/smoothness", "val/loss", "val/abs_rel"} <= scalars
         assert {"depth/disp_frame0", "warped/1_from_0", "mask/1_from_0", "warped/0_from_1"} <= images
 
-    def test_without_ground_truth_best_is_the_loss(self, tmp_path: Path) -> None:
+    def test_without_ground_truth_best_is_the_photometric_loss(self, tmp_path: Path) -> None:
         root = write_corridor_dataset(tmp_path / "data", num_train=4, num_val=2)
         for path in (root / "corridor").glob("*_depth.npy"):
             path.unlink()
         result = train(tiny_config(root), tmp_path / "run")
-        assert result.best_metric == "loss" and "abs_rel" not in result.val_metrics
-        assert result.best_value == pytest.approx(result.val_metrics["loss"])
+        metrics = result.val_metrics
+        assert result.best_metric == "photometric" and "abs_rel" not in metrics
+        assert result.best_value == pytest.approx(metrics["photometric"])
+        # The photometric value is the validation loss without its weighted smoothness term.
+        loss_config = tiny_config(root).loss
+        assert metrics["photometric"] == pytest.approx(
+            loss_config.reconstruction_weight * metrics["loss/reconstruction"]
+            + loss_config.ssim_weight * metrics["loss/ssim"]
+        )
+        assert metrics["loss"] - metrics["photometric"] == pytest.approx(
+            loss_config.smoothness_weight * metrics["loss/smoothness"]
+        )
+        with pytest.raises(ValueError, match="select_by=abs_rel needs ground-truth depth in the validation split val"):
+            train(tiny_config(root, "train.select_by=abs_rel"), tmp_path / "run2")
+
+    @pytest.mark.parametrize("select_by", ["photometric", "loss"])
+    def test_select_by(self, corridor_root: Path, tmp_path: Path, select_by: str) -> None:
+        result = train(tiny_config(corridor_root, f"train.select_by={select_by}", "train.epochs=2"), tmp_path / "run")
+        values = [m["val"][select_by] for m in read_jsonl(tmp_path / "run" / "metrics.jsonl")]
+        assert result.best_metric == select_by and result.best_value == pytest.approx(min(values))
+        assert load_checkpoint(result.best_checkpoint)["best_value"] == pytest.approx(min(values))
+
+    def test_ema_weights_are_validated_and_saved_and_raw_ones_resume(self, corridor_root: Path, tmp_path: Path) -> None:
+        decay = 0.5
+        ema = (f"train.ema_decay={decay}", "train.epochs=2", "train.deterministic=true")
+        train(tiny_config(corridor_root, *ema, "train.max_steps=2"), tmp_path / "run")
+        state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+        raw = state["train_weights"]["depth_net"]
+        # By hand: after step 1 the average is a copy, after step 2 it is halfway to the raw weights.
+        first = train(tiny_config(corridor_root, "train.deterministic=true", "train.max_steps=1"), tmp_path / "one")
+        w1 = load_checkpoint(first.last_checkpoint)["depth_net"]
+        averaged = [name for name, value in raw.items() if value.is_floating_point() and "running" not in name]
+        assert averaged and any(not torch.equal(raw[name], w1[name]) for name in averaged)
+        for name in averaged:
+            torch.testing.assert_close(state["depth_net"][name], decay * w1[name] + (1 - decay) * raw[name])
+        depth_net, _, _ = load_models(tmp_path / "run" / "checkpoints" / "last.pt", device="cpu")
+        for name, value in depth_net.state_dict().items():
+            torch.testing.assert_close(value, state["depth_net"][name])
+        # Resumed, the run continues from the raw weights and the averages like an uninterrupted one.
+        resumed = train(tiny_config(corridor_root, *ema, "train.max_steps=4"), tmp_path / "run", resume=True)
+        straight = train(tiny_config(corridor_root, *ema, "train.max_steps=4"), tmp_path / "straight")
+        a, b = load_checkpoint(resumed.last_checkpoint), load_checkpoint(straight.last_checkpoint)
+        for key in ("depth_net", "pose_net"):
+            for name, value in a[key].items():
+                torch.testing.assert_close(value, b[key][name])
+            for name, value in a["train_weights"][key].items():
+                torch.testing.assert_close(value, b["train_weights"][key][name])
+
+    def test_lr_decays_linearly_over_the_last_fraction(self, corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
+        seen = []
+        original = trainer_module.train_step
+
+        def recording(depth_net, pose_net, optimizer, *args, **kwargs):
+            seen.append(optimizer.param_groups[0]["lr"])
+            return original(depth_net, pose_net, optimizer, *args, **kwargs)
+
+        monkeypatch.setattr(trainer_module, "train_step", recording)
+        train(tiny_config(corridor_root, "train.lr=1e-3", "train.lr_decay_fraction=0.5", "train.epochs=2"), tmp_path / "run")
+        # 8 steps; the last 4 decay: factors (1 - k / 8) / 0.5 for k = 4 .. 7.
+        assert seen == pytest.approx([1e-3] * 4 + [1e-3, 0.75e-3, 0.5e-3, 0.25e-3])
 
     def test_max_steps_and_time_budget(self, corridor_root: Path, tmp_path: Path) -> None:
         result = train(tiny_config(corridor_root, "train.max_steps=3", "train.epochs=5"), tmp_path / "a")

@@ -277,10 +277,11 @@ def run_demo(settings: DemoSettings) -> Path:
         config = _config(settings, experiment, init_from)
         start = f" from {init_from}" if init_from else ""
         print(f"training '{name}' for {config.train.time_budget_s:.0f} s{start} -> {run_dir}", flush=True)
-        train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+        train_started = time.monotonic()
+        outcome = train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
         results[name] = _evaluate(run_dir, test_root, settings.device)
-        results[name]["run_dir"] = run_dir
-        results[name]["dataset"] = experiment.dataset
+        results[name].update(run_dir=run_dir, dataset=experiment.dataset, steps=outcome.step,
+                             train_s=time.monotonic() - train_started)
 
     frames, gts, sequences = _test_frames(test_root)
     constant = train_set_mean_depth(train_root)
@@ -293,6 +294,10 @@ def run_demo(settings: DemoSettings) -> Path:
                          time.monotonic() - started)
 
 
+def _budget(settings: DemoSettings) -> str:
+    return f"{settings.max_steps} steps" if settings.max_steps is not None else f"{settings.train_budget_s:.0f} s"
+
+
 def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
@@ -301,10 +306,11 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
     cap = f"{MAX_DEPTH:g}"
     train_label = "park/hand-held" if settings.cross_domain else "street"
     rows = [{"Method": "Train set mean (constant depth)", "Dataset": train_label, "Cap": f"{cap} m",
-             **baseline_depth["caps"][cap]}]
+             "Steps": "–", "Train s": "–", **baseline_depth["caps"][cap]}]
     for name, result in results.items():
-        rows.append({"Method": name, "Dataset": result["dataset"], "Cap": f"{cap} m", **result["depth"]["caps"][cap]})
-    depth_table = report.metrics_markdown(rows, ("Method", "Dataset", "Cap"))
+        rows.append({"Method": name, "Dataset": result["dataset"], "Cap": f"{cap} m", "Steps": result["steps"],
+                     "Train s": f"{result['train_s']:.0f}", **result["depth"]["caps"][cap]})
+    depth_table = report.metrics_markdown(rows, ("Method", "Dataset", "Cap", "Steps", "Train s"))
 
     pose_lines = [
         "| Method | Snippets | ATE (SfMLearner; paper Table 2) | ATE (true RMSE) |",
@@ -332,7 +338,8 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
         "settings": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(settings).items()},
         "elapsed_s": elapsed,
         "baseline": {"depth": baseline_depth, "pose": baseline_pose},
-        "experiments": {n: {"depth": r["depth"], "pose": r["pose"], "checkpoint": r["checkpoint"]}
+        "experiments": {n: {"depth": r["depth"], "pose": r["pose"], "checkpoint": r["checkpoint"],
+                            "steps": r["steps"], "train_s": r["train_s"]}
                         for n, r in results.items()},
     }
     (report_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))

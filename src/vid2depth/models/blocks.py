@@ -22,33 +22,45 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(1, int(round(channels * width)))
 
 
-def _norm(channels: int, batch_norm: bool) -> nn.Module:
-    if batch_norm:
+NORMS = ("batch", "group", "none")
+"""Normalisation after a conv: batch norm (the paper's), group norm (per example, so train and
+test behave alike whatever the batch), or none (the conv gets a bias instead)."""
+
+GROUP_CHANNELS = 8
+"""Channels per group of group norm (fewer groups when a layer has fewer channels)."""
+
+
+def _norm(channels: int, norm: str) -> nn.Module:
+    if norm == "batch":
         return nn.BatchNorm2d(channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM)
-    return nn.Identity()
+    if norm == "group":
+        return nn.GroupNorm(max(1, channels // GROUP_CHANNELS), channels, eps=BATCH_NORM_EPS)
+    if norm == "none":
+        return nn.Identity()
+    raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
 
 
 def conv_bn_relu(
-    in_channels: int, out_channels: int, kernel_size: int, stride: int, batch_norm: bool = True
+    in_channels: int, out_channels: int, kernel_size: int, stride: int, norm: str = "batch"
 ) -> nn.Sequential:
     """A "SAME"-padded conv: with odd kernels the output size is `ceil(input / stride)`.
 
-    Without batch norm the conv has a bias instead.
+    `norm` is one of `NORMS`; without one the conv has a bias instead.
     """
     return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=not batch_norm),
-        _norm(out_channels, batch_norm),
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding=kernel_size // 2, bias=norm == "none"),
+        _norm(out_channels, norm),
         nn.ReLU(inplace=True),
     )
 
 
-def upconv_bn_relu(in_channels: int, out_channels: int, batch_norm: bool = True) -> nn.Sequential:
+def upconv_bn_relu(in_channels: int, out_channels: int, norm: str = "batch") -> nn.Sequential:
     """3x3 transposed conv with stride 2 that exactly doubles height and width (TF "SAME")."""
     return nn.Sequential(
         nn.ConvTranspose2d(
-            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=not batch_norm
+            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=norm == "none"
         ),
-        _norm(out_channels, batch_norm),
+        _norm(out_channels, norm),
         nn.ReLU(inplace=True),
     )
 

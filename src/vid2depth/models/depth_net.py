@@ -72,6 +72,7 @@ class DepthNet(nn.Module):
 
     def __init__(self, width: float = 1.0, batch_norm: bool = True) -> None:
         super().__init__()
+        norm = "batch" if batch_norm else "none"
         enc = [scaled_channels(c, width) for c in ENCODER_CHANNELS]
         dec = [scaled_channels(c, width) for c in DECODER_CHANNELS]
         num_stages = len(enc)
@@ -81,8 +82,8 @@ class DepthNet(nn.Module):
         for out_ch, kernel in zip(enc, ENCODER_KERNELS):
             self.encoder.append(
                 nn.Sequential(
-                    conv_bn_relu(in_ch, out_ch, kernel, 2, batch_norm),
-                    conv_bn_relu(out_ch, out_ch, kernel, 1, batch_norm),
+                    conv_bn_relu(in_ch, out_ch, kernel, 2, norm),
+                    conv_bn_relu(out_ch, out_ch, kernel, 1, norm),
                 )
             )
             in_ch = out_ch
@@ -96,9 +97,9 @@ class DepthNet(nn.Module):
         self.heads = nn.ModuleList()
         in_ch = enc[-1]
         for i, (out_ch, skip_ch) in enumerate(zip(dec, skips)):
-            self.upconvs.append(upconv_bn_relu(in_ch, out_ch, batch_norm))
+            self.upconvs.append(upconv_bn_relu(in_ch, out_ch, norm))
             coarser_disp = 1 if i > first_head else 0
-            self.iconvs.append(conv_bn_relu(out_ch + skip_ch + coarser_disp, out_ch, 3, 1, batch_norm))
+            self.iconvs.append(conv_bn_relu(out_ch + skip_ch + coarser_disp, out_ch, 3, 1, norm))
             if i >= first_head:
                 self.heads.append(DisparityHead(out_ch))
             in_ch = out_ch

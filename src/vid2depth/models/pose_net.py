@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from vid2depth.geometry.shapes import check_shape
-from vid2depth.models.blocks import conv_bn_relu, init_weights, normalize_image, scaled_channels
+from vid2depth.models.blocks import NORMS, conv_bn_relu, init_weights, normalize_image, scaled_channels
 
 CHANNELS = (16, 32, 64, 128, 256, 256, 256)
 KERNELS = (7, 5, 3, 3, 3, 3, 3)
@@ -22,19 +22,22 @@ class PoseNet(nn.Module):
     Args:
         num_frames: frames `N` in the stack (>= 2).
         width: channel multiplier for every conv but the prediction (1.0 is the paper's widths).
-        batch_norm: batch norm after every conv but the prediction (the paper's).
+        norm: normalisation after every conv but the prediction, one of `NORMS` ("batch" is the
+            paper's).
     """
 
-    def __init__(self, num_frames: int = 3, width: float = 1.0, batch_norm: bool = True) -> None:
+    def __init__(self, num_frames: int = 3, width: float = 1.0, norm: str = "batch") -> None:
         super().__init__()
         if num_frames < 2:
             raise ValueError(f"PoseNet needs at least 2 frames, got num_frames={num_frames}")
+        if norm not in NORMS:
+            raise ValueError(f"PoseNet norm must be one of {NORMS}, got {norm!r}")
         self.num_frames = num_frames
         layers = []
         in_ch = 3 * num_frames
         for channels, kernel in zip(CHANNELS, KERNELS):
             out_ch = scaled_channels(channels, width)
-            layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2, batch_norm))
+            layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2, norm))
             in_ch = out_ch
         self.convs = nn.Sequential(*layers)
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)

@@ -6,6 +6,7 @@ Run folder layout:
     RUN/checkpoints/last.pt    written every `train.checkpoint_every` steps, after each epoch,
                                at the end and on SIGTERM
     RUN/checkpoints/best.pt    the checkpoint with the best validation metric so far
+                               (`train.select_by`)
     RUN/checkpoints/step_XXXXXXX.pt   copies of periodic checkpoints (`train.keep_step_checkpoints`)
     RUN/tensorboard/           scalars (each loss term) and images (depth, warped frames, masks)
     RUN/metrics.jsonl          one line per validation (with several data folders, each
@@ -46,6 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
@@ -111,7 +113,8 @@ class TrainResult:
     last_checkpoint: Path
     best_checkpoint: Path | None
     best_metric: str | None
-    """Name of the validation value that picks the best checkpoint ("abs_rel" or "loss")."""
+    """Name of the validation value that picks the best checkpoint ("abs_rel", "photometric" or
+    "loss"; see `train.select_by`)."""
     best_value: float | None
     val_metrics: dict[str, float] = field(default_factory=dict)
     """The latest validation (empty if none ran in this call)."""
@@ -241,8 +244,9 @@ def validate(
     against ground truth (every frame of every example) where the split has it.
 
     Returns:
-        ``loss``, ``loss/<term>`` and, with ground truth, the metrics of
-        `vid2depth.eval.metrics.average_metrics` (``abs_rel``, ``rmse``, ...).
+        ``loss``, ``loss/<term>``, ``photometric`` (``loss`` without the weighted smoothness
+        term) and, with ground truth, the metrics of `vid2depth.eval.metrics.average_metrics`
+        (``abs_rel``, ``rmse``, ...).
     """
     was_training = depth_net.training
     depth_net.eval()
@@ -261,7 +265,9 @@ def validate(
             loss, terms, _, disps = forward_losses(depth_net, pose_net, images, K, config, loss_config)
             size = images.shape[0]
             count += size
-            for name, value in {"loss": loss, **{f"loss/{k}": v for k, v in terms.items()}}.items():
+            photometric = loss - loss_config.smoothness_weight * terms["smoothness"]
+            values = {"loss": loss, "photometric": photometric, **{f"loss/{k}": v for k, v in terms.items()}}
+            for name, value in values.items():
                 sums[name] = sums.get(name, 0.0) + float(value) * size
             if "depth" in batch:
                 gt = batch["depth"].numpy()  # (B, N, 1, H, W)
@@ -345,6 +351,27 @@ class RunPaths:
     @property
     def train_log(self) -> Path:
         return self.root / "train_log.jsonl"
+
+
+def selection_metric(select_by: str, has_depth: bool, split: str) -> str:
+    """The validation value that picks `best.pt` under `train.select_by` (see its docstring).
+
+    Raises:
+        ValueError: "abs_rel" asked for where the validation split has no ground truth.
+    """
+    if select_by == "auto":
+        return "abs_rel" if has_depth else "photometric"
+    if select_by == "abs_rel" and not has_depth:
+        raise ValueError(f"train.select_by=abs_rel needs ground-truth depth in the validation split {split}, which has none")
+    return select_by
+
+
+def lr_factor(done: float, decay_fraction: float) -> float:
+    """The learning-rate multiplier once the fraction `done` of the run is behind: 1 until the
+    last `decay_fraction` of it, then falling linearly to 0 at the end."""
+    if decay_fraction <= 0:
+        return 1.0
+    return min(1.0, max(0.0, (1.0 - done) / decay_fraction))
 
 
 def _config_differences(a: Config, b: Config) -> list[str]:
@@ -516,8 +543,10 @@ class _Run:
                     f"{self.paths.last}: the run had {state['steps_per_epoch']} steps per epoch, the data now "
                     f"gives {self.steps_per_epoch}; the {config.data.train_split} split changed since"
                 )
-            self.depth_net.load_state_dict(state["depth_net"])
-            self.pose_net.load_state_dict(state["pose_net"])
+            # With an EMA the checkpoint's networks are the averages; the raw weights lie beside them.
+            weights = state.get("train_weights", state)
+            self.depth_net.load_state_dict(weights["depth_net"])
+            self.pose_net.load_state_dict(weights["pose_net"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.progress = _Progress(state["step"], state["best_value"], state["nonfinite_streak"])
             _set_rng_state(state["rng"])
@@ -532,7 +561,16 @@ class _Run:
             device_ids = [self.device.index] if self.device.type == "cuda" else None
             self.step_depth_net = DistributedDataParallel(self.depth_net, device_ids=device_ids)
             self.step_pose_net = DistributedDataParallel(self.pose_net, device_ids=device_ids)
-        self.best_metric = "abs_rel" if self.val_set.has_depth else "loss"
+        # The averages follow the parameters; batch-norm statistics are copied from the live nets.
+        self.ema: list[AveragedModel] = []
+        if train_cfg.ema_decay is not None:
+            average = get_ema_multi_avg_fn(train_cfg.ema_decay)
+            self.ema = [AveragedModel(net, multi_avg_fn=average, use_buffers=False) for net in self.nets]
+            if state is not None and "train_weights" in state:
+                for ema, name in zip(self.ema, ("depth_net", "pose_net")):
+                    ema.module.load_state_dict(state[name])
+                    ema.n_averaged.fill_(1)  # continue averaging rather than restart from a copy
+        self.best_metric = selection_metric(train_cfg.select_by, self.val_set.has_depth, config.data.val_split)
         self.writer = None
         if info.is_main:
             self._open_outputs(resumed=state is not None)
@@ -546,11 +584,32 @@ class _Run:
                 _truncate_jsonl(path, self.progress.step)
         self.writer = SummaryWriter(str(self.paths.tensorboard), purge_step=self.progress.step if resumed else None)
 
+    @property
+    def nets(self) -> tuple[nn.Module, nn.Module]:
+        """The plain depth and pose networks that the optimizer trains."""
+        return self.depth_net, self.pose_net
+
+    @property
+    def eval_nets(self) -> tuple[nn.Module, nn.Module]:
+        """The networks validation and checkpoints use: the moving averages when there are."""
+        return (self.ema[0].module, self.ema[1].module) if self.ema else self.nets
+
+    def update_ema(self) -> None:
+        for ema, net in zip(self.ema, self.nets):
+            ema.update_parameters(net)
+
+    def set_lr_factor(self, factor: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.train.lr * factor
+
     def state(self) -> dict[str, Any]:
+        depth_net, pose_net = self.eval_nets
+        raw = {"train_weights": {"depth_net": self.depth_net.state_dict(), "pose_net": self.pose_net.state_dict()}}
         return {
             "config": self.config.to_dict(),
-            "depth_net": self.depth_net.state_dict(),
-            "pose_net": self.pose_net.state_dict(),
+            "depth_net": depth_net.state_dict(),
+            "pose_net": pose_net.state_dict(),
+            **(raw if self.ema else {}),
             "optimizer": self.optimizer.state_dict(),
             "step": self.progress.step,
             "epoch": self.progress.step // self.steps_per_epoch,
@@ -573,7 +632,7 @@ class _Run:
 
     def validate_and_record(self) -> dict[str, float]:
         """Validate, append to metrics.jsonl, and write best.pt (and last.pt) when it improved."""
-        metrics, per_folder = validate_folders(self.depth_net, self.pose_net, self.val_set, self.config, self.device)
+        metrics, per_folder = validate_folders(*self.eval_nets, self.val_set, self.config, self.device)
         value = metrics.get(self.best_metric, float("nan"))
         improved = math.isfinite(value) and (self.progress.best_value is None or value < self.progress.best_value)
         if improved:
@@ -702,6 +761,15 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
             return "time_budget"
         return None
 
+    def done() -> float:
+        """The fraction of the run behind, by steps or by time, whichever is further."""
+        fraction = progress.step / run.total_steps
+        if cfg.time_budget_s is not None:
+            fraction = max(fraction, (time.monotonic() - started) / cfg.time_budget_s)
+            # Every rank must use the same learning rate; their clocks differ a little.
+            fraction = max_over_ranks(round(fraction * 1e6), run.info, run.device) / 1e6
+        return fraction
+
     def agreed(reason: str | None) -> str | None:
         """The same stop decision on every rank: the most urgent reason any rank has."""
         code = max_over_ranks(STOP_REASONS.index(reason) + 1 if reason else 0, run.info, run.device)
@@ -726,6 +794,8 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 raise_batch_errors(batch)
                 images = batch["images"].to(run.device, non_blocking=True)
                 K = batch["K"].to(run.device, non_blocking=True)
+                if cfg.lr_decay_fraction > 0:
+                    run.set_lr_factor(lr_factor(done(), cfg.lr_decay_fraction))
                 outcome = train_step(
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.info
                 )
@@ -747,6 +817,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                             postfix["budget"] = f"{time.monotonic() - started:.0f}/{budget:g}s"
                         bar.set_postfix(postfix)
                 if outcome.skipped is None:
+                    run.update_ema()
                     progress.nonfinite_streak = 0
                 else:
                     progress.nonfinite_streak += 1
