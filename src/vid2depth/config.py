@@ -32,11 +32,12 @@ class ModelConfig:
     """Channel-width multiplier of the ego-motion network, separate from `width` because at full
     width it costs under 1% of a step; 1.0 is the paper's widths."""
     batch_norm: bool = True
-    """Batch norm after every conv but the output layers of the depth network, as the paper (and
-    of the ego-motion network unless `pose_norm` is set); off gives convs biases."""
-    pose_norm: str | None = None
-    """Normalisation in the ego-motion network: "batch" (the paper's), "group" (per example) or
-    "none"; None follows `batch_norm`."""
+    """Batch norm after every conv but the output layers of the depth network, as the paper;
+    off gives convs biases."""
+    pose_norm: str = "none"
+    """Normalisation in the ego-motion network: "none" (convs with biases, as SfMLearner's pose
+    network), "batch" (the paper's) or "group" (per example). Batch norm's running statistics,
+    estimated from batches of 4 frame stacks, make the test-time motion erratic (docs/ego_motion.md)."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -44,15 +45,8 @@ class ModelConfig:
         for name in ("width", "pose_width"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"model.{name} must be > 0, got {getattr(self, name)}")
-        if self.pose_norm is not None and self.pose_norm not in POSE_NORMS:
-            raise ValueError(f"model.pose_norm must be one of {POSE_NORMS} or null, got {self.pose_norm!r}")
-
-    @property
-    def pose_norm_resolved(self) -> str:
-        """The ego-motion network's normalisation, `pose_norm` or what `batch_norm` implies."""
-        if self.pose_norm is not None:
-            return self.pose_norm
-        return "batch" if self.batch_norm else "none"
+        if self.pose_norm not in POSE_NORMS:
+            raise ValueError(f"model.pose_norm must be one of {POSE_NORMS}, got {self.pose_norm!r}")
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
     parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
     parser.add_argument("--width-mult", type=float, default=None,
-                        help="network width multiplier (default: 0.25 on CPU, 1.0 on GPU)")
+                        help="depth-network width multiplier (default: 0.25 on CPU, 1.0 on GPU; the pose network stays at full width)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-3)")
     parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 10)")
     parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")

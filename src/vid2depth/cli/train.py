@@ -92,7 +92,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--height", type=int, help="frame height of the prepared data")
     parser.add_argument("--width", type=int, help="frame width of the prepared data")
     parser.add_argument("--num-workers", type=int, help="DataLoader worker processes")
-    parser.add_argument("--width-mult", type=float, help="channel-width multiplier of both networks")
+    parser.add_argument("--width-mult", type=float, help="channel-width multiplier of the depth network (the pose network has --set model.pose_width)")
     parser.add_argument("--icp-weight", type=float, help="weight of the 3D loss (0 turns it off)")
     parser.add_argument("--icp-metric", choices=ICP_METRICS, help="residual of the 3D loss")
     parser.add_argument("--icp-correspondence", choices=ICP_CORRESPONDENCES, help="how the 3D loss pairs points")

@@ -64,7 +64,8 @@ class DemoSettings:
     width: int | None = None
     """Frame width; None picks 208 on CPU and 416 on a GPU."""
     width_mult: float | None = None
-    """Network width multiplier; None picks 0.25 on CPU and 1.0 (the paper's) on a GPU."""
+    """Depth-network width multiplier; None picks 0.25 on CPU and 1.0 (the paper's) on a GPU. The
+    pose network stays at full width: it costs under 1% of a step."""
     lr: float = 1e-3
     """Adam learning rate: five times the paper's 2e-4, because the demo trains for minutes, not
     20 epochs of KITTI (measured: at 2e-4 a 6-minute CPU run does not get past the constant)."""

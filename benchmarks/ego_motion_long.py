@@ -1,0 +1,132 @@
+"""The demo's system trained for longer: ATE and depth error of every step checkpoint.
+
+Not part of `make bench` (it trains for 30 minutes). It renders the demo's street data (or reuses
+it), trains one model with exactly the demo's settings (`vid2depth demo`'s config; `--set` changes
+any field) for a wall-clock budget, keeps a checkpoint every `--every` steps, and then evaluates
+each one on the demo's held-out test scene: ego-motion ATE (SfMLearner, 3-frame snippets) against
+the mean-training-motion baseline, and depth Abs Rel (median-scaled, 80 m cap). Where the run
+keeps an exponential moving average (`train.ema_decay`), the raw weights of each checkpoint are
+evaluated too. It writes OUT/ego_motion_long.json and OUT/ego_motion_long.png.
+
+    .venv/bin/python benchmarks/ego_motion_long.py [--out runs/ego_motion_long] [--budget 1800]
+        [--every 100] [--set train.ema_decay=null ...] [--evaluate-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from vid2depth.demo.pipeline import MAX_DEPTH, DemoSettings, _config, _dataset, _test_frames, mean_motion_snippets  # noqa: E402
+from vid2depth.config import Config  # noqa: E402
+from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
+from vid2depth.eval.evaluate import evaluate_pose_snippets  # noqa: E402
+from vid2depth.eval.infer import predict_depth  # noqa: E402
+from vid2depth.eval.pose import ate_over_snippets  # noqa: E402
+from vid2depth.models import build_models  # noqa: E402
+from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
+from vid2depth.training.trainer import train  # noqa: E402
+
+SEQ_LENGTH = 3
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/ego_motion_long"))
+    parser.add_argument("--budget", type=float, default=1800.0, help="training seconds (default 1800)")
+    parser.add_argument("--every", type=int, default=100, help="steps between kept checkpoints")
+    parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                        help="override a field of the demo's config (repeatable)")
+    parser.add_argument("--evaluate-only", action="store_true", help="evaluate the checkpoints of an existing run")
+    return parser.parse_args(argv)
+
+
+def _networks(state: dict, weights: str) -> tuple[torch.nn.Module, torch.nn.Module, Config]:
+    """The networks of a checkpoint: "eval" as validated (the average, if any), or "raw"."""
+    config = Config.from_dict(state["config"])
+    depth_net, pose_net = build_models(config.model)
+    source = state["train_weights"] if weights == "raw" else state
+    depth_net.load_state_dict(source["depth_net"])
+    pose_net.load_state_dict(source["pose_net"])
+    return depth_net.eval(), pose_net.eval(), config
+
+
+def evaluate_run(run_dir: Path, data_root: Path) -> dict:
+    frames, gts, sequences = _test_frames(data_root)
+    sequence = sequences[0]
+    baseline = ate_over_snippets(sequence.poses, mean_motion_snippets(data_root, len(sequence.poses), SEQ_LENGTH))
+    rows = []
+    checkpoints = sorted((run_dir / "checkpoints").glob("step_*.pt")) + [run_dir / "checkpoints" / n for n in ("last.pt", "best.pt")]
+    for path in checkpoints:
+        state = load_checkpoint(path)
+        for weights in ("eval", "raw") if "train_weights" in state else ("eval",):
+            depth_net, pose_net, config = _networks(state, weights)
+            height, width = config.data.height, config.data.width
+            preds = predict_depth(depth_net, frames, height, width, progress=False)
+            depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)["caps"][f"{MAX_DEPTH:g}"]
+            pose = evaluate_pose_snippets(pose_net, sequence.frames, sequence.poses, SEQ_LENGTH, height, width, progress=False)
+            rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
+                         "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
+                         "ate_std": pose["ate_sfmlearner"]["std"]})
+            print(json.dumps(rows[-1]), flush=True)
+    return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],
+            "rows": rows}
+
+
+def plot(result: dict, path: Path) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for weights, style in (("eval", "o-"), ("raw", "x--")):
+        rows = [r for r in result["rows"] if r["weights"] == weights and r["checkpoint"].startswith("step_")]
+        if not rows:
+            continue
+        label = "moving average" if weights == "eval" and any(r["weights"] == "raw" for r in result["rows"]) else "weights"
+        label = "raw weights" if weights == "raw" else label
+        axes[0].plot([r["step"] for r in rows], [r["ate"] for r in rows], style, label=label, markersize=3)
+        axes[1].plot([r["step"] for r in rows], [r["abs_rel"] for r in rows], style, label=label, markersize=3)
+    axes[0].axhline(result["baseline_ate"], color="k", linestyle=":", label="mean training motion")
+    axes[0].axhline(0.6 * result["baseline_ate"], color="grey", linestyle=":", label="0.6 x baseline")
+    axes[0].set(xlabel="step", ylabel="ATE (SfMLearner)", title="ego-motion, held-out test sequence", yscale="log")
+    axes[1].set(xlabel="step", ylabel="Abs Rel", title="depth, held-out test scene")
+    for axis in axes:
+        axis.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    settings = DemoSettings(out=args.out).resolved()
+    data_root = _dataset(settings, "street", "drive")
+    run_dir = args.out / "run"
+    if not args.evaluate_only:
+        config = _config(settings, data_root, {}).with_overrides(
+            [f"train.time_budget_s={args.budget}", f"train.checkpoint_every={args.every}",
+             "train.keep_step_checkpoints=true", "train.image_log_every=0", *args.set])
+        started = time.monotonic()
+        outcome = train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+        print(f"trained {outcome.step} steps in {time.monotonic() - started:.0f} s "
+              f"(load average {os.getloadavg()[0]:.1f})", flush=True)
+    result = evaluate_run(run_dir, data_root)
+    (args.out / "ego_motion_long.json").write_text(json.dumps(result, indent=1))
+    plot(result, args.out / "ego_motion_long.png")
+    last = [r for r in result["rows"] if r["checkpoint"] == "last.pt" and r["weights"] == "eval"][0]
+    print(f"last.pt: ATE {last['ate']:.4f} = {last['ate'] / result['baseline_ate']:.2f} x the mean-motion baseline "
+          f"{result['baseline_ate']:.4f}; Abs Rel {last['abs_rel']:.3f}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
