@@ -98,13 +98,14 @@ class TestRun:
         train(tiny_config(corridor_root, *ema, "train.max_steps=2"), tmp_path / "run")
         state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
         raw = state["train_weights"]["depth_net"]
-        # By hand: after step 1 the average is a copy, after step 2 it is halfway to the raw weights.
+        # By hand: after step 1 the average is a copy; step 2 mixes in the raw weights with the
+        # warmed-up decay min(0.5, 3 / 12) = 0.25.
         first = train(tiny_config(corridor_root, "train.deterministic=true", "train.max_steps=1"), tmp_path / "one")
         w1 = load_checkpoint(first.last_checkpoint)["depth_net"]
         averaged = [name for name, value in raw.items() if value.is_floating_point() and "running" not in name]
         assert averaged and any(not torch.equal(raw[name], w1[name]) for name in averaged)
         for name in averaged:
-            torch.testing.assert_close(state["depth_net"][name], decay * w1[name] + (1 - decay) * raw[name])
+            torch.testing.assert_close(state["depth_net"][name], 0.25 * w1[name] + 0.75 * raw[name])
         depth_net, _, _ = load_models(tmp_path / "run" / "checkpoints" / "last.pt", device="cpu")
         for name, value in depth_net.state_dict().items():
             torch.testing.assert_close(value, state["depth_net"][name])
@@ -117,6 +118,11 @@ class TestRun:
                 torch.testing.assert_close(value, b[key][name])
             for name, value in a["train_weights"][key].items():
                 torch.testing.assert_close(value, b["train_weights"][key][name])
+
+    def test_ema_decay_warms_up(self) -> None:
+        assert trainer_module.ema_decay_at(0.99, 0) == pytest.approx(0.1)
+        assert trainer_module.ema_decay_at(0.99, 90) == pytest.approx(0.91)
+        assert trainer_module.ema_decay_at(0.99, 10_000) == 0.99
 
     def test_lr_decays_linearly_over_the_last_fraction(self, corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
         seen = []

@@ -37,7 +37,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
@@ -366,6 +366,23 @@ def selection_metric(select_by: str, has_depth: bool, split: str) -> str:
     return select_by
 
 
+def ema_decay_at(decay: float, step: int) -> float:
+    """The moving average's decay after `step` steps: `min(decay, (1 + step) / (10 + step))`, as
+    TensorFlow's ExponentialMovingAverage with num_updates, so that the average does not carry the
+    first, random weights along for about `1 / (1 - decay)` steps."""
+    return min(decay, (1 + step) / (10 + step))
+
+
+def ema_average(decay: float, step: Callable[[], int]) -> Callable[..., None]:
+    """An `AveragedModel` update (`multi_avg_fn`) with the decay of `ema_decay_at(decay, step())`;
+    the step is read on the host, so the update never waits for the device."""
+
+    def average(averages: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor) -> None:
+        torch._foreach_lerp_(averages, current, 1.0 - ema_decay_at(decay, step()))
+
+    return average
+
+
 def lr_factor(done: float, decay_fraction: float) -> float:
     """The learning-rate multiplier once the fraction `done` of the run is behind: 1 until the
     last `decay_fraction` of it, then falling linearly to 0 at the end."""
@@ -564,7 +581,7 @@ class _Run:
         # The averages follow the parameters; batch-norm statistics are copied from the live nets.
         self.ema: list[AveragedModel] = []
         if train_cfg.ema_decay is not None:
-            average = get_ema_multi_avg_fn(train_cfg.ema_decay)
+            average = ema_average(train_cfg.ema_decay, lambda: self.progress.step)
             self.ema = [AveragedModel(net, multi_avg_fn=average, use_buffers=False) for net in self.nets]
             if state is not None and "train_weights" in state:
                 for ema, name in zip(self.ema, ("depth_net", "pose_net")):
