@@ -34,10 +34,10 @@ class ModelConfig:
     batch_norm: bool = True
     """Batch norm after every conv but the output layers of the depth network, as the paper;
     off gives convs biases."""
-    pose_norm: str = "none"
-    """Normalisation in the ego-motion network: "none" (convs with biases, as SfMLearner's pose
-    network), "batch" (the paper's) or "group" (per example). Batch norm's running statistics,
-    estimated from batches of 4 frame stacks, make the test-time motion erratic (docs/ego_motion.md)."""
+    pose_norm: str = "batch"
+    """Normalisation in the ego-motion network: "batch" (the paper's), "none" (convs with biases,
+    as SfMLearner's pose network) or "group" (per example). On the demo "none" gives a better
+    ATE and a worse depth at equal steps (docs/ego_motion.md)."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -71,8 +71,10 @@ class LossConfig:
     """ICP error metric: "point_to_plane" (the paper's text) or "point_to_point" (the release)."""
     icp_correspondence: str = "projective"
     """ICP correspondences: "projective" data association or exact "nearest" neighbour."""
-    icp_iterations: int = 10
-    """ICP iterations (it may stop early once converged)."""
+    icp_iterations: int = 3
+    """ICP iterations (it may stop early once converged). The release's PCL ICP ran up to 10; on
+    the network's noisy clouds ICP never converges early, so its cost grows with every iteration,
+    and 3 learned as well as 10 at equal steps on the demo (docs/ego_motion.md)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
@@ -226,9 +228,10 @@ class TrainConfig:
     reconstruction and SSIM terms, without smoothness, which a shrinking disparity lowers),
     "loss" (the whole validation loss, smoothness included: the earlier rule), or "auto":
     abs_rel when the validation split has ground truth, else photometric."""
-    ema_decay: float | None = None
+    ema_decay: float | None = 0.99
     """Validate and checkpoint an exponential moving average of the weights with this decay per
-    step (e.g. 0.99); the raw weights are kept in the checkpoint to resume. None: the raw weights."""
+    step (warmed up as `trainer.ema_decay_at`); the raw weights are kept in the checkpoint to
+    resume. None: the raw weights, as the release."""
     lr_decay_fraction: float = 0.0
     """Over this last fraction of the run (of `max_steps`, of all epochs, or of
     `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""

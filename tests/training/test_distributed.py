@@ -36,6 +36,8 @@ ARGS = [
     "--device", "cpu",
     "--icp-weight", "0.1",
     "--set", "model.batch_norm=false",
+    "--set", "model.pose_norm=none",
+    "--set", "model.pose_width=0.125",
     "--set", "train.log_every=1",
     "--set", "train.image_log_every=0",
 ]  # fmt: skip

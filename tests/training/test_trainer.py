@@ -124,6 +124,11 @@ class TestRun:
         assert trainer_module.ema_decay_at(0.99, 90) == pytest.approx(0.91)
         assert trainer_module.ema_decay_at(0.99, 10_000) == 0.99
 
+    def test_lr_factor(self) -> None:
+        lr_factor = trainer_module.lr_factor
+        assert [lr_factor(done, 0.2) for done in (0.0, 0.8, 0.9, 1.0, 1.3)] == pytest.approx([1, 1, 0.5, 0, 0])
+        assert lr_factor(0.99, 0.0) == 1.0
+
     def test_lr_decays_linearly_over_the_last_fraction(self, corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
         seen = []
         original = trainer_module.train_step
@@ -438,6 +443,7 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         f"data.height={height}",
         f"data.width={width}",
         "model.width=0.25",
+        "model.pose_width=0.25",
         "loss.smoothness_weight=0",
         "train.batch_size=4",
         "train.lr=1e-3",

@@ -778,14 +778,17 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
             return "time_budget"
         return None
 
+    time_done = 0.0
+
     def done() -> float:
         """The fraction of the run behind, by steps or by time, whichever is further."""
-        fraction = progress.step / run.total_steps
-        if cfg.time_budget_s is not None:
-            fraction = max(fraction, (time.monotonic() - started) / cfg.time_budget_s)
-            # Every rank must use the same learning rate; their clocks differ a little.
-            fraction = max_over_ranks(round(fraction * 1e6), run.info, run.device) / 1e6
-        return fraction
+        nonlocal time_done
+        if cfg.time_budget_s is not None and (not run.info.enabled or progress.step % STOP_AGREEMENT_EVERY == 0):
+            # Every rank must use the same learning rate, and their clocks differ a little: under
+            # torchrun the time is agreed as often as the stop decision, and held in between.
+            local = (time.monotonic() - started) / cfg.time_budget_s
+            time_done = max_over_ranks(round(local * 1e6), run.info, run.device) / 1e6
+        return max(progress.step / run.total_steps, time_done)
 
     def agreed(reason: str | None) -> str | None:
         """The same stop decision on every rank: the most urgent reason any rank has."""
