@@ -176,3 +176,16 @@ class TestLoadModels:
         path = save_checkpoint(tmp_path / "x.pt", state)
         with pytest.raises(ValueError, match="x.pt: the stored config is invalid"):
             load_models(path)
+
+
+def test_older_checkpoints_build_the_pose_net_they_were_trained_with(tmp_path):
+    # Before model.pose_width and model.pose_norm, the pose net followed model.width and model.batch_norm.
+    old = ModelConfig(width=0.25, pose_width=0.25, pose_norm="none", batch_norm=False)
+    depth_net, pose_net = build_models(old)
+    tree = Config(model=old).to_dict()
+    del tree["model"]["pose_width"], tree["model"]["pose_norm"]
+    path = save_checkpoint(tmp_path / "old.pt", {"config": tree, "depth_net": depth_net.state_dict(),
+                                                  "pose_net": pose_net.state_dict()})
+    _, loaded_pose, config = load_models(path, device="cpu")
+    assert (config.model.pose_width, config.model.pose_norm) == (0.25, "none")
+    assert loaded_pose.convs[0][0].out_channels == 4

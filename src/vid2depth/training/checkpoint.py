@@ -102,7 +102,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device | None = 
         )
     if state_digest(state) != state[DIGEST_KEY]:
         raise ValueError(f"{path}: checkpoint content does not match its digest (corrupted or edited)")
+    _fill_older_model_fields(state["config"])
     return state
+
+
+def _fill_older_model_fields(config: dict[str, Any]) -> None:
+    """Checkpoints written before the pose network had its own width and normalisation built it
+    with the depth network's: say so explicitly, since the new defaults differ."""
+    model = config.setdefault("model", {})
+    model.setdefault("pose_width", model.get("width", 1.0))
+    model.setdefault("pose_norm", "batch" if model.get("batch_norm", True) else "none")
 
 
 def load_models(
