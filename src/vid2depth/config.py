@@ -228,10 +228,11 @@ class TrainConfig:
     reconstruction and SSIM terms, without smoothness, which a shrinking disparity lowers),
     "loss" (the whole validation loss, smoothness included: the earlier rule), or "auto":
     abs_rel when the validation split has ground truth, else photometric."""
-    ema_decay: float | None = 0.99
+    ema_decay: float | None = None
     """Validate and checkpoint an exponential moving average of the weights with this decay per
-    step (warmed up as `trainer.ema_decay_at`); the raw weights are kept in the checkpoint to
-    resume. None: the raw weights, as the release."""
+    step (e.g. 0.99, warmed up as `trainer.ema_decay_at`); the raw weights are kept in the
+    checkpoint to resume. None: the raw weights, as the release. On the demo 0.99 lowered the ATE
+    but lagged the depth while it still improved fast (docs/ego_motion.md)."""
     lr_decay_fraction: float = 0.0
     """Over this last fraction of the run (of `max_steps`, of all epochs, or of
     `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""
