@@ -29,7 +29,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from vid2depth.demo.pipeline import MAX_DEPTH, DemoSettings, _config, _dataset, _test_frames, mean_motion_snippets  # noqa: E402
+from vid2depth.demo.pipeline import (  # noqa: E402
+    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _test_frames, mean_motion_snippets,
+)
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.eval.evaluate import evaluate_pose_snippets  # noqa: E402
@@ -112,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     data_root = _dataset(settings, "street", "drive")
     run_dir = args.out / "run"
     if not args.evaluate_only:
-        config = _config(settings, data_root, {}).with_overrides(
+        config = _config(settings, Experiment(data_root, "street")).with_overrides(
             [f"train.time_budget_s={args.budget}", f"train.checkpoint_every={args.every}",
              "train.keep_step_checkpoints=true", "train.image_log_every=0", *args.set])
         started = time.monotonic()

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from vid2depth.data.dataset import ExampleDataset
-from vid2depth.demo.pipeline import DemoSettings, _config
+from vid2depth.demo.pipeline import DemoSettings, Experiment, _config
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models
 from vid2depth.training.checkpoint import load_models
@@ -44,9 +44,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.checkpoint:
         depth_net, pose_net, config = load_models(args.checkpoint, "cpu")
-        config = dataclasses.replace(config, data=dataclasses.replace(config.data, root=str(args.data)))
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, roots=(str(args.data),)))
     else:
-        config = _config(DemoSettings(out=args.data.parent.parent).resolved(), args.data, {})
+        config = _config(DemoSettings(out=args.data.parent.parent).resolved(), Experiment(args.data, "street"))
         depth_net, pose_net = build_models(config.model)
     # Training mode as in a step (batch statistics), without updating anything.
     depth_net.train()
