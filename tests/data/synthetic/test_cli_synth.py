@@ -24,9 +24,18 @@ def test_synth_writes_a_dataset(tmp_path, capsys):
     assert sequence.K[0, 0] == np.float64(24 / np.tan(np.deg2rad(50.9) / 2))
 
 
+def test_synth_moving_objects(tmp_path):
+    out = tmp_path / "street"
+    assert main(["synth", "--out", str(out), "--scenes", "1", "--frames", "3", "--test-scenes", "0",
+                 "--height", "16", "--width", "48", "--moving-objects", "3"]) == 0
+    assert load_sequence(out / "sequences" / "train_000").moving.any()
+
+
 def test_synth_errors_are_one_line(tmp_path, capsys):
     for extra, message in ((["--frames", "0"], "frames per scene"), (["--hfov", "-5"], "field of view"),
-                           (["--frames", "2"], "frames per scene"), (["--width", "0"], "size")):
+                           (["--frames", "2"], "frames per scene"), (["--width", "0"], "size"),
+                           (["--moving-objects", "-1"], "moving objects"),
+                           (["--kind", "park", "--moving-objects", "2"], "street")):
         code = main(["synth", "--out", str(tmp_path / "x"), "--scenes", "1", "--height", "16", "--width", "32",
                      *extra])
         err = capsys.readouterr().err

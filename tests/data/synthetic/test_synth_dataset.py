@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import av
@@ -12,6 +13,8 @@ import torch
 from vid2depth.config import DataConfig
 from vid2depth.data.dataset import ExampleDataset
 from vid2depth.data.format import ExampleRef, FormatError, read_example_image, read_intrinsics, read_split
+from PIL import Image
+
 from vid2depth.data.synthetic import dataset as synth_dataset
 from vid2depth.data.synthetic.dataset import (
     SynthSettings,
@@ -120,6 +123,49 @@ class TestDeterminism:
         assert np.ptp(ratio) > 0.02
 
 
+def _dataset_digest(out) -> str:
+    """SHA-256 over every file's relative path and content (PNGs by their pixels, so the digest
+    does not depend on the zlib that compressed them)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in out.rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(out)).encode())
+        if path.suffix == ".png":
+            with Image.open(path) as image:
+                digest.update(np.asarray(image).tobytes())
+        else:
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+class TestMovingObjects:
+    def test_static_world_is_unchanged(self, tmp_path):
+        # The digest of this dataset as written before moving objects existed (main at 463eaf4):
+        # with the default of 0 moving objects, every file (manifest included) is the same.
+        generate_dataset(tmp_path, SynthSettings(height=16, width=48), num_scenes=1, frames_per_scene=3, seed=7,
+                         num_test_scenes=0, progress=False, image_format="png")
+        assert _dataset_digest(tmp_path) == "58ce546d2d316ab725a988df3ac35f61e990eacacffb5ffcb75b6cb05a2be715"
+        assert not (tmp_path / "sequences" / "train_000" / "moving").exists()
+
+    def test_masks_are_written_and_read_back(self, tmp_path):
+        settings = SynthSettings(height=24, width=64, moving_objects=3)
+        manifest = generate_dataset(tmp_path, settings, num_scenes=1, frames_per_scene=3, seed=2, num_test_scenes=0,
+                                    progress=False)
+        assert manifest["synthetic"]["moving_objects"] == 3
+        rendered = render_sequence(settings, 3, np.random.SeedSequence(2, spawn_key=(0, 0)))
+        loaded = load_sequence(tmp_path / "sequences" / "train_000")
+        assert rendered.moving.any() and rendered.moving.dtype == bool
+        np.testing.assert_array_equal(loaded.moving, rendered.moving)
+        np.testing.assert_array_equal(loaded.depths, rendered.depths)
+
+    def test_moving_objects_keep_the_static_scene(self):
+        # The traffic draws from its own random stream: the camera path and, away from the
+        # vehicles, what the camera sees stay those of the static world with the same seed.
+        static = render_sequence(TINY, 3, seed=4)
+        moving = render_sequence(SynthSettings(kind="street", height=24, width=64, moving_objects=3), 3, seed=4)
+        np.testing.assert_array_equal(moving.poses, static.poses)
+        assert moving.moving.any() and (moving.depths[~moving.moving] == static.depths[~moving.moving]).mean() > 0.8
+
+
 class TestResume:
     def test_rerun_with_same_settings_skips_complete_scenes(self, tmp_path, monkeypatch):
         out = tmp_path / "d"
@@ -193,6 +239,8 @@ class TestBadArguments:
         ({"kind": "moon"}, "kind"),
         ({"motion": "fly"}, "motion"),
         ({"exposure_jitter": -1.0}, "exposure"),
+        ({"moving_objects": -1}, "moving objects"),
+        ({"kind": "park", "moving_objects": 1}, "street"),
     ])
     def test_settings(self, kwargs, match):
         with pytest.raises(ValueError, match=match):
@@ -219,3 +267,11 @@ class TestBadArguments:
         (broken / "cam.txt").write_text((out / "sequences" / "train_000" / "cam.txt").read_text())
         with pytest.raises(FormatError, match="0 images"):
             load_sequence(broken)
+
+    def test_missing_masks_are_named(self, tmp_path):
+        generate_dataset(tmp_path / "d", SynthSettings(height=16, width=48, moving_objects=1), num_scenes=1,
+                         frames_per_scene=3, num_test_scenes=0, progress=False)
+        sequence = tmp_path / "d" / "sequences" / "train_000"
+        (sequence / "moving" / "000001.png").unlink()
+        with pytest.raises(FormatError, match="2 moving-object masks for 3 poses"):
+            load_sequence(sequence)

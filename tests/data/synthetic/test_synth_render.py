@@ -8,9 +8,11 @@ import torch
 
 from vid2depth.data.synthetic.dataset import SynthSettings, render_sequence
 from vid2depth.data.synthetic.render import NEAR, Renderer
-from vid2depth.data.synthetic.scene import Material, Route, Scene, ShapeType, _ObjectList
+from vid2depth.data.synthetic.scene import (Material, Route, Scene, ShapeType, Traffic, _ObjectList, make_street,
+                                            make_traffic)
 from vid2depth.data.synthetic.textures import ValueNoise
-from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
+from vid2depth.data.synthetic.trajectory import camera_poses, motion_profile, rotation_ry_rx_rz
+from vid2depth.geometry.camera import backproject, invert_intrinsics, transform_points
 from vid2depth.geometry.pose import invert_pose
 from vid2depth.geometry.warp import inverse_warp
 
@@ -165,18 +167,34 @@ class TestImage:
         np.testing.assert_allclose(depth[:, 48:], 30.0, rtol=1e-6)
 
 
-def _reprojection_error(kind: str, motion: str, T_fn) -> float:
-    settings = SynthSettings(kind=kind, motion=motion, height=64, width=208)
+def _reprojection_errors(kind: str, motion: str, T_fn, moving_objects: int = 0):
+    """Per-pixel errors of warping frame 1 into frame 2 with frame 2's true depth and `T_fn`'s motion.
+
+    Returns the photometric error (H, W), the relative depth error (H, W) (the warped point's
+    depth against frame 1's true depth there), the pixels where both are defined, and the
+    moving-object mask of frame 2 (all False in a static world).
+    """
+    settings = SynthSettings(kind=kind, motion=motion, height=64, width=208, moving_objects=moving_objects)
     seq = render_sequence(settings, 3, seed=11)
     src, tgt = (torch.from_numpy(seq.frames[k]).permute(2, 0, 1)[None].float() / 255.0 for k in (1, 2))
     depth = torch.from_numpy(seq.depths[2])[None, None]
     P = torch.from_numpy(seq.poses)
-    T_src_tgt = T_fn(P[1], P[2])[None]
-    K = torch.from_numpy(seq.K)[None]
-    warped, mask = inverse_warp(src, depth, T_src_tgt.float(), K.float())
-    valid = (mask[0, 0] > 0) & (depth[0, 0] > 0)
+    T_src_tgt = T_fn(P[1], P[2])[None].float()
+    K = torch.from_numpy(seq.K)[None].float()
+    warped, mask = inverse_warp(src, depth, T_src_tgt, K)
+    src_depth, _ = inverse_warp(torch.from_numpy(seq.depths[1])[None, None], depth, T_src_tgt, K)
+    moved_z = transform_points(T_src_tgt, backproject(depth, invert_intrinsics(K)))[0, ..., 2]
+    valid = (mask[0, 0] > 0) & (depth[0, 0] > 0) & (src_depth[0, 0] > 0)
     assert valid.float().mean() > 0.5
-    error = (warped - tgt).abs().mean(dim=1)[0][valid]
+    photometric = (warped - tgt).abs().mean(dim=1)[0]
+    geometric = (src_depth[0, 0] - moved_z).abs() / moved_z.clamp(min=1e-3)
+    moving = torch.zeros_like(valid) if seq.moving is None else torch.from_numpy(seq.moving[2])
+    return photometric, geometric, valid, moving
+
+
+def _reprojection_error(kind: str, motion: str, T_fn) -> float:
+    photometric, _, valid, _ = _reprojection_errors(kind, motion, T_fn)
+    error = photometric[valid]
     return error.median().item(), error.mean().item()
 
 
@@ -195,6 +213,118 @@ class TestReprojection:
         # The same warp with the inverse motion must fail: the test above can tell conventions apart.
         median, mean = _reprojection_error("street", "drive", lambda P_src, P_tgt: invert_pose(P_tgt[None])[0] @ P_src)
         assert median > 0.02 and mean > 0.05
+
+
+def _true_motion(P_src, P_tgt):
+    return invert_pose(P_src[None])[0] @ P_tgt
+
+
+class TestReprojectionWithMovingObjects:
+    """The camera's motion explains the static world's pixels, not the moving vehicles'."""
+
+    def test_holds_on_static_pixels_and_fails_on_moving_ones(self):
+        photometric, geometric, valid, moving = _reprojection_errors("street", "drive", _true_motion, moving_objects=6)
+        static, on_moving = valid & ~moving, valid & moving
+        assert on_moving.sum() > 200  # the lead car alone covers several hundred pixels here
+        # Static pixels: as in the static world (the same bounds as the test above).
+        assert photometric[static].median() < 0.008 and photometric[static].mean() < 0.03
+        assert geometric[static].median() < 0.01
+        # Moving pixels: the warped point's depth is not where frame 1 saw that vehicle (a lead car
+        # stays at the same distance while the camera advances ~1 m, ~10% of its depth).
+        assert geometric[on_moving].median() > 0.05
+        # On the lead car the colour can still match (an evenly painted rear changes little with a
+        # ~10% scale change): that photometric consistency at the wrong depth is the "hole".
+
+
+def _straight_scene(objects: _ObjectList) -> Scene:
+    """A scene on the straight route x = 0 (arclength = z) with the given static objects."""
+    rng = np.random.default_rng(0)
+    return Scene("street", Route.random(rng, 100.0, max_slope=0.0), objects.freeze(), ValueNoise(rng),
+                 np.ones(3, dtype=np.float32), np.array([0.3, -0.8, 0.52]) / np.linalg.norm([0.3, -0.8, 0.52]))
+
+
+def _one_vehicle(arclengths, length=4.0, width=1.8, body=3.0, cabin=0.5, cabin_length=2.0) -> Traffic:
+    """One vehicle on the centre line at the given arclength per frame; a body taller than the
+    camera's 1.65 m, so from behind only the body's rear face and the cabin's rear face show."""
+    frames = len(arclengths)
+    return Traffic(np.zeros(1, dtype=int), np.array([arclengths], dtype=np.float64), np.zeros((1, frames)),
+                   np.zeros(1), np.ones((1, frames), dtype=bool),
+                   np.array([[length, width, body, cabin, cabin_length]]), np.full((1, 3), 0.5, np.float32),
+                   np.zeros((1, 2), np.float32))
+
+
+class TestMovingObjects:
+    def test_moving_box_depth_and_mask_are_analytic(self):
+        # Camera at the origin, 1.65 m up, looking along the route; the vehicle's centre at
+        # z = 10, 12, 14 in frames 0, 1, 2: its body's rear face is the plane z = centre - 2,
+        # |x| <= 0.9, height in [0, 3]; its cabin's rear face z = centre - 1, |x| <= 0.81,
+        # height in [3, 3.5].
+        traffic = _one_vehicle([10.0, 12.0, 14.0])
+        scene = _straight_scene(_ObjectList())
+        renderer = Renderer(48, 96, K_SMALL)
+        d = _rays(K_SMALL, 48, 96, np.eye(3))
+        for frame, centre in ((0, 10.0), (2, 14.0)):
+            image, depth, moving = renderer.render_with_mask(traffic.scene_at(scene, frame), _pose())
+            body_z, cabin_z = centre - 2.0, centre - 1.0
+
+            def regions(margin):
+                """Body and cabin pixels, with each face grown by `margin` metres on every side."""
+                x_body, h_body = d[..., 0] * body_z, 1.65 - d[..., 1] * body_z
+                x_cabin, h_cabin = d[..., 0] * cabin_z, 1.65 - d[..., 1] * cabin_z
+                body = (np.abs(x_body) < 0.9 + margin) & (h_body > -margin) & (h_body < 3.0 + margin)
+                cabin = (np.abs(x_cabin) < 0.81 + margin) & (h_cabin > 3.0 - margin) & (h_cabin < 3.5 + margin)
+                return body, cabin
+
+            on_body, on_cabin = regions(0.0)
+            on_cabin &= ~on_body
+            # Pixels whose centre ray passes within 1 mm of an edge could go either way in float32.
+            grown, shrunk = regions(1e-3), regions(-1e-3)
+            near_edge = (grown[0] | grown[1]) & ~(shrunk[0] | shrunk[1])
+            assert on_body.sum() > 50 and on_cabin.sum() > 5 and near_edge.sum() < 5
+            sure = ~near_edge
+            np.testing.assert_array_equal(moving[sure], (on_body | on_cabin)[sure])
+            np.testing.assert_allclose(depth[on_body & sure], body_z, rtol=1e-5)
+            np.testing.assert_allclose(depth[on_cabin & sure], cabin_z, rtol=1e-5)
+
+    def test_mask_is_exactly_where_the_vehicles_change_the_depth(self):
+        # On a real street, rendering each frame with and without the vehicles differs exactly on
+        # the masked pixels (the mask is not a dilated or box-shaped approximation).
+        settings = SynthSettings(height=32, width=104)
+        scene = make_street(np.random.default_rng(5), 20.0)
+        distances = np.arange(10, dtype=np.float64)
+        scene, traffic = make_traffic(np.random.default_rng(1), scene, distances, 1.75, 6)
+        poses = camera_poses(scene.route, motion_profile("drive"), distances, 1.75, np.random.default_rng(2))
+        renderer = Renderer(settings.height, settings.width, settings.intrinsics())
+        for frame in (0, 9):
+            T = poses[frame]
+            _, static_depth = renderer.render(scene, T)
+            _, depth, moving = renderer.render_with_mask(traffic.scene_at(scene, frame), T)
+            assert moving.sum() > 20
+            np.testing.assert_array_equal(moving, depth != static_depth)
+
+    def test_vehicle_kinds_move_as_specified(self):
+        scene = make_street(np.random.default_rng(0), 200.0)
+        distances = np.cumsum(np.r_[0.0, np.random.default_rng(2).uniform(0.8, 1.2, 199)])
+        cleared, traffic = make_traffic(np.random.default_rng(3), scene, distances, 1.75, 6)
+        step = distances[-1] / 199
+        for i, kind in enumerate(traffic.kind):
+            if kind == 0:  # lead: the camera's lane, ahead, at its speed within 3% of a mean step
+                assert (traffic.lateral[i] == 1.75).all() and (traffic.arclength[i] - distances > 7.0).all()
+                speed_error = np.diff(traffic.arclength[i]) - np.diff(distances)
+                assert np.abs(speed_error).max() <= 0.03 * step + 1e-9
+            elif kind == 1:  # oncoming: the other lane, towards the camera
+                assert (traffic.lateral[i] == -1.75).all() and (np.diff(traffic.arclength[i]) < 0).all()
+            else:  # crossing: one arclength, lateral offset sweeping through the road
+                assert np.ptp(traffic.arclength[i]) == 0 and (np.diff(traffic.lateral[i]) != 0).all()
+        assert len(cleared.objects) < len(scene.objects)  # the crossings' corridors were cleared
+
+    def test_traffic_needs_a_street(self):
+        rng = np.random.default_rng(0)
+        scene = _scene(_ObjectList(), kind="park")
+        with pytest.raises(ValueError, match="street"):
+            make_traffic(rng, scene, np.arange(3.0), 0.0, 1)
+        with pytest.raises(ValueError, match="street"):
+            SynthSettings(kind="park", moving_objects=2)
 
 
 class TestBadInput:

@@ -12,6 +12,8 @@ Dataset layout written by `generate_dataset(out, ...)`:
       sequences/<scene>/depth/%06d.npy  float32 (H, W) z-depth in metres, 0 where invalid (sky)
       sequences/<scene>/poses.txt       camera-to-world poses, KITTI odometry format (12 numbers
                                         a line: the 3x4 [R | t] rows), world = the first camera
+      sequences/<scene>/moving/%06d.png only with moving objects: 8-bit mask, 255 where the pixel
+                                        sees a moving vehicle (its depth is the vehicle's at that frame)
       sequences/<scene>/cam.txt         intrinsics, 9 numbers
       sequences/<scene>/sequence.json   kind, motion, seed, fps
       sequences/<scene>/video.mp4       optional, H.264
@@ -52,7 +54,7 @@ from vid2depth.data.format import (
     write_split,
 )
 from vid2depth.data.synthetic.render import Renderer
-from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, make_scene
+from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, make_scene, make_traffic
 from vid2depth.data.synthetic.trajectory import (
     MOTION_KINDS,
     camera_poses,
@@ -82,6 +84,8 @@ class SynthSettings:
     """Horizontal field of view, degrees; None takes the motion's (81 for drive, 50.9 handheld)."""
     exposure_jitter: float = 0.0
     """Standard deviation of the log exposure gain, varying smoothly from frame to frame; 0 is off."""
+    moving_objects: int = 0
+    """Moving vehicles per scene (street only; see `scene.make_traffic`); 0 is a static world."""
 
     def __post_init__(self) -> None:
         if self.kind not in SCENE_KINDS:
@@ -94,6 +98,10 @@ class SynthSettings:
             raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {self.hfov_deg}")
         if not self.exposure_jitter >= 0:
             raise ValueError(f"exposure jitter must be >= 0, got {self.exposure_jitter}")
+        if not isinstance(self.moving_objects, (int, np.integer)) or self.moving_objects < 0:
+            raise ValueError(f"moving objects must be a non-negative integer, got {self.moving_objects!r}")
+        if self.moving_objects and self.kind != "street":
+            raise ValueError(f"moving objects are vehicles on a street; scene kind {self.kind!r} has no road")
 
     @property
     def field_of_view(self) -> float:
@@ -120,6 +128,7 @@ class Sequence:
     poses: np.ndarray  # (N, 4, 4) float64 T_world_cam, world = the first camera
     K: np.ndarray  # (3, 3) float64
     fps: float
+    moving: np.ndarray | None = None  # (N, H, W) bool, true on moving objects; None for a static world
 
 
 def render_sequence(
@@ -133,26 +142,32 @@ def render_sequence(
         raise ValueError(f"a sequence needs at least 1 frame, got {num_frames}")
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(_check_seed(seed))
     # Children built from the root's key, not root.spawn(), which would change with every call.
-    scene_rng, motion_rng, exposure_rng = (
-        np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, j))) for j in range(3)
+    scene_rng, motion_rng, exposure_rng, traffic_rng = (
+        np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, j))) for j in range(4)
     )
     motion = motion_profile(settings.motion)
     distances = travel_distances(motion, num_frames, motion_rng)
     scene = make_scene(settings.kind, scene_rng, float(distances[-1]))
-    poses = camera_poses(scene.route, motion, distances, TRAVEL_LATERAL[settings.kind][settings.motion], motion_rng)
+    lane = TRAVEL_LATERAL[settings.kind][settings.motion]
+    poses = camera_poses(scene.route, motion, distances, lane, motion_rng)
+    traffic = None
+    if settings.moving_objects:
+        scene, traffic = make_traffic(traffic_rng, scene, distances, lane, settings.moving_objects)
     gains = np.exp(settings.exposure_jitter * smooth_noise(exposure_rng, num_frames, 2.0))
     K = settings.intrinsics()
     renderer = Renderer(settings.height, settings.width, K)
     frames = np.empty((num_frames, settings.height, settings.width, 3), dtype=np.uint8)
     depths = np.empty((num_frames, settings.height, settings.width), dtype=np.float32)
+    moving = np.zeros((num_frames, settings.height, settings.width), dtype=bool)
     for k in range(num_frames):
-        image, depths[k] = renderer.render(scene, poses[k], exposure=float(gains[k]))
+        frame_scene = scene if traffic is None else traffic.scene_at(scene, k)
+        image, depths[k], moving[k] = renderer.render_with_mask(frame_scene, poses[k], exposure=float(gains[k]))
         frames[k] = np.round(image * 255.0).astype(np.uint8)
         if progress is not None:
             progress.update(1)
     relative = np.linalg.inv(poses[0]) @ poses
     relative[0] = np.eye(4)  # exactly, rather than up to rounding
-    return Sequence(frames, depths, relative, K, motion.fps)
+    return Sequence(frames, depths, relative, K, motion.fps, None if traffic is None else moving)
 
 
 def write_video(frames: np.ndarray, path: Path, fps: float) -> None:
@@ -188,6 +203,10 @@ def write_sequence(directory: Path, sequence: Sequence, info: dict) -> None:
     for k, (frame, depth) in enumerate(zip(sequence.frames, sequence.depths)):
         Image.fromarray(frame).save(directory / "image" / f"{k:06d}.png", compress_level=1)
         np.save(directory / "depth" / f"{k:06d}.npy", depth)
+    if sequence.moving is not None:
+        (directory / "moving").mkdir(exist_ok=True)
+        for k, mask in enumerate(sequence.moving):
+            Image.fromarray(mask.astype(np.uint8) * 255).save(directory / "moving" / f"{k:06d}.png")
     (directory / "cam.txt").write_text(format_intrinsics(sequence.K))
     (directory / "sequence.json").write_text(json.dumps({**info, "fps": sequence.fps}, indent=2) + "\n")
     write_poses(directory / "poses.txt", sequence.poses)
@@ -214,7 +233,19 @@ def load_sequence(directory: Path) -> Sequence:
     depths = [np.load(path, allow_pickle=False).astype(np.float32) for path in depth_paths]
     if len({f.shape for f in frames}) != 1 or any(d.shape != frames[0].shape[:2] for d in depths):
         raise FormatError(f"{directory}: images and depth maps differ in size")
-    return Sequence(np.stack(frames), np.stack(depths), poses, K, fps)
+    moving = None
+    if (directory / "moving").is_dir():
+        mask_paths = sorted((directory / "moving").glob("*.png"))
+        if len(mask_paths) != len(poses):
+            raise FormatError(f"{directory}: {len(mask_paths)} moving-object masks for {len(poses)} poses")
+        masks = []
+        for path in mask_paths:
+            with Image.open(path) as mask:
+                masks.append(np.asarray(mask.convert("L")) > 127)
+        if any(m.shape != frames[0].shape[:2] for m in masks):
+            raise FormatError(f"{directory}: moving-object masks and images differ in size")
+        moving = np.stack(masks)
+    return Sequence(np.stack(frames), np.stack(depths), poses, K, fps, moving)
 
 
 def _scene_complete(out: Path, name: str, num_frames: int) -> bool:
@@ -278,9 +309,12 @@ def generate_dataset(
     if write_videos and (settings.height % 2 or settings.width % 2):
         raise ValueError(f"videos need an even frame size, got {settings.height}x{settings.width}")
     out = Path(out)
+    settings_record = asdict(settings)
+    if not settings.moving_objects:
+        del settings_record["moving_objects"]  # so a static world's manifest is what it always was
     config = {
         "format_version": FORMAT_VERSION,
-        **asdict(settings),
+        **settings_record,
         "hfov_deg": settings.field_of_view,
         "frames_per_scene": frames_per_scene,
         "seed": seed,

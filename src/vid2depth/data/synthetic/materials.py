@@ -196,7 +196,8 @@ def _car_body(scene: Scene, hits: SurfaceHits) -> np.ndarray:
     return mix(color, tyres, band(hits.v, -np.inf, 0.32, fw))
 
 
-def _car_cabin(scene: Scene, hits: SurfaceHits) -> np.ndarray:
+def _car_cabin(scene: Scene, hits: SurfaceHits, glass_x: np.ndarray) -> np.ndarray:
+    """A cabin's colour; `glass_x` (M,) is the horizontal coordinate of the glass's reflections."""
     obj = scene.objects
     base = obj.color[hits.index]
     fw = hits.footprint
@@ -207,7 +208,7 @@ def _car_cabin(scene: Scene, hits: SurfaceHits) -> np.ndarray:
     # Side windows (x faces, u along the car) have three pillars; the windscreens (z faces, u across) two.
     pillars = band(hits.u, 0.12, length - 0.12, fw) * (1.0 - band(hits.u, 0.5 * length - 0.06, 0.5 * length + 0.06, fw))
     side_glass = np.where(hits.axis == 0, pillars, band(hits.u, 0.12, 2 * half[:, 0] - 0.12, fw))
-    glass = _rgb(0.08, 0.1, 0.13) + (0.25 * scene.noise.fbm(hits.point[:, 0], hits.v, 0.7, 2))[:, None]
+    glass = _rgb(0.08, 0.1, 0.13) + (0.25 * scene.noise.fbm(glass_x, hits.v, 0.7, 2))[:, None]
     color = mix(base, glass, height_band * side_glass)
     return np.where((hits.axis == 1)[:, None], base, color)
 
@@ -246,7 +247,10 @@ def object_albedo(scene: Scene, hits: SurfaceHits) -> np.ndarray:
         elif m == Material.CAR_BODY:
             out[sel] = _car_body(scene, sub)
         elif m == Material.CAR_CABIN:
-            out[sel] = _car_cabin(scene, sub)
+            out[sel] = _car_cabin(scene, sub, sub.point[:, 0])
+        elif m == Material.VEHICLE_CABIN:
+            # Along the face rather than world x: a world-fixed pattern would slide over a moving car.
+            out[sel] = _car_cabin(scene, sub, sub.u)
         elif m == Material.FOLIAGE:
             out[sel] = _foliage(scene, sub)
         elif m == Material.BARK:

@@ -71,16 +71,24 @@ class Renderer:
         self._xn_flat, self._yn_flat = self._xn[cols], self._yn[rows]  # centre rays, row-major
 
     def render(self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Render one frame.
+        """Render one frame: image (H, W, 3) and depth (H, W), as `render_with_mask` returns them."""
+        image, depth, _ = self.render_with_mask(scene, T_world_cam, exposure)
+        return image, depth
+
+    def render_with_mask(
+        self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render one frame, with the mask of the pixels that see a moving object.
 
         Args:
-            scene: the scene.
+            scene: the scene; its first `scene.num_moving` objects are the moving ones.
             T_world_cam: (4, 4) camera-to-world pose in the scene's world frame.
             exposure: gain applied to the linear colour before clipping.
 
         Returns:
-            image (H, W, 3) float32 in [0, 1] and depth (H, W) float32 z-depth in metres, 0 where a
-            ray hits nothing (sky).
+            image (H, W, 3) float32 in [0, 1]; depth (H, W) float32 z-depth in metres, 0 where a
+            ray hits nothing (sky); moving (H, W) bool, true where the pixel centre's ray hits a
+            moving object (so exactly where the depth is a moving object's).
         """
         T = np.asarray(T_world_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -93,6 +101,7 @@ class Renderer:
         t, ids = self._trace(scene, origin, dirs, bounds)
         centre = self._shade(scene, origin, t, ids, dirs).reshape(H, W, 3)
         depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(H, W)
+        moving = ((ids >= 0) & (ids < scene.num_moving)).reshape(H, W)
 
         # Corners whose 4 surrounding centres (edge-replicated at the border) do not agree.
         around = np.pad(ids.reshape(H, W), 1, mode="edge")
@@ -117,7 +126,7 @@ class Renderer:
             for dj in (0, 1):
                 blend += 0.125 * np.where(needed[pi + di, pj + dj][:, None], corner[pi + di, pj + dj], own)
         image[pi, pj] = blend
-        return np.clip(image * np.float32(exposure), 0.0, 1.0), depth
+        return np.clip(image * np.float32(exposure), 0.0, 1.0), depth, moving
 
     def _screen_bounds(self, scene: Scene, R: np.ndarray, origin: np.ndarray):
         """Objects that may be visible (n,), their screen rectangles (u0, u1, v0, v1) and nearest z."""

@@ -15,6 +15,7 @@ Two kinds of scene share this frame:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ class Material(enum.IntEnum):
     FOLIAGE = 6
     ROCK = 7
     WOOD = 8
+    VEHICLE_CABIN = 9  # a moving car's cabin: its glass is textured in the car's own frame
 
 
 # Street cross-section (metres of lateral offset from the centre line).
@@ -156,6 +158,17 @@ class Objects:
     def __len__(self) -> int:
         return len(self.shape)
 
+    def take(self, index: np.ndarray) -> "Objects":
+        """The objects at `index` (an index or boolean array), in that order."""
+        return Objects(*(getattr(self, f.name)[index] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def concatenate(first: "Objects", second: "Objects") -> "Objects":
+        """`first`'s objects, then `second`'s (both sorted by shape, `first` all boxes, so the
+        result stays sorted by shape as the renderer needs)."""
+        return Objects(*(np.concatenate([getattr(first, f.name), getattr(second, f.name)])
+                         for f in dataclasses.fields(first)))
+
     @functools.cached_property
     def yaw_cos_sin(self) -> tuple[np.ndarray, np.ndarray]:
         """cos and sin of every yaw, (N,) float32 each (computed once, used every frame)."""
@@ -182,6 +195,8 @@ class Scene:
     """(3,) float32: a per-scene colour tint of the ground, so scenes differ in overall look."""
     sun: np.ndarray
     """(3,) unit vector towards the sun, world frame."""
+    num_moving: int = 0
+    """Objects [0, num_moving) are moving vehicles at this frame (see `Traffic.scene_at`)."""
 
 
 class _ObjectList:
@@ -346,6 +361,124 @@ def make_park(rng: np.random.Generator, length: float) -> Scene:
             s += rng.uniform(25.0, 60.0)
     return Scene("park", route, objs.freeze(), ValueNoise(rng), rng.uniform(0.9, 1.1, 3).astype(np.float32),
                  _sun(rng))
+
+
+VEHICLE_KINDS: tuple[str, ...] = ("lead", "oncoming", "crossing")
+"""Moving vehicles, assigned in turn: ahead in the camera's lane at its speed, in the other lane
+towards it, and across the street."""
+LEAD_SPEED_TOLERANCE = 0.03
+"""A lead car's speed differs from the camera's by at most this fraction of the camera's mean step."""
+CROSSING_REACH = 30.0
+"""A crossing vehicle exists while within this lateral distance (m) of the centre line."""
+
+
+@dataclass(frozen=True)
+class Traffic:
+    """Vehicles that move along or across a street's route, each a body box and a cabin box.
+
+    Vehicle i at frame k stands on the ground at route arclength `arclength[i, k]` and lateral
+    offset `lateral[i, k]`, its length along the route's heading plus `turn[i]` (0 ahead, pi
+    oncoming, +-pi/2 crossing), and exists at frame k where `active[i, k]`.
+    """
+
+    kind: np.ndarray  # (M,) int index into VEHICLE_KINDS
+    arclength: np.ndarray  # (M, F) float64
+    lateral: np.ndarray  # (M, F) float64
+    turn: np.ndarray  # (M,) float64
+    active: np.ndarray  # (M, F) bool
+    size: np.ndarray  # (M, 5) length, width, body height, cabin height, cabin length
+    color: np.ndarray  # (M, 3) float32
+    tag: np.ndarray  # (M, 2) float32, body and cabin
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    def objects_at(self, route: Route, frame: int) -> Objects:
+        """The active vehicles' boxes at `frame`: a body then a cabin per vehicle, all boxes."""
+        objs = _ObjectList()
+        for i in np.nonzero(self.active[:, frame])[0]:
+            x, z, heading = route.frame_at(self.arclength[i, frame], self.lateral[i, frame])
+            length, width, body, cabin, cabin_length = self.size[i]
+            yaw = float(heading) + self.turn[i]
+            objs.add(ShapeType.BOX, float(x), -body / 2, float(z), (width / 2, body / 2, length / 2), yaw,
+                     Material.CAR_BODY, self.color[i], tag=self.tag[i, 0])
+            objs.add(ShapeType.BOX, float(x), -(body + cabin / 2), float(z),
+                     (0.45 * width, cabin / 2, cabin_length / 2), yaw, Material.VEHICLE_CABIN, self.color[i],
+                     (cabin_length, 0, 0, 0), self.tag[i, 1])
+        return objs.freeze()
+
+    def scene_at(self, scene: Scene, frame: int) -> Scene:
+        """`scene` with the vehicles at `frame` as its first `num_moving` objects."""
+        moving = self.objects_at(scene.route, frame)
+        return dataclasses.replace(scene, objects=Objects.concatenate(moving, scene.objects), num_moving=len(moving))
+
+
+def make_traffic(
+    rng: np.random.Generator, scene: Scene, distances: np.ndarray, lane: float, count: int
+) -> tuple[Scene, Traffic]:
+    """`count` moving vehicles on a street, for a camera at route arclengths `distances` (F,).
+
+    Vehicles take the kinds of `VEHICLE_KINDS` in turn. Lead cars drive in the camera's lane
+    (lateral offset `lane`) 8-14 m ahead, each further one 10-16 m behind the previous, at the
+    camera's speed plus a slow oscillation of at most `LEAD_SPEED_TOLERANCE` of its mean step (so
+    they stay ahead however long the sequence). Oncoming cars drive in the mirrored lane towards
+    the camera at 0.7-1.1 times its mean speed, starting 15-80 m ahead. The street kind has no
+    junctions, so a crossing vehicle gets one: it crosses at 0.6-1.0 times the camera's mean
+    speed at an arclength 15-45 m ahead of the camera at a random frame, and every static object
+    in its corridor (parked cars, trees, lamps, whole buildings) is removed, which opens a side
+    street there.
+
+    Returns the scene (without the cleared objects) and the traffic.
+    """
+    if scene.kind != "street":
+        raise ValueError(f"moving vehicles drive on streets; scene kind {scene.kind!r} has no road")
+    if count < 0:
+        raise ValueError(f"the number of moving vehicles must be >= 0, got {count}")
+    distances = np.asarray(distances, dtype=np.float64)
+    frames = np.arange(len(distances))
+    step = (distances[-1] - distances[0]) / max(len(distances) - 1, 1) or 1.0
+    s_low, s_high = scene.route.s_table[0] + 10.0, scene.route.s_table[-1] - 10.0
+    kind = np.arange(count) % len(VEHICLE_KINDS)
+    arclength = np.empty((count, len(frames)))
+    lateral = np.empty((count, len(frames)))
+    turn = np.zeros(count)
+    lead_gap = 0.0
+    corridors = []
+    for i, k in enumerate(kind):
+        if VEHICLE_KINDS[k] == "lead":
+            lead_gap += rng.uniform(8.0, 14.0) if lead_gap == 0.0 else rng.uniform(10.0, 16.0)
+            amplitude = rng.uniform(0.5, 1.5)
+            rate = LEAD_SPEED_TOLERANCE * step / amplitude  # so the oscillation's speed is at most the tolerance
+            arclength[i] = distances + lead_gap + amplitude * np.sin(rate * frames + rng.uniform(0, 2 * np.pi))
+            lateral[i] = lane
+        elif VEHICLE_KINDS[k] == "oncoming":
+            arclength[i] = distances[0] + rng.uniform(15.0, 80.0) - rng.uniform(0.7, 1.1) * step * frames
+            lateral[i] = -TRAVEL_LATERAL["street"]["drive"]
+            turn[i] = np.pi
+        else:
+            meet = rng.integers(len(frames))
+            arclength[i] = distances[meet] + rng.uniform(15.0, 45.0)
+            direction = rng.choice([-1.0, 1.0])
+            lateral[i] = direction * rng.uniform(0.6, 1.0) * step * (frames - meet)
+            turn[i] = direction * np.pi / 2
+            corridors.append(arclength[i, 0])
+    active = (arclength > s_low) & (arclength < s_high) & (np.abs(lateral) < CROSSING_REACH)
+    length = rng.uniform(3.9, 4.7, count)
+    size = np.stack([length, rng.uniform(1.7, 1.85, count), rng.uniform(0.85, 1.0, count),
+                     rng.uniform(0.45, 0.6, count), length * rng.uniform(0.5, 0.6, count)], axis=1)
+    color = CAR_COLORS[rng.integers(len(CAR_COLORS), size=count)] * rng.uniform(0.9, 1.1, (count, 3))
+    traffic = Traffic(kind, arclength, lateral, turn, active, size, color.astype(np.float32),
+                      rng.random((count, 2)).astype(np.float32))
+    objects = scene.objects
+    if corridors and len(objects):
+        radius = np.linalg.norm(objects.half, axis=1)
+        side, along = scene.route.lateral_and_arclength(objects.center[:, 0], objects.center[:, 2])
+        clear = 3.5 + radius  # half a car's length and a margin, beyond the object's extent
+        blocked = np.zeros(len(objects), dtype=bool)
+        for s in corridors:
+            blocked |= (np.abs(along - s) < clear) & (np.abs(side) < CROSSING_REACH + radius)
+        objects = objects.take(~blocked)
+    return dataclasses.replace(scene, objects=objects), traffic
 
 
 def make_scene(kind: str, rng: np.random.Generator, length: float) -> Scene:
