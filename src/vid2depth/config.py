@@ -61,6 +61,20 @@ class LossConfig:
     """ICP correspondences: "projective" data association or exact "nearest" neighbour."""
     icp_iterations: int = 10
     """ICP iterations (it may stop early once converged)."""
+    min_reprojection: bool = False
+    """Per pixel, take the error of the target frame's best source frame, not the sum over its
+    sources (monodepth2, Godard et al. ICCV 2019, "per-pixel minimum reprojection loss"): the
+    error is `reconstruction_weight * L1 + ssim_weight * SSIM` per pixel (monodepth2 mixes 0.15
+    L1 + 0.85 SSIM: set the two weights so for its exact mix). Off is the paper's loss."""
+    automask: bool = False
+    """Count a pixel only where the warped source explains the target better than the unwarped
+    source does (monodepth2's auto-masking, with its 1e-5 Gaussian tie-break noise on the
+    identity error): drops objects that move with the camera and frames where it stands still.
+    Off is the paper's loss."""
+    icp_mask_moving: bool = False
+    """Leave out of ICP's correspondences the target-frame points that the auto-mask drops (a
+    rigid alignment cannot explain what moves; the mask is computed for this even where
+    `automask` is off). Off is the paper's 3D loss."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:

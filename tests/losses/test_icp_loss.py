@@ -191,3 +191,23 @@ def test_training_objective_with_the_real_3d_loss():
     torch.testing.assert_close(terms["icp"], terms["icp_transform"] + terms["icp_residual"])
     grads = torch.autograd.grad(loss, [egomotion, *(d for frame in disps for d in frame)])
     assert all(torch.isfinite(g).all() and (g != 0).any() for g in grads)
+
+
+def test_points_outside_valid_tgt_take_no_part():
+    # A block of frame j moved on its own (20% nearer than the rigid scene would put it): left
+    # out through valid_tgt, its points get zero residual and zero gradient, and ICP, no longer
+    # pulled by them, finds the true ego-motion again.
+    Q, depth_true, ego_true = _scene()
+    depth = depth_true.clone()
+    depth[..., 20:40, 30:60] *= 0.8
+    valid = torch.ones(1, H, W, dtype=torch.bool)
+    valid[:, 20:40, 30:60] = False
+    P = backproject(depth, invert_intrinsics(_K())).requires_grad_(True)
+    transform, residual = approximate_icp(P, ego_true, Q, _K(), iterations=20, valid_tgt=valid)
+    (transform.abs().mean() + residual.abs().mean()).backward()
+    assert (residual[~valid] == 0).all() and (residual[valid] != 0).any()
+    assert (P.grad[~valid] == 0).all() and (P.grad[valid] != 0).any()
+    unmasked, _ = approximate_icp(P, ego_true, Q, _K(), iterations=20)
+    assert transform.abs().sum() < 0.2 * unmasked.abs().sum()
+    with pytest.raises(ValueError, match="valid_tgt"):
+        approximate_icp(P, ego_true, Q, _K(), valid_tgt=valid[:, :-1])

@@ -218,9 +218,10 @@ class _FakeIcp:
     def __init__(self):
         self.calls = []
 
-    def icp_loss(self, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations):
+    def icp_loss(self, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations, valid_tgt):
         self.calls.append(dict(points_tgt=points_tgt, egomotion_vec=egomotion_vec, points_src=points_src,
-                               K=K, metric=metric, correspondence=correspondence, iterations=iterations))
+                               K=K, metric=metric, correspondence=correspondence, iterations=iterations,
+                               valid_tgt=valid_tgt))
         transform = egomotion_vec.abs().sum() * 0 + 1.0
         return transform, points_tgt.sum() * 0 + 2.0
 
@@ -268,6 +269,15 @@ class TestIcpPlumbing:
         assert terms["icp_transform"].item() == pytest.approx(icp / 3)
         assert terms["icp_residual"].item() == pytest.approx(2 * icp / 3)
         torch.testing.assert_close(loss.detach(), _weighted_sum(terms, cfg))
+
+    def test_icp_mask_moving_passes_the_automask(self, fake_icp):
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        _, _, visuals = compute_losses(images, disps, egomotion, K, LossConfig(icp_mask_moving=True))
+        stacked = torch.cat([visuals[f"automask/{key}"] for key in ("1_from_0", "0_from_1", "2_from_1", "1_from_2")])
+        torch.testing.assert_close(fake_icp.calls[0]["valid_tgt"], stacked[:, 0] > 0)
+        assert not fake_icp.calls[0]["valid_tgt"][..., 10:20, 40:64].any()
+        compute_losses(images, disps, egomotion, K, LossConfig())
+        assert fake_icp.calls[-1]["valid_tgt"] is None
 
     def test_icp_is_not_imported_when_off(self, monkeypatch):
         monkeypatch.setitem(sys.modules, "vid2depth.losses.icp", None)  # importing it would fail
@@ -417,3 +427,133 @@ def test_a_few_adam_steps_on_the_networks_lower_the_loss():
         optimizer.step()
         losses.append(loss.item())
     assert min(losses[-3:]) < 0.9 * losses[0]
+
+
+def _constant_frames(values, dtype=torch.float64):
+    """Constant frames with zero motion: every warp is the identity and every mask is 1."""
+    images = [torch.full((B, 3, H, W), v, dtype=dtype) for v in values]
+    disps = [[d.to(dtype) for d in frame] for frame in _disps(3.0, len(values))]
+    egomotion = torch.zeros(B, len(values) - 1, 6, dtype=dtype)
+    K = torch.tensor([[50.0, 0, 47.5], [0, 50.0, 15.5], [0, 0, 1]], dtype=dtype).expand(B, 3, 3)
+    return images, disps, egomotion, K
+
+
+def _dissimilarity(a, b):
+    return (1 - (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1)) / 2
+
+
+class TestMinReprojection:
+    def test_hand_computed_with_constant_frames(self):
+        # Frame 1's sources err by 0.3 (frame 0) and 0.1 (frame 2): the minimum takes frame 2's
+        # L1 and SSIM parts, counted twice (two sources); the end frames have one source each.
+        images, disps, egomotion, K = _constant_frames([0.2, 0.5, 0.6])
+        _, terms, _ = compute_losses(images, disps, egomotion, K, replace(CFG_2D, min_reprojection=True))
+        reconstruction = 4 * (0.3 + 2 * 0.1 + 0.1)  # 4 scales: targets 0, 1 (min, twice), 2
+        ssim = 4 * (_dissimilarity(0.2, 0.5) + 3 * _dissimilarity(0.5, 0.6))
+        assert terms["reconstruction"].item() == pytest.approx(reconstruction, rel=1e-6)
+        assert terms["ssim"].item() == pytest.approx(ssim, rel=1e-6)
+        _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert paper["reconstruction"].item() == pytest.approx(4 * 2 * (0.3 + 0.1), rel=1e-6)
+
+    def test_the_minimum_is_taken_per_pixel(self):
+        # Frame 1's left half is frame 0's, its right half frame 2's: per pixel one source matches
+        # exactly, so frame 1 costs nothing, while the mean over sources would not be zero.
+        generator = torch.Generator().manual_seed(3)
+        a, b = (torch.rand(B, 3, H, W, generator=generator, dtype=torch.float64) for _ in range(2))
+        middle = torch.cat([a[..., : W // 2], b[..., W // 2 :]], dim=-1)
+        images = [a, middle, b]
+        _, disps, egomotion, K = _constant_frames([0.0, 0.0, 0.0])
+        cfg = replace(CFG_2D, min_reprojection=True, use_ssim=False)
+        _, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+        expected = 0.0
+        for s in range(4):
+            a_s, middle_s, b_s = (x if s == 0 else F.interpolate(x, scale_factor=0.5**s, mode="area")
+                                  for x in images)
+            expected += ((a_s - middle_s).abs().mean() + (b_s - middle_s).abs().mean()).item()  # the end frames
+        assert terms["reconstruction"].item() == pytest.approx(expected, rel=1e-6)
+
+    def test_one_source_per_target_is_the_papers_loss(self):
+        images, disps, egomotion, K = _sliding_scene(num_frames=2)
+        disps = [[d * 1.2 for d in frame] for frame in disps]
+        _, terms, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        _, terms_min, _ = compute_losses(images, disps, egomotion, K, replace(CFG_2D, min_reprojection=True))
+        # Equal up to SSIM's border ring: the paper's map leaves it out, the per-pixel map pads it.
+        assert terms_min["reconstruction"].item() == pytest.approx(terms["reconstruction"].item(), rel=1e-6)
+
+    def test_sources_that_err_alike_give_the_papers_loss(self):
+        # Both of frame 1's sources differ from it by 0.3 (SSIM's luminance term is not a function
+        # of the difference alone, so the check is on L1).
+        images, disps, egomotion, K = _constant_frames([0.2, 0.5, 0.8])
+        cfg = replace(CFG_2D, use_ssim=False)
+        _, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+        _, terms_min, _ = compute_losses(images, disps, egomotion, K, replace(cfg, min_reprojection=True))
+        assert terms_min["reconstruction"].item() == pytest.approx(terms["reconstruction"].item(), rel=1e-6)
+
+    def test_a_source_outside_the_view_is_no_candidate(self):
+        # The sliding scene with true geometry: frame 1's strip that leaves frame 0's view is
+        # still seen by frame 2, so the minimum never picks the masked-out (zero) error there.
+        images, disps, egomotion, K = _sliding_scene()
+        disps = [[d * 1.5 for d in frame] for frame in disps]  # wrong depth: nonzero errors everywhere
+        _, terms, _ = compute_losses(images, disps, egomotion, K, replace(CFG_2D, min_reprojection=True))
+        _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert 0.3 * paper["reconstruction"] < terms["reconstruction"] < paper["reconstruction"]
+
+    def test_gradients_reach_the_disparities(self):
+        images, disps, egomotion, K = _sliding_scene()
+        disps = [[(d * 1.3).requires_grad_() for d in frame] for frame in disps]
+        loss, _, _ = compute_losses(images, disps, egomotion, K, replace(CFG_2D, min_reprojection=True, automask=True))
+        loss.backward()
+        assert all(frame[0].grad is not None and frame[0].grad.abs().sum() > 0 for frame in disps)
+
+
+def _scene_with_a_passenger(shift_px=8):
+    """The sliding scene plus a patch fixed in the image in every frame (it moves with the camera)."""
+    images, disps, egomotion, K = _sliding_scene(shift_px=shift_px)
+    patch = torch.rand(B, 3, 10, 24, generator=torch.Generator().manual_seed(7))
+    images = [image.clone() for image in images]
+    for image in images:
+        image[..., 10:20, 40:64] = patch
+    return images, disps, egomotion, K
+
+
+class TestAutomask:
+    def test_masks_what_moves_with_the_camera(self):
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        cfg = replace(CFG_2D, automask=True, use_ssim=False)
+        _, terms, visuals = compute_losses(images, disps, egomotion, K, cfg)
+        for key in ("1_from_0", "0_from_1", "2_from_1", "1_from_2"):
+            keep, valid = visuals[f"automask/{key}"], visuals[f"mask/{key}"] > 0
+            # The unwarped source matches the patch exactly; the true warp moves it by 8 pixels.
+            assert (keep[..., 10:20, 40:64] == 0).all()
+            static = valid.clone()
+            static[..., 2:28, 24:80] = False  # away from the patch and the pixels that see it
+            assert keep[static].mean() > 0.95
+        _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert terms["reconstruction"] < 0.05 * paper["reconstruction"]  # the patch was all the error
+
+    def test_hand_computed_with_a_still_camera_and_a_changing_frame(self):
+        # Zero motion: warped and unwarped sources are the same image, so both errors are equal
+        # and the tie-break noise decides each pixel about evenly.
+        images, disps, egomotion, K = _constant_frames([0.2, 0.5, 0.6], dtype=torch.float32)
+        torch.manual_seed(0)
+        _, terms, visuals = compute_losses(images, disps, egomotion, K, replace(CFG_2D, automask=True))
+        kept = torch.cat([v for k, v in visuals.items() if k.startswith("automask/")])
+        assert 0.45 < kept.mean() < 0.55
+        torch.manual_seed(0)
+        _, again, _ = compute_losses(images, disps, egomotion, K, replace(CFG_2D, automask=True))
+        assert again["reconstruction"] == terms["reconstruction"]  # the noise comes from torch's seeded generator
+
+    def test_with_min_reprojection_masks_the_target_once(self):
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        cfg = replace(CFG_2D, automask=True, min_reprojection=True, use_ssim=False)
+        _, terms, visuals = compute_losses(images, disps, egomotion, K, cfg)
+        # Frame 1's two pairs share frame 1's mask.
+        torch.testing.assert_close(visuals["automask/1_from_0"], visuals["automask/1_from_2"])
+        assert (visuals["automask/1_from_0"][..., 10:20, 40:64] == 0).all()
+        _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert terms["reconstruction"] < 0.05 * paper["reconstruction"]
+
+    def test_off_computes_no_mask(self):
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        _, _, visuals = compute_losses(images, disps, egomotion, K, CFG_2D)
+        assert not any(key.startswith("automask/") for key in visuals)

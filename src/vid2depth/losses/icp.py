@@ -49,12 +49,15 @@ class _ApproximateIcp(torch.autograd.Function):
     """`(P, ego-motion, Q, K) -> (T' (B, 6), r (B, H, W, 3))` with the paper's approximate gradients."""
 
     @staticmethod
-    def forward(ctx, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations):
+    def forward(ctx, points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations, valid_tgt):
         ctx.dtypes = (points_tgt.dtype, egomotion_vec.dtype)
         # approximate_icp is a float32 island: the inputs are float32 or float64 here.
         P = points_tgt.detach()
         T_i_j = pose_vec_to_mat(egomotion_vec.detach().to(P.dtype))
         # Positive depth in frame j is what makes P's point valid; once moved it is invisible.
+        valid_p = P[..., 2] > 0
+        if valid_tgt is not None:
+            valid_p = valid_p & valid_tgt
         result = icp(
             transform_points(T_i_j, P),
             points_src.detach(),
@@ -62,7 +65,7 @@ class _ApproximateIcp(torch.autograd.Function):
             metric=metric,
             correspondence=correspondence,
             iterations=iterations,
-            valid_p=P[..., 2] > 0,
+            valid_p=valid_p,
             min_solve_points=SOLVE_POINTS,
         )
         return result.transform_vec.to(egomotion_vec.dtype), result.residual.to(points_tgt.dtype)
@@ -72,7 +75,7 @@ class _ApproximateIcp(torch.autograd.Function):
         points_dtype, egomotion_dtype = ctx.dtypes
         grad_points = None if grad_residual is None else -grad_residual.to(points_dtype)
         grad_egomotion = None if grad_transform is None else -grad_transform.to(egomotion_dtype)
-        return grad_points, grad_egomotion, None, None, None, None, None
+        return grad_points, grad_egomotion, None, None, None, None, None, None
 
 
 @float32_island
@@ -84,6 +87,7 @@ def approximate_icp(
     metric: str = "point_to_plane",
     correspondence: str = "projective",
     iterations: int = 10,
+    valid_tgt: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """ICP's correction and residuals, differentiable through the paper's approximate gradients.
 
@@ -95,6 +99,8 @@ def approximate_icp(
         points_src: `(B, H, W, 3)` cloud `Q` of frame i (receives no gradient).
         K: `(B, 3, 3)` intrinsics of this scale (receives no gradient).
         metric, correspondence, iterations: see `vid2depth.geometry.icp.icp`.
+        valid_tgt: optional `(B, H, W)` bool: points of `P` that may take part (e.g. not on a
+            moving object); the others get no correspondence, so zero residual and gradient.
     Returns:
         transform `(B, 6)`: `T'` as a pose vector; residual `(B, H, W, 3)`, zero where unmatched.
     """
@@ -102,7 +108,11 @@ def approximate_icp(
     check_shape(egomotion_vec, ("B", 6), "egomotion_vec", dims)
     check_shape(points_src, ("B", "H", "W", 3), "points_src", dims)
     check_shape(K, ("B", 3, 3), "K", dims)
-    return _ApproximateIcp.apply(points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations)
+    if valid_tgt is not None:
+        check_shape(valid_tgt, ("B", "H", "W"), "valid_tgt", dims)
+    return _ApproximateIcp.apply(
+        points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations, valid_tgt
+    )
 
 
 def icp_loss(
@@ -113,6 +123,7 @@ def icp_loss(
     metric: str = "point_to_plane",
     correspondence: str = "projective",
     iterations: int = 10,
+    valid_tgt: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The 3D loss of one ordered pair at one scale, as the release reduced it.
 
@@ -123,6 +134,6 @@ def icp_loss(
         residual_loss: scalar, `mean |r|` over all `B x H x W x 3` entries (zero where unmatched).
     """
     transform, residual = approximate_icp(
-        points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations
+        points_tgt, egomotion_vec, points_src, K, metric, correspondence, iterations, valid_tgt
     )
     return transform.abs().mean(), residual.abs().mean()

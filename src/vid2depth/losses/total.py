@@ -5,6 +5,24 @@
 (the paper's eq. 6 with the release's reductions). For frames `0 .. N-1` and each adjacent pair
 `(k, k+1)`, frame `k+1` is rebuilt from frame `k` with `T_k_{k+1}` and frame `k` from frame
 `k+1` with its inverse.
+
+Two options from monodepth2 (Godard et al., "Digging Into Self-Supervised Monocular Depth
+Estimation", ICCV 2019) make the photometric terms robust to occlusion and to what moves; both
+are off by default (the paper's loss):
+
+- `min_reprojection`: per target frame and pixel, only the source frame with the smallest error
+  `e = alpha L1 + omega SSIM` counts (the L1 and SSIM terms report that source's parts). A
+  3-frame snippet's middle frame has two sources; an end frame has one, so its minimum is that
+  source's error. A target's minimum map counts as many times as it has sources, so with one
+  source per target, or sources that err alike, the terms equal the paper's.
+- `automask`: a pixel counts only where `e(warped source)` < `e(unwarped source) + noise`, the
+  noise N(0, 1e-5^2) breaking ties (a still camera). With `min_reprojection` both sides are minima
+  over the target's sources, as monodepth2; without it the rule applies to each pair. monodepth2
+  keeps the identity error's value at a masked pixel (the minimum over both kinds); here the
+  pixel counts as zero, which changes the loss by a constant without gradient.
+
+SSIM's map covers (H-2) x (W-2) window centres; for the per-pixel error it is edge-padded back
+to H x W (a border pixel takes its nearest window's value; monodepth2 reflection-pads the images).
 """
 
 from __future__ import annotations
@@ -26,6 +44,9 @@ from vid2depth.losses.smoothness import smoothness_map
 from vid2depth.models.depth_net import disp_to_depth
 
 TERMS = ("reconstruction", "ssim", "smoothness", "icp")
+
+AUTOMASK_NOISE = 1e-5
+"""Standard deviation of the Gaussian noise added to the identity error (monodepth2's tie-break)."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +105,87 @@ def _check_inputs(
                 f"got {size['h']}x{size['w']}"
             )
     return dims
+
+
+def _pixel_error(
+    image: torch.Tensor, target: torch.Tensor, weights: dict[str, float], use_ssim: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Unmasked per-pixel error `e = alpha L1 + omega SSIM` of `image` against `target`, and its parts.
+
+    Returns e, L1 and SSIM (None when off), each `(B, 1, H, W)`; SSIM's `(H-2, W-2)` map is
+    edge-padded to the pixel grid (see the module docstring).
+    """
+    l1 = reconstruction_map(image, target)
+    if not use_ssim:
+        return weights["reconstruction"] * l1, l1, None
+    dssim = F.pad(ssim_map(image, target), (1, 1, 1, 1), mode="replicate")
+    return weights["reconstruction"] * l1 + weights["ssim"] * dssim, l1, dssim
+
+
+def _photometric_terms(
+    warped: torch.Tensor,
+    sources: torch.Tensor,
+    targets: torch.Tensor,
+    mask: torch.Tensor,
+    pairs: list[_Pair],
+    batch: int,
+    cfg: LossConfig,
+    weights: dict[str, float],
+    use_ssim: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The reconstruction and SSIM terms of one scale (module docstring), and the auto-mask.
+
+    Args:
+        warped, sources, targets: `(P * B, 3, h, w)`, the ordered pairs stacked in `pairs` order.
+        mask: `(P * B, 1, h, w)` principled masks (all ones when they are off).
+    Returns:
+        the two terms (scalars, summed over pairs as the paper's) and the auto-mask `(P * B, 1,
+        h, w)` in {0, 1} (1 = the warp explains the pixel better than no motion; with
+        `min_reprojection` the target frame's mask, repeated for each of its pairs), or None where
+        neither `automask` nor `icp_mask_moving` asks for it.
+    """
+    num_pairs = len(pairs)
+    want_automask = cfg.automask or cfg.icp_mask_moving
+    if not (cfg.min_reprojection or want_automask):
+        ssim = num_pairs * ssim_map(warped, targets, mask).mean() if use_ssim else mask.new_zeros(())
+        return num_pairs * reconstruction_map(warped, targets, mask).mean(), ssim, None
+    error, l1, dssim = _pixel_error(warped, targets, weights, use_ssim)
+    identity = None
+    if want_automask:
+        identity, _, _ = _pixel_error(sources, targets, weights, use_ssim)
+        identity = identity + AUTOMASK_NOISE * torch.randn_like(identity)
+    if not cfg.min_reprojection:
+        keep = (error < identity).to(mask.dtype)
+        counted = mask * keep if cfg.automask else mask
+        ssim = num_pairs * ssim_map(warped, targets, counted).mean() if use_ssim else mask.new_zeros(())
+        return num_pairs * reconstruction_map(warped, targets, counted).mean(), ssim, keep
+
+    reconstruction = ssim = mask.new_zeros(())
+    keep = torch.ones_like(mask) if want_automask else None
+    for target in sorted({pair.target for pair in pairs}):
+        index = [i for i, pair in enumerate(pairs) if pair.target == target]
+
+        def stacked(x: torch.Tensor) -> torch.Tensor:
+            return torch.stack([x[i * batch : (i + 1) * batch] for i in index])  # (n, B, 1, h, w)
+
+        valid = stacked(mask) > 0
+        # A source whose warp leaves the image there is no candidate for the minimum.
+        best = torch.where(valid, stacked(error), error.new_tensor(float("inf"))).argmin(dim=0, keepdim=True)
+
+        def chosen(x: torch.Tensor) -> torch.Tensor:
+            return stacked(x).gather(0, best)[0]  # (B, 1, h, w)
+
+        counted = valid.any(dim=0).to(mask.dtype)
+        if want_automask:
+            target_keep = (chosen(error) < stacked(identity).min(dim=0).values).to(mask.dtype)
+            for i in index:
+                keep[i * batch : (i + 1) * batch] = target_keep
+            if cfg.automask:
+                counted = counted * target_keep
+        reconstruction = reconstruction + len(index) * (chosen(l1) * counted).mean()
+        if use_ssim:
+            ssim = ssim + len(index) * (chosen(dssim) * counted).mean()
+    return reconstruction, ssim, keep
 
 
 @float32_island
@@ -166,9 +268,9 @@ def compute_losses(
         warped, mask = inverse_warp(sources, torch.cat([depths_s[pair.target] for pair in pairs]), T_src_tgt, K_stack)
         if not cfg.use_principled_masks:
             mask = torch.ones_like(mask)
-        per_scale["reconstruction"] = num_pairs * reconstruction_map(warped, targets, mask).mean()
-        if use_ssim:
-            per_scale["ssim"] = num_pairs * ssim_map(warped, targets, mask).mean()
+        per_scale["reconstruction"], per_scale["ssim"], keep = _photometric_terms(
+            warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim
+        )
         if cfg.use_icp:
             # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
             # that the warp used, then aligned to Q = cloud of the source frame i.
@@ -180,6 +282,7 @@ def compute_losses(
                 metric=cfg.icp_metric,
                 correspondence=cfg.icp_correspondence,
                 iterations=cfg.icp_iterations,
+                valid_tgt=keep[:, 0] > 0 if cfg.icp_mask_moving else None,
             )
             per_scale["icp_transform"] = num_pairs * transform_loss / 2**s
             per_scale["icp_residual"] = num_pairs * residual_loss / 2**s
@@ -188,6 +291,8 @@ def compute_losses(
                 key = f"{pair.target}_from_{pair.source}"
                 visuals[f"warped/{key}"] = warped[index * batch : (index + 1) * batch].detach()
                 visuals[f"mask/{key}"] = mask[index * batch : (index + 1) * batch].detach()
+                if keep is not None:
+                    visuals[f"automask/{key}"] = keep[index * batch : (index + 1) * batch].detach()
 
         per_scale["icp"] = per_scale["icp_transform"] + per_scale["icp_residual"]
         scale_loss = sum((weights[name] * per_scale[name] for name in TERMS), zero)
