@@ -76,3 +76,33 @@ def test_infer_on_synthetic_video(world, checkpoint, tmp_path):
     assert len(list((out / "depth").glob("*.npy"))) == FRAMES
     assert (out / "depth.mp4").is_file() and (out / "cloud_frame_000002.ply").is_file()
     assert len((out / "trajectory_kitti.txt").read_text().splitlines()) == FRAMES
+
+
+@pytest.fixture(scope="module")
+def moving_world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("moving")
+    generate_dataset(root, SynthSettings(height=32, width=64, moving_objects=3), num_scenes=1, frames_per_scene=3,
+                     num_test_scenes=1, progress=False)
+    return root
+
+
+def test_moving_and_static_pixels_are_scored_apart(moving_world):
+    sequence = load_sequence(moving_world / "sequences" / "test_000")
+    assert sequence.moving.any()
+    # Truth everywhere but the vehicles, which are predicted twice too far (the "hole").
+    preds = np.where(sequence.moving, 2.0 * sequence.depths, sequence.depths) + (sequence.depths == 0)
+    m = evaluate_synthetic_depth_predictions(moving_world, preds)["caps"]["80"]
+    moving, static = m["regions"]["moving"], m["regions"]["static"]
+    # Median scaling over the whole image keeps scale 1 while the vehicles are a minority.
+    assert m["scale_median"] == pytest.approx(1.0)
+    assert static["abs_rel"] == pytest.approx(0.0, abs=1e-6) and static["a1"] == 1.0
+    assert moving["abs_rel"] == pytest.approx(1.0, rel=1e-5) and moving["median_ratio"] == pytest.approx(2.0)
+    assert moving["a1"] == 0.0
+
+
+def test_cli_prints_the_region_table(moving_world, checkpoint, capsys, world):
+    assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(moving_world)]) == 0
+    out = capsys.readouterr().out
+    assert "| moving | 80 m |" in out and "| static | 80 m |" in out
+    assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(world)]) == 0
+    assert "| moving |" not in capsys.readouterr().out  # a static world has no masks, so no table

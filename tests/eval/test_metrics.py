@@ -126,3 +126,41 @@ class TestAverageMetrics:
         avg = average_metrics([None, None])
         assert avg["count"] == 0 and avg["excluded"] == 2
         assert math.isnan(avg["abs_rel"])
+
+
+class TestRegions:
+    GT = np.array([[2.0, 4.0, 8.0, 0.0]])
+    PRED = np.array([[2.0, 4.0, 32.0, 9.0]])
+    MOVING = np.array([[False, False, True, True]])
+
+    def test_hand_computed_with_the_images_scale(self):
+        # Valid pixels gt 2, 4, 8 (the 0 is sky); medians 4 and 4: scale 1 for the whole image.
+        # Moving: only gt 8 -> pred 32 counts; static: 2 -> 2 and 4 -> 4.
+        for factor in (1.0, 2.0):  # a doubled prediction gets scale 1/2 from the whole image
+            m = compute_depth_metrics(self.GT, self.PRED * factor, crop=None,
+                                      regions={"moving": self.MOVING, "static": ~self.MOVING})
+            assert m["scale"] == pytest.approx(1 / factor)
+            moving, static = m["regions"]["moving"], m["regions"]["static"]
+            assert moving["num_pixels"] == 1 and static["num_pixels"] == 2
+            assert moving["abs_rel"] == pytest.approx(3.0) and moving["rmse"] == pytest.approx(24.0)
+            assert moving["a1"] == 0 and moving["median_ratio"] == pytest.approx(4.0)
+            assert static["abs_rel"] == 0 and static["rmse"] == 0 and static["a1"] == 1
+            assert static["median_ratio"] == pytest.approx(1.0)
+
+    def test_average_over_the_images_that_have_the_region(self):
+        regions = {"moving": self.MOVING, "static": ~self.MOVING}
+        with_car = compute_depth_metrics(self.GT, self.PRED, crop=None, regions=regions)
+        no_car = compute_depth_metrics(self.GT, self.PRED, crop=None,
+                                       regions={"moving": np.zeros_like(self.MOVING), "static": np.ones_like(self.MOVING)})
+        assert no_car["regions"]["moving"] is None
+        averaged = average_metrics([with_car, no_car])
+        moving = averaged["regions"]["moving"]
+        assert moving["count"] == 1 and moving["excluded"] == 1 and moving["abs_rel"] == pytest.approx(3.0)
+        static = averaged["regions"]["static"]
+        # static of no_car: pixels 2, 4, 32 vs 2, 4, 8: abs_rel (0 + 0 + 3) / 3 = 1
+        assert static["count"] == 2 and static["abs_rel"] == pytest.approx((0.0 + 1.0) / 2)
+        assert "regions" not in average_metrics([compute_depth_metrics(self.GT, self.PRED, crop=None)])
+
+    def test_bad_region_shape(self):
+        with pytest.raises(ValueError, match="region 'moving'"):
+            compute_depth_metrics(self.GT, self.PRED, crop=None, regions={"moving": np.ones((2, 2), bool)})

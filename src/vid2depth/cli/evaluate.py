@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, write_json
+from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, format_region_table, write_json
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE
 from vid2depth.data.kitti_odometry import parse_sequences
 from vid2depth.eval.kitti_odometry import DEFAULT_SEQUENCES
@@ -136,6 +136,9 @@ def run_depth(args: argparse.Namespace) -> int:
                 args.batch_size, args.split,
             )
     print(format_depth_table(results, args.method))
+    region_table = format_region_table(results)
+    if region_table:
+        print(region_table)
     if args.json:
         write_json(results, args.json)
     return 0

@@ -45,6 +45,7 @@ def evaluate_depth_arrays(
     min_depth: float = MIN_DEPTH,
     names: Sequence[str] | None = None,
     progress: bool = False,
+    regions: Sequence[dict[str, np.ndarray]] | None = None,
 ) -> dict:
     """Evaluate predictions against ground truth, image by image, for each depth cap.
 
@@ -56,10 +57,13 @@ def evaluate_depth_arrays(
         caps: depth caps (max_depth) to evaluate at.
         crop: "garg" for KITTI, None for dense ground truth.
         names: optional per-image names for the excluded-image report.
+        regions: optional, per image, ``{region: (H_i, W_i) bool}`` (e.g. moving objects and
+            the static scene), scored as `compute_depth_metrics` does.
 
     Returns:
         ``{"caps": {str(cap): averaged metrics}, "excluded": {str(cap): [names]}, "count": n}``;
         an image with no valid pixel at a cap is excluded from that cap's averages and listed.
+        With `regions`, each cap's averages hold ``"regions"`` (see `average_metrics`).
     """
     if len(gts) != len(preds):
         raise ValueError(
@@ -68,11 +72,15 @@ def evaluate_depth_arrays(
         )
     if names is not None and len(names) != len(gts):
         raise ValueError(f"{len(names)} names for {len(gts)} frames")
+    if regions is not None and len(regions) != len(gts):
+        raise ValueError(f"region masks for {len(regions)} frames, but {len(gts)} ground-truth frames")
     if len(gts) == 0:
         raise ValueError("nothing to evaluate: no frames")
     names = [str(i) for i in range(len(gts))] if names is None else list(names)
     per_cap: dict[str, list] = {_cap_key(cap): [] for cap in caps}
-    for gt, pred, name in tqdm(zip(gts, preds, names), total=len(names), desc="evaluate", disable=not progress):
+    per_image_regions = [None] * len(names) if regions is None else regions
+    for gt, pred, name, image_regions in tqdm(zip(gts, preds, names, per_image_regions), total=len(names),
+                                              desc="evaluate", disable=not progress):
         gt = np.asarray(gt)
         if gt.ndim != 2:
             raise ValueError(f"{name}: ground truth must have shape (H, W), got {gt.shape}")
@@ -81,7 +89,7 @@ def evaluate_depth_arrays(
             raise ValueError(f"{name}: prediction contains non-finite values")
         for cap in caps:
             per_cap[_cap_key(cap)].append(
-                compute_depth_metrics(gt, pred, min_depth, cap, median_scaling, crop)
+                compute_depth_metrics(gt, pred, min_depth, cap, median_scaling, crop, regions=image_regions)
             )
     return {
         "caps": {key: average_metrics(values) for key, values in per_cap.items()},
@@ -107,6 +115,24 @@ def format_depth_table(results: dict, method: str = "vid2depth") -> str:
         if not math.isnan(metrics["scale_median"]):
             note += f"; scale ratio median {metrics['scale_median']:.3f}, std {metrics['scale_std']:.3f}"
         lines.append(note)
+    return "\n".join(lines)
+
+
+REGION_METRICS: tuple[str, ...] = ("abs_rel", "rmse", "a1", "median_ratio")
+"""The columns of the per-region table: Abs Rel, RMSE, δ<1.25 and the median depth ratio."""
+
+
+def format_region_table(results: dict) -> str:
+    """Per-region metrics (one row per cap and region) of `evaluate_depth_arrays` results with
+    regions; "" when they have none."""
+    if not any("regions" in metrics for metrics in results["caps"].values()):
+        return ""
+    lines = ["| Pixels | Cap | Abs Rel | RMSE | δ<1.25 | median depth ratio | images |", "|" + "---|" * 7]
+    for key, metrics in results["caps"].items():
+        for region, values in metrics.get("regions", {}).items():
+            cells = [f"{values[name]:.3f}" for name in REGION_METRICS]
+            lines.append(f"| {region} | {key} m | " + " | ".join(cells) + f" | {values['count']} |")
+    lines.append("Each region is scored with its image's median scale; the depth ratio is prediction / truth.")
     return "\n".join(lines)
 
 

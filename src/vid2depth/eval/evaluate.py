@@ -3,7 +3,8 @@
 The synthetic world has dense ground truth: every pixel's z-depth (0 for the sky) and every
 camera pose. Its depth is scored with the same metrics as KITTI but without the Garg crop (a
 crop for KITTI's velodyne coverage), with per-image median scaling; its ego-motion with the same
-snippet ATE as KITTI odometry.
+snippet ATE as KITTI odometry. Where every scene has moving-object masks (`synth
+--moving-objects`), depth is also scored separately on the moving and the static pixels.
 """
 
 from __future__ import annotations
@@ -146,13 +147,14 @@ def evaluate_synthetic_depth(
     progress: bool = True,
 ) -> dict:
     """Depth metrics over every frame of the split's scenes (see the module doc)."""
-    gts, preds, names = [], [], []
+    gts, preds, names, regions = [], [], [], []
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
         preds.extend(predict_depth(depth_net, sequence.frames, height, width, device, batch_size, progress))
         gts.extend(sequence.depths)
         names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
-    return evaluate_depth_arrays(gts, preds, caps, crop=None, names=names)
+        regions.append(_moving_regions(sequence))
+    return evaluate_depth_arrays(gts, preds, caps, crop=None, names=names, regions=_all_or_none(regions))
 
 
 def evaluate_synthetic_depth_predictions(
@@ -160,17 +162,32 @@ def evaluate_synthetic_depth_predictions(
     split: str = "test",
 ) -> dict:
     """Depth metrics of saved predictions: one map per frame, scenes in name order, frames in order."""
-    gts, names = [], []
+    gts, names, regions = [], [], []
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
         gts.extend(sequence.depths)
         names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
+        regions.append(_moving_regions(sequence))
     if len(predictions) != len(gts):
         raise ValueError(
             f"{len(predictions)} predictions for {len(gts)} frames of the {split} scenes of {root}; "
             "a prediction array must hold one depth map per frame, scenes in name order"
         )
-    return evaluate_depth_arrays(gts, list(predictions), caps, crop=None, names=names)
+    return evaluate_depth_arrays(gts, list(predictions), caps, crop=None, names=names, regions=_all_or_none(regions))
+
+
+def _moving_regions(sequence) -> list[dict[str, np.ndarray]] | None:
+    """Per frame ``{"moving": mask, "static": ~mask}``, or None for a scene without masks."""
+    if sequence.moving is None:
+        return None
+    return [{"moving": mask, "static": ~mask} for mask in sequence.moving]
+
+
+def _all_or_none(per_scene: list) -> list | None:
+    """The frames' regions when every scene has them (a mix would average unlike things), else None."""
+    if any(scene is None for scene in per_scene):
+        return None
+    return [frame for scene in per_scene for frame in scene]
 
 
 def evaluate_synthetic_pose(

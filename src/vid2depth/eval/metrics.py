@@ -10,6 +10,10 @@ The protocol follows SfMLearner's `kitti_eval/eval_depth.py` and monodepth2's
 3. the prediction is clamped to ``[min_depth, max_depth]``;
 4. the seven metrics over the valid pixels (`METRIC_NAMES`), then averaged over images.
 
+Optionally the metrics are also given per region of the image (e.g. moving objects and the
+static scene): each region's valid pixels, scaled by the whole image's median ratio (a scale per
+region would hide a region's error of scale, such as a moving car predicted far too far).
+
 Ground truth and prediction are numpy arrays ``(H, W)`` of the same size: resizing the
 prediction to the ground-truth size is the caller's job (see `vid2depth.eval.kitti_depth`).
 """
@@ -121,6 +125,7 @@ def compute_depth_metrics(
     median_scaling: bool = True,
     crop: str | None = "garg",
     extra_mask: np.ndarray | None = None,
+    regions: dict[str, np.ndarray] | None = None,
 ) -> dict[str, float] | None:
     """Metrics of one image, or None when no pixel is valid (the caller counts it as excluded).
 
@@ -131,10 +136,14 @@ def compute_depth_metrics(
         median_scaling: multiply the prediction by ``median(gt) / median(pred)`` first.
         crop: ``"garg"`` for KITTI, None for dense ground truth.
         extra_mask: optional `(H, W)` bool, True where a pixel may count.
+        regions: optional ``{region: (H, W) bool}``; each region is scored on its valid pixels
+            with the whole image's scale.
 
     Returns:
         ``{name: value for name in METRIC_NAMES}`` plus ``"scale"``, the ratio applied
-        (1.0 without median scaling), and ``"num_pixels"``.
+        (1.0 without median scaling), and ``"num_pixels"``; with `regions` also ``"regions"``:
+        ``{region: the metrics, "num_pixels" and "median_ratio" (median of scaled prediction
+        over ground truth) of its pixels, or None where it has no valid pixel}``.
     """
     gt = np.asarray(gt, dtype=np.float64)
     pred = np.asarray(pred, dtype=np.float64)
@@ -154,6 +163,20 @@ def compute_depth_metrics(
     metrics: dict[str, float] = depth_errors(gt_valid, pred_valid)
     metrics["scale"] = scale
     metrics["num_pixels"] = int(mask.sum())
+    if regions is not None:
+        metrics["regions"] = {}
+        for name, region in regions.items():
+            region = np.asarray(region, dtype=bool)
+            if region.shape != gt.shape:
+                raise ValueError(f"region {name!r} shape {region.shape} != ground-truth shape {gt.shape}")
+            inside = region[mask]
+            if not inside.any():
+                metrics["regions"][name] = None
+                continue
+            region_metrics = depth_errors(gt_valid[inside], pred_valid[inside])
+            region_metrics["num_pixels"] = int(inside.sum())
+            region_metrics["median_ratio"] = float(np.median(pred_valid[inside] / gt_valid[inside]))
+            metrics["regions"][name] = region_metrics
     return metrics
 
 
@@ -164,7 +187,9 @@ def average_metrics(per_image: Sequence[dict[str, float] | None]) -> dict[str, f
     result holds ``count`` (images averaged), ``excluded`` (images dropped), and
     ``scale_median`` / ``scale_std``: the median of the per-image scale ratios and the standard
     deviation of the ratios divided by that median (monodepth2's "Scaling ratios" line). With
-    no valid image at all the means are NaN and ``count`` is 0.
+    no valid image at all the means are NaN and ``count`` is 0. Where the images have
+    ``"regions"``, ``regions`` holds each region's averages over the images that have pixels
+    in it (and its mean ``median_ratio``), the same way.
     """
     kept = [m for m in per_image if m is not None]
     result: dict[str, float] = {}
@@ -180,4 +205,15 @@ def average_metrics(per_image: Sequence[dict[str, float] | None]) -> dict[str, f
     else:
         result["scale_median"] = float("nan")
         result["scale_std"] = float("nan")
+    names = {name: None for m in kept for name in m.get("regions", {})}
+    if names:
+        result["regions"] = {}
+        for name in names:
+            per_region = [m["regions"].get(name) for m in kept if "regions" in m]
+            averaged = average_metrics(per_region)
+            present = [r for r in per_region if r is not None]
+            averaged["median_ratio"] = float(np.mean([r["median_ratio"] for r in present])) if present else float("nan")
+            for key in ("scale_median", "scale_std"):
+                del averaged[key]  # a region has the image's scale, reported once above
+            result["regions"][name] = averaged
     return result
