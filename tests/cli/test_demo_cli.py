@@ -101,6 +101,26 @@ def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
     assert load_config(runs / "street_only__both_budgets" / "config.yaml").train.time_budget_s == 120.0
 
 
+def test_demo_with_moving_objects_reports_moving_and_static_pixels(tmp_path: Path):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "1", "--moving-objects", "3"]) == 0
+    report = tmp_path / "report"
+    table = (report / "metrics.md").read_text()
+    for row in ("| All losses | moving | 80 m |", "| All losses | static | 80 m |",
+                "| Train set mean (constant depth) | moving | 80 m |"):
+        assert row in table
+    assert "Depth on moving objects" in (report / "index.html").read_text()
+    regions = json.loads((report / "metrics.json").read_text())["experiments"]["All losses"]["depth"]["caps"]["80"]
+    assert regions["regions"]["moving"]["count"] > 0 and 0 < regions["regions"]["static"]["abs_rel"] < 10
+    assert (tmp_path / "data" / "street_drive_32x96_moving3" / "sequences" / "test_000" / "moving").is_dir()
+
+
+def test_moving_ablation_rows():
+    assert list(pipeline.MOVING_ABLATIONS) == ["Paper's loss", "+ min-reprojection", "+ auto-mask", "+ both",
+                                               "+ both, masked 3D loss"]
+    for changes in pipeline.MOVING_ABLATIONS.values():
+        _ = pipeline.LossConfig(**changes)  # every row is a valid loss config
+
+
 def test_bad_settings_are_refused(capsys):
     assert main(["demo", "--budget", "0"]) == 2
     assert "budget" in capsys.readouterr().err
@@ -108,6 +128,8 @@ def test_bad_settings_are_refused(capsys):
         DemoSettings(ablation=True, cross_domain=True)
     with pytest.raises(ValueError, match="choose one of"):
         DemoSettings(cross_domain=True, finetune=True)
+    assert main(["demo", "--moving-objects", "-1"]) == 2
+    assert "--moving-objects" in capsys.readouterr().err
 
 
 def test_scale_alignment_recovers_a_scaled_trajectory():

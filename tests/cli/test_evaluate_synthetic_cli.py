@@ -103,6 +103,6 @@ def test_moving_and_static_pixels_are_scored_apart(moving_world):
 def test_cli_prints_the_region_table(moving_world, checkpoint, capsys, world):
     assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(moving_world)]) == 0
     out = capsys.readouterr().out
-    assert "| moving | 80 m |" in out and "| static | 80 m |" in out
+    assert "| vid2depth | moving | 80 m |" in out and "| vid2depth | static | 80 m |" in out
     assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(world)]) == 0
     assert "| moving |" not in capsys.readouterr().out  # a static world has no masks, so no table

@@ -34,6 +34,9 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the world, the weights and the data order (default: 0)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     parser.add_argument("--workers", type=int, default=2, help="processes rendering scenes (default: 2)")
+    parser.add_argument("--moving-objects", type=int, default=0, metavar="N",
+                        help="moving vehicles per street scene; the report scores moving and static pixels "
+                        "apart, and --ablation then compares monodepth2's robust losses (default: 0)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--ablation", action="store_true",
                       help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
@@ -67,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         cross_domain=args.cross_domain,
         finetune=args.finetune,
         workers=args.workers,
+        moving_objects=args.moving_objects,
     )
     run_demo(settings)
     return 0

@@ -136,9 +136,9 @@ def run_depth(args: argparse.Namespace) -> int:
                 args.batch_size, args.split,
             )
     print(format_depth_table(results, args.method))
-    region_table = format_region_table(results)
+    region_table = format_region_table({args.method: results})
     if region_table:
-        print(region_table)
+        print(region_table, end="")
     if args.json:
         write_json(results, args.json)
     return 0

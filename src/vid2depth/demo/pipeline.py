@@ -23,8 +23,8 @@ import torch
 from vid2depth.config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
 from vid2depth.demo import report
-from vid2depth.eval.depth import evaluate_depth_arrays
-from vid2depth.eval.evaluate import evaluate_pose_snippets, synthetic_sequence_dirs
+from vid2depth.eval.depth import evaluate_depth_arrays, format_region_table
+from vid2depth.eval.evaluate import evaluate_pose_snippets, moving_regions, synthetic_sequence_dirs
 from vid2depth.eval.infer import predict_depth, predict_trajectory
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
 from vid2depth.eval.visualize import plot_trajectory
@@ -41,6 +41,15 @@ ABLATIONS: dict[str, dict] = {
     "No principled masks": {"use_principled_masks": False},
 }
 """The paper's Table 3 rows: each turns one component of the loss off."""
+
+MOVING_ABLATIONS: dict[str, dict] = {
+    "Paper's loss": {},
+    "+ min-reprojection": {"min_reprojection": True},
+    "+ auto-mask": {"automask": True},
+    "+ both": {"min_reprojection": True, "automask": True},
+    "+ both, masked 3D loss": {"min_reprojection": True, "automask": True, "icp_mask_moving": True},
+}
+"""With moving objects, `ablation` trains these instead: monodepth2's options (see `vid2depth.losses.total`)."""
 
 
 DEMO_OTHER_S = 20.0
@@ -73,7 +82,11 @@ class DemoSettings:
     seed: int = 0
     device: str = "auto"
     ablation: bool = False
-    """Train the paper's ablations (Table 3) on the same data and budget."""
+    """Train the paper's ablations (Table 3) on the same data and budget; with moving objects,
+    the robust-loss rows of `MOVING_ABLATIONS` instead."""
+    moving_objects: int = 0
+    """Moving vehicles per street scene (`synth --moving-objects`); the report then scores moving
+    and static pixels apart."""
     cross_domain: bool = False
     """Train on the hand-held park world and test on the street world (the bike-to-KITTI analogue)."""
     finetune: bool = False
@@ -99,6 +112,8 @@ class DemoSettings:
             )
         if sum((self.ablation, self.cross_domain, self.finetune)) > 1:
             raise ValueError("choose one of --ablation, --cross-domain and --finetune")
+        if self.moving_objects < 0:
+            raise ValueError(f"--moving-objects must be >= 0, got {self.moving_objects}")
 
     def resolved(self) -> "DemoSettings":
         """Fill the device-dependent defaults."""
@@ -112,10 +127,13 @@ class DemoSettings:
 
 
 def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
-    root = Path(settings.out) / "data" / f"{kind}_{motion}_{settings.height}x{settings.width}"
+    # Only streets have roads for the vehicles (a cross-domain demo trains on a static park).
+    moving = settings.moving_objects if kind == "street" else 0
+    name = f"{kind}_{motion}_{settings.height}x{settings.width}" + (f"_moving{moving}" if moving else "")
+    root = Path(settings.out) / "data" / name
     generate_dataset(
         root,
-        SynthSettings(kind=kind, motion=motion, height=settings.height, width=settings.width),
+        SynthSettings(kind=kind, motion=motion, height=settings.height, width=settings.width, moving_objects=moving),
         num_scenes=settings.train_scenes,
         frames_per_scene=settings.frames_per_scene,
         seed=settings.seed,
@@ -161,7 +179,8 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
             "Street only, fine-tuning budget": Experiment(street, "street"),
         }
         return experiments, street, street
-    names = ABLATIONS if settings.ablation else {"All losses": {}}
+    ablations = MOVING_ABLATIONS if settings.moving_objects else ABLATIONS
+    names = ablations if settings.ablation else {"All losses": {}}
     return {name: Experiment(street, "street", changes) for name, changes in names.items()}, street, street
 
 
@@ -239,7 +258,7 @@ def _evaluate(run_dir: Path, data_root_test: Path, device: str) -> dict:
     height, width = config.data.height, config.data.width
     frames, gts, sequences = _test_frames(data_root_test)
     preds = predict_depth(depth_net, frames, height, width, where, progress=False)
-    depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)
+    depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None, regions=moving_regions(sequences))
     sequence = sequences[0]
     pose = evaluate_pose_snippets(
         pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, where, progress=False
@@ -284,7 +303,8 @@ def run_demo(settings: DemoSettings) -> Path:
 
     frames, gts, sequences = _test_frames(test_root)
     constant = train_set_mean_depth(train_root)
-    baseline_depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (MAX_DEPTH,), crop=None)
+    baseline_depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (MAX_DEPTH,), crop=None,
+                                           regions=moving_regions(sequences))
     seq_length = 3
     baseline_pose = ate_over_snippets(
         sequences[0].poses, mean_motion_snippets(train_root, len(sequences[0].poses), seq_length)
@@ -305,6 +325,11 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
     for name, result in results.items():
         rows.append({"Method": name, "Dataset": result["dataset"], "Cap": f"{cap} m", **result["depth"]["caps"][cap]})
     depth_table = report.metrics_markdown(rows, ("Method", "Dataset", "Cap"))
+    region_table = format_region_table({"Train set mean (constant depth)": baseline_depth,
+                                        **{name: result["depth"] for name, result in results.items()}})
+    tables = [("Depth on held-out test scenes", depth_table)]
+    if region_table:
+        tables.append(("Depth on moving objects and on the static scene", region_table))
 
     pose_lines = [
         "| Method | Snippets | ATE (SfMLearner; paper Table 2) | ATE (true RMSE) |",
@@ -336,14 +361,15 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
                         for n, r in results.items()},
     }
     (report_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
-    markdown = (f"# vid2depth demo\n\n{_intro(settings, elapsed)}\n\n## Depth on held-out test scenes\n\n{depth_table}\n"
-                f"## Ego-motion on a held-out test sequence\n\n{pose_table}")
+    tables.append(("Ego-motion on a held-out test sequence", pose_table))
+    markdown = f"# vid2depth demo\n\n{_intro(settings, elapsed)}\n\n" + "".join(
+        f"## {heading}\n\n{table}\n" for heading, table in tables)
     (report_dir / "metrics.md").write_text(markdown)
     page = report.write_html(
         report_dir,
         "vid2depth demo",
         _intro(settings, elapsed),
-        [("Depth on held-out test scenes", depth_table), ("Ego-motion on a held-out test sequence", pose_table)],
+        tables,
         [("Input, predicted depth, ground truth, error", "depth_grid.png"),
          ("Training curves", "training_curves.png"),
          ("Trajectory of a test sequence", "trajectory.png")],
@@ -354,7 +380,8 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
 
 
 def _intro(settings: DemoSettings, elapsed: float) -> str:
-    return (f"Synthetic world, {settings.train_scenes} training scenes of {settings.frames_per_scene} frames at "
+    moving = f" with {settings.moving_objects} moving vehicles each" if settings.moving_objects else ""
+    return (f"Synthetic world, {settings.train_scenes} training scenes{moving} of {settings.frames_per_scene} frames at "
             f"{settings.height}x{settings.width}, width multiplier {settings.width_mult}, "
             f"{settings.train_budget_s:.0f} s"
             f"{'' if settings.max_steps is None else f' or {settings.max_steps} steps'} of training per model"

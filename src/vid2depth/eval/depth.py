@@ -122,18 +122,21 @@ REGION_METRICS: tuple[str, ...] = ("abs_rel", "rmse", "a1", "median_ratio")
 """The columns of the per-region table: Abs Rel, RMSE, δ<1.25 and the median depth ratio."""
 
 
-def format_region_table(results: dict) -> str:
-    """Per-region metrics (one row per cap and region) of `evaluate_depth_arrays` results with
-    regions; "" when they have none."""
-    if not any("regions" in metrics for metrics in results["caps"].values()):
+def format_region_table(results_by_method: dict[str, dict]) -> str:
+    """Per-region metrics, one row per method, cap and region, of `evaluate_depth_arrays`
+    results with regions; "" when none has any."""
+    lines = []
+    for method, results in results_by_method.items():
+        for key, metrics in results["caps"].items():
+            for region, values in metrics.get("regions", {}).items():
+                cells = [f"{values[name]:.3f}" for name in REGION_METRICS]
+                lines.append(f"| {method} | {region} | {key} m | " + " | ".join(cells) + f" | {values['count']} |")
+    if not lines:
         return ""
-    lines = ["| Pixels | Cap | Abs Rel | RMSE | δ<1.25 | median depth ratio | images |", "|" + "---|" * 7]
-    for key, metrics in results["caps"].items():
-        for region, values in metrics.get("regions", {}).items():
-            cells = [f"{values[name]:.3f}" for name in REGION_METRICS]
-            lines.append(f"| {region} | {key} m | " + " | ".join(cells) + f" | {values['count']} |")
-    lines.append("Each region is scored with its image's median scale; the depth ratio is prediction / truth.")
-    return "\n".join(lines)
+    header = ["| Method | Pixels | Cap | Abs Rel | RMSE | δ<1.25 | median depth ratio | images |", "|" + "---|" * 8]
+    note = ("Each region is scored with its image's median scale; the depth ratio is the median of "
+            "prediction / truth (1 = right distance, above 1 = too far).")
+    return "\n".join(header + lines) + "\n\n" + note + "\n"
 
 
 def write_json(results: dict, path) -> None:

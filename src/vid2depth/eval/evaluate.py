@@ -17,6 +17,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from vid2depth.data.synthetic import Sequence as SyntheticSequence
 from vid2depth.data.synthetic import load_sequence
 from vid2depth.eval.depth import DEFAULT_CAPS, evaluate_depth_arrays
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, predict_depth, predict_snippet_motions, read_image, snippet_poses
@@ -147,14 +148,14 @@ def evaluate_synthetic_depth(
     progress: bool = True,
 ) -> dict:
     """Depth metrics over every frame of the split's scenes (see the module doc)."""
-    gts, preds, names, regions = [], [], [], []
+    gts, preds, names, sequences = [], [], [], []
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
         preds.extend(predict_depth(depth_net, sequence.frames, height, width, device, batch_size, progress))
         gts.extend(sequence.depths)
         names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
-        regions.append(_moving_regions(sequence))
-    return evaluate_depth_arrays(gts, preds, caps, crop=None, names=names, regions=_all_or_none(regions))
+        sequences.append(sequence)
+    return evaluate_depth_arrays(gts, preds, caps, crop=None, names=names, regions=moving_regions(sequences))
 
 
 def evaluate_synthetic_depth_predictions(
@@ -162,32 +163,27 @@ def evaluate_synthetic_depth_predictions(
     split: str = "test",
 ) -> dict:
     """Depth metrics of saved predictions: one map per frame, scenes in name order, frames in order."""
-    gts, names, regions = [], [], []
+    gts, names, sequences = [], [], []
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
         gts.extend(sequence.depths)
         names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
-        regions.append(_moving_regions(sequence))
+        sequences.append(sequence)
     if len(predictions) != len(gts):
         raise ValueError(
             f"{len(predictions)} predictions for {len(gts)} frames of the {split} scenes of {root}; "
             "a prediction array must hold one depth map per frame, scenes in name order"
         )
-    return evaluate_depth_arrays(gts, list(predictions), caps, crop=None, names=names, regions=_all_or_none(regions))
+    return evaluate_depth_arrays(gts, list(predictions), caps, crop=None, names=names,
+                                 regions=moving_regions(sequences))
 
 
-def _moving_regions(sequence) -> list[dict[str, np.ndarray]] | None:
-    """Per frame ``{"moving": mask, "static": ~mask}``, or None for a scene without masks."""
-    if sequence.moving is None:
+def moving_regions(sequences: Sequence[SyntheticSequence]) -> list[dict[str, np.ndarray]] | None:
+    """Per frame of the sequences, in order, ``{"moving": mask, "static": ~mask}``; None unless
+    every sequence has moving-object masks (a mix would average unlike things)."""
+    if not sequences or any(sequence.moving is None for sequence in sequences):
         return None
-    return [{"moving": mask, "static": ~mask} for mask in sequence.moving]
-
-
-def _all_or_none(per_scene: list) -> list | None:
-    """The frames' regions when every scene has them (a mix would average unlike things), else None."""
-    if any(scene is None for scene in per_scene):
-        return None
-    return [frame for scene in per_scene for frame in scene]
+    return [{"moving": mask, "static": ~mask} for sequence in sequences for mask in sequence.moving]
 
 
 def evaluate_synthetic_pose(
