@@ -1,0 +1,127 @@
+"""The robust losses on the moving street world, at equal steps: the README's moving-objects table.
+
+    python scripts/moving_objects.py --steps 250 --out moving_out [--rows "Paper's loss;+ both"]
+        [--figure docs/images/moving_hole.png]
+
+Renders the demo's street world (at the demo's CPU size, 64x208, width multiplier 0.25, lr 1e-3,
+mean-normalised smoothness) with `--moving-objects` vehicles per scene and the same street
+without them, trains each row of `vid2depth.demo.pipeline.MOVING_ABLATIONS` (and the paper's
+loss on the static street) for exactly `--steps` steps, and scores depth on the held-out test
+scene overall, on moving-object pixels and on static pixels, and ego-motion by snippet ATE.
+Finished runs are reused. Prints the Markdown table and writes `OUT/results_<steps>.json`;
+`--figure` draws a test frame with a lead car: input, truth, the paper's loss, both options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from vid2depth.demo import pipeline  # noqa: E402
+from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings  # noqa: E402
+from vid2depth.training.trainer import train  # noqa: E402
+
+STATIC_ROW = "Paper's loss, static street"
+
+
+def _settings(out: Path, moving: int, scenes: int) -> DemoSettings:
+    return DemoSettings(out=out, moving_objects=moving, device="cpu", workers=1, train_scenes=scenes,
+                        frames_per_scene=60).resolved()
+
+
+def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int) -> dict:
+    config = pipeline._config(settings, root, changes)
+    config = dataclasses.replace(config, train=dataclasses.replace(
+        config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6))
+    run_dir = settings.out / "runs" / f"{pipeline._slug(name)}_{steps}"
+    train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+    result = pipeline._evaluate(run_dir, root, "cpu")
+    np.save(run_dir / "preds.npy", result["preds"])
+    depth = result["depth"]["caps"]["80"]
+    row = {"abs_rel": depth["abs_rel"], "ate": result["pose"]["ate_sfmlearner"]["mean"], "run_dir": str(run_dir)}
+    for region, values in depth.get("regions", {}).items():
+        row[region] = {key: values[key] for key in ("abs_rel", "rmse", "a1", "median_ratio")}
+    return row
+
+
+def _table(results: dict) -> str:
+    lines = ["| Loss | Abs Rel | Abs Rel, moving pixels | Abs Rel, static pixels | depth ratio, moving | ATE (SfMLearner) |",
+             "|---|---|---|---|---|---|"]
+    for name, row in results.items():
+        moving, static = row.get("moving"), row.get("static")
+        cells = [f"{row['abs_rel']:.3f}", f"{moving['abs_rel']:.3f}" if moving else "–",
+                 f"{static['abs_rel']:.3f}" if static else "–", f"{moving['median_ratio']:.2f}" if moving else "–",
+                 f"{row['ate']:.4f}"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _figure(results: dict, root: Path, path: Path) -> None:
+    """The test frame whose moving pixels the paper's loss gets most wrong, with both options' fix."""
+    frames, gts, sequences = pipeline._test_frames(root)
+    moving = np.concatenate([s.moving for s in sequences])
+    preds = {name: np.load(Path(results[name]["run_dir"]) / "preds.npy") for name in ("Paper's loss", "+ both")}
+
+    def scaled(pred, gt):
+        valid = (gt > 1e-3) & (gt < pipeline.MAX_DEPTH)
+        return pred * np.median(gt[valid]) / np.median(pred[valid])
+
+    errors = [np.median(np.abs(scaled(p, g) - g)[m & (g > 0)] / g[m & (g > 0)]) if (m & (g > 0)).sum() > 100 else 0
+              for p, g, m in zip(preds["Paper's loss"], gts, moving)]
+    k = int(np.argmax(errors))
+    gt = gts[k]
+    vmax = np.percentile(gt[gt > 0], 95)
+    panels = [("input (moving vehicles outlined)", frames[k]), ("true depth", np.where(gt > 0, gt, np.nan)),
+              ("paper's loss", scaled(preds["Paper's loss"][k], gt)), ("+ min-reprojection + auto-mask",
+                                                                      scaled(preds["+ both"][k], gt))]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 1.9))
+    for ax, (title, image) in zip(axes, panels):
+        if image.ndim == 3:
+            ax.imshow(image)
+            ax.contour(moving[k], levels=[0.5], colors="cyan", linewidths=0.8)
+        else:
+            ax.imshow(np.clip(image, 0, pipeline.MAX_DEPTH), cmap="magma_r", vmin=0, vmax=vmax)
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, required=True, help="training steps per row")
+    parser.add_argument("--out", type=Path, default=Path("moving_out"))
+    parser.add_argument("--moving-objects", type=int, default=3, help="vehicles per scene (default: 3)")
+    parser.add_argument("--scenes", type=int, default=6, help="training scenes of 60 frames (default: 6)")
+    parser.add_argument("--rows", help=f"';'-separated rows to run (default: all, and {STATIC_ROW!r})")
+    parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
+    args = parser.parse_args()
+    wanted = None if args.rows is None else args.rows.split(";")
+    results = {}
+    moving = _settings(args.out, args.moving_objects, args.scenes)
+    moving_root = pipeline._dataset(moving, "street", "drive")
+    for name, changes in MOVING_ABLATIONS.items():
+        if wanted is None or name in wanted:
+            results[name] = _run(moving, moving_root, name, changes, args.steps)
+            print(name, json.dumps(results[name]), flush=True)
+    if wanted is None or STATIC_ROW in wanted:
+        static = _settings(args.out, 0, args.scenes)
+        results[STATIC_ROW] = _run(static, pipeline._dataset(static, "street", "drive"), STATIC_ROW, {}, args.steps)
+    (args.out / f"results_{args.steps}.json").write_text(json.dumps(results, indent=2))
+    print(_table(results))
+    if args.figure is not None:
+        _figure(results, moving_root, args.figure)
+
+
+if __name__ == "__main__":
+    main()
