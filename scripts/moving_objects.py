@@ -38,7 +38,7 @@ def _settings(out: Path, moving: int, scenes: int) -> DemoSettings:
 
 
 def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int) -> dict:
-    config = pipeline._config(settings, root, changes)
+    config = pipeline._config(settings, pipeline.Experiment(root, "street", changes))
     config = dataclasses.replace(config, train=dataclasses.replace(
         config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6))
     run_dir = settings.out / "runs" / f"{pipeline._slug(name)}_{steps}"
