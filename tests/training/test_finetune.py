@@ -91,7 +91,7 @@ class TestInitFrom:
 
     def test_cli_fine_tunes(self, corridor_root: Path, source_run: Path, tmp_path: Path) -> None:
         args = ["train", "--data", str(corridor_root), "--out", str(tmp_path / "run"), "--init-from", str(source_run),
-                "--width-mult", "0.125", "--height", "32", "--width", "96", "--batch-size", "2", "--num-workers", "0",
+                "--width-mult", "0.125", "--set", "model.pose_width=0.125", "--height", "32", "--width", "96", "--batch-size", "2", "--num-workers", "0",
                 "--icp-weight", "0", "--device", "cpu", "--max-steps", "1"]  # fmt: skip
         assert main(args) == 0
         assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["init_from"]["path"] == str(source_run)
