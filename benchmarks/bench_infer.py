@@ -1,19 +1,27 @@
-"""Inference latency per image: the depth network at 128x416, batch 1, eager PyTorch and ONNX Runtime.
+"""Inference time per image: the depth network at 128x416, eager PyTorch (fp32, bf16) and ONNX Runtime (fp32, int8).
 
 The paper reports 10.5 ms per 128x416 image on a GeForce GTX 1080; the target here is at most
-40 ms per image on 2 CPU cores. Both runtimes get the same thread count; 2 threads and 1 thread
-are both timed, because on a shared, busy machine the two threads of one op often wait for each
-other and a single thread is faster. The networks have
-random weights (latency does not depend on them) and run in eval mode; the ego-motion network
-(one call per 3-frame snippet) is timed too. Each figure is the median over the timed calls,
-after warm-up calls.
+30 ms per image (batch 1) on 2 CPU cores. Four runtimes, at batch 1 and batch 8, each at 2 and
+1 threads (on a shared, busy machine the two threads of one op often wait for each other):
 
-    .venv/bin/python benchmarks/bench_infer.py [--threads 2 1] [--iterations 30] [--model-width 1.0]
+- eager fp32 and eager bf16: `vid2depth.precision.InferenceNet`, as `infer` and `evaluate`
+  run the networks (channels_last; bf16 has bfloat16 weights), under `torch.inference_mode`;
+- ONNX Runtime fp32 (`export`) and int8 (`export --int8`, calibrated on frames rendered from
+  the synthetic world), graph optimisation level "all", one inter-op thread.
+
+The networks have random weights (time does not depend on them) and run in eval mode; the
+ego-motion network (one call per 3-frame snippet) is timed at batch 1. Each figure is the
+median over the timed calls, after warm-up calls. Speed-ups are against eager fp32 at the same
+batch and thread count, in the same run. The depth differences against eager fp32 are medians
+over the pixels of random images (accuracy on real scenes: the README's precision table).
+
+    .venv/bin/python benchmarks/bench_infer.py [--threads 2 1] [--batches 1 8] [--iterations 20] [--no-onnx]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -24,11 +32,13 @@ import numpy as np
 import torch
 
 from vid2depth.config import ModelConfig
-from vid2depth.eval.export import DepthOutput, export_onnx
+from vid2depth.eval.export import DepthOutput, export_onnx, synthetic_calibration_frames
+from vid2depth.eval.infer import images_to_tensor
 from vid2depth.models import build_models
+from vid2depth.precision import InferenceNet
 
 WARMUP = 3
-TARGET_MS = 40.0
+TARGET_MS = 30.0
 
 
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
@@ -37,10 +47,13 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--width", type=int, default=416)
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--model-width", type=float, default=1.0, help="channel multiplier")
-    parser.add_argument("--iterations", type=int, default=30, help="timed calls after warm-up")
+    parser.add_argument("--iterations", type=int, default=20,
+                        help="timed calls at batch 1 after warm-up (batch B: iterations / B, at least 3)")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--threads", type=int, nargs="+", default=[2, 1],
-                        help="CPU thread counts to time, each for both runtimes (default: 2 1)")
+                        help="CPU thread counts to time, each for every runtime (default: 2 1)")
     parser.add_argument("--no-onnx", action="store_true", help="time eager PyTorch only")
+    parser.add_argument("--device", default="cpu", help="device of the eager networks (ONNX Runtime: the CPU)")
     return parser.parse_args(list(argv))
 
 
@@ -55,56 +68,88 @@ def _median_ms(fn: Callable[[], object], iterations: int) -> float:
     return 1000.0 * statistics.median(times)
 
 
-def main(argv: Sequence[str] | None = None) -> list[dict]:
-    """Run the benchmark; `argv` as on the command line (None: the defaults)."""
-    args = _parse(argv or [])
-    torch.manual_seed(0)
-    depth_net, pose_net = (m.eval() for m in build_models(ModelConfig(args.frames, args.model_width)))
-    depth = DepthOutput(depth_net).eval()
-    image = torch.rand(1, 3, args.height, args.width)
-    stack = torch.rand(1, 3 * args.frames, args.height, args.width)
-    rows = []
-
-    def row(metric: str, ms: float, runtime: str, threads: int) -> None:
-        setting = f"{args.height}x{args.width}, batch 1, width {args.model_width:g}, {threads} thread(s), CPU"
-        verdict = f"; target <= {TARGET_MS:g} ms: {'met' if ms <= TARGET_MS else 'missed'}" if "depth" in metric else ""
-        rows.append(dict(benchmark="infer", metric=f"{metric}, {threads} thread(s)", value=ms, unit="ms",
-                         notes=f"{runtime}, {setting}, median of {args.iterations}{verdict}"))
-
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = None if args.no_onnx else export_onnx(depth_net, pose_net, tmp, args.height, args.width, args.frames)
-        for threads in args.threads:
-            torch.set_num_threads(threads)
-            with torch.inference_mode():
-                depth_ms = _median_ms(lambda: depth(image), args.iterations)
-                pose_ms = _median_ms(lambda: pose_net(stack), args.iterations)
-            row("depth net per image (eager)", depth_ms, "PyTorch eager", threads)
-            row("pose net per snippet (eager)", pose_ms, "PyTorch eager", threads)
-            if paths is not None:
-                rows.extend(_onnx_rows(paths, image, stack, depth, threads, args, row))
-    return rows
-
-
-def _onnx_rows(paths, image, stack, depth, threads, args, row) -> list[dict]:
+def _ort_session(path, threads: int):
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
-    sessions = {
-        key: ort.InferenceSession(str(paths[key]), options, providers=["CPUExecutionProvider"]) for key in ("depth", "pose")
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    """Run the benchmark; `argv` as on the command line (None: the defaults)."""
+    args = _parse(argv or [])
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    depth_net, pose_net = (m.eval() for m in build_models(ModelConfig(args.frames, args.model_width)))
+    eager = {
+        name: (InferenceNet(DepthOutput(depth_net), name).to(device), InferenceNet(pose_net, name).to(device))
+        for name in ("fp32", "bf16")
     }
-    feeds = {"depth": {"image": image.numpy()}, "pose": {"frames": stack.numpy()}}
-    runtime = f"onnxruntime {ort.__version__}"
-    for key, metric in (("depth", "depth net per image (ONNX Runtime)"), ("pose", "pose net per snippet (ONNX Runtime)")):
-        session, feed = sessions[key], feeds[key]
-        row(metric, _median_ms(lambda: session.run(None, feed), args.iterations), runtime, threads)
-    with torch.inference_mode():
-        want = depth(image).numpy()
-    got = sessions["depth"].run(None, feeds["depth"])[0]
-    # Relative: depth = 1 / disp magnifies float rounding where the disparity is small.
-    return [dict(benchmark="infer", metric=f"ONNX vs eager max relative depth difference, {threads} thread(s)",
-                 value=float(np.max(np.abs(got - want) / want)), unit="", notes=runtime)]
+    generator = torch.Generator().manual_seed(1)
+    images = {b: torch.rand(b, 3, args.height, args.width, generator=generator) for b in args.batches}
+    stack = torch.rand(1, 3 * args.frames, args.height, args.width, generator=generator).to(device)
+    rows = []
+
+    def row(metric: str, value: float, unit: str, notes: str) -> None:
+        rows.append(dict(benchmark="infer", metric=metric, value=value, unit=unit, notes=notes))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        runtimes: dict[str, Callable[[np.ndarray], np.ndarray]] = {}
+        onnx_version = ""
+        if not args.no_onnx:
+            import onnxruntime as ort
+
+            onnx_version = f"onnxruntime {ort.__version__}"
+            frames = synthetic_calibration_frames(args.height, args.width)
+            calibration = images_to_tensor(frames, args.height, args.width).numpy()
+            paths = export_onnx(depth_net, pose_net, tmp, args.height, args.width, args.frames, calibration)
+        for threads in args.threads:
+            torch.set_num_threads(threads)
+            # Copies to and from the device included, as `infer` pays them (and they synchronise CUDA).
+            runtimes = {f"eager {name}": (lambda x, net=nets[0]: net(torch.from_numpy(x).to(device)).cpu().numpy())
+                        for name, nets in eager.items()}
+            if not args.no_onnx:
+                for name, key in (("ONNX Runtime fp32", "depth"), ("ONNX Runtime int8", "depth_int8")):
+                    session = _ort_session(paths[key], threads)
+                    runtimes[name] = lambda x, session=session: session.run(None, {"image": x})[0]
+            for batch in args.batches:
+                x = images[batch].numpy()
+                iterations = max(3, args.iterations // batch)
+                per_image, outputs = {}, {}
+                with torch.inference_mode():
+                    for name, run in runtimes.items():
+                        per_image[name] = _median_ms(lambda: run(x), iterations) / batch
+                        outputs[name] = run(x)
+                setting = f"{args.height}x{args.width}, width {args.model_width:g}, batch {batch}, {threads} thread(s)"
+                for name, ms in per_image.items():
+                    verdict = f"; target <= {TARGET_MS:g} ms: {'met' if ms <= TARGET_MS else 'missed'}" if batch == 1 else ""
+                    runtime = onnx_version if name.startswith("ONNX") else f"torch {torch.__version__}, {device}"
+                    row(f"depth ms per image, {name}, batch {batch}, {threads} thread(s)", ms, "ms",
+                        f"{runtime}, {setting}, median of {iterations}; {_load()}{verdict}")
+                for name, ms in per_image.items():
+                    if name == "eager fp32":
+                        continue
+                    difference = float(np.median(np.abs(outputs[name] - outputs["eager fp32"]) / outputs["eager fp32"]))
+                    row(f"depth speed-up over eager fp32, {name}, batch {batch}, {threads} thread(s)",
+                        per_image["eager fp32"] / ms, "x", f"same run; median relative depth difference {difference:.2g}")
+            with torch.inference_mode():
+                for name, (_, pose) in eager.items():
+                    ms = _median_ms(lambda: pose(stack).cpu(), args.iterations)
+                    row(f"pose ms per snippet, eager {name}, {threads} thread(s)", ms, "ms",
+                        f"{args.height}x{args.width}, width {args.model_width:g}, batch 1; {_load()}")
+            if not args.no_onnx:
+                session, feed = _ort_session(paths["pose"], threads), {"frames": stack.numpy()}
+                ms = _median_ms(lambda: session.run(None, feed), args.iterations)
+                row(f"pose ms per snippet, ONNX Runtime fp32, {threads} thread(s)", ms, "ms",
+                    f"{onnx_version}, {args.height}x{args.width}, width {args.model_width:g}, batch 1; {_load()}")
+    return rows
+
+
+def _load() -> str:
+    return f"load average {os.getloadavg()[0]:.1f}"
 
 
 def _markdown(rows: list[dict]) -> str:

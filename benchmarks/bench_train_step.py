@@ -1,9 +1,13 @@
-"""Seconds per training step with all 2D losses, and where the time goes.
+"""Seconds per training step with all 2D losses, in fp32 and bf16, and where the time goes.
 
-The paper's setting by default: 128x416, batch 4, 3-frame sequences, full-width networks,
-reconstruction + SSIM + smoothness (no ICP). One step is: DepthNet on all frames of the batch
-(one call on the `(B N, 3, H, W)` stack), PoseNet on the frame stack, `compute_losses`,
-backward, Adam update.
+Two settings, each in every precision of `--precision` (default fp32 and bf16, in the same run,
+with the bf16 speed-up as a ratio): the paper's (128x416, batch 4, 3-frame sequences,
+full-width networks) and the demo's (64x208, width 0.25); reconstruction + SSIM + smoothness
+(no ICP). One step is: DepthNet on all frames of the batch (one call on the `(B N, 3, H, W)`
+stack), PoseNet on the frame stack, both under the precision's autocast as in training,
+`compute_losses` in float32, backward, Adam update. Beside each setting, the data loader's
+examples per second (rendered synthetic frames in the training format, augmentations on,
+`data.num_workers` workers, measured alone), so that a faster step can be seen not to starve.
 
 How the parts are measured: explicit wall-clock timing around each phase of a real step (on CUDA
 with a synchronize before every reading). Warping is the time spent inside `inverse_warp` during
@@ -11,34 +15,43 @@ with a synchronize before every reading). Warping is the time spent inside `inve
 `compute_losses` (resizing, SSIM, smoothness, reductions). The backward pass of every part is
 lumped into "backward", since autograd runs it as one graph.
 
-    .venv/bin/python benchmarks/bench_train_step.py [--steps 3] [--model-width 1.0] [--threads 1] ...
+    .venv/bin/python benchmarks/bench_train_step.py [--settings paper demo] [--precision fp32 bf16] [--steps 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import torch
 
 import vid2depth.losses.total as total
-from vid2depth.config import LossConfig, ModelConfig
+from vid2depth.config import DataConfig, LossConfig, ModelConfig
 from vid2depth.models import build_models
+from vid2depth.precision import RESOLVED, autocast
 
 PARTS = ("depth net forward", "pose net forward", "warping", "losses", "backward", "optimizer step")
+SETTINGS = {
+    "paper": dict(height=128, width=416, model_width=1.0),
+    "demo": dict(height=64, width=208, model_width=0.25),
+}
+"""Frame size and network width of each setting; both use batch 4 and 3 frames."""
 
 
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--height", type=int, default=128)
-    parser.add_argument("--width", type=int, default=416)
+    parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
+    parser.add_argument("--precision", nargs="+", choices=RESOLVED, default=list(RESOLVED))
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--frames", type=int, default=3)
-    parser.add_argument("--model-width", type=float, default=1.0, help="channel multiplier")
     parser.add_argument("--steps", type=int, default=3, help="timed steps, after one warm-up step")
+    parser.add_argument("--no-loader", action="store_true", help="skip the data loader's rate")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     return parser.parse_args(list(argv))
@@ -69,14 +82,65 @@ class _Clock:
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     """Run the benchmark; `argv` as on the command line (None: the defaults)."""
     args = _parse(argv or [])
-    device = torch.device(args.device)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    rows = []
+    for name in args.settings:
+        setting = SETTINGS[name]
+        per_step = {}
+        for precision in args.precision:
+            step_rows, per_step[precision] = _measure(args, precision, **setting)
+            rows += step_rows
+        label = f"{setting['height']}x{setting['width']}, width {setting['model_width']:g} ({name})"
+        if "fp32" in per_step and "bf16" in per_step:
+            rows.append(dict(benchmark="train_step", metric=f"bf16 speed-up over fp32, {label}",
+                             value=per_step["fp32"] / per_step["bf16"], unit="x",
+                             notes=f"seconds per step fp32 / bf16, same run; {_load()}"))
+        if not args.no_loader:
+            rate = _loader_rate(setting["height"], setting["width"], args.batch)
+            fastest = min(per_step.values())
+            rows.append(dict(benchmark="train_step", metric=f"data loader examples/s, {label}", value=rate,
+                             unit="examples/s", notes=f"{DataConfig.num_workers} workers, augmentations on, alone; "
+                             f"the fastest step above consumes {args.batch / fastest:.1f} examples/s"))
+    return rows
+
+
+def _load() -> str:
+    return f"load average {os.getloadavg()[0]:.1f}"
+
+
+def _loader_rate(height: int, width: int, batch: int, batches: int = 10) -> float:
+    """Examples per second the training data loader delivers at this frame size."""
+    from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, make_loader
+    from vid2depth.data.synthetic import SynthSettings, generate_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "data"
+        generate_dataset(root, SynthSettings(height=height, width=width), num_scenes=2, frames_per_scene=24,
+                         num_test_scenes=0, progress=False, workers=2)
+        data = DataConfig(root=str(root), height=height, width=width)
+        dataset = ExampleDataset(data, data.train_split, augment=True, seed=0, load_depth=False)
+        sampler = EpochBatchSampler(len(dataset), batch, 0, shuffle=True, drop_last=True)
+        examples, start = 0, None
+        for epoch in range(batches * batch // len(dataset) + 2):
+            dataset.set_epoch(epoch)
+            sampler.set_epoch(epoch, 0)
+            for item in make_loader(dataset, sampler, data.num_workers, pin_memory=False):
+                if start is None:  # the first batch pays for starting the workers
+                    start = time.perf_counter()
+                    continue
+                examples += item["images"].shape[0]
+        return examples / (time.perf_counter() - start)
+
+
+def _measure(args: argparse.Namespace, precision: str, height: int, width: int, model_width: float) -> tuple[list[dict], float]:
+    """Rows of one setting in one precision, and its seconds per step."""
+    device = torch.device(args.device)
     torch.manual_seed(0)
-    depth_net, pose_net = (m.to(device).train() for m in build_models(ModelConfig(args.frames, args.model_width)))
+    depth_net, pose_net = (m.to(device).train() for m in build_models(ModelConfig(args.frames, model_width)))
     optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=2e-4, betas=(0.9, 0.999))
     cfg = LossConfig(icp_weight=0.0)
-    B, N, H, W = args.batch, args.frames, args.height, args.width
+    B, N, H, W = args.batch, args.frames, height, width
     images = [torch.rand(B, 3, H, W, device=device) for _ in range(N)]
     # KITTI's intrinsics relative to the image size (fx ~ 241, fy ~ 246 px at 128x416).
     K = torch.tensor([[0.58 * W, 0, (W - 1) / 2], [0, 1.92 * H, (H - 1) / 2], [0, 0, 1.0]], device=device)
@@ -84,10 +148,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
     def step(clock: _Clock) -> None:
         t0 = clock.now()
-        stacked = depth_net(torch.cat(images))  # scale s: (N B, 1, H / 2^s, W / 2^s)
-        disps = [list(frame) for frame in zip(*(d.chunk(N) for d in stacked))]  # [frame][scale]
+        # As in training (forward_losses): the networks under autocast, their outputs in float32.
+        with autocast(precision, device):
+            stacked = depth_net(torch.cat(images))  # scale s: (N B, 1, H / 2^s, W / 2^s)
+        disps = [list(frame) for frame in zip(*(d.float().chunk(N) for d in stacked))]  # [frame][scale]
         t1 = clock.now()
-        egomotion = pose_net(torch.cat(images, dim=1))
+        with autocast(precision, device):
+            egomotion = pose_net(torch.cat(images, dim=1))
+        egomotion = egomotion.float()
         t2 = clock.now()
         loss, _, _ = total.compute_losses(images, disps, egomotion, K, cfg)
         t3 = clock.now()
@@ -116,24 +184,25 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         total.inverse_warp = real_warp
     clock.seconds["losses"] -= clock.seconds["warping"]
 
+    label = f"{H}x{W}, width {model_width:g}, {precision}"
     setting = (
-        f"{H}x{W}, batch {B}, {N} frames, width {args.model_width:g}, 2D losses, {args.device}, "
-        f"{torch.get_num_threads()} threads, mean of {args.steps}"
+        f"batch {B}, {N} frames, 2D losses, {args.device}, {torch.get_num_threads()} threads, "
+        f"mean of {args.steps}; {_load()}"
     )
     per_step = elapsed / args.steps
-    rows = [dict(benchmark="train_step", metric="seconds per step", value=per_step, unit="s", notes=setting)]
+    rows = [dict(benchmark="train_step", metric=f"seconds per step, {label}", value=per_step, unit="s", notes=setting)]
     for part in PARTS:
         seconds = clock.seconds[part] / args.steps
         rows.append(
             dict(
                 benchmark="train_step",
-                metric=f"share: {part}",
+                metric=f"share: {part}, {label}",
                 value=100 * seconds / per_step,
                 unit="%",
                 notes=f"{seconds:.3f} s per step",
             )
         )
-    return rows
+    return rows, per_step
 
 
 def _markdown(rows: list[dict]) -> str:

@@ -214,3 +214,30 @@ class TestLoadConfig:
         scalar.write_text("3\n")
         with pytest.raises(ValueError, match="scalar.yaml"):
             load_config(scalar)
+
+
+class TestPrecision:
+    def test_default_is_auto(self) -> None:
+        assert Config().train.precision == "auto"
+
+    def test_unknown_value_names_the_field(self) -> None:
+        with pytest.raises(ValueError, match="train.precision"):
+            TrainConfig(precision="fp16")
+
+    @pytest.mark.parametrize("old, new", [("no", "fp32"), ("bf16", "bf16")])
+    def test_legacy_mixed_precision_in_a_checkpoint_dict(self, old: str, new: str) -> None:
+        # A checkpoint of an older version stores the whole tree with `mixed_precision`.
+        tree = Config().to_dict()
+        del tree["train"]["precision"]
+        tree["train"]["mixed_precision"] = old
+        assert Config.from_dict(tree).train.precision == new
+
+    def test_legacy_mixed_precision_in_a_config_file(self, tmp_path: Path) -> None:
+        # The file is merged onto the defaults, which carry `precision: auto`; the old key wins.
+        path = tmp_path / "old.yaml"
+        path.write_text("train:\n  mixed_precision: 'no'\n")
+        assert load_config(path).train.precision == "fp32"
+
+    def test_legacy_bad_value(self) -> None:
+        with pytest.raises(ValueError, match="train.mixed_precision"):
+            Config.from_dict({"train": {"mixed_precision": "fp16"}})

@@ -177,7 +177,10 @@ class DataConfig:
 
 
 DEVICES = ("auto", "cpu", "cuda")
-MIXED_PRECISION = ("no", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
+"""`train.precision` and every command's `--precision` (the policy is `vid2depth.precision`)."""
+LEGACY_MIXED_PRECISION = {"no": "fp32", "bf16": "bf16"}
+"""`train.mixed_precision` of older configs and checkpoints -> `train.precision`."""
 SELECT_BY = ("auto", "abs_rel", "photometric", "loss")
 
 
@@ -226,9 +229,11 @@ class TrainConfig:
     """Also keep a copy of each periodic checkpoint as `step_XXXXXXX.pt`."""
     max_nonfinite_steps: int = 5
     """Stop when this many steps in a row had a non-finite loss or gradient (each one is skipped)."""
-    mixed_precision: str = "no"
-    """"bf16": run both networks under bfloat16 autocast (meant for CUDA); the geometry, SSIM and
-    ICP always run in float32. "no": float32 throughout."""
+    precision: str = "auto"
+    """"auto" (bf16 where the device runs bfloat16 natively: CUDA compute capability >= 8.0, CPUs
+    with AMX-BF16 or AVX512-BF16; else fp32), "fp32", or "bf16": both networks under bfloat16
+    autocast. The geometry, SSIM, ICP and the loss reductions always run in float32. Replaces
+    `mixed_precision` ("no" reads as "fp32"); see `vid2depth.precision`."""
     sync_batch_norm: bool = False
     """Under torchrun, compute batch-norm statistics over the global batch (SyncBatchNorm, CUDA
     only); otherwise each process normalises with the statistics of its own share."""
@@ -272,8 +277,8 @@ class TrainConfig:
             raise ValueError(f"train.image_log_every must be >= 0, got {self.image_log_every}")
         if not (self.device in DEVICES or re.fullmatch(r"cuda:\d+", self.device)):
             raise ValueError(f"train.device must be one of {DEVICES} or 'cuda:N', got {self.device!r}")
-        if self.mixed_precision not in MIXED_PRECISION:
-            raise ValueError(f"train.mixed_precision must be one of {MIXED_PRECISION}, got {self.mixed_precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.select_by not in SELECT_BY:
             raise ValueError(f"train.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
@@ -430,7 +435,18 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise ValueError(f"{where} must be {getattr(hint, '__name__', hint)}, got {value!r}")
 
 
-LEGACY_FIELDS: dict[str, Any] = {"data.root": lambda root: ("roots", [root] if root else [])}
+def _legacy_precision(old: Any) -> tuple[str, str]:
+    if old is False:  # YAML reads an unquoted `no` as false
+        old = "no"
+    if old not in LEGACY_MIXED_PRECISION:
+        raise ValueError(f"train.mixed_precision must be one of {list(LEGACY_MIXED_PRECISION)}, got {old!r}")
+    return "precision", LEGACY_MIXED_PRECISION[old]
+
+
+LEGACY_FIELDS: dict[str, Any] = {
+    "data.root": lambda root: ("roots", [root] if root else []),
+    "train.mixed_precision": _legacy_precision,
+}
 """Fields of older configs and checkpoints, each mapped to `(field, value)` of today's tree."""
 
 

@@ -106,3 +106,12 @@ def test_cli_prints_the_region_table(moving_world, checkpoint, capsys, world):
     assert "| vid2depth | moving | 80 m |" in out and "| vid2depth | static | 80 m |" in out
     assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(world)]) == 0
     assert "| moving |" not in capsys.readouterr().out  # a static world has no masks, so no table
+
+
+def test_cli_precision(world, checkpoint, tmp_path):
+    abs_rel = {}
+    for name in ("fp32", "bf16"):
+        assert main(["evaluate", "depth", "--checkpoint", str(checkpoint), "--synthetic", str(world),
+                     "--precision", name, "--json", str(tmp_path / f"{name}.json")]) == 0
+        abs_rel[name] = json.loads((tmp_path / f"{name}.json").read_text())["caps"]["80"]["abs_rel"]
+    assert abs_rel["bf16"] != abs_rel["fp32"] and abs_rel["bf16"] == pytest.approx(abs_rel["fp32"], rel=0.02)

@@ -37,3 +37,47 @@ def test_export_matches_pytorch(tmp_path):
 def test_export_missing_checkpoint(tmp_path, capsys):
     assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--onnx", str(tmp_path / "o")]) == 2
     assert "none.pt" in capsys.readouterr().err
+
+
+def _int8_depth(path, image: np.ndarray) -> np.ndarray:
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(["depth"], {"image": image})[0]
+
+
+@pytest.mark.parametrize("calibration", ["folder", "synthetic"])
+def test_export_int8(tmp_path, calibration):
+    import onnx
+    from PIL import Image
+
+    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt")
+    args = ["export", "--checkpoint", str(ckpt), "--onnx", str(tmp_path / "onnx"), "--int8"]
+    if calibration == "folder":
+        rng = np.random.default_rng(0)
+        (tmp_path / "frames").mkdir()
+        for k in range(4):  # larger than the model: resized as `infer` resizes
+            Image.fromarray(rng.integers(0, 256, (2 * HEIGHT, 2 * WIDTH, 3), dtype=np.uint8)).save(tmp_path / "frames" / f"{k}.png")
+        args += ["--calibration", str(tmp_path / "frames")]
+    assert main(args) == 0
+    out = tmp_path / "onnx"
+    meta = json.loads((out / "onnx_models.json").read_text())
+    assert meta["depth_int8"]["file"] == "depth_net_int8.onnx"
+    assert meta["depth_int8"]["calibration_frames"] == (4 if calibration == "folder" else 16)
+    assert sorted(p.name for p in out.iterdir()) == ["depth_net.onnx", "depth_net_int8.onnx", "onnx_models.json", "pose_net.onnx"]
+    ops = {node.op_type for node in onnx.load(str(out / "depth_net_int8.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # really quantized
+    image = np.random.default_rng(1).random((2, 3, HEIGHT, WIDTH), dtype=np.float32)
+    want = ort.InferenceSession(str(out / "depth_net.onnx"), providers=["CPUExecutionProvider"]).run(["depth"], {"image": image})[0]
+    got = _int8_depth(out / "depth_net_int8.onnx", image)
+    assert got.shape == want.shape and not np.array_equal(got, want)
+    # 8-bit activations of random weights: close on the whole, not exact.
+    assert np.median(np.abs(got - want) / want) < 0.05
+
+
+def test_export_int8_bad_calibration(tmp_path, capsys):
+    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt")
+    args = ["export", "--checkpoint", str(ckpt), "--onnx", str(tmp_path / "onnx")]
+    assert main([*args, "--int8", "--calibration", str(tmp_path / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert not (tmp_path / "onnx").exists()  # checked before anything is written
+    assert main([*args, "--calibration", str(tmp_path)]) == 2
+    assert "--int8" in capsys.readouterr().err

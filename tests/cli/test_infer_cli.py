@@ -184,3 +184,21 @@ def test_every_video_type_that_prepare_reads_is_inferred(tmp_path, checkpoint, c
     assert main(["infer", str(tmp_path / "clip.m4v"), "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
     assert sorted(p.name for p in (out / "depth").glob("*.npy")) == [f"frame_{i:06d}.npy" for i in range(3)]
     assert (out / "depth.mp4").is_file()
+
+
+def test_precision(tmp_path, checkpoint, capsys):
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    depths = {}
+    for name in ("fp32", "bf16"):
+        out = tmp_path / name
+        assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(out),
+                     "--precision", name]) == 0
+        depths[name] = np.load(out / "depth" / "frame_000000.npy")
+        assert depths[name].dtype == np.float32
+    # bf16 ran (the depths differ) and stays close to fp32.
+    assert not np.array_equal(depths["bf16"], depths["fp32"])
+    assert np.median(np.abs(depths["bf16"] - depths["fp32"]) / depths["fp32"]) < 0.02
+    with pytest.raises(SystemExit) as exit_info:
+        main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"),
+              "--precision", "fp16"])
+    assert exit_info.value.code == 2 and "--precision" in capsys.readouterr().err

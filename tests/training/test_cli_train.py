@@ -61,6 +61,9 @@ def test_flags_config_file_and_set(tmp_path: Path) -> None:
     assert config.data.roots == (str(Path("d").resolve()),)
     five = build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", "--num-frames", "5"]))
     assert five.data.num_frames == five.model.num_frames == 5
+    assert five.train.precision == "auto"  # the default where --precision is not given
+    bf16 = build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", "--precision", "bf16"]))
+    assert bf16.train.precision == "bf16"
 
 
 @pytest.mark.parametrize(

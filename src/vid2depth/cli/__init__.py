@@ -27,6 +27,19 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+def add_precision_flag(parser: argparse.ArgumentParser, default: str | None = "auto") -> None:
+    """`--precision auto|fp32|bf16`, the same on every command that runs the networks."""
+    from vid2depth.config import PRECISIONS
+
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
+        help="precision of the networks: auto (the default: bf16 where the hardware runs it natively, else "
+        "fp32), fp32 or bf16",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vid2depth",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vid2depth.cli import add_precision_flag
+
 
 def register(subparsers) -> None:
     from vid2depth.demo.pipeline import DemoSettings
@@ -33,6 +35,7 @@ def register(subparsers) -> None:
     parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the world, the weights and the data order (default: 0)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
+    add_precision_flag(parser)
     parser.add_argument("--workers", type=int, default=2, help="processes rendering scenes (default: 2)")
     parser.add_argument("--moving-objects", type=int, default=0, metavar="N",
                         help="moving vehicles per street scene; the report scores moving and static pixels "
@@ -66,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         frames_per_scene=args.frames if args.frames is not None else defaults.frames_per_scene,
         seed=args.seed,
         device=args.device,
+        precision=args.precision,
         ablation=args.ablation,
         cross_domain=args.cross_domain,
         finetune=args.finetune,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vid2depth.cli import add_precision_flag
 from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, format_region_table, write_json
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE
 from vid2depth.data.kitti_odometry import parse_sequences
@@ -87,6 +88,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE,
                         help=f"frames per network call (default {DEFAULT_BATCH_SIZE})")
     parser.add_argument("--device", help="cpu, cuda, ... (default: CUDA when available)")
+    add_precision_flag(parser)
 
 
 def _load_predictions(path: str, kind: str) -> np.ndarray:
@@ -174,8 +176,12 @@ def _check_json(args: argparse.Namespace) -> None:
 
 
 def _load(args: argparse.Namespace):
+    from vid2depth.eval.infer import model_device
+    from vid2depth.precision import for_inference
     from vid2depth.training.checkpoint import load_models
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    return load_models(args.checkpoint, args.device)
+    depth_net, pose_net, config = load_models(args.checkpoint, args.device)
+    depth_net, pose_net, _ = for_inference(depth_net, pose_net, args.precision, model_device(depth_net, args.device))
+    return depth_net, pose_net, config

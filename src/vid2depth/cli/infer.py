@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vid2depth.cli import intrinsics_arg
+from vid2depth.cli import add_precision_flag, intrinsics_arg
 from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, infer_to_files
 
@@ -42,11 +42,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE,
                         help=f"frames per network call (default {DEFAULT_BATCH_SIZE})")
     parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available)")
+    add_precision_flag(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from vid2depth.eval.infer import model_device
     from vid2depth.fileio import check_writable
+    from vid2depth.precision import for_inference
     from vid2depth.training.checkpoint import load_checkpoint, models_from_state
 
     if args.batch_size < 1:
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out")
     state = load_checkpoint(args.checkpoint)
     depth_net, pose_net, config = models_from_state(state, args.checkpoint, args.device)
+    depth_net, pose_net, _ = for_inference(depth_net, pose_net, args.precision, model_device(depth_net, args.device))
     train_intrinsics = state.get("train_intrinsics")
     if args.ply_frame and args.intrinsics is None and args.hfov is None and train_intrinsics is None:
         print(f"vid2depth infer: note: {args.checkpoint} stores no training intrinsics (an older checkpoint); "

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import yaml
 
+from vid2depth.cli import add_precision_flag
 from vid2depth.config import ICP_CORRESPONDENCES, ICP_METRICS, Config, config_to_yaml, load_config
 
 EXIT_DIVERGED = 3
@@ -34,6 +35,7 @@ FLAG_FIELDS: dict[str, str | tuple[str, ...]] = {
     "max_steps": "train.max_steps",
     "time_budget_s": "train.time_budget_s",
     "device": "train.device",
+    "precision": "train.precision",
     "seed": "train.seed",
     "height": "data.height",
     "width": "data.width",
@@ -87,6 +89,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-steps", type=int, help="stop after this many steps")
     parser.add_argument("--time-budget-s", type=float, help="stop (validate, checkpoint) after this many seconds")
     parser.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N"')
+    add_precision_flag(parser, default=None)  # applied only when given, like every flag here
     parser.add_argument("--seed", type=int, help="seed of the weights, data order and augmentations")
     parser.add_argument("--num-frames", type=int, help="frames per example (data and model)")
     parser.add_argument("--height", type=int, help="frame height of the prepared data")

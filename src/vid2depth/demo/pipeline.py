@@ -25,9 +25,10 @@ from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_seque
 from vid2depth.demo import report
 from vid2depth.eval.depth import evaluate_depth_arrays, format_region_table
 from vid2depth.eval.evaluate import evaluate_pose_snippets, moving_regions, synthetic_sequence_dirs
-from vid2depth.eval.infer import predict_depth, predict_trajectory
+from vid2depth.eval.infer import model_device, predict_depth, predict_trajectory
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
 from vid2depth.eval.visualize import plot_trajectory
+from vid2depth.precision import for_inference
 from vid2depth.training.checkpoint import load_models
 from vid2depth.training.trainer import train
 
@@ -82,6 +83,8 @@ class DemoSettings:
     frames_per_scene: int = 60
     seed: int = 0
     device: str = "auto"
+    precision: str = "auto"
+    """Precision of both networks in training and evaluation (see `vid2depth.precision`)."""
     ablation: bool = False
     """Train the paper's ablations (Table 3) on the same data and budget; with moving objects,
     the robust-loss rows of `MOVING_ABLATIONS` instead."""
@@ -200,6 +203,7 @@ def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | No
             epochs=1000,
             seed=settings.seed,
             device=settings.device,
+            precision=settings.precision,
             log_every=5,
             image_log_every=200,
             checkpoint_every=200,
@@ -252,10 +256,11 @@ def chosen_checkpoint(run_dir: Path) -> Path:
     return best if best.is_file() else run_dir / "checkpoints" / "last.pt"
 
 
-def _evaluate(run_dir: Path, data_root_test: Path, device: str) -> dict:
+def _evaluate(run_dir: Path, data_root_test: Path, device: str, precision: str) -> dict:
     checkpoint = chosen_checkpoint(run_dir)
     where = None if device == "auto" else device
     depth_net, pose_net, config = load_models(checkpoint, where)
+    depth_net, pose_net, _ = for_inference(depth_net, pose_net, precision, model_device(depth_net, where))
     height, width = config.data.height, config.data.width
     frames, gts, sequences = _test_frames(data_root_test)
     preds = predict_depth(depth_net, frames, height, width, where, progress=False)
@@ -299,7 +304,7 @@ def run_demo(settings: DemoSettings) -> Path:
         print(f"training '{name}' for {config.train.time_budget_s:.0f} s{start} -> {run_dir}", flush=True)
         train_started = time.monotonic()
         outcome = train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
-        results[name] = _evaluate(run_dir, test_root, settings.device)
+        results[name] = _evaluate(run_dir, test_root, settings.device, settings.precision)
         results[name].update(run_dir=run_dir, dataset=experiment.dataset, steps=outcome.step,
                              train_s=time.monotonic() - train_started)
 

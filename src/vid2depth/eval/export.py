@@ -9,15 +9,23 @@
 
 H and W are fixed to the training size: the networks' skip connections resize to whatever
 size they meet, so other sizes work in PyTorch, but the exported graph bakes the resize sizes in.
+
+With `quantize_depth_int8`, ``depth_net_int8.onnx`` is the depth model statically quantized
+by ONNX Runtime (8-bit activations and per-channel 8-bit weights, QDQ format), calibrated on
+real frames: faster on CPUs with 8-bit dot-product units (VNNI, AMX), same inputs and outputs.
+The ego-motion network is not quantized: it costs a few milliseconds per snippet in float32.
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import logging
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -27,6 +35,11 @@ ONNX_OPSET = 17
 DEPTH_FILE = "depth_net.onnx"
 POSE_FILE = "pose_net.onnx"
 METADATA_FILE = "onnx_models.json"
+INT8_DEPTH_FILE = "depth_net_int8.onnx"
+CALIBRATION_FRAMES = 16
+"""Frames rendered from the synthetic world to calibrate the int8 model when none are given."""
+MAX_CALIBRATION_FRAMES = 64
+"""More frames given are subsampled evenly to this many (calibration runs the fp32 model on each)."""
 
 
 class DepthOutput(nn.Module):
@@ -61,13 +74,22 @@ def _export_traced(module: nn.Module, example: torch.Tensor, path: Path, input_n
 
 
 def export_onnx(
-    depth_net: nn.Module, pose_net: nn.Module, out_dir: str | Path, height: int, width: int, num_frames: int
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    out_dir: str | Path,
+    height: int,
+    width: int,
+    num_frames: int,
+    int8_calibration: np.ndarray | None = None,
 ) -> dict[str, Path]:
     """Export both networks (in eval mode, on the CPU) to `out_dir`.
 
+    Args:
+        int8_calibration: frames `(N, 3, height, width)` float32 in [0, 1]; when given, also
+            write the int8 depth model (`quantize_depth_int8`) calibrated on them.
     Returns:
-        ``{"depth": path, "pose": path, "metadata": path}``; the metadata JSON records the input
-        size, frame count and tensor names.
+        ``{"depth": path, "pose": path, "metadata": path}`` and ``"depth_int8"`` with
+        calibration frames; the metadata JSON records the input size, frame count and tensor names.
     """
     import onnx
 
@@ -89,5 +111,88 @@ def export_onnx(
         "depth": {"file": DEPTH_FILE, "input": "image", "output": "depth", "input_range": [0.0, 1.0]},
         "pose": {"file": POSE_FILE, "input": "frames", "output": "egomotion", "vector": "tx ty tz rx ry rz"},
     }
+    if int8_calibration is not None:
+        paths["depth_int8"] = quantize_depth_int8(paths["depth"], out_dir / INT8_DEPTH_FILE, int8_calibration)
+        metadata["depth_int8"] = {
+            **metadata["depth"],
+            "file": INT8_DEPTH_FILE,
+            "quantization": "static, uint8 activations, per-channel int8 weights, QDQ",
+            "calibration_frames": min(len(int8_calibration), MAX_CALIBRATION_FRAMES),
+        }
     paths["metadata"].write_text(json.dumps(metadata, indent=2) + "\n")
     return paths
+
+
+def synthetic_calibration_frames(height: int, width: int, num_frames: int = CALIBRATION_FRAMES) -> np.ndarray:
+    """RGB uint8 frames `(num_frames, height, width, 3)`: half a street drive, half a park walk."""
+    from vid2depth.data.synthetic import SynthSettings, render_sequence
+
+    street = num_frames - num_frames // 2
+    parts = [
+        render_sequence(SynthSettings("street", "drive", height, width), street, seed=0).frames,
+        render_sequence(SynthSettings("park", "handheld", height, width), num_frames - street, seed=1).frames,
+    ]
+    return np.concatenate([p for p in parts if len(p)])
+
+
+def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibration: np.ndarray) -> Path:
+    """Statically quantize an exported depth model with ONNX Runtime, calibrated on frames.
+
+    Args:
+        fp32_model: ``depth_net.onnx`` written by `export_onnx`.
+        calibration: `(N, 3, H, W)` float32 in [0, 1] at the model's size; the activation ranges
+            are the min-max over these frames.
+    Returns:
+        `out_path`; the model there has the fp32 model's input and output names and shapes.
+    """
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    if calibration.ndim != 4 or calibration.shape[1] != 3 or len(calibration) == 0:
+        raise ValueError(f"calibration frames must be (N, 3, H, W) with N >= 1, got {calibration.shape}")
+    if len(calibration) > MAX_CALIBRATION_FRAMES:
+        calibration = calibration[np.linspace(0, len(calibration) - 1, MAX_CALIBRATION_FRAMES).round().astype(int)]
+
+    class Frames(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.items: Iterator[np.ndarray] = iter(calibration.astype(np.float32))
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            frame = next(self.items, None)
+            return None if frame is None else {"image": frame[None]}
+
+    out_path = Path(out_path)
+    prepared = out_path.with_suffix(".prepared.onnx")
+    # The quantizer logs a warning per shape-arithmetic tensor it leaves in float (resize sizes).
+    quant_logger = logging.getLogger()
+    level = quant_logger.level
+    quant_logger.setLevel(logging.ERROR)
+    try:
+        # Shape inference and graph clean-up first, as ONNX Runtime recommends before quantizing.
+        quant_pre_process(str(fp32_model), str(prepared))
+        # Unsigned activations with signed per-channel weights: the fastest pair measured on x86
+        # (signed activations there fall back to slow kernels).
+        quantize_static(
+            str(prepared),
+            str(out_path),
+            Frames(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
+    finally:
+        quant_logger.setLevel(level)
+        prepared.unlink(missing_ok=True)
+    _check_runs(out_path, calibration[:1])
+    return out_path
+
+
+def _check_runs(path: Path, image: np.ndarray) -> None:
+    """Load a depth model in ONNX Runtime and run it once: positive, finite depth of the input's size."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    depth = session.run(None, {"image": image.astype(np.float32)})[0]
+    if depth.shape != (len(image), 1, *image.shape[2:]) or not np.all(np.isfinite(depth) & (depth > 0)):
+        raise RuntimeError(f"{path}: the quantized model runs but gives invalid depth (shape {depth.shape})")

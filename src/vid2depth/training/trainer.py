@@ -10,7 +10,8 @@ Run folder layout:
     RUN/checkpoints/step_XXXXXXX.pt   copies of periodic checkpoints (`train.keep_step_checkpoints`)
     RUN/tensorboard/           scalars (each loss term) and images (depth, warped frames, masks)
     RUN/metrics.jsonl          one line per validation (with several data folders, each
-                               folder's metrics under "val_folders", the aggregate under "val")
+                               folder's metrics under "val_folders", the aggregate under "val";
+                               "precision": what the networks ran in)
     RUN/train_log.jsonl        one line per logged step, and one per skipped step
 
 A "step" is one batch taken from the data, including batches skipped for a non-finite loss or
@@ -57,6 +58,7 @@ from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.fileio import atomic_write
+from vid2depth.precision import autocast, resolve_precision
 from vid2depth.training.checkpoint import init_weights_from, load_checkpoint, save_checkpoint
 from vid2depth.training.distributed import (
     DistInfo,
@@ -77,6 +79,7 @@ RESUME_MAY_CHANGE = frozenset(
         "train.max_steps",
         "train.time_budget_s",
         "train.device",
+        "train.precision",
         "train.log_every",
         "train.image_log_every",
         "train.checkpoint_every",
@@ -84,8 +87,9 @@ RESUME_MAY_CHANGE = frozenset(
         "train.max_nonfinite_steps",
     }
 )
-"""Fields a resumed run may change: where the data lies, how long to run, how much to log.
-Everything else would make the resumed run a different experiment."""
+"""Fields a resumed run may change: where the data lies, how long to run, how much to log, and
+what hardware runs it (device and precision). Everything else would make the resumed run a
+different experiment."""
 
 
 STOP_REASONS: tuple[str, ...] = ("finished", "max_steps", "time_budget", "sigterm")
@@ -170,8 +174,7 @@ def forward_losses(
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
     """
     batch, frames, _, height, width = images.shape
-    bf16 = config.train.mixed_precision == "bf16"
-    with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
+    with autocast(resolve_precision(config.train.precision, images.device), images.device):
         # All frames of all examples go through the depth net as one batch of B * N images.
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
@@ -496,6 +499,7 @@ class _Run:
         self.paths = RunPaths(out_dir)
         self.info = info
         self.device = device
+        self.precision = resolve_precision(config.train.precision, device)
         state = None
         if resume:
             state = load_checkpoint(self.paths.last, map_location="cpu")
@@ -637,6 +641,7 @@ class _Run:
             "rng": _rng_state(),
             "train_intrinsics": self.train_intrinsics.tolist(),
             "init_from": self.init_source,
+            "precision": self.precision,
         }
 
     def save(self, best: bool = False) -> None:
@@ -658,7 +663,8 @@ class _Run:
         _append_jsonl(
             self.paths.metrics,
             {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric,
-             "is_best": improved, **({"val_folders": per_folder} if per_folder else {})},
+             "is_best": improved, "precision": self.precision,
+             **({"val_folders": per_folder} if per_folder else {})},
         )
         for name, metric in metrics.items():
             self.writer.add_scalar(f"val/{name}", metric, step)
@@ -738,6 +744,8 @@ def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainRes
     try:
         with _deterministic(config.train.deterministic), _sigterm_flag() as sigterm:
             run = _Run(config, out_dir, resume, info, device)
+            if info.is_main:
+                tqdm.write(f"precision: {run.precision} (train.precision={config.train.precision}, device {device})")
             try:
                 return _loop(run, sigterm, started)
             finally:

@@ -1,0 +1,132 @@
+"""Which floating-point precision the networks run in: one policy for every command.
+
+"fp32" runs everything in float32. "bf16" runs the two networks in bfloat16 (under autocast in
+training, so that the weights and the optimizer stay float32; with bfloat16 weights at
+inference); the geometry, SSIM, ICP and the loss reductions always run in float32. "auto"
+picks bf16 where the hardware runs it natively and fp32 elsewhere:
+
+- CUDA: compute capability 8.0 or newer (A100, H100, RTX 30xx and later); older cards (V100,
+  T4) only emulate bfloat16, slower than float32.
+- CPU: the AMX-BF16 or AVX512-BF16 instructions, read from the flags of /proc/cpuinfo; fp32
+  wherever that cannot tell (other systems, other architectures).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import warnings
+from contextlib import AbstractContextManager
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from vid2depth.config import PRECISIONS
+
+RESOLVED: tuple[str, ...] = ("fp32", "bf16")
+CPU_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
+CPUINFO = Path("/proc/cpuinfo")
+_warned: set[str] = set()
+
+
+def cpu_flags(cpuinfo: str) -> frozenset[str]:
+    """The feature flags of the first processor in the text of /proc/cpuinfo (x86 Linux)."""
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == "flags":
+            return frozenset(value.split())
+    return frozenset()
+
+
+@functools.cache
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions (AMX-BF16 or AVX512-BF16)."""
+    try:
+        text = CPUINFO.read_text()
+    except OSError:
+        return False
+    return bool(cpu_flags(text) & CPU_BF16_FLAGS)
+
+
+def cuda_has_fast_bf16(device: torch.device) -> bool:
+    """Whether a CUDA device runs bfloat16 natively (compute capability >= 8.0, Ampere on)."""
+    return torch.cuda.get_device_capability(device) >= (8, 0)
+
+
+def has_fast_bf16(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return cuda_has_fast_bf16(device)
+    if device.type == "cpu":
+        return cpu_has_fast_bf16()
+    return False
+
+
+def resolve_precision(requested: str, device: str | torch.device) -> str:
+    """"fp32" or "bf16" for `requested` ("auto", "fp32" or "bf16") on `device`.
+
+    An explicit "bf16" where the hardware only emulates it is honoured, with one warning.
+
+    Raises:
+        ValueError: for an unknown precision.
+    """
+    if requested not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {requested!r}")
+    device = torch.device(device)
+    if requested == "fp32":
+        return "fp32"
+    fast = has_fast_bf16(device)
+    if requested == "auto":
+        return "bf16" if fast else "fp32"
+    if not fast and device.type not in _warned:
+        _warned.add(device.type)
+        warnings.warn(
+            f"precision bf16 on a {device.type} device without native bfloat16 support: it is emulated "
+            "and may be slower than fp32 (precision auto picks fp32 here)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return "bf16"
+
+
+def autocast(precision: str, device: torch.device) -> AbstractContextManager:
+    """The autocast region for the networks in training: bfloat16 for "bf16", off for "fp32"."""
+    if precision not in RESOLVED:
+        raise ValueError(f"resolve the precision first: expected one of {RESOLVED}, got {precision!r}")
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+class InferenceNet(nn.Module):
+    """A trained network prepared for inference in one precision.
+
+    An eval-mode copy in channels_last memory format (faster on CPU in both precisions), with
+    bfloat16 weights for "bf16" (faster than autocast, which converts the weights at every call:
+    measured 21 vs 28 ms per 128x416 image). Inputs are converted on the way in; floating outputs
+    come back as float32, a tensor or a list of tensors as the wrapped network returns them.
+    """
+
+    def __init__(self, net: nn.Module, precision: str) -> None:
+        super().__init__()
+        if precision not in RESOLVED:
+            raise ValueError(f"resolve the precision first: expected one of {RESOLVED}, got {precision!r}")
+        self.precision = precision
+        self.dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self.net = copy.deepcopy(net).eval().to(dtype=self.dtype, memory_format=torch.channels_last)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
+        out = self.net(x.to(self.dtype).contiguous(memory_format=torch.channels_last))
+        if isinstance(out, torch.Tensor):
+            return out.float()
+        return [o.float() for o in out]
+
+
+def for_inference(
+    depth_net: nn.Module, pose_net: nn.Module, requested: str, device: str | torch.device
+) -> tuple[InferenceNet, InferenceNet, str]:
+    """Both networks as `InferenceNet`s in the precision `requested` resolves to on `device`.
+
+    Returns:
+        `(depth_net, pose_net, resolved_precision)`.
+    """
+    precision = resolve_precision(requested, device)
+    return InferenceNet(depth_net, precision), InferenceNet(pose_net, precision), precision

@@ -1,0 +1,100 @@
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from vid2depth import precision
+from vid2depth.models import DepthNet, PoseNet
+from vid2depth.precision import InferenceNet, cpu_flags, for_inference, resolve_precision
+
+CPUINFO_AMX = "processor\t: 0\nflags\t\t: fpu sse avx512f amx_tile amx_bf16\nbugs\t\t: spectre\nprocessor\t: 1\n"
+CPUINFO_AVX2 = "processor\t: 0\nflags\t\t: fpu sse avx2 fma\n"
+
+
+class TestCpuDetection:
+    def test_flags_of_the_first_processor(self) -> None:
+        assert {"amx_bf16", "avx512f"} <= cpu_flags(CPUINFO_AMX)
+        assert "spectre" not in cpu_flags(CPUINFO_AMX)  # the bugs line is not a flag
+        assert cpu_flags("no flags here") == frozenset()
+
+    @pytest.mark.parametrize("text, expected", [(CPUINFO_AMX, True), (CPUINFO_AVX2, False), (None, False)])
+    def test_fast_bf16_from_cpuinfo(self, tmp_path, monkeypatch, text, expected) -> None:
+        path = tmp_path / "cpuinfo"
+        if text is not None:
+            path.write_text(text)
+        monkeypatch.setattr(precision, "CPUINFO", path)  # a missing file cannot tell: fp32
+        precision.cpu_has_fast_bf16.cache_clear()
+        try:
+            assert precision.cpu_has_fast_bf16() is expected
+        finally:
+            precision.cpu_has_fast_bf16.cache_clear()
+
+
+class TestResolve:
+    @pytest.mark.parametrize("fast, expected", [(True, "bf16"), (False, "fp32")])
+    def test_auto_on_cpu_follows_detection(self, monkeypatch, fast: bool, expected: str) -> None:
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: fast)
+        assert resolve_precision("auto", "cpu") == expected
+
+    @pytest.mark.parametrize("capability, expected", [((8, 0), "bf16"), ((9, 0), "bf16"), ((7, 0), "fp32"), ((7, 5), "fp32")])
+    def test_auto_on_cuda_follows_compute_capability(self, monkeypatch, capability, expected: str) -> None:
+        # V100 (7.0) and T4 (7.5) emulate bfloat16; A100 (8.0) and H100 (9.0) run it natively.
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: not (expected == "bf16"))
+        assert resolve_precision("auto", "cuda:0") == expected
+
+    def test_explicit_values_are_kept(self, monkeypatch) -> None:
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+        assert resolve_precision("fp32", "cpu") == "fp32"
+        assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+
+    def test_explicit_bf16_without_support_warns_once(self, monkeypatch) -> None:
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: False)
+        monkeypatch.setattr(precision, "_warned", set())
+        with pytest.warns(RuntimeWarning, match="emulated"):
+            assert resolve_precision("bf16", "cpu") == "bf16"
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert resolve_precision("bf16", "cpu") == "bf16"
+
+    def test_unknown(self) -> None:
+        with pytest.raises(ValueError, match="fp16"):
+            resolve_precision("fp16", "cpu")
+        with pytest.raises(ValueError, match="resolve"):
+            precision.autocast("auto", torch.device("cpu"))
+
+
+class TestInferenceNet:
+    def test_outputs_float32_close_to_the_network(self) -> None:
+        torch.manual_seed(0)
+        depth_net, pose_net = DepthNet(width=0.25).eval(), PoseNet(3, width=0.25).eval()
+        image, stack = torch.rand(2, 3, 32, 64), torch.rand(2, 9, 32, 64)
+        with torch.no_grad():
+            want_disp, want_pose = depth_net(image), pose_net(stack)
+            # bfloat16 keeps 8 significant bits: about 0.4 % per rounding, some hundred roundings deep.
+            for name, tolerance in (("fp32", 1e-5), ("bf16", 2e-2)):
+                depth_inf, pose_inf, resolved = for_inference(depth_net, pose_net, name, "cpu")
+                assert resolved == name
+                disps, motion = depth_inf(image), pose_inf(stack)
+                assert [d.dtype for d in disps] == [torch.float32] * 4 and motion.dtype == torch.float32
+                for got, want in zip(disps, want_disp):
+                    assert ((got - want).abs() / want).mean() < tolerance, name
+                assert (motion - want_pose).abs().mean() < tolerance * want_pose.abs().mean(), name
+        # The originals are untouched: still float32 and contiguous.
+        assert all(p.dtype == torch.float32 for p in depth_net.parameters())
+        assert next(depth_net.parameters()).is_contiguous()
+
+    def test_bf16_really_runs_in_bfloat16(self) -> None:
+        torch.manual_seed(0)
+        net = DepthNet(width=0.25).eval()
+        image = torch.rand(1, 3, 32, 64)
+        with torch.no_grad():
+            fp32, bf16 = InferenceNet(net, "fp32")(image)[0], InferenceNet(net, "bf16")(image)[0]
+        assert all(p.dtype == torch.bfloat16 for p in InferenceNet(net, "bf16").parameters())
+        assert not torch.equal(fp32, bf16)
+
+    def test_needs_a_resolved_precision(self) -> None:
+        with pytest.raises(ValueError, match="resolve"):
+            InferenceNet(DepthNet(width=0.25), "auto")
