@@ -7,7 +7,7 @@ bench` does not run it; it takes about 15 minutes on 2 busy cores).
 2. Inference parity: the fp32-trained model on the same scene in eager fp32, eager bf16 and
    ONNX Runtime int8 (`export --int8`, calibrated on frames rendered from the synthetic world).
 
-    .venv/bin/python benchmarks/precision_parity.py [--steps 400] [--out /tmp/precision_parity] [--threads 1]
+    .venv/bin/python benchmarks/precision_parity.py [--steps 400] [--out /tmp/precision_parity] [--threads 1] [--seed 0]
 
 A run folder that already holds a run is continued (so a second call with more steps extends
 both runs).
@@ -38,6 +38,8 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--out", type=Path, default=Path("/tmp/precision_parity"))
     parser.add_argument("--threads", type=int, default=1, help="CPU threads (1 is faster on a busy machine)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the weights and the data order (the world stays seed 0); one --out per seed")
     return parser.parse_args(list(argv))
 
 
@@ -64,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     results: dict = {"steps": args.steps, "train": {}, "infer": {}}
     for precision in ("fp32", "bf16"):
         config = _config(dataclasses.replace(settings, precision=precision), Experiment(root, "street"))
-        config = config.with_overrides([f"train.max_steps={args.steps}", "train.time_budget_s=null"])
+        config = config.with_overrides([f"train.max_steps={args.steps}", "train.time_budget_s=null", f"train.seed={args.seed}"])
         run = args.out / "runs" / precision
         train(config, run, resume=(run / "checkpoints" / "last.pt").is_file())
         results["train"][precision] = _evaluate(run, root, "cpu", precision)["depth"]["caps"][cap]["abs_rel"]
