@@ -238,6 +238,15 @@ class TestPrecision:
         path.write_text("train:\n  mixed_precision: 'no'\n")
         assert load_config(path).train.precision == "fp32"
 
+    def test_legacy_unquoted_no_override_and_both(self, tmp_path: Path) -> None:
+        path = tmp_path / "old.yaml"
+        path.write_text("train:\n  mixed_precision: no\n")  # YAML reads this as false
+        assert load_config(path).train.precision == "fp32"
+        assert load_config(None, ["train.mixed_precision=bf16"]).train.precision == "bf16"
+        path.write_text("train:\n  mixed_precision: bf16\n  precision: fp32\n")
+        with pytest.raises(ValueError, match="both train.mixed_precision"):
+            load_config(path)
+
     def test_legacy_bad_value(self) -> None:
         with pytest.raises(ValueError, match="train.mixed_precision"):
             Config.from_dict({"train": {"mixed_precision": "fp16"}})
