@@ -118,7 +118,7 @@ def _loader_rate(height: int, width: int, batch: int, batches: int = 10) -> floa
         root = Path(tmp) / "data"
         generate_dataset(root, SynthSettings(height=height, width=width), num_scenes=2, frames_per_scene=24,
                          num_test_scenes=0, progress=False, workers=2)
-        data = DataConfig(root=str(root), height=height, width=width)
+        data = DataConfig(roots=(str(root),), height=height, width=width)
         dataset = ExampleDataset(data, data.train_split, augment=True, seed=0, load_depth=False)
         sampler = EpochBatchSampler(len(dataset), batch, 0, shuffle=True, drop_last=True)
         examples, start = 0, None
