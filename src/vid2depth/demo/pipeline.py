@@ -55,7 +55,7 @@ MOVING_ABLATIONS: dict[str, dict] = {
 
 DEMO_OTHER_S = 20.0
 """Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU
-cores: the README's measured 6 min 50 s in all, less its 390 s of training."""
+cores: the README's measured 6 min 47 s in all, less its 390 s of training (17 s, rounded up)."""
 
 
 @dataclass(frozen=True)
