@@ -59,6 +59,23 @@ class TestResolve:
             warnings.simplefilter("error")
             assert resolve_precision("bf16", "cpu") == "bf16"
 
+    @pytest.mark.parametrize("size, expected", [((64, 64), "fp32"), ((32, 64), "fp32"), ((64, 65), "bf16"),
+                                                ((32, 96), "bf16"), (None, "bf16")])
+    def test_auto_trains_tiny_cpu_frames_in_fp32(self, monkeypatch, size, expected: str) -> None:
+        # At <= 64x64 the last stride-2 convs see 1x1 features, where the CPU bf16 backward fails.
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+        assert resolve_precision("auto", "cpu", size) == expected
+
+    def test_tiny_frames_do_not_matter_on_cuda(self, monkeypatch) -> None:
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+        assert resolve_precision("auto", "cuda:0", (32, 64)) == "bf16"
+
+    def test_explicit_bf16_on_tiny_cpu_frames_warns(self, monkeypatch) -> None:
+        monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+        monkeypatch.setattr(precision, "_warned", set())
+        with pytest.warns(RuntimeWarning, match="non-finite gradients"):
+            assert resolve_precision("bf16", "cpu", (32, 64)) == "bf16"
+
     def test_unknown(self) -> None:
         with pytest.raises(ValueError, match="fp16"):
             resolve_precision("fp16", "cpu")

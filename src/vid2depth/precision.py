@@ -62,10 +62,30 @@ def has_fast_bf16(device: torch.device) -> bool:
     return False
 
 
-def resolve_precision(requested: str, device: str | torch.device) -> str:
+CPU_BF16_MIN_TRAIN_SIZE = 65
+"""Training frames must be at least this tall or wide for bf16 on the CPU. Both networks end with
+a 3x3 stride-2 conv on features of `ceil(H / 64) x ceil(W / 64)`; at 1x1 (frames of at most 64x64)
+the CPU bfloat16 backward of that conv returns non-finite weight gradients for some inputs
+(PyTorch 2.13 CPU build: 18 of 50 random trials at 1x1, none at 1x2 or larger; 3x3 stride-1
+and transposed convs were unaffected), so every step of such a run would be skipped."""
+
+
+def _bf16_trains_at(frame_size: tuple[int, int] | None, device: torch.device) -> bool:
+    return frame_size is None or device.type != "cpu" or max(frame_size) >= CPU_BF16_MIN_TRAIN_SIZE
+
+
+def resolve_precision(
+    requested: str, device: str | torch.device, frame_size: tuple[int, int] | None = None
+) -> str:
     """"fp32" or "bf16" for `requested` ("auto", "fp32" or "bf16") on `device`.
 
-    An explicit "bf16" where the hardware only emulates it is honoured, with one warning.
+    Args:
+        frame_size: `(height, width)` of training frames, where the precision is for training:
+            "auto" then also takes fp32 for CPU frames too small for bf16's conv backward (see
+            `CPU_BF16_MIN_TRAIN_SIZE`).
+
+    An explicit "bf16" where the hardware only emulates it, or at such a frame size, is honoured,
+    with one warning.
 
     Raises:
         ValueError: for an unknown precision.
@@ -76,8 +96,18 @@ def resolve_precision(requested: str, device: str | torch.device) -> str:
     if requested == "fp32":
         return "fp32"
     fast = has_fast_bf16(device)
+    trains = _bf16_trains_at(frame_size, device)
     if requested == "auto":
-        return "bf16" if fast else "fp32"
+        return "bf16" if fast and trains else "fp32"
+    if not trains and "small frames" not in _warned:
+        _warned.add("small frames")
+        warnings.warn(
+            f"precision bf16 on {frame_size[0]}x{frame_size[1]} CPU frames: the CPU's bfloat16 conv "
+            f"backward gives non-finite gradients at this size (frames need a side of at least "
+            f"{CPU_BF16_MIN_TRAIN_SIZE} px; precision auto picks fp32 here)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     if not fast and device.type not in _warned:
         _warned.add(device.type)
         warnings.warn(

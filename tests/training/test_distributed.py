@@ -40,6 +40,9 @@ ARGS = [
     "--set", "model.pose_width=0.125",
     "--set", "train.log_every=1",
     "--set", "train.image_log_every=0",
+    # The tolerance below is argued for float32 sums in another order; bf16 (auto's pick on this
+    # CPU) rounds each share's activations differently, which moves weights by ~7e-4 in 4 steps.
+    "--precision", "fp32",
 ]  # fmt: skip
 
 

@@ -174,7 +174,7 @@ def forward_losses(
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
     """
     batch, frames, _, height, width = images.shape
-    with autocast(resolve_precision(config.train.precision, images.device), images.device):
+    with autocast(resolve_precision(config.train.precision, images.device, (height, width)), images.device):
         # All frames of all examples go through the depth net as one batch of B * N images.
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
@@ -499,7 +499,7 @@ class _Run:
         self.paths = RunPaths(out_dir)
         self.info = info
         self.device = device
-        self.precision = resolve_precision(config.train.precision, device)
+        self.precision = resolve_precision(config.train.precision, device, (config.data.height, config.data.width))
         state = None
         if resume:
             state = load_checkpoint(self.paths.last, map_location="cpu")
