@@ -63,8 +63,16 @@ def test_export_int8(tmp_path, calibration):
     assert meta["depth_int8"]["file"] == "depth_net_int8.onnx"
     assert meta["depth_int8"]["calibration_frames"] == (4 if calibration == "folder" else 16)
     assert sorted(p.name for p in out.iterdir()) == ["depth_net.onnx", "depth_net_int8.onnx", "onnx_models.json", "pose_net.onnx"]
-    ops = {node.op_type for node in onnx.load(str(out / "depth_net_int8.onnx")).graph.node}
-    assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # really quantized
+    nodes = onnx.load(str(out / "depth_net_int8.onnx")).graph.node
+    assert {"QuantizeLinear", "DequantizeLinear"} <= {node.op_type for node in nodes}  # really quantized
+    # The disparity heads and 1 / disp stay float32: their weights and outputs pass no Q/DQ pair.
+    dequantized = {output for node in nodes if node.op_type == "DequantizeLinear" for output in node.output}
+    convs = {node.name: node.input[1] in dequantized for node in nodes if node.op_type == "Conv"}
+    heads = [name for name in convs if name.startswith("/depth_net/heads.")]
+    assert len(heads) == 4 and not any(convs[name] for name in heads)
+    assert all(convs[name] for name in convs if name not in heads)
+    final = [node for node in nodes if node.name.startswith(("/depth_net/heads.3/", "/Reciprocal", "/Mul"))]
+    assert len(final) >= 5 and not any(set(node.input) & dequantized for node in final[1:])
     image = np.random.default_rng(1).random((2, 3, HEIGHT, WIDTH), dtype=np.float32)
     want = ort.InferenceSession(str(out / "depth_net.onnx"), providers=["CPUExecutionProvider"]).run(["depth"], {"image": image})[0]
     got = _int8_depth(out / "depth_net_int8.onnx", image)

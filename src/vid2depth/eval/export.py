@@ -13,6 +13,7 @@ size they meet, so other sizes work in PyTorch, but the exported graph bakes the
 With `quantize_depth_int8`, ``depth_net_int8.onnx`` is the depth model statically quantized
 by ONNX Runtime (8-bit activations and per-channel 8-bit weights, QDQ format), calibrated on
 real frames: faster on CPUs with 8-bit dot-product units (VNNI, AMX), same inputs and outputs.
+The disparity heads and the depth output stay float32 (`FLOAT_NODES`).
 The ego-motion network is not quantized: it costs a few milliseconds per snippet in float32.
 """
 
@@ -40,6 +41,13 @@ CALIBRATION_FRAMES = 16
 """Frames rendered from the synthetic world to calibrate the int8 model when none are given."""
 MAX_CALIBRATION_FRAMES = 64
 """More frames given are subsampled evenly to this many (calibration runs the fp32 model on each)."""
+FLOAT_NODES = ("/depth_net/heads.", "/Reciprocal", "/Mul")
+"""Prefixes of the exported depth graph's node names that int8 export leaves in float32: the four
+disparity heads (conv, sigmoid, scale, offset) and `DepthOutput`'s `1 / disp`. Depth is the
+reciprocal of disparity, so one 8-bit step of a disparity map spanning (0.01, 10) moves a far
+point's depth by tens of percent; quantizing them cost +2.7 % Abs Rel against float32 on the demo's
+test scene (README, "Precision"), leaving them in float32 -0.1 %. They are one-channel convs, a
+small share of the model's time."""
 
 
 class DepthOutput(nn.Module):
@@ -116,7 +124,7 @@ def export_onnx(
         metadata["depth_int8"] = {
             **metadata["depth"],
             "file": INT8_DEPTH_FILE,
-            "quantization": "static, uint8 activations, per-channel int8 weights, QDQ",
+            "quantization": "static, uint8 activations, per-channel int8 weights, QDQ; disparity heads float32",
             "calibration_frames": min(len(int8_calibration), MAX_CALIBRATION_FRAMES),
         }
     paths["metadata"].write_text(json.dumps(metadata, indent=2) + "\n")
@@ -145,6 +153,7 @@ def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibratio
     Returns:
         `out_path`; the model there has the fp32 model's input and output names and shapes.
     """
+    import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -170,6 +179,7 @@ def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibratio
     try:
         # Shape inference and graph clean-up first, as ONNX Runtime recommends before quantizing.
         quant_pre_process(str(fp32_model), str(prepared))
+        names = [node.name for node in onnx.load(str(prepared)).graph.node]
         # Unsigned activations with signed per-channel weights: the fastest pair measured on x86
         # (signed activations there fall back to slow kernels).
         quantize_static(
@@ -180,6 +190,7 @@ def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibratio
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
+            nodes_to_exclude=[name for name in names if name.startswith(FLOAT_NODES)],
         )
     finally:
         quant_logger.setLevel(level)
