@@ -9,6 +9,7 @@ import pytest
 
 from vid2depth import precision
 from vid2depth.training.checkpoint import load_checkpoint
+from vid2depth.training import trainer
 from vid2depth.training.trainer import train
 
 from corridor_world import tiny_config
@@ -22,3 +23,16 @@ def test_auto_resolves_and_is_recorded(corridor_root: Path, tmp_path: Path, monk
     assert load_checkpoint(result.last_checkpoint)["precision"] == expected
     metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [m["precision"] for m in metrics] == [expected]
+
+
+def test_resolved_once_per_run(corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
+    # The run resolves the setting once and passes the result to every step and validation batch.
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(args)
+        return precision.resolve_precision(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "resolve_precision", counted)
+    train(tiny_config(corridor_root, "train.max_steps=3"), tmp_path / "run")
+    assert len(calls) == 1

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -124,6 +125,26 @@ class TestRun:
         assert trainer_module.ema_decay_at(0.99, 90) == pytest.approx(0.91)
         assert trainer_module.ema_decay_at(0.99, 10_000) == 0.99
 
+    def test_fused_adam_equals_the_loop(self) -> None:
+        # The run's fused Adam against torch's per-parameter loop, weight decay on, a few steps.
+        cfg = dataclasses.replace(Config().train, weight_decay=0.05)
+        torch.manual_seed(0)
+        params = [torch.randn(shape, requires_grad=True) for shape in ((16, 3, 7, 7), (16,), (6, 16))]
+        start = [p.detach().clone() for p in params]
+        copies = [p.detach().clone().requires_grad_() for p in params]
+        fused = trainer_module.make_optimizer(params, cfg)
+        loop = torch.optim.Adam(copies, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), weight_decay=0.05, foreach=False)
+        assert fused.defaults["fused"] and not loop.defaults["fused"]
+        for _ in range(5):
+            for p, q in zip(params, copies):
+                p.grad = torch.randn_like(p)
+                q.grad = p.grad.clone()
+            fused.step()
+            loop.step()
+        for p, q, p0 in zip(params, copies, start):
+            assert (p - p0).abs().min() > 0  # every weight moved
+            torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-8)
+
     def test_lr_factor(self) -> None:
         lr_factor = trainer_module.lr_factor
         assert [lr_factor(done, 0.2) for done in (0.0, 0.8, 0.9, 1.0, 1.3)] == pytest.approx([1, 1, 0.5, 0, 0])
@@ -224,14 +245,14 @@ class TestNonFiniteGuard:
         optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
         images = torch.rand(2, 3, 3, HEIGHT, WIDTH)
         K = torch.tensor(corridor_intrinsics(HEIGHT, WIDTH), dtype=torch.float32).expand(2, 3, 3)
-        assert train_step(depth_net, pose_net, optimizer, images, K, config).skipped is None
+        assert train_step(depth_net, pose_net, optimizer, images, K, config, "fp32").skipped is None
         before = (
             {k: v.clone() for k, v in depth_net.state_dict().items()},
             {k: v.clone() for k, v in pose_net.state_dict().items()},
             {k: {n: t.clone() for n, t in s.items()} for k, s in optimizer.state_dict()["state"].items()},
         )
         _nan_losses(monkeypatch, None, kind)
-        outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+        outcome = train_step(depth_net, pose_net, optimizer, images, K, config, "fp32")
         assert outcome.skipped == kind
         for saved, module in zip(before[:2], (depth_net, pose_net)):
             for key, value in module.state_dict().items():
@@ -277,7 +298,7 @@ class TestDeviceReads:
     def test_a_step_reads_one_value(self, monkeypatch: pytest.MonkeyPatch) -> None:
         config = tiny_config(Path("unused"))
         depth_net, pose_net, optimizer, images, K = _small_step_inputs(config)
-        train_step(depth_net, pose_net, optimizer, images, K, config)
+        train_step(depth_net, pose_net, optimizer, images, K, config, "fp32")
         # Adam's step counters live on the CPU whatever the device of the weights.
         counters = {id(state["step"]) for state in optimizer.state.values()}
         reads = []
@@ -290,7 +311,7 @@ class TestDeviceReads:
                 return _original(self, *args, **kwargs)
 
             monkeypatch.setattr(torch.Tensor, name, counted)
-        outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+        outcome = train_step(depth_net, pose_net, optimizer, images, K, config, "fp32")
         assert reads == ["tolist"]  # the combined non-finite flag
         scalars = outcome.scalars()
         assert len(reads) == 2 and set(scalars) == {"loss", "grad_norm", *outcome.terms}
@@ -336,7 +357,7 @@ def test_cuda_step_synchronises_once() -> None:
     depth_net.cuda(), pose_net.cuda()
     optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
     images, K = images.cuda(), K.cuda()
-    train_step(depth_net, pose_net, optimizer, images, K, config)  # warm-up: lazy initialisations
+    train_step(depth_net, pose_net, optimizer, images, K, config, "fp32")  # warm-up: lazy initialisations
     torch.cuda.synchronize()
     import warnings
 
@@ -344,7 +365,7 @@ def test_cuda_step_synchronises_once() -> None:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            outcome = train_step(depth_net, pose_net, optimizer, images, K, config)
+            outcome = train_step(depth_net, pose_net, optimizer, images, K, config, "fp32")
     finally:
         torch.cuda.set_sync_debug_mode("default")
     syncs = [w for w in caught if "synchroniz" in str(w.message)]
@@ -456,7 +477,7 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     torch.manual_seed(config.train.seed)
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
     val = ExampleDataset(config.data, "val")
-    untrained = validate(depth_net, pose_net, val, config, torch.device("cpu"))["abs_rel"]
+    untrained = validate(depth_net, pose_net, val, config, torch.device("cpu"), "fp32")["abs_rel"]
     constant = average_metrics(
         [
             compute_depth_metrics(gt, np.ones_like(gt), 1e-3, 80.0, crop=None)

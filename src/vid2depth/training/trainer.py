@@ -52,7 +52,7 @@ from torch.optim.swa_utils import AveragedModel
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
-from vid2depth.config import Config, LossConfig, config_to_yaml
+from vid2depth.config import Config, LossConfig, TrainConfig, config_to_yaml
 from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
 from vid2depth.losses.total import compute_losses
@@ -163,18 +163,21 @@ def forward_losses(
     images: torch.Tensor,
     K: torch.Tensor,
     config: Config,
+    precision: str,
     loss_config: LossConfig | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
     """Both networks and the loss on one batch.
 
     Args:
         images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
+        precision: what the networks run in, "fp32" or "bf16", as `resolve_precision` resolved
+            `config.train.precision` for the run.
         loss_config: overrides `config.loss` (validation turns ICP off).
     Returns:
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
     """
     batch, frames, _, height, width = images.shape
-    with autocast(resolve_precision(config.train.precision, images.device, (height, width)), images.device):
+    with autocast(precision, images.device):
         # All frames of all examples go through the depth net as one batch of B * N images.
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
@@ -201,6 +204,7 @@ def train_step(
     images: torch.Tensor,
     K: torch.Tensor,
     config: Config,
+    precision: str,
     info: DistInfo = DistInfo(),
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
@@ -215,7 +219,7 @@ def train_step(
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
-    loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config)
+    loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config, precision)
     disp = disps[0][0].detach()
     loss.backward()
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
@@ -242,6 +246,7 @@ def validate(
     dataset: ExampleDataset,
     config: Config,
     device: torch.device,
+    precision: str,
 ) -> dict[str, float]:
     """Photometric loss (without the 3D term) over a split, and median-scaled depth metrics
     against ground truth (every frame of every example) where the split has it.
@@ -265,7 +270,7 @@ def validate(
             raise_batch_errors(batch)
             images = batch["images"].to(device, non_blocking=True)
             K = batch["K"].to(device, non_blocking=True)
-            loss, terms, _, disps = forward_losses(depth_net, pose_net, images, K, config, loss_config)
+            loss, terms, _, disps = forward_losses(depth_net, pose_net, images, K, config, precision, loss_config)
             size = images.shape[0]
             count += size
             photometric = loss - loss_config.smoothness_weight * terms["smoothness"]
@@ -297,7 +302,8 @@ def validate(
 
 
 def validate_folders(
-    depth_net: nn.Module, pose_net: nn.Module, dataset: MixedDataset, config: Config, device: torch.device
+    depth_net: nn.Module, pose_net: nn.Module, dataset: MixedDataset, config: Config, device: torch.device,
+    precision: str,
 ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """`validate` on each folder's split, and their aggregate.
 
@@ -307,9 +313,9 @@ def validate_folders(
         splits); `per_folder` maps each folder's label to its metrics, empty with one folder.
     """
     if len(dataset.parts) == 1:
-        return validate(depth_net, pose_net, dataset.parts[0], config, device), {}
+        return validate(depth_net, pose_net, dataset.parts[0], config, device, precision), {}
     per_folder = {
-        label: validate(depth_net, pose_net, part, config, device) for label, part in zip(dataset.labels, dataset.parts)
+        label: validate(depth_net, pose_net, part, config, device, precision) for label, part in zip(dataset.labels, dataset.parts)
     }
     aggregate = {}
     for name in {name for metrics in per_folder.values() for name in metrics}:
@@ -384,6 +390,16 @@ def ema_average(decay: float, step: Callable[[], int]) -> Callable[..., None]:
         torch._foreach_lerp_(averages, current, 1.0 - ema_decay_at(decay, step()))
 
     return average
+
+
+def make_optimizer(params: list[nn.Parameter], cfg: TrainConfig) -> torch.optim.Adam:
+    """Adam with the run's settings, fused: one pass over each parameter instead of a dozen
+    elementwise ops with their temporaries (benchmarks/results.md), equal to the per-parameter
+    loop's update within float32 rounding. A resumed run takes the setting its checkpoint saved
+    (checkpoints of older versions: the loop)."""
+    return torch.optim.Adam(
+        params, lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), weight_decay=cfg.weight_decay, fused=True
+    )
 
 
 def lr_factor(done: float, decay_fraction: float) -> float:
@@ -551,12 +567,7 @@ class _Run:
             self.init_source = init_weights_from(train_cfg.init_from, config, self.depth_net, self.pose_net)
         self.depth_net.to(self.device).train()
         self.pose_net.to(self.device).train()
-        self.optimizer = torch.optim.Adam(
-            [*self.depth_net.parameters(), *self.pose_net.parameters()],
-            lr=train_cfg.lr,
-            betas=(train_cfg.beta1, train_cfg.beta2),
-            weight_decay=train_cfg.weight_decay,
-        )
+        self.optimizer = make_optimizer([*self.depth_net.parameters(), *self.pose_net.parameters()], train_cfg)
         self.progress = _Progress()
         if state is not None:
             if state["steps_per_epoch"] != self.steps_per_epoch:
@@ -654,7 +665,7 @@ class _Run:
 
     def validate_and_record(self) -> dict[str, float]:
         """Validate, append to metrics.jsonl, and write best.pt (and last.pt) when it improved."""
-        metrics, per_folder = validate_folders(*self.eval_nets, self.val_set, self.config, self.device)
+        metrics, per_folder = validate_folders(*self.eval_nets, self.val_set, self.config, self.device, self.precision)
         value = metrics.get(self.best_metric, float("nan"))
         improved = math.isfinite(value) and (self.progress.best_value is None or value < self.progress.best_value)
         if improved:
@@ -825,7 +836,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 if cfg.lr_decay_fraction > 0:
                     run.set_lr_factor(lr_factor(done(), cfg.lr_decay_fraction))
                 outcome = train_step(
-                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.info
+                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info
                 )
                 progress.step += 1
                 bar.update(1)
