@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 from skimage.metrics import structural_similarity
 
-from vid2depth.losses.photometric import SSIM_C1, pool_mask, reconstruction_map, ssim_map
+from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, pool_mask, reconstruction_map, ssim_map
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -78,6 +78,37 @@ class TestSsimMap:
         interior = torch.from_numpy(ssim_full[:, 1:-1, 1:-1])
         expected = ((1 - interior) / 2).clamp(0, 1).mean(dim=0)[None, None]
         torch.testing.assert_close(ssim_map(x[None], y[None]), expected, atol=1e-10, rtol=0)
+
+    @pytest.mark.parametrize("noise", [0.3, 0.003])
+    def test_equals_the_five_moment_formula(self, noise):
+        # ssim_map pools E[x^2 + y^2] where the textbook pools E[x^2] and E[y^2]: in float32 both
+        # are as close to the float64 answer, values and gradients, even for nearly equal images
+        # (small noise), where the variances cancel most.
+        def five_moments(x, y):
+            mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+            sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
+            sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
+            sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+            numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+            denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+            return ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+
+        y = _smooth_noise(2, 3, 40, 56, seed=6)
+        x = (y + noise * (_smooth_noise(2, 3, 40, 56, seed=7) - 0.5)).clamp(0, 1)
+        weights = torch.rand(2, 1, 38, 54, generator=torch.Generator().manual_seed(8))
+        results = {}
+        for name, fn, dtype in (("ref", five_moments, torch.float64), ("five", five_moments, torch.float32),
+                                ("ours", ssim_map, torch.float32)):
+            a = x.to(dtype).requires_grad_()
+            out = fn(a, y.to(dtype))
+            (grad,) = torch.autograd.grad((out * weights.to(dtype)).sum(), a)
+            results[name] = (out.double(), grad.double())
+        for k in range(2):  # the map, then its gradient
+            ref = results["ref"][k]
+            err_five = float((results["five"][k] - ref).abs().max())
+            err_ours = float((results["ours"][k] - ref).abs().max())
+            assert err_ours <= 2 * err_five + 1e-7 * float(ref.abs().max()), (k, err_ours, err_five)
+            torch.testing.assert_close(results["ours"][k], results["five"][k], atol=3 * err_five + 1e-6, rtol=0)
 
     def test_mask_weight_is_the_3x3_mean_of_the_mask(self):
         x, y = torch.rand(2, 3, 6, 7), torch.rand(2, 3, 6, 7)

@@ -70,13 +70,17 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None)
         raise ValueError(f"ssim_map needs images of at least 3x3 pixels, got {dims['H']}x{dims['W']}")
     if mask is not None:
         check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
+    # SSIM needs the variances only as their sum, so four window means suffice, and each
+    # product is formed once: SSIM is most of the loss's time (benchmarks/bench_train_step.py).
     mu_x = F.avg_pool2d(x, 3, 1)
     mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
-    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
-    denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    mean_squares = F.avg_pool2d(torch.addcmul(x * x, y, y), 3, 1)  # E[x^2 + y^2]
+    mean_xy = F.avg_pool2d(x * y, 3, 1)
+    mu_xy = mu_x * mu_y
+    mu_squares = torch.addcmul(mu_x * mu_x, mu_y, mu_y)
+    numerator = (2 * mu_xy + SSIM_C1) * (2 * (mean_xy - mu_xy) + SSIM_C2)
+    # sigma_x + sigma_y = E[x^2 + y^2] - (mu_x^2 + mu_y^2)
+    denominator = (mu_squares + SSIM_C1) * (mean_squares - mu_squares + SSIM_C2)
     dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
     if mask is None:
         return dissimilarity
