@@ -65,8 +65,11 @@ def test_export_int8(tmp_path, calibration):
     assert sorted(p.name for p in out.iterdir()) == ["depth_net.onnx", "depth_net_int8.onnx", "onnx_models.json", "pose_net.onnx"]
     nodes = onnx.load(str(out / "depth_net_int8.onnx")).graph.node
     assert {"QuantizeLinear", "DequantizeLinear"} <= {node.op_type for node in nodes}  # really quantized
-    # The disparity heads and 1 / disp stay float32: their weights and outputs pass no Q/DQ pair.
+    # The disparity heads, 1 / disp and the transposed convs stay float32: their weights and the
+    # heads' outputs pass no Q/DQ pair.
     dequantized = {output for node in nodes if node.op_type == "DequantizeLinear" for output in node.output}
+    upconvs = [node.input[1] in dequantized for node in nodes if node.op_type == "ConvTranspose"]
+    assert len(upconvs) == 7 and not any(upconvs)
     convs = {node.name: node.input[1] in dequantized for node in nodes if node.op_type == "Conv"}
     heads = [name for name in convs if name.startswith("/depth_net/heads.")]
     assert len(heads) == 4 and not any(convs[name] for name in heads)

@@ -13,7 +13,8 @@ size they meet, so other sizes work in PyTorch, but the exported graph bakes the
 With `quantize_depth_int8`, ``depth_net_int8.onnx`` is the depth model statically quantized
 by ONNX Runtime (8-bit activations and per-channel 8-bit weights, QDQ format), calibrated on
 real frames: faster on CPUs with 8-bit dot-product units (VNNI, AMX), same inputs and outputs.
-The disparity heads and the depth output stay float32 (`FLOAT_NODES`).
+The disparity heads, the depth output and the transposed convs stay float32 (`FLOAT_NODES`,
+`FLOAT_OPS`).
 The ego-motion network is not quantized: it costs a few milliseconds per snippet in float32.
 """
 
@@ -48,6 +49,10 @@ reciprocal of disparity, so one 8-bit step of a disparity map spanning (0.01, 10
 point's depth by tens of percent; quantizing them cost +2.7 % Abs Rel against float32 on the demo's
 test scene (README, "Precision"), leaving them in float32 -0.1 %. They are one-channel convs, a
 small share of the model's time."""
+FLOAT_OPS = ("ConvTranspose",)
+"""Operators that int8 export leaves in float32. ONNX Runtime's CPU provider has no 8-bit
+transposed conv: quantized, it dequantizes the weights on every run and computes in float anyway,
+so leaving them float is both faster (about 5 % of the int8 model's time at 128x416) and exact."""
 
 
 class DepthOutput(nn.Module):
@@ -124,7 +129,7 @@ def export_onnx(
         metadata["depth_int8"] = {
             **metadata["depth"],
             "file": INT8_DEPTH_FILE,
-            "quantization": "static, uint8 activations, per-channel int8 weights, QDQ; disparity heads float32",
+            "quantization": "static, uint8 activations, per-channel int8 weights, QDQ; disparity heads and transposed convs float32",
             "calibration_frames": min(len(int8_calibration), MAX_CALIBRATION_FRAMES),
         }
     paths["metadata"].write_text(json.dumps(metadata, indent=2) + "\n")
@@ -179,7 +184,10 @@ def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibratio
     try:
         # Shape inference and graph clean-up first, as ONNX Runtime recommends before quantizing.
         quant_pre_process(str(fp32_model), str(prepared))
-        names = [node.name for node in onnx.load(str(prepared)).graph.node]
+        float_nodes = [
+            node.name for node in onnx.load(str(prepared)).graph.node
+            if node.name.startswith(FLOAT_NODES) or node.op_type in FLOAT_OPS
+        ]
         # Unsigned activations with signed per-channel weights: the fastest pair measured on x86
         # (signed activations there fall back to slow kernels).
         quantize_static(
@@ -190,7 +198,7 @@ def quantize_depth_int8(fp32_model: str | Path, out_path: str | Path, calibratio
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
-            nodes_to_exclude=[name for name in names if name.startswith(FLOAT_NODES)],
+            nodes_to_exclude=float_nodes,
         )
     finally:
         quant_logger.setLevel(level)
