@@ -11,7 +11,8 @@ The paper reports 10.5 ms per 128x416 image on a GeForce GTX 1080; the target he
 
 The networks have random weights (time does not depend on them) and run in eval mode; the
 ego-motion network (one call per 3-frame snippet) is timed at batch 1. Each figure is the
-median over the timed calls, after warm-up calls. Speed-ups are against eager fp32 at the same
+median over the timed calls, after warm-up calls; the four depth runtimes take turns call by call,
+so that a change of a shared machine's load falls on all of them alike. Speed-ups are against eager fp32 at the same
 batch and thread count, in the same run. The depth differences against eager fp32 are medians
 over the pixels of random images (accuracy on real scenes: the README's precision table).
 
@@ -58,14 +59,22 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def _median_ms(fn: Callable[[], object], iterations: int) -> float:
-    for _ in range(WARMUP):
-        fn()
-    times = []
+    return _interleaved_median_ms({"": fn}, iterations)[""]
+
+
+def _interleaved_median_ms(fns: dict[str, Callable[[], object]], iterations: int) -> dict[str, float]:
+    """Median milliseconds per call of each function, the functions taking turns call by call, so
+    that a change of a shared machine's load falls on all of them alike."""
+    for fn in fns.values():
+        for _ in range(WARMUP):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(iterations):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1000.0 * statistics.median(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1000.0 * statistics.median(t) for name, t in times.items()}
 
 
 def _ort_session(path, threads: int):
@@ -118,11 +127,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             for batch in args.batches:
                 x = images[batch].numpy()
                 iterations = max(3, args.iterations // batch)
-                per_image, outputs = {}, {}
                 with torch.inference_mode():
-                    for name, run in runtimes.items():
-                        per_image[name] = _median_ms(lambda: run(x), iterations) / batch
-                        outputs[name] = run(x)
+                    calls = {name: (lambda run=run: run(x)) for name, run in runtimes.items()}
+                    per_image = {name: ms / batch for name, ms in _interleaved_median_ms(calls, iterations).items()}
+                    outputs = {name: run(x) for name, run in runtimes.items()}
                 setting = f"{args.height}x{args.width}, width {args.model_width:g}, batch {batch}, {threads} thread(s)"
                 for name, ms in per_image.items():
                     verdict = f"; target <= {TARGET_MS:g} ms: {'met' if ms <= TARGET_MS else 'missed'}" if batch == 1 else ""
