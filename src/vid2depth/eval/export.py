@@ -45,8 +45,8 @@ MAX_CALIBRATION_FRAMES = 64
 FLOAT_NODES = ("/depth_net/heads.", "/Reciprocal", "/Mul")
 """Prefixes of the exported depth graph's node names that int8 export leaves in float32: the four
 disparity heads (conv, sigmoid, scale, offset) and `DepthOutput`'s `1 / disp`. Depth is the
-reciprocal of disparity, so one 8-bit step of a disparity map spanning (0.01, 10) moves a far
-point's depth by tens of percent; quantizing them cost +2.7 % Abs Rel against float32 on the demo's
+reciprocal of disparity, so one 8-bit step of a disparity map spanning (0.01, 10) can move a
+far point's depth by tens of percent; quantizing them cost +2.7 % Abs Rel against float32 on the demo's
 test scene (README, "Precision"), leaving them in float32 +0.01 %. They are one-channel convs,
 about 8 % of the int8 model's time at 128x416."""
 FLOAT_OPS = ("ConvTranspose",)

@@ -71,7 +71,8 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None)
     if mask is not None:
         check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
     # SSIM needs the variances only as their sum, so four window means suffice, and each
-    # product is formed once: SSIM is most of the loss's time (benchmarks/bench_train_step.py).
+    # product is formed once: SSIM's pooling and products are the largest part of the loss's
+    # time (profiled at 128x416).
     mu_x = F.avg_pool2d(x, 3, 1)
     mu_y = F.avg_pool2d(y, 3, 1)
     mean_squares = F.avg_pool2d(torch.addcmul(x * x, y, y), 3, 1)  # E[x^2 + y^2]
