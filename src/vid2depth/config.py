@@ -20,6 +20,10 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
+UNKNOWN_CAMERA_HFOV_DEG = 60.0
+"""The horizontal field of view assumed for a camera nobody knows: the nominal intrinsics of
+`prepare video --unknown-intrinsics` and the start of the learned intrinsics
+(`model.learn_intrinsics`). A plausible middle between the paper's phone (50.9) and KITTI (81)."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,11 @@ class ModelConfig:
     """Normalisation in the ego-motion network: "batch" (the paper's), "none" (convs with biases,
     as SfMLearner's pose network) or "group" (per example). On the demo "none" gives a better
     ATE and a worse depth at equal steps (docs/ego_motion.md)."""
+    learn_intrinsics: bool = False
+    """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
+    Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
+    their batch average replaces the data's intrinsics in the warp and the 3D loss. Off is the
+    paper's: the data's intrinsics. Needed for data prepared with `--unknown-intrinsics`."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:

@@ -6,6 +6,7 @@ import torch
 from vid2depth.geometry.camera import (
     backproject,
     crop_intrinsics,
+    fields_of_view,
     intrinsics_from_hfov,
     intrinsics_pyramid,
     invert_intrinsics,
@@ -14,6 +15,7 @@ from vid2depth.geometry.camera import (
     project,
     scale_intrinsics,
     transform_points,
+    transfer_intrinsics,
     validate_intrinsics,
 )
 
@@ -88,6 +90,52 @@ class TestIntrinsicsTransforms:
     def test_inverse(self):
         K = _K(3, torch.float64)
         torch.testing.assert_close(invert_intrinsics(K) @ K, torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+
+
+class TestFieldsOfView:
+    def test_inverts_intrinsics_from_hfov(self):
+        K = intrinsics_from_hfov(208, 64, 50.9)
+        hfov, vfov = fields_of_view(K, 64, 208)
+        assert float(hfov) == pytest.approx(50.9, abs=1e-4)
+        # Square pixels: the vertical field of view of the same focal over 64 rows.
+        assert float(vfov) == pytest.approx(math.degrees(2 * math.atan(32 / float(K[0, 0]))), abs=1e-4)
+
+    def test_hand_computed_and_batched(self):
+        # fx = W / 2 gives 90 degrees; fy = H / (2 tan 30) gives 60.
+        K = torch.stack([make_intrinsics(50.0, 20 / (2 * math.tan(math.radians(30))), 49.5, 9.5)] * 3)
+        hfov, vfov = fields_of_view(K, 20, 100)
+        assert hfov.shape == (3,)
+        torch.testing.assert_close(hfov, torch.full((3,), 90.0))
+        torch.testing.assert_close(vfov, torch.full((3,), 60.0))
+
+
+class TestTransferIntrinsics:
+    def test_identity_when_nothing_changed(self):
+        K, K_ref = _K()[0], make_intrinsics(80.0, 80.0, 30.0, 12.0)
+        torch.testing.assert_close(transfer_intrinsics(K, K_ref, K_ref), K)
+
+    def test_resize_and_crop_carry_over_exactly(self):
+        # Whatever K_from -> K_to did (a zoom, then a crop), the same happens to K.
+        K_from, K = make_intrinsics(80.0, 80.0, 30.0, 12.0, torch.float64), _K(dtype=torch.float64)[0]
+        K_to = crop_intrinsics(scale_intrinsics(K_from, 1.1, 1.05), 3.0, 2.0)
+        expected = crop_intrinsics(scale_intrinsics(K, 1.1, 1.05), 3.0, 2.0)
+        torch.testing.assert_close(transfer_intrinsics(K, K_from, K_to), expected)
+
+    def test_one_camera_to_a_batch_of_augmentations(self):
+        K_from = make_intrinsics(80.0, 80.0, 30.0, 12.0, torch.float64)
+        zooms = (1.0, 1.07, 1.15)
+        K_to = torch.stack([scale_intrinsics(K_from, z, z) for z in zooms])  # (3, 3, 3)
+        K = _K(dtype=torch.float64)[0]
+        out = transfer_intrinsics(K, K_from, K_to)
+        assert out.shape == (3, 3, 3)
+        for b, z in enumerate(zooms):
+            torch.testing.assert_close(out[b], scale_intrinsics(K, z, z))
+
+    def test_gradcheck(self):
+        K_from = make_intrinsics(80.0, 80.0, 30.0, 12.0, torch.float64)
+        K_to = crop_intrinsics(scale_intrinsics(K_from, 1.1, 1.1), 2.0, 1.0)
+        K = _K(dtype=torch.float64)[0].requires_grad_()
+        assert torch.autograd.gradcheck(lambda k: transfer_intrinsics(k, K_from, K_to), (K,))
 
 
 class TestBackprojectProject:

@@ -1,7 +1,11 @@
+import math
+
 import pytest
 import torch
 
-from vid2depth.models.pose_net import OUTPUT_SCALE, PoseNet
+from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
+from vid2depth.geometry.camera import intrinsics_from_hfov
+from vid2depth.models.pose_net import INTRINSICS_OUTPUT_SCALE, OUTPUT_SCALE, PRINCIPAL_POINT_RANGE, PoseNet
 
 WIDTH = 0.25
 
@@ -103,3 +107,62 @@ def test_without_batch_norm_training_and_eval_mode_agree(norm):
     with torch.no_grad():
         trained = net.train()(stacks)
         torch.testing.assert_close(net.eval()(stacks[:1]), trained[:1])
+
+
+# The intrinsics head (model.learn_intrinsics).
+
+
+@pytest.mark.parametrize("height, width", [(64, 208), (128, 416), (48, 48)])
+def test_fresh_intrinsics_head_starts_at_the_nominal_camera(height, width):
+    net = PoseNet(3, WIDTH, learn_intrinsics=True)
+    motion, K = net(torch.rand(2, 9, height, width), with_intrinsics=True)
+    assert motion.shape == (2, 2, 6) and K.shape == (2, 3, 3)
+    # 60 degrees horizontally, square pixels, the principal point at the centre, for every aspect.
+    expected = intrinsics_from_hfov(width, height, UNKNOWN_CAMERA_HFOV_DEG)
+    torch.testing.assert_close(K, expected.expand(2, 3, 3))
+
+
+def test_intrinsics_head_leaves_the_motion_and_the_initialisation_alone():
+    torch.manual_seed(0)
+    plain = PoseNet(3, WIDTH).eval()
+    torch.manual_seed(0)
+    learning = PoseNet(3, WIDTH, learn_intrinsics=True).eval()
+    assert not any(name.startswith("intrinsics") for name in plain.state_dict())
+    shared = plain.state_dict()
+    for name, value in learning.state_dict().items():
+        if not name.startswith("intrinsics."):
+            assert torch.equal(value, shared[name]), name
+    stack = torch.rand(2, 9, 32, 96)
+    with torch.no_grad():
+        assert torch.equal(learning(stack), plain(stack))
+        assert torch.equal(learning(stack, with_intrinsics=True)[0], plain(stack))
+
+
+def test_intrinsics_head_mapping_by_hand():
+    # Zero weights and a bias chosen by hand: softplus(z0) = 1, z1 = 0, tanh(z2) = 0.5, tanh(z3) = -0.25.
+    net = PoseNet(3, WIDTH, learn_intrinsics=True).eval()
+    head = net.intrinsics
+    z = torch.tensor([math.log(math.e - 1), 0.0, math.atanh(0.5), -math.atanh(0.25)])  # softplus(z0) = 1
+    with torch.no_grad():
+        head.linear.bias.copy_(z / INTRINSICS_OUTPUT_SCALE)
+    K = head(torch.rand(1, head.linear.in_features, 2, 3), 40, 100)[0]
+    f0 = 50.0 / math.tan(math.radians(UNKNOWN_CAMERA_HFOV_DEG / 2))
+    assert float(K[0, 0]) == pytest.approx(f0 / math.log(2), rel=1e-5)
+    assert float(K[1, 1]) == pytest.approx(f0, rel=1e-5)
+    assert float(K[0, 2]) == pytest.approx(49.5 + PRINCIPAL_POINT_RANGE * 100 * 0.5, rel=1e-5)
+    assert float(K[1, 2]) == pytest.approx(19.5 - PRINCIPAL_POINT_RANGE * 40 * 0.25, rel=1e-5)
+    assert K[2].tolist() == [0.0, 0.0, 1.0] and float(K[0, 1]) == 0.0
+
+
+def test_intrinsics_are_float32_under_bfloat16_autocast_and_get_gradients():
+    net = PoseNet(3, WIDTH, learn_intrinsics=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, K = net(torch.rand(2, 9, 32, 96), with_intrinsics=True)
+    assert K.dtype == torch.float32
+    K[:, 0, 0].sum().backward()
+    assert net.intrinsics.linear.bias.grad[0] > 0 and net.intrinsics.linear.weight.grad[0].abs().sum() > 0
+
+
+def test_intrinsics_asked_of_a_net_without_the_head():
+    with pytest.raises(ValueError, match="without learn_intrinsics"):
+        PoseNet(3, WIDTH)(torch.rand(1, 9, 32, 96), with_intrinsics=True)

@@ -32,10 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="write a coloured point cloud (PLY) of this frame index; repeatable (default: none)")
     parser.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
                         help="camera intrinsics of the input frames in pixels, for point clouds (default: the "
-                             "checkpoint's training intrinsics)")
+                             "checkpoint's learned intrinsics (--learn-intrinsics), else its training intrinsics)")
     parser.add_argument("--hfov", type=float, default=None,
                         help="horizontal field of view in degrees, for point clouds when --intrinsics is not given "
-                             f"(default: the checkpoint's training intrinsics, else {DEFAULT_HFOV_DEG}, the "
+                             f"(default: the checkpoint's learned, else training intrinsics, else {DEFAULT_HFOV_DEG}, the "
                              "paper's phone camera)")
     parser.add_argument("--fps", type=float,
                         help="frame rate of an image folder, for TUM timestamps (default: the frame index)")
@@ -47,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vid2depth.eval.infer import model_device
+    from vid2depth.eval.infer import checkpoint_intrinsics, model_device
     from vid2depth.fileio import check_writable
     from vid2depth.precision import for_inference
     from vid2depth.training.checkpoint import load_checkpoint, models_from_state
@@ -58,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     state = load_checkpoint(args.checkpoint)
     depth_net, pose_net, config = models_from_state(state, args.checkpoint, args.device)
     depth_net, pose_net, _ = for_inference(depth_net, pose_net, args.precision, model_device(depth_net, args.device))
-    train_intrinsics = state.get("train_intrinsics")
+    known = checkpoint_intrinsics(state)
+    train_intrinsics = None if known is None else known[0]
     if args.ply_frame and args.intrinsics is None and args.hfov is None and train_intrinsics is None:
         print(f"vid2depth infer: note: {args.checkpoint} stores no training intrinsics (an older checkpoint); "
               f"point clouds assume a {DEFAULT_HFOV_DEG} degree field of view (give --intrinsics or --hfov)",

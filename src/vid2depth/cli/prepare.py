@@ -70,6 +70,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     camera.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
                         help="intrinsics of the original frame in pixels (default: none; image folders may use "
                              "the EXIF focal length)")
+    camera.add_argument("--unknown-intrinsics", action="store_true",
+                        help="nobody knows the camera: the examples carry a nominal 60 degree field of view and the "
+                             "manifest marks the intrinsics unknown, so `train` needs --learn-intrinsics "
+                             "(default: off)")
     video.add_argument("--crops", choices=("none", "three"), default="none",
                        help="three: the release's upper/middle/lower crops of frames taller than the output aspect "
                             "(default none)")
@@ -108,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
         from vid2depth.data.video import DEFAULT_STATIC_THRESHOLD, camera_spec, prepare_video
 
         allow_exif = Path(args.input).is_dir()
-        camera = camera_spec(args.intrinsics, args.cam, args.hfov, allow_exif=allow_exif)
+        camera = camera_spec(args.intrinsics, args.cam, args.hfov, allow_exif=allow_exif,
+                             unknown=args.unknown_intrinsics)
         threshold = DEFAULT_STATIC_THRESHOLD if args.static_threshold is None else args.static_threshold
         result = prepare_video(args.input, args.out, settings, camera, args.every, args.fps, args.crops, threshold)
     counts = result.manifest["counts"]

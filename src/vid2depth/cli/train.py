@@ -49,6 +49,7 @@ FLAG_FIELDS: dict[str, str | tuple[str, ...]] = {
     "use_principled_masks": "loss.use_principled_masks",
     "augment": "data.augment",
     "deterministic": "train.deterministic",
+    "learn_intrinsics": "model.learn_intrinsics",
 }
 # The flags whose value a prepared dataset's manifest.json fixes.
 MANIFEST_FLAGS: tuple[str, ...] = ("num_frames", "height", "width")
@@ -110,6 +111,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="deterministic kernels (a resumed run then matches an uninterrupted one bit for bit)",
+    )
+    parser.add_argument(
+        "--learn-intrinsics",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="learn the camera's focal lengths and principal point with the networks (needs rotation in the "
+        "video; required for data prepared with --unknown-intrinsics)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)

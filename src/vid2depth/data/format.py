@@ -246,3 +246,13 @@ def read_kitti_poses(path: Path) -> np.ndarray:
 def read_manifest(root: Path) -> dict | None:
     path = Path(root) / "manifest.json"
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def intrinsics_known(root: Path) -> bool:
+    """False when `root`'s manifest.json says its intrinsics are nominal (`prepare video
+    --unknown-intrinsics`); data without a readable manifest counts as known, as the release's."""
+    try:
+        manifest = read_manifest(root)
+    except ValueError:
+        return True
+    return not (isinstance(manifest, dict) and manifest.get("intrinsics_known") is False)

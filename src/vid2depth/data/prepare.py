@@ -184,6 +184,9 @@ class CameraSpec:
     """Read the focal length from the first image's EXIF data."""
     source: str = ""
     """Where the intrinsics came from, for messages and the manifest."""
+    known: bool = True
+    """False when nobody knows the camera (`--unknown-intrinsics`): `hfov_deg` is then a nominal
+    guess, and the manifest says so, so that `train` learns the intrinsics instead."""
 
     @staticmethod
     def fixed(K: np.ndarray, source: str) -> CameraSpec:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import av
 
+from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
 from vid2depth.data.prepare import (
     CameraSpec,
     FileFrames,
@@ -127,11 +128,20 @@ def video_rotation(path: Path) -> int:
 
 
 def camera_spec(intrinsics: tuple[float, float, float, float] | None = None, cam_file: Path | None = None,
-                hfov_deg: float | None = None, allow_exif: bool = False) -> CameraSpec:
-    """The `CameraSpec` of the one given option, else EXIF (images only)."""
-    given = [name for name, v in (("--intrinsics", intrinsics), ("--cam", cam_file), ("--hfov", hfov_deg)) if v is not None]
+                hfov_deg: float | None = None, allow_exif: bool = False, unknown: bool = False) -> CameraSpec:
+    """The `CameraSpec` of the one given option, else EXIF (images only).
+
+    `unknown` (`--unknown-intrinsics`): nobody knows the camera; examples get the nominal
+    intrinsics of `UNKNOWN_CAMERA_HFOV_DEG`, marked unknown, for `train --learn-intrinsics`.
+    """
+    options = (("--intrinsics", intrinsics), ("--cam", cam_file), ("--hfov", hfov_deg),
+               ("--unknown-intrinsics", unknown or None))
+    given = [name for name, v in options if v is not None]
     if len(given) > 1:
-        raise ValueError(f"give only one of --intrinsics, --cam, --hfov (got {', '.join(given)})")
+        raise ValueError(f"give only one of --intrinsics, --cam, --hfov, --unknown-intrinsics (got {', '.join(given)})")
+    if unknown:
+        return CameraSpec(hfov_deg=UNKNOWN_CAMERA_HFOV_DEG, known=False,
+                          source=f"unknown (nominal {UNKNOWN_CAMERA_HFOV_DEG:g} degree field of view)")
     if intrinsics is not None:
         fx, fy, cx, cy = intrinsics
         return CameraSpec.fixed(make_K(fx, fy, cx, cy), f"--intrinsics {fx},{fy},{cx},{cy}")
@@ -143,7 +153,8 @@ def camera_spec(intrinsics: tuple[float, float, float, float] | None = None, cam
         return CameraSpec(hfov_deg=hfov_deg, source=f"--hfov {hfov_deg}")
     if allow_exif:
         return CameraSpec(exif=True, source="EXIF")
-    raise ValueError("videos carry no focal length: give --hfov DEG, --cam FILE or --intrinsics fx,fy,cx,cy")
+    raise ValueError("videos carry no focal length: give --hfov DEG, --cam FILE or --intrinsics fx,fy,cx,cy "
+                     "(or --unknown-intrinsics to learn them in training)")
 
 
 def _files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
@@ -202,6 +213,6 @@ def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: Came
         streams, out, settings, "video", path,
         source_settings={"every": every, "fps": fps, "crops": crops, "static_threshold": static_threshold,
                          "intrinsics": camera.source},
-        extra={"notes": notes},
+        extra={"notes": notes, **({} if camera.known else {"intrinsics_known": False})},
     )
 

@@ -240,6 +240,16 @@ def point_cloud(depth: np.ndarray, image: np.ndarray, K: torch.Tensor) -> tuple[
     return points.reshape(-1, 3).numpy(), np.asarray(image, dtype=np.uint8).reshape(-1, 3)
 
 
+def checkpoint_intrinsics(state: dict) -> tuple[np.ndarray, str] | None:
+    """The camera a checkpoint knows, `(3, 3)` at its training frame size, and where it came from:
+    the intrinsics it learned (`model.learn_intrinsics`), else the training data's (the median
+    of the examples' `_cam.txt`); None for checkpoints older than both."""
+    for key, source in (("learned_intrinsics", "learned"), ("train_intrinsics", "training data")):
+        if state.get(key) is not None:
+            return np.asarray(state[key], dtype=np.float64), source
+    return None
+
+
 def frame_name(index: int) -> str:
     """The output name of frame `index` of any input (an image, a folder or a video)."""
     return f"frame_{index:06d}"

@@ -92,6 +92,34 @@ def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     return out
 
 
+def fields_of_view(K: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Horizontal and vertical fields of view in degrees of a `height x width` image, the inverse
+    of `intrinsics_from_hfov`: `2 atan((W / 2) / fx)` and `2 atan((H / 2) / fy)`.
+
+    Args:
+        K: `(..., 3, 3)`.
+    Returns:
+        hfov, vfov, each `(...)`.
+    """
+    hfov = torch.rad2deg(2 * torch.atan(width / (2 * K[..., 0, 0])))
+    vfov = torch.rad2deg(2 * torch.atan(height / (2 * K[..., 1, 1])))
+    return hfov, vfov
+
+
+def transfer_intrinsics(K: torch.Tensor, K_from: torch.Tensor, K_to: torch.Tensor) -> torch.Tensor:
+    """`K` moved through the resize and crop that turned `K_from` into `K_to`.
+
+    Resizing and cropping map pixels by `u -> sx u + tx`, `v -> sy v + ty`, which multiplies any
+    zero-skew intrinsics from the left by `A = K_to K_from^-1`; this returns `A K`. So with
+    `K_from` the data's reference intrinsics and `K_to` an augmented (zoomed, cropped) example's,
+    `K`, the reference camera as learned, becomes that example's camera.
+
+    Args:
+        K, K_from, K_to: `(..., 3, 3)` zero-skew intrinsics, broadcast against each other.
+    """
+    return K_to @ invert_intrinsics(K_from) @ K
+
+
 def crop_intrinsics(K: torch.Tensor, left: float, top: float) -> torch.Tensor:
     """Intrinsics after cropping away `left` columns and `top` rows. `K`: `(..., 3, 3)`."""
     out = K.clone()

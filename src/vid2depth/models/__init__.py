@@ -14,5 +14,7 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
     """Both networks as the model config describes them, freshly initialised."""
     return (
         DepthNet(width=cfg.width, batch_norm=cfg.batch_norm),
-        PoseNet(num_frames=cfg.num_frames, width=cfg.pose_width, norm=cfg.pose_norm),
+        PoseNet(
+            num_frames=cfg.num_frames, width=cfg.pose_width, norm=cfg.pose_norm, learn_intrinsics=cfg.learn_intrinsics
+        ),
     )

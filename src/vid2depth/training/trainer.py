@@ -54,7 +54,9 @@ from tqdm.auto import tqdm
 
 from vid2depth.config import Config, LossConfig, TrainConfig, config_to_yaml
 from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
+from vid2depth.data.format import intrinsics_known
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
+from vid2depth.geometry.camera import fields_of_view, transfer_intrinsics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.fileio import atomic_write
@@ -157,6 +159,12 @@ class StepOutcome:
         return dict(zip(names, values))
 
 
+INTRINSICS_TERMS = {"intrinsics/fx": (0, 0), "intrinsics/fy": (1, 1), "intrinsics/cx": (0, 2), "intrinsics/cy": (1, 2)}
+"""With `model.learn_intrinsics`, the learned camera's entries that `forward_losses` adds to the
+terms (logged as `train/intrinsics/fx`, ..., and averaged over the validation split), by their
+place in K."""
+
+
 def forward_losses(
     depth_net: nn.Module,
     pose_net: nn.Module,
@@ -165,31 +173,54 @@ def forward_losses(
     config: Config,
     precision: str,
     loss_config: LossConfig | None = None,
+    K_reference: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
     """Both networks and the loss on one batch.
+
+    With `model.learn_intrinsics` the ego-motion network also predicts the camera, whose batch
+    average (see below) replaces `K`: each example gets it through its own augmentation, the
+    resize and crop from `K_reference` to its `K` (`transfer_intrinsics`), so the learned camera
+    is that of the data's un-augmented frames.
 
     Args:
         images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
         precision: what the networks run in, "fp32" or "bf16", as `resolve_precision` resolved
             `config.train.precision` for the run.
         loss_config: overrides `config.loss` (validation turns ICP off).
+        K_reference: `(3, 3)` intrinsics of the data's un-augmented frames (the training split's
+            median); needed, and only used, with `model.learn_intrinsics`.
     Returns:
-        `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`.
+        `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`;
+        with learned intrinsics the terms include `INTRINSICS_TERMS`, the camera of the batch.
     """
     batch, frames, _, height, width = images.shape
+    learn = config.model.learn_intrinsics
+    if learn and K_reference is None:
+        raise ValueError("model.learn_intrinsics needs K_reference, the intrinsics of the data's un-augmented frames")
     with autocast(precision, images.device):
         # All frames of all examples go through the depth net as one batch of B * N images.
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
-        egomotion = pose_net(images.reshape(batch, frames * 3, height, width))
+        stack = images.reshape(batch, frames * 3, height, width)
+        egomotion, K_predicted = pose_net(stack, with_intrinsics=True) if learn else (pose_net(stack), None)
     # The geometry, the photometric losses and ICP run in float32 whatever the networks ran in.
     flat_disps = [d.float() for d in flat_disps]
     egomotion = egomotion.float()
+    if learn:
+        # One camera for the whole batch, the average of the examples' predictions: the data is
+        # one camera's video, so the examples differ only by noise, which the average cuts by
+        # sqrt(B); and a snippet whose motion does not determine the focal length (no rotation)
+        # takes the value its batch's rotating snippets determine. One value per sequence would
+        # need a learned value per training sequence, which a new video could not use.
+        K_camera = K_predicted.float().mean(dim=0)  # (3, 3)
+        K = transfer_intrinsics(K_camera, K_reference, K)  # (B, 3, 3)
     per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
     disps = [[d[:, i] for d in per_scale] for i in range(frames)]
     loss, terms, visuals = compute_losses(
         [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
     )
+    if learn:
+        terms = {**terms, **{name: K_camera[index].detach() for name, index in INTRINSICS_TERMS.items()}}
     return loss, terms, visuals, disps
 
 
@@ -206,8 +237,11 @@ def train_step(
     config: Config,
     precision: str,
     info: DistInfo = DistInfo(),
+    K_reference: torch.Tensor | None = None,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
+
+    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`).
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -219,7 +253,9 @@ def train_step(
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
-    loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config, precision)
+    loss, terms, visuals, disps = forward_losses(
+        depth_net, pose_net, images, K, config, precision, K_reference=K_reference
+    )
     disp = disps[0][0].detach()
     loss.backward()
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
@@ -247,14 +283,18 @@ def validate(
     config: Config,
     device: torch.device,
     precision: str,
+    K_reference: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """Photometric loss (without the 3D term) over a split, and median-scaled depth metrics
     against ground truth (every frame of every example) where the split has it.
 
+    Args:
+        K_reference: see `forward_losses` (only with `model.learn_intrinsics`).
     Returns:
         ``loss``, ``loss/<term>``, ``photometric`` (``loss`` without the weighted smoothness
-        term) and, with ground truth, the metrics of `vid2depth.eval.metrics.average_metrics`
-        (``abs_rel``, ``rmse``, ...).
+        term), with learned intrinsics their average over the split (``intrinsics/fx``, ...,
+        `INTRINSICS_TERMS`) and, with ground truth, the metrics of
+        `vid2depth.eval.metrics.average_metrics` (``abs_rel``, ``rmse``, ...).
     """
     was_training = depth_net.training
     depth_net.eval()
@@ -270,11 +310,14 @@ def validate(
             raise_batch_errors(batch)
             images = batch["images"].to(device, non_blocking=True)
             K = batch["K"].to(device, non_blocking=True)
-            loss, terms, _, disps = forward_losses(depth_net, pose_net, images, K, config, precision, loss_config)
+            loss, terms, _, disps = forward_losses(
+                depth_net, pose_net, images, K, config, precision, loss_config, K_reference
+            )
             size = images.shape[0]
             count += size
             photometric = loss - loss_config.smoothness_weight * terms["smoothness"]
-            values = {"loss": loss, "photometric": photometric, **{f"loss/{k}": v for k, v in terms.items()}}
+            values = {"loss": loss, "photometric": photometric}
+            values.update({k if k in INTRINSICS_TERMS else f"loss/{k}": v for k, v in terms.items()})
             for name, value in values.items():
                 sums[name] = sums.get(name, 0.0) + float(value) * size
             if "depth" in batch:
@@ -302,8 +345,13 @@ def validate(
 
 
 def validate_folders(
-    depth_net: nn.Module, pose_net: nn.Module, dataset: MixedDataset, config: Config, device: torch.device,
+    depth_net: nn.Module,
+    pose_net: nn.Module,
+    dataset: MixedDataset,
+    config: Config,
+    device: torch.device,
     precision: str,
+    K_reference: torch.Tensor | None = None,
 ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """`validate` on each folder's split, and their aggregate.
 
@@ -313,9 +361,10 @@ def validate_folders(
         splits); `per_folder` maps each folder's label to its metrics, empty with one folder.
     """
     if len(dataset.parts) == 1:
-        return validate(depth_net, pose_net, dataset.parts[0], config, device, precision), {}
+        return validate(depth_net, pose_net, dataset.parts[0], config, device, precision, K_reference), {}
     per_folder = {
-        label: validate(depth_net, pose_net, part, config, device, precision) for label, part in zip(dataset.labels, dataset.parts)
+        label: validate(depth_net, pose_net, part, config, device, precision, K_reference)
+        for label, part in zip(dataset.labels, dataset.parts)
     }
     aggregate = {}
     for name in {name for metrics in per_folder.values() for name in metrics}:
@@ -542,6 +591,8 @@ class _Run:
         self.val_set.check_every_example()
         # The camera of the training data, for users of the checkpoint that know no other (infer).
         self.train_intrinsics = self.train_set.median_intrinsics()
+        # The frames whose camera model.learn_intrinsics learns (see forward_losses).
+        self.K_reference = torch.as_tensor(self.train_intrinsics, dtype=torch.float32, device=device)
         if len(self.train_set) < train_cfg.batch_size:
             raise ValueError(
                 f"{', '.join(config.data.roots)}: the {config.data.train_split} split has {len(self.train_set)} "
@@ -582,6 +633,9 @@ class _Run:
             self.optimizer.load_state_dict(state["optimizer"])
             self.progress = _Progress(state["step"], state["best_value"], state["nonfinite_streak"])
             _set_rng_state(state["rng"])
+        self.learned_intrinsics: list[list[float]] | None = None if state is None else state.get("learned_intrinsics")
+        """With `model.learn_intrinsics`: the learned K (at data.height x data.width) of the latest
+        validation, the average over its split."""
         self.first_step = self.progress.step
         # The networks as the training step calls them: under torchrun wrapped in DDP, which
         # averages gradients over the ranks; state, validation and export use the plain modules.
@@ -653,6 +707,7 @@ class _Run:
             "train_intrinsics": self.train_intrinsics.tolist(),
             "init_from": self.init_source,
             "precision": self.precision,
+            **({"learned_intrinsics": self.learned_intrinsics} if self.config.model.learn_intrinsics else {}),
         }
 
     def save(self, best: bool = False) -> None:
@@ -665,7 +720,13 @@ class _Run:
 
     def validate_and_record(self) -> dict[str, float]:
         """Validate, append to metrics.jsonl, and write best.pt (and last.pt) when it improved."""
-        metrics, per_folder = validate_folders(*self.eval_nets, self.val_set, self.config, self.device, self.precision)
+        metrics, per_folder = validate_folders(
+            *self.eval_nets, self.val_set, self.config, self.device, self.precision, self.K_reference
+        )
+        learned = {}
+        if self.config.model.learn_intrinsics:
+            learned = self.record_intrinsics(metrics)
+            metrics.update({f"intrinsics/{name}": learned[name] for name in ("hfov_deg", "vfov_deg")})
         value = metrics.get(self.best_metric, float("nan"))
         improved = math.isfinite(value) and (self.progress.best_value is None or value < self.progress.best_value)
         if improved:
@@ -675,7 +736,7 @@ class _Run:
             self.paths.metrics,
             {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric,
              "is_best": improved, "precision": self.precision,
-             **({"val_folders": per_folder} if per_folder else {})},
+             **({"val_folders": per_folder} if per_folder else {}), **({"intrinsics": learned} if learned else {})},
         )
         for name, metric in metrics.items():
             self.writer.add_scalar(f"val/{name}", metric, step)
@@ -684,6 +745,13 @@ class _Run:
                 self.writer.add_scalar(f"val/{label}/{name}", metric, step)
         self.save(best=improved)
         return metrics
+
+    def record_intrinsics(self, metrics: dict[str, float]) -> dict[str, float]:
+        """Keep the validation's learned K for the checkpoint; its entries and fields of view."""
+        fx, fy, cx, cy = (metrics[name] for name in INTRINSICS_TERMS)
+        self.learned_intrinsics = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+        hfov, vfov = fields_of_view(torch.tensor(self.learned_intrinsics), self.config.data.height, self.config.data.width)
+        return {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "hfov_deg": float(hfov), "vfov_deg": float(vfov)}
 
     def record_step(
         self, outcome: StepOutcome, names: list[str], examples_per_s: float | None
@@ -732,6 +800,13 @@ def train(config: Config, out_dir: str | Path, resume: bool = False) -> TrainRes
         FileNotFoundError: nothing to resume from, or no data folder.
         TrainingDiverged: `train.max_nonfinite_steps` steps in a row were non-finite.
     """
+    if not config.model.learn_intrinsics:
+        for root in config.data.roots:
+            if not intrinsics_known(root):
+                raise ValueError(
+                    f"{root}: the data's intrinsics are unknown (prepared with --unknown-intrinsics); "
+                    f"train with --learn-intrinsics (model.learn_intrinsics=true)"
+                )
     info = env_dist_info()
     device = device_for(info, config.train.device)
     if config.train.deterministic and device.type != "cpu":
@@ -836,7 +911,8 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 if cfg.lr_decay_fraction > 0:
                     run.set_lr_factor(lr_factor(done(), cfg.lr_decay_fraction))
                 outcome = train_step(
-                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info
+                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
+                    run.K_reference,
                 )
                 progress.step += 1
                 bar.update(1)

@@ -1,0 +1,141 @@
+"""`model.learn_intrinsics` in the trainer: the paper's losses unchanged when off, the learned
+camera wired into the losses, and a run's learned K as an output (metrics, checkpoint, commands)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vid2depth.cli import main
+from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
+from vid2depth.eval.infer import checkpoint_intrinsics
+from vid2depth.geometry.camera import intrinsics_from_hfov, scale_intrinsics
+from vid2depth.losses.total import compute_losses
+from vid2depth.models import build_models
+from vid2depth.training.checkpoint import load_checkpoint
+from vid2depth.training.trainer import forward_losses, train
+
+from corridor_world import HEIGHT, WIDTH, corridor_intrinsics, tiny_config
+
+
+def _batch(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    images = torch.rand(2, 3, 3, HEIGHT, WIDTH, generator=generator)
+    K = torch.as_tensor(corridor_intrinsics(HEIGHT, WIDTH), dtype=torch.float32).expand(2, 3, 3).clone()
+    return images, K
+
+
+def test_off_the_losses_are_the_papers_bit_for_bit(corridor_root: Path) -> None:
+    # The composition forward_losses made before the option existed: both networks, then the
+    # loss with the data's K.
+    config = tiny_config(corridor_root, "train.precision=fp32", "loss.icp_weight=0.1")
+    assert not config.model.learn_intrinsics
+    images, K = _batch()
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K, config)
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    flat = depth_net(images.reshape(6, 3, HEIGHT, WIDTH))
+    disps = [[d.reshape(2, 3, 1, *d.shape[-2:])[:, i] for d in flat] for i in range(3)]
+    expected, expected_terms, _ = compute_losses(
+        list(images.unbind(1)), disps, pose_net(images.reshape(2, 9, HEIGHT, WIDTH)), K, config.loss
+    )
+    assert torch.equal(loss, expected)
+    assert terms.keys() == expected_terms.keys()
+    assert all(torch.equal(terms[name], expected_terms[name]) for name in terms)
+
+
+@pytest.mark.parametrize("zoom", [1.0, 1.12])
+def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentation(
+    corridor_root: Path, zoom: float
+) -> None:
+    # A fresh head predicts the nominal camera. Learning with reference intrinsics K_ref and an
+    # example zoomed by `zoom` must give the losses of the nominal camera zoomed likewise.
+    config = tiny_config(corridor_root, "train.precision=fp32", "loss.icp_weight=0.1")
+    learning = dataclasses.replace(config, model=dataclasses.replace(config.model, learn_intrinsics=True))
+    images, K_ref = _batch()
+    K_example = K_ref.clone()
+    K_example[1] = scale_intrinsics(K_ref[1], zoom, zoom)
+    nominal = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG)
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(learning.model)
+    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K_example, learning, K_reference=K_ref[0])
+    torch.manual_seed(0)
+    depth_net_off, pose_net_off = build_models(config.model)
+    K_nominal = torch.stack([nominal, scale_intrinsics(nominal, zoom, zoom)])
+    expected, _, _, _ = forward_losses(depth_net_off, pose_net_off, images, K_nominal, config)
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    assert float(terms["intrinsics/fx"]) == pytest.approx(float(nominal[0, 0]), rel=1e-6)
+    assert float(terms["intrinsics/cy"]) == pytest.approx(float(nominal[1, 2]), rel=1e-6)
+    # The data's own focal length plays no part, only the augmentation K_ref -> K_example.
+    K_other = K_ref.clone()
+    K_other[:, 0, 0] *= 1.3
+    K_other[:, 1, 1] *= 1.3
+    K_other_example = K_other.clone()
+    K_other_example[1] = scale_intrinsics(K_other[1], zoom, zoom)
+    torch.manual_seed(0)
+    depth_net_2, pose_net_2 = build_models(learning.model)
+    loss_other, _, _, _ = forward_losses(
+        depth_net_2, pose_net_2, images, K_other_example, learning, K_reference=K_other[0]
+    )
+    torch.testing.assert_close(loss_other, loss, rtol=1e-5, atol=1e-6)
+    loss.backward()
+    assert float(pose_net.intrinsics.linear.bias.grad.abs()[:2].sum()) > 0  # the focal lengths learn
+
+
+def test_learning_needs_the_reference_intrinsics(corridor_root: Path) -> None:
+    config = tiny_config(corridor_root, "model.learn_intrinsics=true")
+    depth_net, pose_net = build_models(config.model)
+    with pytest.raises(ValueError, match="K_reference"):
+        forward_losses(depth_net, pose_net, *_batch(), config)
+
+
+def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, capsys) -> None:
+    run = tmp_path / "run"
+    result = train(tiny_config(corridor_root, "model.learn_intrinsics=true", "train.max_steps=4"), run)
+    record = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+    learned = record["intrinsics"]
+    assert set(learned) == {"fx", "fy", "cx", "cy", "hfov_deg", "vfov_deg"}
+    assert record["val"]["intrinsics/fx"] == learned["fx"] and "loss/intrinsics/fx" not in record["val"]
+    assert learned["hfov_deg"] == pytest.approx(float(np.degrees(2 * np.arctan(WIDTH / 2 / learned["fx"]))))
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    assert all("intrinsics/fx" in line for line in log)
+    state = load_checkpoint(result.last_checkpoint)
+    K = np.array(state["learned_intrinsics"])
+    np.testing.assert_allclose(K, [[learned["fx"], 0, learned["cx"]], [0, learned["fy"], learned["cy"]], [0, 0, 1]])
+    assert checkpoint_intrinsics(state)[1] == "learned"
+    np.testing.assert_array_equal(checkpoint_intrinsics(state)[0], K)
+
+    # `vid2depth intrinsics`: the same K at the training size, the exact pixel-centre rule at another.
+    capsys.readouterr()  # what training printed
+    assert main(["intrinsics", "--checkpoint", str(result.last_checkpoint), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["source"] == "learned" and (printed["height"], printed["width"]) == (HEIGHT, WIDTH)
+    np.testing.assert_allclose(printed["K"], K)
+    assert printed["hfov_deg"] == pytest.approx(learned["hfov_deg"], rel=1e-6)
+    assert main(["intrinsics", "--checkpoint", str(result.last_checkpoint), "--size", "720x1280", "--json"]) == 0
+    big = json.loads(capsys.readouterr().out)
+    expected = scale_intrinsics(torch.from_numpy(K), 1280 / WIDTH, 720 / HEIGHT)
+    np.testing.assert_allclose(big["K"], expected.numpy())
+    assert main(["intrinsics", "--checkpoint", str(result.last_checkpoint)]) == 0
+    text = capsys.readouterr().out
+    assert "learned intrinsics" in text and f"{learned['hfov_deg']:.2f} degrees horizontal" in text
+
+
+def test_intrinsics_of_a_checkpoint_that_did_not_learn(corridor_root: Path, tmp_path: Path, capsys) -> None:
+    result = train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
+    state = load_checkpoint(result.last_checkpoint)
+    assert "learned_intrinsics" not in state
+    capsys.readouterr()  # what training printed
+    assert main(["intrinsics", "--checkpoint", str(result.last_checkpoint), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["source"] == "training data"
+    np.testing.assert_allclose(printed["K"], corridor_intrinsics(HEIGHT, WIDTH), rtol=1e-6)
+    assert main(["intrinsics", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
