@@ -36,7 +36,7 @@ def test_help_lists_every_command(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    for command in ("synth", "prepare", "train", "evaluate", "infer", "export", "demo"):
+    for command in ("synth", "prepare", "train", "evaluate", "infer", "export", "intrinsics", "demo"):
         assert command in out
 
 
@@ -106,6 +106,13 @@ def test_max_steps_stops_each_model_at_that_many_steps(tmp_path: Path):
     metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
     assert [e["steps"] for e in metrics["experiments"].values()] == [3, 3, 3, 3]
     assert "| All losses | street | 80 m | 3 |" in (tmp_path / "report" / "metrics.md").read_text()
+
+
+def test_demo_learns_the_intrinsics_when_asked(tmp_path: Path):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--max-steps", "2", "--learn-intrinsics"]) == 0
+    run = tmp_path / "runs" / "all_losses"
+    assert load_config(run / "config.yaml").model.learn_intrinsics
+    assert len(load_checkpoint(chosen_checkpoint(run))["learned_intrinsics"]) == 3
 
 
 def test_demo_with_moving_objects_reports_moving_and_static_pixels(tmp_path: Path):

@@ -204,3 +204,38 @@ def test_cli_video_without_intrinsics_is_one_line(clip, tmp_path, capsys):
     assert main(["prepare", "video", "--input", str(clip), "--out", str(tmp_path / "o"), "--workers", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "give --hfov DEG, --cam FILE or --intrinsics" in err[0]
+
+
+def test_unknown_intrinsics_nominal_camera_and_train_needs_learning(clip, tmp_path, capsys):
+    out, run = tmp_path / "out", tmp_path / "run"
+    args = ["prepare", "video", "--input", str(clip), "--out", str(out), "--unknown-intrinsics",
+            "--height", "16", "--width", "32", "--workers", "1"]
+    assert main(args) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["intrinsics_known"] is False and manifest["settings"]["intrinsics"].startswith("unknown")
+    # The nominal camera: 60 degrees of the original frame, resized by the pixel-centre rule.
+    expected = intrinsics_from_hfov_np(WIDTH, HEIGHT, 60.0)
+    sx, sy = 32 / WIDTH, 16 / HEIGHT
+    expected[0, 0] *= sx
+    expected[1, 1] *= sy
+    expected[0, 2], expected[1, 2] = (expected[0, 2] + 0.5) * sx - 0.5, (expected[1, 2] + 0.5) * sy - 0.5
+    np.testing.assert_allclose(read_intrinsics(refs(out)[0].cam_path(out)), expected, rtol=1e-12)
+    capsys.readouterr()
+
+    tiny = ["--width-mult", "0.125", "--num-workers", "0", "--batch-size", "2", "--max-steps", "1",
+            "--icp-weight", "0", "--device", "cpu", "--set", "loss.num_scales=3"]
+    assert main(["train", "--data", str(out), "--out", str(run), *tiny]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "intrinsics are unknown" in err[0] and "--learn-intrinsics" in err[0]
+    assert not run.exists()
+    assert main(["train", "--data", str(out), "--out", str(run), *tiny, "--learn-intrinsics"]) == 0
+    assert (run / "checkpoints" / "last.pt").is_file()
+
+
+def test_unknown_intrinsics_excludes_the_other_camera_options(clip, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["prepare", "video", "--input", str(clip), "--out", str(tmp_path / "o"), "--unknown-intrinsics",
+              "--hfov", "50"])
+    assert "not allowed with argument" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="only one of"):
+        camera_spec(hfov_deg=50.0, unknown=True)

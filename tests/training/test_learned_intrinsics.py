@@ -10,13 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
+import vid2depth.cli.infer as infer_cli
 from vid2depth.cli import main
-from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
+from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG, LossConfig
+from vid2depth.data.synthetic.render import Renderer
+from vid2depth.data.synthetic.scene import make_scene
+from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
 from vid2depth.eval.infer import checkpoint_intrinsics
 from vid2depth.geometry.camera import intrinsics_from_hfov, scale_intrinsics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models
+from vid2depth.models.pose_net import IntrinsicsHead
 from vid2depth.training.checkpoint import load_checkpoint
 from vid2depth.training.trainer import forward_losses, train
 
@@ -38,7 +44,7 @@ def test_off_the_losses_are_the_papers_bit_for_bit(corridor_root: Path) -> None:
     images, K = _batch()
     torch.manual_seed(0)
     depth_net, pose_net = build_models(config.model)
-    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K, config)
+    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K, config, "fp32")
     torch.manual_seed(0)
     depth_net, pose_net = build_models(config.model)
     flat = depth_net(images.reshape(6, 3, HEIGHT, WIDTH))
@@ -65,11 +71,11 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     nominal = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG)
     torch.manual_seed(0)
     depth_net, pose_net = build_models(learning.model)
-    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K_example, learning, K_reference=K_ref[0])
+    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K_example, learning, "fp32", K_reference=K_ref[0])
     torch.manual_seed(0)
     depth_net_off, pose_net_off = build_models(config.model)
     K_nominal = torch.stack([nominal, scale_intrinsics(nominal, zoom, zoom)])
-    expected, _, _, _ = forward_losses(depth_net_off, pose_net_off, images, K_nominal, config)
+    expected, _, _, _ = forward_losses(depth_net_off, pose_net_off, images, K_nominal, config, "fp32")
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
     assert float(terms["intrinsics/fx"]) == pytest.approx(float(nominal[0, 0]), rel=1e-6)
     assert float(terms["intrinsics/cy"]) == pytest.approx(float(nominal[1, 2]), rel=1e-6)
@@ -82,7 +88,7 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     torch.manual_seed(0)
     depth_net_2, pose_net_2 = build_models(learning.model)
     loss_other, _, _, _ = forward_losses(
-        depth_net_2, pose_net_2, images, K_other_example, learning, K_reference=K_other[0]
+        depth_net_2, pose_net_2, images, K_other_example, learning, "fp32", K_reference=K_other[0]
     )
     torch.testing.assert_close(loss_other, loss, rtol=1e-5, atol=1e-6)
     loss.backward()
@@ -93,10 +99,10 @@ def test_learning_needs_the_reference_intrinsics(corridor_root: Path) -> None:
     config = tiny_config(corridor_root, "model.learn_intrinsics=true")
     depth_net, pose_net = build_models(config.model)
     with pytest.raises(ValueError, match="K_reference"):
-        forward_losses(depth_net, pose_net, *_batch(), config)
+        forward_losses(depth_net, pose_net, *_batch(), config, "fp32")
 
 
-def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, capsys) -> None:
+def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     run = tmp_path / "run"
     result = train(tiny_config(corridor_root, "model.learn_intrinsics=true", "train.max_steps=4"), run)
     record = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
@@ -127,6 +133,20 @@ def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, c
     text = capsys.readouterr().out
     assert "learned intrinsics" in text and f"{learned['hfov_deg']:.2f} degrees horizontal" in text
 
+    # `infer` builds point clouds with the learned camera when the user gives none.
+    passed = {}
+
+    def capture(*args, **kwargs):
+        passed.update(kwargs)
+        raise ValueError("captured")  # the arguments are all this test needs
+
+    monkeypatch.setattr(infer_cli, "infer_to_files", capture)
+    image = tmp_path / "frame.png"
+    Image.fromarray(np.zeros((HEIGHT, WIDTH, 3), np.uint8)).save(image)
+    assert main(["infer", str(image), "--checkpoint", str(result.last_checkpoint), "--out", str(tmp_path / "i"),
+                 "--ply-frame", "0"]) == 2
+    np.testing.assert_array_equal(passed["train_intrinsics"], K)
+
 
 def test_intrinsics_of_a_checkpoint_that_did_not_learn(corridor_root: Path, tmp_path: Path, capsys) -> None:
     result = train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
@@ -139,3 +159,56 @@ def test_intrinsics_of_a_checkpoint_that_did_not_learn(corridor_root: Path, tmp_
     np.testing.assert_allclose(printed["K"], corridor_intrinsics(HEIGHT, WIDTH), rtol=1e-6)
     assert main(["intrinsics", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+def _rotating_world(hfov_deg: float, size: int = 64) -> tuple[list[torch.Tensor], list[list[torch.Tensor]], int]:
+    """Four 3-frame snippets of the park seen by a camera that turns 4 degrees a frame (yaw and
+    pitch, in four different patterns) while stepping 0.3 m forward, rendered with the exact
+    intrinsics of `hfov_deg`: the frames `(B, 3, H, W)` per frame index and the true
+    disparities per frame and scale (sky at 300 m)."""
+    K = intrinsics_from_hfov(size, size, hfov_deg).double().numpy()
+    scene = make_scene("park", np.random.default_rng(0), 20.0)
+    renderer = Renderer(size, size, K)
+    turns = np.deg2rad(4.0)
+    yaw = turns * np.array([[0, 1, 2], [0, -1, -2], [0, 1, 0], [0, 0.5, -0.5]])
+    pitch = turns * np.array([[0, 0.5, 1], [0, -0.7, 0.3], [0, -1, -2], [0, 1, 1.5]])
+    frames, disps = [[] for _ in range(3)], [[] for _ in range(3)]
+    for b in range(len(yaw)):
+        T = np.tile(np.eye(4), (3, 1, 1))
+        T[:, :3, :3] = rotation_ry_rx_rz(yaw[b], pitch[b] - np.deg2rad(3.0), np.zeros(3))
+        T[:, 1, 3], T[:, 2, 3] = -1.4, 2.0 + 2.0 * b + 0.3 * np.arange(3)
+        for k in range(3):
+            image, depth = renderer.render(scene, T[k])
+            frames[k].append(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float())
+            disps[k].append(1 / torch.from_numpy(np.where(depth > 0, depth, 300.0)).float()[None])
+    pyramid = []
+    for k in range(3):
+        disp = torch.stack(disps[k])  # (B, 1, H, W)
+        pyramid.append([disp, torch.nn.functional.interpolate(disp, scale_factor=0.5, mode="area")])
+    return [torch.stack(f) for f in frames], pyramid, len(yaw)
+
+
+def test_the_photometric_loss_recovers_a_known_focal_length_from_rotation() -> None:
+    # The head, batch-averaged as training does, and free motions learn from the photometric loss
+    # with the true depth, starting at the nominal 60 degrees: 28 % short of the truth's focal
+    # length (45 degrees). Rotation alone determines it (a wrong focal and a scaled translation
+    # warp alike); benchmarks/learned_intrinsics.py measures the whole system learning it.
+    size, hfov = 64, 45.0
+    images, disps, batch = _rotating_world(hfov, size)
+    truth = float(intrinsics_from_hfov(size, size, hfov)[0, 0])
+    torch.manual_seed(0)
+    head = IntrinsicsHead(4)
+    features = torch.zeros(batch, 4, 1, 1)  # the bottleneck does not matter here, only the head's mapping
+    egomotion = torch.zeros(batch, 2, 6, requires_grad=True)
+    config = LossConfig(num_scales=2, icp_weight=0.0, smoothness_weight=0.0, use_ssim=False)
+    optimizer = torch.optim.Adam([{"params": [egomotion], "lr": 0.01}, {"params": head.parameters(), "lr": 4.0}])
+    for step in range(300):
+        K = head(features, size, size).mean(dim=0)  # (3, 3)
+        if step == 0:
+            assert abs(float(K[0, 0]) / truth - 1) > 0.25
+        loss, _, _ = compute_losses(images, disps, egomotion, K.expand(batch, 3, 3), config)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert float(K[0, 0]) == pytest.approx(truth, rel=0.05)
+    assert float(K[1, 1]) == pytest.approx(truth, rel=0.05)

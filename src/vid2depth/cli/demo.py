@@ -40,6 +40,9 @@ def register(subparsers) -> None:
     parser.add_argument("--moving-objects", type=int, default=0, metavar="N",
                         help="moving vehicles per street scene; the report scores moving and static pixels "
                         "apart, and --ablation then compares monodepth2's robust losses (default: 0)")
+    parser.add_argument("--learn-intrinsics", action="store_true",
+                        help="learn the camera's intrinsics with the networks instead of using the world's exact "
+                        "ones (default: off, the paper's)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--ablation", action="store_true",
                       help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
@@ -75,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         finetune=args.finetune,
         workers=args.workers,
         moving_objects=args.moving_objects,
+        learn_intrinsics=args.learn_intrinsics,
     )
     run_demo(settings)
     return 0

@@ -98,6 +98,9 @@ class DemoSettings:
     for the budget), against street-only training for both budgets together and for one alone."""
     workers: int = 2
     """Processes that render scenes in parallel."""
+    learn_intrinsics: bool = False
+    """Train every model with `model.learn_intrinsics` (the world's exact intrinsics then go unused;
+    `vid2depth intrinsics --checkpoint` on a run's checkpoint prints what it learned)."""
 
     def expected_minutes(self) -> float:
         """Wall-clock minutes of the whole demo on 2 CPU cores: every model's budget plus the rest."""
@@ -191,7 +194,7 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
 def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
     return Config(
         data=DataConfig(roots=(str(experiment.train_root),), height=settings.height, width=settings.width, num_workers=1),
-        model=ModelConfig(width=settings.width_mult),
+        model=ModelConfig(width=settings.width_mult, learn_intrinsics=settings.learn_intrinsics),
         # Mean-normalised smoothness: with the release's raw disparity, short runs lower the term
         # by pushing every disparity down at once and settle on a near-constant depth.
         loss=dataclasses.replace(LossConfig(normalize_smoothness=True), **experiment.loss_changes),
