@@ -36,6 +36,8 @@ import numpy as np
 from vid2depth.data.format import format_intrinsics, read_intrinsics, read_split
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, Experiment
+from vid2depth.eval.depth import evaluate_depth_arrays
+from vid2depth.eval.pose import ate_over_snippets
 from vid2depth.fileio import atomic_write
 from vid2depth.training.checkpoint import load_checkpoint
 from vid2depth.training.trainer import train
@@ -66,7 +68,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="folder for the data, the runs and the results (default runs/learned_intrinsics)")
     parser.add_argument("--steps", type=int, default=600, help="training steps per model (default 600)")
     parser.add_argument("--runs", default="learned,true,wrong,street",
-                        help=f"comma-separated runs out of {','.join(RUNS)} (default learned,true,wrong,street)")
+                        help=f"comma-separated runs out of {','.join(RUNS)} (default learned,true,wrong,street); "
+                        "empty: only the baselines of the worlds already run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the worlds, weights and data order (default 0)")
     return parser.parse_args(argv)
 
@@ -131,10 +134,27 @@ def run_one(name: str, settings: DemoSettings, steps: int) -> dict:
     return row
 
 
+def baseline(settings: DemoSettings, kind: str, motion: str) -> dict:
+    """The demo's trivial baselines on a world's test scene: one constant depth (the training
+    frames' mean, median-scaled per image like every prediction) and the mean training motion."""
+    root = pipeline._dataset(settings, kind, motion)
+    _, gts, sequences = pipeline._test_frames(root)
+    constant = pipeline.train_set_mean_depth(root)
+    depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (pipeline.MAX_DEPTH,),
+                                  crop=None)["caps"]["80"]
+    poses = sequences[0].poses
+    ate = ate_over_snippets(poses, pipeline.mean_motion_snippets(root, len(poses), 3))
+    return {"label": f"{kind}/{motion}, constant depth and mean motion", "abs_rel": depth["abs_rel"],
+            "a1": depth["a1"], "ate": ate["ate_sfmlearner"]["mean"]}
+
+
 def table(rows: dict[str, dict]) -> str:
     lines = ["| Run | Steps | fx (truth) | fy (truth) | focal error | Abs Rel | δ<1.25 | ATE (SfMLearner) |",
              "|---|---|---|---|---|---|---|---|"]
     for row in rows.values():
+        if "fx" not in row:  # a baseline
+            lines.append(f"| {row['label']} | – | – | – | – | {row['abs_rel']:.3f} | {row['a1']:.3f} | {row['ate']:.4f} |")
+            continue
         error = max(abs(row["fx"] / row["true_fx"] - 1), abs(row["fy"] / row["true_fy"] - 1))
         lines.append(
             f"| {row['label']} | {row['steps']} | {row['fx']:.1f} ({row['true_fx']:.1f}) | "
@@ -162,6 +182,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results_path.write_text(json.dumps(rows, indent=2) + "\n")
         (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")
         print(table(rows), flush=True)
+    rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    for kind, motion in sorted({RUNS[key.rsplit("_", 1)[0]][:2] for key, row in rows.items() if "fx" in row}):
+        rows[f"baseline_{kind}"] = baseline(settings, kind, motion)
+    results_path.write_text(json.dumps(rows, indent=2) + "\n")
+    (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")
+    print(table(rows), flush=True)
     return rows
 
 
