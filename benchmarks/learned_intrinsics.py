@@ -144,11 +144,13 @@ def baseline(settings: DemoSettings, kind: str, motion: str) -> dict:
                                   crop=None)["caps"]["80"]
     poses = sequences[0].poses
     ate = ate_over_snippets(poses, pipeline.mean_motion_snippets(root, len(poses), 3))
-    return {"label": f"{kind}/{motion}, constant depth and mean motion", "abs_rel": depth["abs_rel"],
+    world = f"{kind}/{'hand-held' if motion == 'handheld' else motion}"
+    return {"label": f"{world}, constant depth and mean motion", "abs_rel": depth["abs_rel"],
             "a1": depth["a1"], "ate": ate["ate_sfmlearner"]["mean"]}
 
 
 def table(rows: dict[str, dict]) -> str:
+    """The markdown table; "focal error" is the larger of the fx and fy errors."""
     lines = ["| Run | Steps | fx (truth) | fy (truth) | focal error | Abs Rel | δ<1.25 | ATE (SfMLearner) |",
              "|---|---|---|---|---|---|---|---|"]
     for row in rows.values():
