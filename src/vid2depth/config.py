@@ -255,6 +255,14 @@ class TrainConfig:
     lr_decay_fraction: float = 0.0
     """Over this last fraction of the run (of `max_steps`, of all epochs, or of
     `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""
+    collapse_spread: float = 0.1
+    """Warn that the depth network has collapsed to a near-constant depth when the validation's
+    ``depth_spread`` (the predicted depth's std / mean per image, averaged) is below this at a
+    step >= `collapse_check_from`; 0 never warns. Collapsed runs measured 0.00-0.05, runs that
+    learn 0.3 and more (docs/handheld.md)."""
+    collapse_check_from: int = 300
+    """The first step whose validation is checked for a collapse: an untrained depth network is
+    near-constant too (depth_spread about 0.05 at initialisation)."""
 
     def __post_init__(self) -> None:
         for name in ("lr", "batch_size", "epochs", "log_every", "checkpoint_every", "max_nonfinite_steps"):
@@ -283,6 +291,10 @@ class TrainConfig:
             raise ValueError(f"train.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"train.ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if not self.collapse_spread >= 0:
+            raise ValueError(f"train.collapse_spread must be >= 0, got {self.collapse_spread}")
+        if self.collapse_check_from < 0:
+            raise ValueError(f"train.collapse_check_from must be >= 0, got {self.collapse_check_from}")
         if not 0 <= self.lr_decay_fraction <= 1:
             raise ValueError(f"train.lr_decay_fraction must be in [0, 1], got {self.lr_decay_fraction}")
         if not 0 < self.val_min_depth < self.val_max_depth:

@@ -8,6 +8,7 @@ from vid2depth.eval.metrics import (
     average_metrics,
     compute_depth_metrics,
     depth_errors,
+    depth_spread,
     garg_crop_mask,
     median_scale,
     valid_mask,
@@ -164,3 +165,24 @@ class TestRegions:
     def test_bad_region_shape(self):
         with pytest.raises(ValueError, match="region 'moving'"):
             compute_depth_metrics(self.GT, self.PRED, crop=None, regions={"moving": np.ones((2, 2), bool)})
+
+
+class TestDepthSpread:
+    def test_hand_computed(self):
+        # 1, 3: mean 2, population std 1 -> 0.5; the mask keeps 2, 2, 8: mean 4, std sqrt(8) -> 0.7071
+        assert depth_spread(np.array([[1.0, 3.0]])) == pytest.approx(0.5)
+        depth = np.array([[2.0, 2.0], [8.0, 100.0]])
+        assert depth_spread(depth, np.array([[True, True], [True, False]])) == pytest.approx(math.sqrt(8) / 4)
+
+    def test_constant_is_zero_and_scale_does_not_matter(self):
+        assert depth_spread(np.full((4, 5), 7.0)) == 0.0
+        depth = np.random.default_rng(0).uniform(1, 50, (6, 8))
+        assert depth_spread(3.5 * depth) == pytest.approx(depth_spread(depth))
+
+    def test_bad_inputs(self):
+        with pytest.raises(ValueError, match=r"\(H, W\)"):
+            depth_spread(np.ones(3))
+        with pytest.raises(ValueError, match="at least one pixel"):
+            depth_spread(np.ones((2, 2)), np.zeros((2, 2), bool))
+        with pytest.raises(ValueError, match="positive mean"):
+            depth_spread(np.zeros((2, 2)))

@@ -105,6 +105,18 @@ def test_diverged_exit_code(corridor_root: Path, tmp_path: Path, capsys, monkeyp
     assert "5 steps in a row had a non-finite loss" in capsys.readouterr().err
 
 
+def test_final_message_reports_a_collapse(corridor_root: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    from test_trainer import flat_depth_models
+
+    monkeypatch.setattr(trainer_module, "build_models", flat_depth_models)
+    argv = ["train", "--data", str(corridor_root), "--out", str(tmp_path / "run"), *TINY,
+            "--set", "train.collapse_check_from=0"]
+    assert main(argv) == 0
+    last_lines = capsys.readouterr().out.splitlines()[-2:]
+    assert last_lines[0].startswith("vid2depth train: finished at step 4")
+    assert last_lines[1].startswith("vid2depth train: warning: the depth network has collapsed")
+
+
 @pytest.mark.parametrize("device", ["auto", "cuda:0"])
 def test_deterministic_on_cuda_is_refused(
     corridor_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, device: str

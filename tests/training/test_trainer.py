@@ -16,7 +16,7 @@ import torch
 import yaml
 
 import vid2depth.training.trainer as trainer_module
-from vid2depth.config import Config, load_config
+from vid2depth.config import Config, TrainConfig, load_config
 from vid2depth.data.dataset import ExampleDataset
 from vid2depth.data.format import FormatError
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
@@ -31,6 +31,14 @@ HERE = Path(__file__).resolve().parent
 
 def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def flat_depth_models(model_config) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """`build_models` with a depth network forced to one disparity everywhere (a collapse)."""
+    depth_net, pose_net = build_models(model_config)
+    forward = depth_net.forward
+    depth_net.forward = lambda image: [0.0 * disp + 0.5 for disp in forward(image)]
+    return depth_net, pose_net
 
 
 class TestRun:
@@ -92,6 +100,45 @@ class TestRun:
         values = [m["val"][select_by] for m in read_jsonl(tmp_path / "run" / "metrics.jsonl")]
         assert result.best_metric == select_by and result.best_value == pytest.approx(min(values))
         assert load_checkpoint(result.best_checkpoint)["best_value"] == pytest.approx(min(values))
+
+    def test_collapse_is_warned_recorded_and_reported(
+        self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+    ) -> None:
+        """A depth network forced to one depth everywhere: one warning line naming the causes,
+        TensorBoard's text and scalar, metrics.jsonl and the result all say so."""
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        monkeypatch.setattr(trainer_module, "build_models", flat_depth_models)
+        result = train(tiny_config(corridor_root, "train.epochs=2", "train.collapse_check_from=4"), tmp_path / "run")
+        out = capsys.readouterr().out
+        warnings = [line for line in out.splitlines() if "collapsed" in line]
+        # Two validations, both flat: the warning is written once, when the depth collapses.
+        assert len(warnings) == 1, out
+        for cause in ("parallax", "rotation", "moving ahead"):
+            assert cause in warnings[0]
+        metrics = read_jsonl(tmp_path / "run" / "metrics.jsonl")
+        assert [m["collapse"] for m in metrics] == [True, True]
+        assert [m["val"]["depth_spread"] for m in metrics] == [0.0, 0.0]
+        assert result.collapse_warning is not None and "at step 8" in result.collapse_warning
+        events = EventAccumulator(str(tmp_path / "run" / "tensorboard"), size_guidance={"tensors": 0})
+        events.Reload()
+        assert "val/depth_spread" in events.Tags()["scalars"]
+        assert "warnings/collapse/text_summary" in events.Tags()["tensors"]
+
+    def test_collapse_warning_rule(self) -> None:
+        config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
+        assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)
+        assert trainer_module.collapse_warning(0.1, config, 300) is None  # at the threshold: not below it
+        # An untrained network is flat too: validations before collapse_check_from are not checked.
+        assert trainer_module.collapse_warning(0.0, config, 299) is None
+        assert trainer_module.collapse_warning(0.0, TrainConfig(collapse_spread=0.0), 10_000) is None
+
+    def test_no_collapse_warning_before_the_first_checked_step(self, corridor_root: Path, tmp_path: Path) -> None:
+        # Two steps leave the networks near their initialisation, whose depth is near-constant.
+        result = train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run")
+        assert 0 < result.val_metrics["depth_spread"] < TrainConfig().collapse_spread
+        assert result.collapse_warning is None
+        assert read_jsonl(tmp_path / "run" / "metrics.jsonl")[-1]["collapse"] is False
 
     def test_ema_weights_are_validated_and_saved_and_raw_ones_resume(self, corridor_root: Path, tmp_path: Path) -> None:
         decay = 0.5

@@ -261,4 +261,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         best = f"; best {result.best_metric} {result.best_value:.4g} in {result.best_checkpoint}" if result.best_checkpoint else ""
         print(f"vid2depth train: {result.stop_reason} at step {result.step}; last checkpoint {result.last_checkpoint}{best}")
+    if result.collapse_warning is not None:
+        print(f"vid2depth train: {result.collapse_warning}")
     return 0

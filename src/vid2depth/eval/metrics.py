@@ -117,6 +117,28 @@ def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     }
 
 
+def depth_spread(depth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Spread of one depth map: its standard deviation over its mean (coefficient of variation).
+
+    Scale-free, so a monocular prediction and its ground truth compare directly; a collapsed
+    depth network (one depth everywhere) has a spread near 0.
+
+    Args:
+        depth: `(H, W)` positive depths.
+        mask: optional `(H, W)` bool, the pixels that count (all when None).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
+    values = depth if mask is None else depth[np.asarray(mask, dtype=bool)]
+    if values.size == 0:
+        raise ValueError("depth spread needs at least one pixel")
+    mean = float(values.mean())
+    if not mean > 0:
+        raise ValueError(f"depth spread needs a positive mean depth, got {mean}")
+    return float(values.std()) / mean
+
+
 def compute_depth_metrics(
     gt: np.ndarray,
     pred: np.ndarray,

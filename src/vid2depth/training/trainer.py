@@ -54,7 +54,7 @@ from tqdm.auto import tqdm
 
 from vid2depth.config import Config, LossConfig, TrainConfig, config_to_yaml
 from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
-from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
+from vid2depth.eval.metrics import average_metrics, compute_depth_metrics, depth_spread
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.fileio import atomic_write
@@ -85,6 +85,8 @@ RESUME_MAY_CHANGE = frozenset(
         "train.checkpoint_every",
         "train.keep_step_checkpoints",
         "train.max_nonfinite_steps",
+        "train.collapse_spread",
+        "train.collapse_check_from",
     }
 )
 """Fields a resumed run may change: where the data lies, how long to run, how much to log, and
@@ -122,6 +124,8 @@ class TrainResult:
     best_value: float | None
     val_metrics: dict[str, float] = field(default_factory=dict)
     """The latest validation (empty if none ran in this call)."""
+    collapse_warning: str | None = None
+    """`collapse_warning`'s line when the latest validation found the depth collapsed, else None."""
 
 
 @dataclass
@@ -253,8 +257,10 @@ def validate(
 
     Returns:
         ``loss``, ``loss/<term>``, ``photometric`` (``loss`` without the weighted smoothness
-        term) and, with ground truth, the metrics of `vid2depth.eval.metrics.average_metrics`
-        (``abs_rel``, ``rmse``, ...).
+        term), ``depth_spread`` (the predicted depth's std / mean over each image, averaged over
+        every frame of every example: near 0 when the depth network has collapsed) and, with
+        ground truth, the metrics of `vid2depth.eval.metrics.average_metrics` (``abs_rel``,
+        ``rmse``, ...).
     """
     was_training = depth_net.training
     depth_net.eval()
@@ -265,6 +271,7 @@ def validate(
     sums: dict[str, float] = {}
     count = 0
     per_image: list[dict[str, float] | None] = []
+    spreads: list[float] = []
     try:
         for batch in loader:
             raise_batch_errors(batch)
@@ -277,10 +284,11 @@ def validate(
             values = {"loss": loss, "photometric": photometric, **{f"loss/{k}": v for k, v in terms.items()}}
             for name, value in values.items():
                 sums[name] = sums.get(name, 0.0) + float(value) * size
-            if "depth" in batch:
-                gt = batch["depth"].numpy()  # (B, N, 1, H, W)
-                for frame, frame_disps in enumerate(disps):
-                    pred = disp_to_depth(frame_disps[0]).cpu().numpy()  # (B, 1, H, W)
+            gt = batch["depth"].numpy() if "depth" in batch else None  # (B, N, 1, H, W)
+            for frame, frame_disps in enumerate(disps):
+                pred = disp_to_depth(frame_disps[0]).cpu().numpy()  # (B, 1, H, W)
+                spreads.extend(depth_spread(image[0]) for image in pred)
+                if gt is not None:
                     for b in range(size):
                         per_image.append(
                             compute_depth_metrics(
@@ -296,6 +304,7 @@ def validate(
         depth_net.train(was_training)
         pose_net.train(was_training)
     metrics = {name: value / count for name, value in sums.items()}
+    metrics["depth_spread"] = float(np.mean(spreads))
     if per_image:
         metrics.update(average_metrics(per_image))
     return metrics
@@ -501,6 +510,21 @@ def _sigterm_flag() -> Iterator[threading.Event]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def collapse_warning(spread: float, config: TrainConfig, step: int) -> str | None:
+    """The warning line when the validation at `step` found the depth collapsed (its
+    `depth_spread` below `config.collapse_spread`, from step `config.collapse_check_from` on), else None."""
+    threshold = config.collapse_spread
+    if step < config.collapse_check_from or not spread < threshold:
+        return None
+    return (
+        f"warning: the depth network has collapsed to a near-constant depth at step {step} (validation "
+        f"depth_spread, std/mean per image, {spread:.3f} < train.collapse_spread {threshold:g}); likely causes: "
+        f"too little parallax between frames (a larger frame stride: prepare video --every), "
+        f"rotation-dominated camera motion (hand-held shake), or objects moving ahead with the camera "
+        f"(--set loss.automask=true); see docs/handheld.md"
+    )
+
+
 def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
     disp = outcome.disp[0]  # (1, H, W), first example, first frame
     writer.add_image("depth/disp_frame0", (disp - disp.min()) / (disp.max() - disp.min() + 1e-12), step)
@@ -603,6 +627,8 @@ class _Run:
                     ema.module.load_state_dict(state[name])
                     ema.n_averaged.fill_(1)  # continue averaging rather than restart from a copy
         self.best_metric = selection_metric(train_cfg.select_by, self.val_set.has_depth, config.data.val_split)
+        self.collapse: str | None = None
+        """The collapse warning of the latest validation, None when it found none."""
         self.writer = None
         if info.is_main:
             self._open_outputs(resumed=state is not None)
@@ -671,10 +697,16 @@ class _Run:
         if improved:
             self.progress.best_value = value
         step = self.progress.step
+        collapse = collapse_warning(metrics["depth_spread"], self.config.train, step)
+        if collapse is not None and self.collapse is None:
+            # Once when the depth collapses (again), not at every validation while it stays flat.
+            tqdm.write(collapse)
+            self.writer.add_text("warnings/collapse", collapse, step)
+        self.collapse = collapse
         _append_jsonl(
             self.paths.metrics,
             {"step": step, "epoch": step / self.steps_per_epoch, "val": metrics, "best_metric": self.best_metric,
-             "is_best": improved, "precision": self.precision,
+             "is_best": improved, "precision": self.precision, "collapse": collapse is not None,
              **({"val_folders": per_folder} if per_folder else {})},
         )
         for name, metric in metrics.items():
@@ -901,4 +933,5 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
         best_metric=run.best_metric,
         best_value=progress.best_value,
         val_metrics=val_metrics,
+        collapse_warning=run.collapse,
     )
