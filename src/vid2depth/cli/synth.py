@@ -29,13 +29,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--height", type=int, default=128, help="frame height (default: 128)")
     parser.add_argument("--width", type=int, default=416, help="frame width (default: 416)")
     parser.add_argument("--hfov", type=float, default=None,
-                        help="horizontal field of view in degrees (default: 81 for drive, 50.9 for handheld)")
+                        help="horizontal field of view in degrees (default: 81 for drive, 50.9 for handheld and bike)")
     parser.add_argument("--exposure-jitter", type=float, default=0.0,
                         help="std of the per-frame log exposure gain (default: 0, off)")
     parser.add_argument("--moving-objects", type=int, default=0, metavar="N",
                         help="moving vehicles per scene, street only: lead cars in the camera's lane at its "
                         "speed, oncoming and crossing cars, with masks in sequences/<scene>/moving/ "
                         "(default: 0, a static world)")
+    parser.add_argument("--every", type=int, default=1, metavar="N",
+                        help="keep every Nth frame of the motion, the frame stride of prepare video --every "
+                        "(default: 1, every frame)")
     parser.add_argument("--video", action="store_true", help="also write sequences/<scene>/video.mp4")
     parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg",
                         help="image format of the training examples (default: jpg)")
@@ -52,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out")
     settings = SynthSettings(kind=args.kind, motion=args.motion, height=args.height, width=args.width,
                              hfov_deg=args.hfov, exposure_jitter=args.exposure_jitter,
-                             moving_objects=args.moving_objects)
+                             moving_objects=args.moving_objects, every=args.every)
     warn_frame_size(args.height, args.width)
     manifest = generate_dataset(
         args.out, settings, num_scenes=args.scenes, frames_per_scene=args.frames, seed=args.seed,

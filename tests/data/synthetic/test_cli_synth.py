@@ -34,7 +34,7 @@ def test_synth_moving_objects(tmp_path):
 def test_synth_errors_are_one_line(tmp_path, capsys):
     for extra, message in ((["--frames", "0"], "frames per scene"), (["--hfov", "-5"], "field of view"),
                            (["--frames", "2"], "frames per scene"), (["--width", "0"], "size"),
-                           (["--moving-objects", "-1"], "moving objects"),
+                           (["--moving-objects", "-1"], "moving objects"), (["--every", "0"], "frame stride"),
                            (["--kind", "park", "--moving-objects", "2"], "street")):
         code = main(["synth", "--out", str(tmp_path / "x"), "--scenes", "1", "--height", "16", "--width", "32",
                      *extra])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 
@@ -114,6 +115,21 @@ class TestDeterminism:
             np.testing.assert_array_equal(a.frames, b.frames)
             np.testing.assert_array_equal(a.depths, b.depths)
         assert read_split(tmp_path / "serial", "train") == read_split(tmp_path / "parallel", "train")
+
+    def test_every_keeps_every_nth_frame_of_the_motion(self):
+        settings = SynthSettings(kind="park", motion="bike", height=12, width=32)
+        strided = render_sequence(dataclasses.replace(settings, every=3), 8, seed=3)
+        single = render_sequence(settings, 8, seed=3)
+        assert strided.fps == 10.0 and single.fps == 30.0
+        step = lambda poses: np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).mean()
+        assert step(strided.poses) == pytest.approx(3 * step(single.poses), rel=0.25)
+        assert step(single.poses) == pytest.approx(0.3, rel=0.25)
+
+    def test_every_is_in_the_manifest_only_when_it_strides(self, tmp_path, tiny_dataset):
+        assert "every" not in tiny_dataset[1]["synthetic"]
+        manifest = generate_dataset(tmp_path / "strided", dataclasses.replace(TINY, every=2), num_scenes=1,
+                                    frames_per_scene=3, num_test_scenes=0, progress=False)
+        assert manifest["synthetic"]["every"] == 2
 
     def test_exposure_jitter_changes_brightness_not_geometry(self):
         plain = render_sequence(TINY, 4, seed=2)
@@ -241,6 +257,7 @@ class TestBadArguments:
         ({"exposure_jitter": -1.0}, "exposure"),
         ({"moving_objects": -1}, "moving objects"),
         ({"kind": "park", "moving_objects": 1}, "street"),
+        ({"every": 0}, "frame stride"),
     ])
     def test_settings(self, kwargs, match):
         with pytest.raises(ValueError, match=match):

@@ -40,7 +40,18 @@ def test_rotation_order_and_axes():
     assert rotation_ry_rx_rz(np.zeros(1), np.array([0.1]), np.zeros(1))[0][1, 2] < 0
 
 
-@pytest.mark.parametrize("motion,step,height", [("drive", 1.0, 1.65), ("handheld", 0.7, 1.4)])
+def _rotation_deg(relative: np.ndarray) -> np.ndarray:
+    """Rotation angle of each relative pose (..., 4, 4), degrees."""
+    cos = (np.trace(relative[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def _relative(poses: np.ndarray, frames: int = 1) -> np.ndarray:
+    """T_k_{k+frames} of every k, (N - frames, 4, 4)."""
+    return np.linalg.inv(poses[:-frames]) @ poses[frames:]
+
+
+@pytest.mark.parametrize("motion,step,height", [("drive", 1.0, 1.65), ("handheld", 0.7, 1.4), ("bike", 0.3, 1.3)])
 def test_speed_height_and_valid_rotations(motion, step, height):
     poses = _poses(motion)
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
@@ -51,25 +62,39 @@ def test_speed_height_and_valid_rotations(motion, step, height):
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("motion", ["drive", "handheld"])
+@pytest.mark.parametrize("motion", ["drive", "handheld", "bike"])
 def test_ego_motion_points_forward(motion):
     # docs/conventions.md: T_k_{k+1} = inverse(P_k) @ P_{k+1} has tz > 0 for a forward motion.
     poses = _poses(motion)
-    relative = np.linalg.inv(poses[:-1]) @ poses[1:]
-    assert np.all(relative[:, 2, 3] > 0.2)
+    relative = _relative(poses)
+    assert np.all(relative[:, 2, 3] > 0.2 * MOTIONS[motion].step)
     assert np.all(np.abs(relative[:, 2, 3]) > 3 * np.abs(relative[:, 0, 3]))
 
 
 def test_handheld_shakes_more_than_drive():
-    def rotation_step(poses):
-        relative = np.linalg.inv(poses[:-1]) @ poses[1:]
-        return np.degrees(np.arccos(np.clip((np.trace(relative[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert _rotation_deg(_relative(_poses("handheld"))).mean() > 3 * _rotation_deg(_relative(_poses("drive"))).mean()
 
-    assert rotation_step(_poses("handheld")).mean() > 3 * rotation_step(_poses("drive")).mean()
+
+def test_bike_moves_like_the_hand_held_ride():
+    """The ride of the bike issue: about 0.3 m and 0.9 degrees per frame at 30 fps, 2.2 degrees
+    over three frames; so at 416 pixels across (50.9 degrees) rotation moves the image about
+    6.7 pixels a frame, twice the forward step's parallax (3 pixels on a point 10 m ahead, halfway
+    to the image's edge)."""
+    poses = np.concatenate([_poses("bike", n=300, seed=seed) for seed in range(4)])
+    one = _rotation_deg(_relative(poses))
+    three = _rotation_deg(_relative(poses, 3))
+    assert one.mean() == pytest.approx(0.9, abs=0.1)
+    assert three.mean() == pytest.approx(2.2, abs=0.3)
+    profile = MOTIONS["bike"]
+    assert profile.fps == 30.0 and profile.hfov_deg == 50.9
+    focal = 208 / np.tan(np.deg2rad(profile.hfov_deg) / 2)
+    rotation_px = focal * np.deg2rad(one.mean())
+    parallax_px = 104 * profile.step / 10.0  # x t / Z, x = 104 px from the centre
+    assert rotation_px == pytest.approx(6.7, abs=0.8) and 1.5 < rotation_px / parallax_px < 3
 
 
 def test_fields_of_view_match_the_datasets():
-    assert MOTIONS["drive"].hfov_deg == 81.0 and MOTIONS["handheld"].hfov_deg == 50.9
+    assert MOTIONS["drive"].hfov_deg == 81.0 and MOTIONS["handheld"].hfov_deg == 50.9 == MOTIONS["bike"].hfov_deg
 
 
 def test_smooth_noise_is_unit_and_deterministic():

@@ -2,7 +2,7 @@
 
 It renders video with exact per-frame depth and camera poses, written in the training format
 plus ground truth (layout: `vid2depth.data.synthetic.dataset`). Two scene kinds ("street",
-"park") and two motions ("drive", "handheld") allow cross-domain experiments.
+"park") and three motions ("drive", "handheld", "bike") allow cross-domain experiments.
 
     from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
     generate_dataset("data/synth", SynthSettings(kind="street", motion="drive"), num_scenes=8)

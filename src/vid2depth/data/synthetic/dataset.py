@@ -75,17 +75,21 @@ class SynthSettings:
     kind: str = "street"
     """Scene kind: "street" (a driving dataset) or "park" (a path through a park)."""
     motion: str = "drive"
-    """Camera motion: "drive" (car, ~1 m/frame, 81 deg FOV) or "handheld" (bike, shaky, 50.9 deg)."""
+    """Camera motion: "drive" (car, ~1 m/frame, 81 deg FOV), "handheld" (bike, shaky, 50.9 deg, 5 fps)
+    or "bike" (the same ride at 30 fps: ~0.3 m and ~0.9 deg per frame)."""
     height: int = 128
     """Frame height, pixels."""
     width: int = 416
     """Frame width, pixels."""
     hfov_deg: float | None = None
-    """Horizontal field of view, degrees; None takes the motion's (81 for drive, 50.9 handheld)."""
+    """Horizontal field of view, degrees; None takes the motion's (81 for drive, 50.9 handheld and bike)."""
     exposure_jitter: float = 0.0
     """Standard deviation of the log exposure gain, varying smoothly from frame to frame; 0 is off."""
     moving_objects: int = 0
     """Moving vehicles per scene (street only; see `scene.make_traffic`); 0 is a static world."""
+    every: int = 1
+    """Keep every this many frames of the motion (as `prepare video --every` does to a video): the
+    frame stride, which multiplies the motion between frames; 1 keeps every frame."""
 
     def __post_init__(self) -> None:
         if self.kind not in SCENE_KINDS:
@@ -100,6 +104,8 @@ class SynthSettings:
             raise ValueError(f"exposure jitter must be >= 0, got {self.exposure_jitter}")
         if not isinstance(self.moving_objects, (int, np.integer)) or self.moving_objects < 0:
             raise ValueError(f"moving objects must be a non-negative integer, got {self.moving_objects!r}")
+        if not isinstance(self.every, (int, np.integer)) or self.every < 1:
+            raise ValueError(f"every must be a positive integer (a frame stride), got {self.every!r}")
         if self.moving_objects and self.kind != "street":
             raise ValueError(f"moving objects are vehicles on a street; scene kind {self.kind!r} has no road")
 
@@ -146,10 +152,12 @@ def render_sequence(
         np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, j))) for j in range(4)
     )
     motion = motion_profile(settings.motion)
-    distances = travel_distances(motion, num_frames, motion_rng)
+    # The motion at its own frame rate, then every `every`-th frame of it.
+    distances = travel_distances(motion, (num_frames - 1) * settings.every + 1, motion_rng)
     scene = make_scene(settings.kind, scene_rng, float(distances[-1]))
     lane = TRAVEL_LATERAL[settings.kind][settings.motion]
-    poses = camera_poses(scene.route, motion, distances, lane, motion_rng)
+    poses = camera_poses(scene.route, motion, distances, lane, motion_rng)[:: settings.every]
+    distances = distances[:: settings.every]
     traffic = None
     if settings.moving_objects:
         scene, traffic = make_traffic(traffic_rng, scene, distances, lane, settings.moving_objects)
@@ -167,7 +175,7 @@ def render_sequence(
             progress.update(1)
     relative = np.linalg.inv(poses[0]) @ poses
     relative[0] = np.eye(4)  # exactly, rather than up to rounding
-    return Sequence(frames, depths, relative, K, motion.fps, None if traffic is None else moving)
+    return Sequence(frames, depths, relative, K, motion.fps / settings.every, None if traffic is None else moving)
 
 
 def write_video(frames: np.ndarray, path: Path, fps: float) -> None:
@@ -310,8 +318,11 @@ def generate_dataset(
         raise ValueError(f"videos need an even frame size, got {settings.height}x{settings.width}")
     out = Path(out)
     settings_record = asdict(settings)
+    # Left out at their defaults, so that a dataset's manifest is what it was before they existed.
     if not settings.moving_objects:
-        del settings_record["moving_objects"]  # so a static world's manifest is what it always was
+        del settings_record["moving_objects"]
+    if settings.every == 1:
+        del settings_record["every"]
     config = {
         "format_version": FORMAT_VERSION,
         **settings_record,

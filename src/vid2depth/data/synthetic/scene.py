@@ -56,8 +56,8 @@ PARK_PATH_HALF_WIDTH = 1.4
 # Where each motion travels, as a lateral offset from the route's centre line, per scene kind:
 # a car keeps to the right lane, a bike to the right edge of the road.
 TRAVEL_LATERAL: dict[str, dict[str, float]] = {
-    "street": {"drive": 1.75, "handheld": 2.4},
-    "park": {"drive": 0.0, "handheld": 0.0},
+    "street": {"drive": 1.75, "handheld": 2.4, "bike": 2.4},
+    "park": {"drive": 0.0, "handheld": 0.0, "bike": 0.0},
 }
 
 

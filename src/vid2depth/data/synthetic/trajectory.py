@@ -1,4 +1,5 @@
-"""Camera motion along a scene's route: "drive" (a car) and "handheld" (a phone on a bike).
+"""Camera motion along a scene's route: "drive" (a car), "handheld" (a phone on a bike, sampled
+every 6th frame) and "bike" (the same at the full 30 fps, with the shake of a real hand-held ride).
 
 Poses are camera-to-world `T_world_cam` in the scene's world frame (x right, y down, z forward;
 see `scene.py`), with the camera axes of docs/conventions.md. The camera rotation is
@@ -15,7 +16,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from vid2depth.data.synthetic.scene import Route
 
-MOTION_KINDS: tuple[str, ...] = ("drive", "handheld")
+MOTION_KINDS: tuple[str, ...] = ("drive", "handheld", "bike")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,12 @@ MOTIONS: dict[str, MotionProfile] = {
     # 6th frame; slower than a car and unstabilised.
     "handheld": MotionProfile(step=0.7, step_variation=0.25, fps=5.0, height=1.4, hfov_deg=50.9, pitch_deg=-3.0,
                               shake_deg=(2.0, 1.5, 2.5), jitter_deg=0.5, sway=(0.15, 0.04), shake_frames=4.0),
+    # A hand-held phone video of a bicycle ride at its full 30 fps (docs/handheld.md): about 0.3 m
+    # and 0.9 degrees of rotation per frame, 2.3 degrees over three frames (a shake correlated over
+    # a few frames), 50.9 degree field of view. Rotation then moves the image about twice as far
+    # as the forward motion's parallax does.
+    "bike": MotionProfile(step=0.3, step_variation=0.1, fps=30.0, height=1.3, hfov_deg=50.9, pitch_deg=-3.0,
+                          shake_deg=(2.2, 1.8, 2.2), jitter_deg=0.15, sway=(0.05, 0.02), shake_frames=3.0),
 }
 
 
