@@ -520,6 +520,7 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         "train.log_every=50",
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
+        "train.collapse_check_from=150",  # the run's one validation, at its end
     )
     torch.manual_seed(config.train.seed)
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
@@ -535,6 +536,8 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     result = train(config, tmp_path / "run")
     trained = result.val_metrics["abs_rel"]
     assert trained < 0.8 * untrained and trained < 0.9 * constant, (untrained, constant, trained)
+    # A run that learns is not taken for a collapse.
+    assert result.collapse_warning is None, result.val_metrics["depth_spread"]
 
 
 @pytest.mark.cuda

@@ -1,0 +1,200 @@
+"""Learning from a hand-held ride: the diagnosis and the cross-domain figures of docs/handheld.md.
+
+    python scripts/handheld.py --out handheld_out --steps 300 --runs bike-every1,bike-every3
+        [--set loss.automask=true --tag automask] [--every 50] [--figure docs/images/handheld.png]
+
+Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
+1, 3 and 6) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
+width multiplier 0.25, lr 1e-3, mean-normalised smoothness: `vid2depth.demo.pipeline._config`) on
+each chosen run for exactly `--steps` steps, keeping a checkpoint every `--every` steps, and
+evaluates every checkpoint:
+
+- on the run's own held-out test scene: the pose network's rotation error (degrees per frame:
+  the angle of R_pred^T R_true), the angle between predicted and true translation, the predicted
+  rotation's size, depth Abs Rel (median-scaled, 80 m cap), and the spread (std / mean per image)
+  of predicted and true depth on the same pixels;
+- on the street/drive world's held-out test scene (the cross-domain target): Abs Rel and spread.
+
+Finished runs are reused (a run folder that already has the steps is only evaluated). Writes
+OUT/handheld_<steps>.json, prints a Markdown table of the last checkpoints, and with `--figure`
+draws the curves of every run in OUT/handheld_<steps>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from vid2depth.data.synthetic import SynthSettings, generate_dataset  # noqa: E402
+from vid2depth.demo import pipeline  # noqa: E402
+from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
+from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
+from vid2depth.eval.metrics import depth_spread, valid_mask  # noqa: E402
+from vid2depth.eval.pose import invert_rigid, snippet_starts  # noqa: E402
+from vid2depth.training.checkpoint import load_models  # noqa: E402
+from vid2depth.training.trainer import train  # noqa: E402
+
+RUNS: dict[str, tuple[str, int]] = {
+    "bike-every1": ("bike", 1),
+    "bike-every3": ("bike", 3),
+    "bike-every6": ("bike", 6),
+    "street-drive": ("drive", 1),
+}
+"""The runs: name -> (motion, frame stride) of their street-world training data."""
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("handheld_out"))
+    parser.add_argument("--steps", type=int, default=300, help="training steps of each run (default 300)")
+    parser.add_argument("--every", type=int, default=50, help="steps between evaluated checkpoints (default 50)")
+    parser.add_argument("--runs", default="bike-every1,bike-every3", help=f"comma-separated, of {', '.join(RUNS)}")
+    parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                        help="override a field of the demo's config in these runs (repeatable; name them with --tag)")
+    parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set")
+    parser.add_argument("--figure", type=Path, default=None, help="draw the curves of every run in the results")
+    args = parser.parse_args(argv)
+    args.runs = [name for name in args.runs.split(",") if name]
+    unknown = [name for name in args.runs if name not in RUNS]
+    if unknown:
+        parser.error(f"--runs: unknown {', '.join(unknown)}; choose from {', '.join(RUNS)}")
+    if args.set and not args.tag:
+        parser.error("--set needs a --tag naming the changed runs")
+    return args
+
+
+def _data(settings: pipeline.DemoSettings, motion: str, every: int) -> Path:
+    """The street world seen with `motion` at frame stride `every`; drive at stride 1 is the demo's data."""
+    if (motion, every) == ("drive", 1):
+        return pipeline._dataset(settings, "street", "drive")
+    root = settings.out / "data" / f"street_{motion}_every{every}_{settings.height}x{settings.width}"
+    generate_dataset(root, SynthSettings(kind="street", motion=motion, height=settings.height, width=settings.width,
+                                         every=every),
+                     num_scenes=settings.train_scenes, frames_per_scene=settings.frames_per_scene, seed=settings.seed,
+                     num_val_scenes=1, num_test_scenes=1, workers=settings.workers, progress=False)
+    return root
+
+
+def _rotation_deg(R: np.ndarray) -> np.ndarray:
+    """Angle of each rotation (..., 3, 3), degrees."""
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def _depth_scores(depth_net, frames: np.ndarray, gts: np.ndarray, height: int, width: int) -> dict:
+    preds = predict_depth(depth_net, frames, height, width, progress=False)
+    depth = evaluate_depth_arrays(list(gts), list(preds), (pipeline.MAX_DEPTH,), crop=None)["caps"][f"{pipeline.MAX_DEPTH:g}"]
+    masks = [valid_mask(gt, max_depth=pipeline.MAX_DEPTH, crop=None) for gt in gts]
+    return {"abs_rel": depth["abs_rel"], "a1": depth["a1"],
+            "spread": float(np.mean([depth_spread(p, m) for p, m in zip(preds, masks)])),
+            "gt_spread": float(np.mean([depth_spread(g, m) for g, m in zip(gts, masks)]))}
+
+
+def evaluate_checkpoint(path: Path, own_root: Path, street_root: Path) -> dict:
+    depth_net, pose_net, config = load_models(path, "cpu")
+    height, width = config.data.height, config.data.width
+    frames, gts, sequences = pipeline._test_frames(own_root)
+    sequence = sequences[0]
+    starts = list(snippet_starts(len(sequence.frames), config.model.num_frames))
+    motions = predict_snippet_motions(pose_net, sequence.frames, starts, config.model.num_frames, height, width)
+    poses = sequence.poses
+    truth = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(config.model.num_frames - 1)]
+                      for s in starts])  # (S, L-1, 4, 4), T_k_{k+1} like the predictions
+    t_pred, t_true = motions[..., :3, 3], truth[..., :3, 3]
+    cos = (t_pred * t_true).sum(-1) / np.maximum(np.linalg.norm(t_pred, axis=-1) * np.linalg.norm(t_true, axis=-1), 1e-12)
+    own = _depth_scores(depth_net, frames, gts, height, width)
+    street_frames, street_gts, _ = pipeline._test_frames(street_root)
+    return {
+        "rotation_error_deg": float(_rotation_deg(np.swapaxes(motions[..., :3, :3], -1, -2) @ truth[..., :3, :3]).mean()),
+        "rotation_pred_deg": float(_rotation_deg(motions[..., :3, :3]).mean()),
+        "rotation_true_deg": float(_rotation_deg(truth[..., :3, :3]).mean()),
+        "translation_angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()),
+        "own": own,
+        "street": _depth_scores(depth_net, street_frames, street_gts, height, width),
+    }
+
+
+def run(settings: pipeline.DemoSettings, name: str, steps: int, every: int, overrides: list[str], tag: str) -> dict:
+    motion, stride = RUNS[name]
+    root = _data(settings, motion, stride)
+    street_root = pipeline._dataset(settings, "street", "drive")
+    config = pipeline._config(settings, pipeline.Experiment(root, name)).with_overrides(
+        ["train.time_budget_s=null", f"train.max_steps={steps}", f"train.checkpoint_every={every}",
+         "train.keep_step_checkpoints=true", "train.image_log_every=0", *overrides])
+    run_dir = settings.out / "runs" / f"{name}{'-' + tag if tag else ''}_{steps}"
+    started = time.monotonic()
+    outcome = train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+    train_s = time.monotonic() - started
+    print(f"{run_dir.name}: {outcome.step} steps in {train_s:.0f} s (load average {os.getloadavg()[0]:.1f})", flush=True)
+    validations = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    checkpoints = sorted((run_dir / "checkpoints").glob("step_*.pt"))
+    rows = [{"step": int(path.stem.split("_")[1]), **evaluate_checkpoint(path, root, street_root)} for path in checkpoints]
+    chosen = pipeline.chosen_checkpoint(run_dir)
+    return {"motion": motion, "every": stride, "overrides": overrides, "steps": outcome.step, "train_s": train_s,
+            "collapse_warning": outcome.collapse_warning,
+            "val_depth_spread": [(v["step"], v["val"]["depth_spread"]) for v in validations],
+            "checkpoints": rows, "chosen": {"checkpoint": chosen.name, **evaluate_checkpoint(chosen, root, street_root)}}
+
+
+def table(results: dict) -> str:
+    lines = ["| Run | Steps | Rotation error °/frame (true size) | Translation angle ° | Abs Rel own | "
+             "spread own (truth) | Abs Rel street | spread street (truth) | warned |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, result in results.items():
+        c = result["chosen"]
+        lines.append(
+            f"| {name} | {result['steps']} | {c['rotation_error_deg']:.2f} ({c['rotation_true_deg']:.2f}) | "
+            f"{c['translation_angle_deg']:.1f} | {c['own']['abs_rel']:.3f} | {c['own']['spread']:.2f} "
+            f"({c['own']['gt_spread']:.2f}) | {c['street']['abs_rel']:.3f} | {c['street']['spread']:.2f} "
+            f"({c['street']['gt_spread']:.2f}) | {'yes' if result['collapse_warning'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict, path: Path) -> None:
+    panels = [("rotation_error_deg", "rotation error (°/frame)"), ("translation_angle_deg", "translation angle error (°)"),
+              (("own", "spread"), "predicted depth std/mean, own test"), (("own", "abs_rel"), "Abs Rel, own test"),
+              (("street", "abs_rel"), "Abs Rel, street/drive test")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4))
+    for (key, title), axis in zip(panels, axes):
+        for name, result in results.items():
+            rows = result["checkpoints"]
+            value = (lambda r: r[key]) if isinstance(key, str) else (lambda r: r[key[0]][key[1]])
+            line, = axis.plot([r["step"] for r in rows], [value(r) for r in rows], "o-", markersize=3, label=name)
+            if key == ("own", "spread"):
+                axis.axhline(rows[-1]["own"]["gt_spread"], color=line.get_color(), linestyle=":", linewidth=1)
+        axis.set(xlabel="step", title=title)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1).resolved()
+    results_path = args.out / f"handheld_{args.steps}.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    for name in args.runs:
+        key = f"{name}-{args.tag}" if args.tag else name
+        results[key] = run(settings, name, args.steps, args.every, args.set, args.tag)
+        results_path.write_text(json.dumps(results, indent=1))
+    print(table(results))
+    if args.figure is not None:
+        plot(results, args.figure)
+    return results
+
+
+if __name__ == "__main__":
+    main()
