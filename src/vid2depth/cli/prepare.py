@@ -10,7 +10,17 @@ from vid2depth.cli import intrinsics_arg, warn_frame_size
 SOURCES: tuple[str, ...] = ("kitti-raw", "kitti-odometry", "cityscapes", "video")
 
 
-def _common(parser: argparse.ArgumentParser, every_default: int) -> None:
+def _every_or_auto(text: str) -> int | str:
+    """`--every` of `prepare video`: a stride, or "auto" (chosen from the measured parallax)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number or 'auto', got {text!r}") from None
+
+
+def _common(parser: argparse.ArgumentParser, every_default: int, every_auto: bool = False) -> None:
     from vid2depth.data.prepare import default_workers
 
     parser.add_argument("--input", required=True, type=Path, help="dataset root, video file or folder")
@@ -23,8 +33,10 @@ def _common(parser: argparse.ArgumentParser, every_default: int) -> None:
     parser.add_argument("--width", type=int, default=416, help="output frame width (default 416)")
     parser.add_argument("--num-frames", "--seq-length", dest="num_frames", type=int, default=3,
                         help="frames per example (default 3)")
-    parser.add_argument("--every", type=int, default=every_default,
-                        help=f"use every N-th frame (default {every_default})")
+    auto = (", or 'auto': each stream's from the parallax measured on its first frames, rotation taken "
+            "out (reported in the manifest)") if every_auto else ""
+    parser.add_argument("--every", type=_every_or_auto if every_auto else int, default=every_default,
+                        help=f"use every N-th frame{auto} (default {every_default})")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="share of examples in val.txt (default 0.1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the train/val choice (default 0)")
     parser.add_argument("--workers", type=int, default=default_workers(),
@@ -59,7 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     cityscapes.add_argument("--splits", default="train", help="comma-separated splits (default train)")
 
     video = sources.add_parser("video", help="a video file, a folder of videos, or a folder of images")
-    _common(video, every_default=1)
+    _common(video, every_default=1, every_auto=True)
     video.add_argument("--fps", type=float,
                        help="sample frames at this rate by timestamp (default: none, use --every)")
     camera = video.add_mutually_exclusive_group()

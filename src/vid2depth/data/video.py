@@ -8,6 +8,8 @@ horizontal field of view (no distortion model) and three vertical crops of each 
   folder of images (one stream, frames sorted by name, folder = the folder's name).
 - Videos are decoded with PyAV (FFmpeg); frames are taken `--every N` decoded frames or at
   `--fps F` by their timestamps. Frame ids are the decoded frame index, zero-padded.
+  `--every auto` chooses N for each stream from the parallax measured on its first frames
+  (`vid2depth.data.parallax`) and reports what it measured in the manifest.
 - Intrinsics of the original frame come from `--intrinsics fx,fy,cx,cy`, a `--cam` file (9
   numbers), `--hfov` (principal point at the centre), or, for images, the EXIF 35 mm-equivalent
   focal length.
@@ -20,6 +22,7 @@ horizontal field of view (no distortion model) and three vertical crops of each 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -189,11 +192,58 @@ def video_streams(path: Path, camera: CameraSpec, every: int = 1, fps: float | N
     return [Stream(path.resolve().name, str(path), frames, camera, crops, 0.0, static_threshold)]
 
 
-def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: CameraSpec, every: int = 1,
+def auto_every(stream: Stream) -> tuple[Stream, dict]:
+    """`stream` sampled at the stride its measured parallax asks for (`vid2depth.data.parallax`).
+
+    `stream` must take every frame. Returns the strided stream and what was measured: the chosen
+    `every`, the median parallax of each stride in pixels at the analysis width, that width and
+    the target.
+
+    Raises:
+        ValueError: naming the input, when no pair of its first frames could be matched.
+    """
+    from vid2depth.data.parallax import ANALYSED_FRAMES, TARGET_PARALLAX, choose_every, measure_parallax
+
+    images = []
+    for item in stream.frames.iterate():
+        if item.image is not None:
+            images.append(item.image)
+        if len(images) == ANALYSED_FRAMES:
+            break
+    if len(images) < 2:
+        raise ValueError(f"{stream.input}: --every auto needs at least 2 readable frames, found {len(images)}")
+    height, width = images[0].shape[:2]
+    first = str(stream.frames.paths[0]) if isinstance(stream.frames, FileFrames) else stream.input  # EXIF's source
+    parallax, analysis_width = measure_parallax(images, stream.camera.resolve(height, width, first))
+    try:
+        every = choose_every(parallax, analysis_width)
+    except ValueError as error:
+        raise ValueError(f"{stream.input}: --every auto: {error}; give --every N") from None
+    frames = stream.frames
+    if isinstance(frames, VideoFrames):
+        frames = VideoFrames(frames.path, every)
+    else:
+        frames = FileFrames(subsample(frames.paths, every), subsample(frames.frame_ids, every))
+    report = {"every": every, "parallax_px": {str(k): round(v, 3) for k, v in parallax.items()},
+              "analysis_width": analysis_width, "target_px": round(TARGET_PARALLAX * analysis_width, 3)}
+    return dataclasses.replace(stream, frames=frames), report
+
+
+def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: CameraSpec, every: int | str = 1,
                   fps: float | None = None, crops: str = "none",
                   static_threshold: float = DEFAULT_STATIC_THRESHOLD) -> PrepareResult:
-    """Prepare a video file, a folder of videos or a folder of images into the training format."""
-    streams = video_streams(path, camera, every, fps, crops, static_threshold)
+    """Prepare a video file, a folder of videos or a folder of images into the training format.
+
+    `every` is a frame stride or "auto" (each stream's from its measured parallax, see `auto_every`).
+    """
+    if every == "auto" and fps is not None:
+        raise ValueError(f"give --every or --fps, not both (got --every auto --fps {fps})")
+    streams = video_streams(path, camera, 1 if every == "auto" else every, fps, crops, static_threshold)
+    extra: dict = {}
+    if every == "auto":
+        measured = [auto_every(stream) for stream in streams]
+        streams = [stream for stream, _ in measured]
+        extra["every_auto"] = {stream.folder: report for stream, report in measured}
     rotated = {
         s.input: video_rotation(Path(s.input)) for s in streams if isinstance(s.frames, VideoFrames)
     }
@@ -202,6 +252,6 @@ def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: Came
         streams, out, settings, "video", path,
         source_settings={"every": every, "fps": fps, "crops": crops, "static_threshold": static_threshold,
                          "intrinsics": camera.source},
-        extra={"notes": notes},
+        extra={"notes": notes, **extra},
     )
 
