@@ -2,6 +2,11 @@
 
     python scripts/handheld.py --out handheld_out --steps 300 --runs bike-every1,bike-every3
         [--set loss.automask=true --tag automask] [--every 50] [--figure docs/images/handheld.png]
+    python scripts/handheld.py --parallax
+
+`--parallax` only prints the parallax that `prepare video --every auto` measures at each stride
+on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps hand-held
+ride and the car, and the stride it chooses for each.
 
 Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
 1, 3 and 6) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
@@ -37,7 +42,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from vid2depth.data.parallax import ANALYSED_FRAMES, MAX_EVERY, choose_every, measure_parallax  # noqa: E402
 from vid2depth.data.synthetic import SynthSettings, generate_dataset  # noqa: E402
+from vid2depth.data.synthetic.dataset import render_sequence  # noqa: E402
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
@@ -65,6 +72,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
                         help="override a field of the demo's config in these runs (repeatable; name them with --tag)")
     parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set")
     parser.add_argument("--figure", type=Path, default=None, help="draw the curves of every run in the results")
+    parser.add_argument("--parallax", action="store_true", help="only print the parallax of each motion and stride")
     args = parser.parse_args(argv)
     args.runs = [name for name in args.runs.split(",") if name]
     unknown = [name for name in args.runs if name not in RUNS]
@@ -181,8 +189,23 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def parallax_table() -> str:
+    lines = ["| Motion | " + " | ".join(f"every {k}" for k in range(1, MAX_EVERY + 1)) + " | --every auto |",
+             "|---|" + "---|" * (MAX_EVERY + 1)]
+    for motion in ("bike", "handheld", "drive"):
+        settings = SynthSettings(kind="street", motion=motion, height=128, width=416)
+        frames = render_sequence(settings, ANALYSED_FRAMES, seed=0).frames
+        parallax, width = measure_parallax(frames, settings.intrinsics())
+        cells = [f"{parallax[k]:.1f}" if k in parallax else "–" for k in range(1, MAX_EVERY + 1)]
+        lines.append(f"| {motion} | " + " | ".join(cells) + f" | {choose_every(parallax, width)} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
+    if args.parallax:
+        print(parallax_table())
+        return {}
     settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1).resolved()
     results_path = args.out / f"handheld_{args.steps}.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}

@@ -255,14 +255,15 @@ class TrainConfig:
     lr_decay_fraction: float = 0.0
     """Over this last fraction of the run (of `max_steps`, of all epochs, or of
     `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""
-    collapse_spread: float = 0.1
+    collapse_spread: float = 0.3
     """Warn that the depth network has collapsed to a near-constant depth when the validation's
     ``depth_spread`` (the predicted depth's std / mean per image, averaged) is below this at a
-    step >= `collapse_check_from`; 0 never warns. Collapsed runs measured 0.00-0.05, runs that
-    learn 0.3 and more (docs/handheld.md)."""
+    step >= `collapse_check_from`; 0 never warns. Measured (docs/handheld.md): collapsed runs
+    0.04 (the hand-held video) and 0.10-0.25 (the synthetic bike at stride 3, steps 145-600), the
+    demo's street run 0.77-1.02 from step 290 on."""
     collapse_check_from: int = 300
-    """The first step whose validation is checked for a collapse: an untrained depth network is
-    near-constant too (depth_spread about 0.05 at initialisation)."""
+    """The first step whose validation is checked for a collapse: an untrained depth network can
+    be near-constant too (depth_spread 0.05 on the tests' corridor at initialisation)."""
 
     def __post_init__(self) -> None:
         for name in ("lr", "batch_size", "epochs", "log_every", "checkpoint_every", "max_nonfinite_steps"):

@@ -61,9 +61,9 @@ class TestRotationResiduals:
 
 class TestChooseEvery:
     def test_smallest_stride_that_reaches_the_target(self):
-        target_px = TARGET_PARALLAX * 416  # 4.99
-        assert choose_every({1: 0.9, 2: 1.5, 3: target_px, 4: 6.0}, 416) == 3
-        assert choose_every({1: 6.0, 2: 8.0}, 416) == 1
+        target_px = TARGET_PARALLAX * 416  # 6.24
+        assert choose_every({1: 0.9, 2: 1.5, 3: target_px, 4: 7.0}, 416) == 3
+        assert choose_every({1: 7.0, 2: 8.0}, 416) == 1
 
     def test_none_enough_takes_the_largest_parallax(self):
         assert choose_every({1: 0.5, 2: 1.4, 3: 1.1}, 416) == 2
@@ -87,7 +87,7 @@ def test_the_bike_needs_a_longer_stride_than_the_car(rides):
     # The bike's image moves several pixels a frame, but hardly any of it is parallax.
     assert bike[1] < TARGET_PARALLAX * width <= drive[1]
     assert bike[6] > 2 * bike[1]
-    assert choose_every(drive, width) == 1 and choose_every(bike, width) >= 4
+    assert choose_every(drive, width) == 1 and choose_every(bike, width) >= 3
 
 
 def test_prepare_video_every_auto_reports_the_stride_it_chose(rides, tmp_path: Path, capsys):
@@ -101,7 +101,7 @@ def test_prepare_video_every_auto_reports_the_stride_it_chose(rides, tmp_path: P
     manifest = json.loads((out / "manifest.json").read_text())
     report = manifest["every_auto"]["ride"]
     every = report["every"]
-    assert every >= 4 and report["parallax_px"]["1"] < report["target_px"] <= report["parallax_px"][str(every)]
+    assert every >= 3 and report["parallax_px"]["1"] < report["target_px"] <= report["parallax_px"][str(every)]
     assert manifest["settings"]["every"] == "auto"
     frame_ids = sorted(int(ref.frame_id) for ref in read_split(out, "train") + read_split(out, "val"))
     assert set(np.diff(frame_ids)) == {every}  # middle frames of consecutive examples, `every` source frames apart

@@ -18,9 +18,10 @@ motion once the best pure rotation is taken out:
    median is mostly noise). The parallax of a stride is the median over a few pairs.
 
 Frames are measured at most `ANALYSIS_WIDTH` pixels wide. `choose_every` takes the smallest
-stride whose parallax reaches `TARGET_PARALLAX` of the width: on the synthetic world that is 1 for
-the car (81 degrees, 1 m a frame) and about 6 for the hand-held bike ride at 30 fps (0.3 m and 0.9
-degrees a frame).
+stride whose parallax reaches `TARGET_PARALLAX` of the width: on the synthetic street that is 1
+for the car (81 degrees, 1 m a frame), 2 for the 5-fps hand-held ride and 3 for the bike ride at
+30 fps (0.3 m and 0.9 degrees a frame; `python scripts/handheld.py --parallax`). A stride gives
+depth its parallax; it does not make the pose network learn the rotation (docs/handheld.md).
 """
 
 from __future__ import annotations
@@ -37,9 +38,10 @@ from vid2depth.data.prepare import scale_intrinsics_np
 
 ANALYSIS_WIDTH = 416
 """Frames wider than this are measured downscaled to it (the parallax in pixels is at this size)."""
-TARGET_PARALLAX = 0.012
-"""Parallax, as a fraction of the frame width, that `choose_every` asks of a stride (5 pixels at
-416 across)."""
+TARGET_PARALLAX = 0.015
+"""Parallax, as a fraction of the frame width, that `choose_every` asks of a stride: 6.2 pixels at
+416 across, a little below the 7.7 of consecutive frames of the synthetic car (the demo's data,
+which its recipe learns from)."""
 MAX_EVERY = 10
 """The largest stride `--every auto` considers."""
 ANALYSED_FRAMES = 100
