@@ -255,6 +255,12 @@ class TrainConfig:
     lr_decay_fraction: float = 0.0
     """Over this last fraction of the run (of `max_steps`, of all epochs, or of
     `time_budget_s`, whichever ends first) the learning rate falls linearly to zero; 0: constant."""
+    pose_warmup_steps: int = 0
+    """Train only the ego-motion network for this many first steps (the depth network's
+    parameters get no update; its batch-norm statistics still follow the data): on hand-held
+    video, a near-constant depth and the right rotation explain most of a frame pair, so the pose
+    network can learn the rotation before depth starts absorbing it (docs/handheld.md). 0: both
+    from the start, as the paper."""
     collapse_spread: float = 0.3
     """Warn that the depth network has collapsed to a near-constant depth when the validation's
     ``depth_spread`` (the predicted depth's std / mean per image, averaged) is below this at a
@@ -292,6 +298,8 @@ class TrainConfig:
             raise ValueError(f"train.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"train.ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if self.pose_warmup_steps < 0:
+            raise ValueError(f"train.pose_warmup_steps must be >= 0, got {self.pose_warmup_steps}")
         if not self.collapse_spread >= 0:
             raise ValueError(f"train.collapse_spread must be >= 0, got {self.collapse_spread}")
         if self.collapse_check_from < 0:

@@ -125,6 +125,21 @@ class TestRun:
         assert "val/depth_spread" in events.Tags()["scalars"]
         assert "warnings/collapse/text_summary" in events.Tags()["tensors"]
 
+    def test_pose_warmup_trains_only_the_pose_network(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root, "train.epochs=2", "train.pose_warmup_steps=4")
+        torch.manual_seed(config.train.seed)
+        initial_depth, initial_pose = build_models(config.model)  # the weights train() starts from
+        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=4)), tmp_path / "warm")
+        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
+        for name, param in initial_depth.named_parameters():
+            assert torch.equal(state["depth_net"][name], param), name
+        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
+        # After the warm-up both train.
+        train(config, tmp_path / "warm", resume=True)
+        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
+        assert state["step"] == 8
+        assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
+
     def test_collapse_warning_rule(self) -> None:
         config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
         assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)

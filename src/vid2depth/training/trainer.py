@@ -210,8 +210,11 @@ def train_step(
     config: Config,
     precision: str,
     info: DistInfo = DistInfo(),
+    train_depth: bool = True,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
+
+    With `train_depth` False only the pose network is updated (`train.pose_warmup_steps`).
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -226,6 +229,10 @@ def train_step(
     loss, terms, visuals, disps = forward_losses(depth_net, pose_net, images, K, config, precision)
     disp = disps[0][0].detach()
     loss.backward()
+    if not train_depth:
+        # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
+        for p in depth_net.parameters():
+            p.grad = None
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
     grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
     nonfinite = torch.stack([~torch.isfinite(loss.detach()), ~torch.isfinite(grad_norm)])
@@ -868,7 +875,8 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 if cfg.lr_decay_fraction > 0:
                     run.set_lr_factor(lr_factor(done(), cfg.lr_decay_fraction))
                 outcome = train_step(
-                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info
+                    run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
+                    progress.step >= cfg.pose_warmup_steps,  # train_depth
                 )
                 progress.step += 1
                 bar.update(1)
