@@ -171,14 +171,18 @@ def table(results: dict) -> str:
 
 
 def plot(results: dict, path: Path) -> None:
-    panels = [("rotation_error_deg", "rotation error (°/frame)"), ("translation_angle_deg", "translation angle error (°)"),
+    panels = [("rotation_ratio", "rotation error / true rotation\n(1: no better than none)"),
+              ("translation_angle_deg", "translation angle error (°)"),
               (("own", "spread"), "predicted depth std/mean, own test"), (("own", "abs_rel"), "Abs Rel, own test"),
               (("street", "abs_rel"), "Abs Rel, street/drive test")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6))
     for (key, title), axis in zip(panels, axes):
         for name, result in results.items():
             rows = result["checkpoints"]
-            value = (lambda r: r[key]) if isinstance(key, str) else (lambda r: r[key[0]][key[1]])
+            if key == "rotation_ratio":
+                value = lambda r: r["rotation_error_deg"] / r["rotation_true_deg"]  # noqa: E731
+            else:
+                value = (lambda r: r[key]) if isinstance(key, str) else (lambda r: r[key[0]][key[1]])
             line, = axis.plot([r["step"] for r in rows], [value(r) for r in rows], "o-", markersize=3, label=name)
             if key == ("own", "spread"):
                 axis.axhline(rows[-1]["own"]["gt_spread"], color=line.get_color(), linestyle=":", linewidth=1)
