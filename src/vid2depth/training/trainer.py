@@ -526,7 +526,7 @@ def collapse_warning(spread: float, config: TrainConfig, step: int) -> str | Non
     return (
         f"warning: the depth network has collapsed to a near-constant depth at step {step} (validation "
         f"depth_spread, std/mean per image, {spread:.3f} < train.collapse_spread {threshold:g}); likely causes: "
-        f"too little parallax between frames (a larger frame stride: prepare video --every), "
+        f"too little parallax between frames (a larger frame stride: prepare video --every auto or --every N), "
         f"rotation-dominated camera motion (hand-held shake), or objects moving ahead with the camera "
         f"(--set loss.automask=true); see docs/handheld.md"
     )
