@@ -16,7 +16,7 @@ import torch
 import yaml
 
 import vid2depth.training.trainer as trainer_module
-from vid2depth.config import Config, load_config
+from vid2depth.config import Config, TrainConfig, load_config
 from vid2depth.data.dataset import ExampleDataset
 from vid2depth.data.format import FormatError
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics
@@ -31,6 +31,14 @@ HERE = Path(__file__).resolve().parent
 
 def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def flat_depth_models(model_config) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """`build_models` with a depth network forced to one disparity everywhere (a collapse)."""
+    depth_net, pose_net = build_models(model_config)
+    forward = depth_net.forward
+    depth_net.forward = lambda image: [0.0 * disp + 0.5 for disp in forward(image)]
+    return depth_net, pose_net
 
 
 class TestRun:
@@ -92,6 +100,60 @@ class TestRun:
         values = [m["val"][select_by] for m in read_jsonl(tmp_path / "run" / "metrics.jsonl")]
         assert result.best_metric == select_by and result.best_value == pytest.approx(min(values))
         assert load_checkpoint(result.best_checkpoint)["best_value"] == pytest.approx(min(values))
+
+    def test_collapse_is_warned_recorded_and_reported(
+        self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+    ) -> None:
+        """A depth network forced to one depth everywhere: one warning line naming the causes,
+        TensorBoard's text and scalar, metrics.jsonl and the result all say so."""
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        monkeypatch.setattr(trainer_module, "build_models", flat_depth_models)
+        result = train(tiny_config(corridor_root, "train.epochs=2", "train.collapse_check_from=4"), tmp_path / "run")
+        out = capsys.readouterr().out
+        warnings = [line for line in out.splitlines() if "collapsed" in line]
+        # Two validations, both flat: the warning is written once, when the depth collapses.
+        assert len(warnings) == 1, out
+        for cause in ("parallax", "rotation", "moving ahead"):
+            assert cause in warnings[0]
+        metrics = read_jsonl(tmp_path / "run" / "metrics.jsonl")
+        assert [m["collapse"] for m in metrics] == [True, True]
+        assert [m["val"]["depth_spread"] for m in metrics] == [0.0, 0.0]
+        assert result.collapse_warning is not None and "at step 8" in result.collapse_warning
+        events = EventAccumulator(str(tmp_path / "run" / "tensorboard"), size_guidance={"tensors": 0})
+        events.Reload()
+        assert "val/depth_spread" in events.Tags()["scalars"]
+        assert "warnings/collapse/text_summary" in events.Tags()["tensors"]
+
+    def test_pose_warmup_trains_only_the_pose_network(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root, "train.epochs=2", "train.pose_warmup_steps=4")
+        torch.manual_seed(config.train.seed)
+        initial_depth, initial_pose = build_models(config.model)  # the weights train() starts from
+        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=4)), tmp_path / "warm")
+        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
+        for name, param in initial_depth.named_parameters():
+            assert torch.equal(state["depth_net"][name], param), name
+        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
+        # After the warm-up both train.
+        train(config, tmp_path / "warm", resume=True)
+        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
+        assert state["step"] == 8
+        assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
+
+    def test_collapse_warning_rule(self) -> None:
+        config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
+        assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)
+        assert trainer_module.collapse_warning(0.1, config, 300) is None  # at the threshold: not below it
+        # An untrained network is flat too: validations before collapse_check_from are not checked.
+        assert trainer_module.collapse_warning(0.0, config, 299) is None
+        assert trainer_module.collapse_warning(0.0, TrainConfig(collapse_spread=0.0), 10_000) is None
+
+    def test_no_collapse_warning_before_the_first_checked_step(self, corridor_root: Path, tmp_path: Path) -> None:
+        # Two steps leave the networks near their initialisation, whose depth is near-constant.
+        result = train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run")
+        assert 0 < result.val_metrics["depth_spread"] < TrainConfig().collapse_spread
+        assert result.collapse_warning is None
+        assert read_jsonl(tmp_path / "run" / "metrics.jsonl")[-1]["collapse"] is False
 
     def test_ema_weights_are_validated_and_saved_and_raw_ones_resume(self, corridor_root: Path, tmp_path: Path) -> None:
         decay = 0.5
@@ -473,6 +535,7 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         "train.log_every=50",
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
+        "train.collapse_check_from=150",  # the run's one validation, at its end
     )
     torch.manual_seed(config.train.seed)
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
@@ -488,6 +551,8 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     result = train(config, tmp_path / "run")
     trained = result.val_metrics["abs_rel"]
     assert trained < 0.8 * untrained and trained < 0.9 * constant, (untrained, constant, trained)
+    # A run that learns is not taken for a collapse.
+    assert result.collapse_warning is None, result.val_metrics["depth_spread"]
 
 
 @pytest.mark.cuda
