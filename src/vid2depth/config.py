@@ -142,6 +142,9 @@ class DataConfig:
     """Random per-channel colour factor, each of R, G, B uniform in this range."""
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range, then a random crop back to height x width."""
+    flip: bool = False
+    """Mirror each training example left to right with probability 1/2, its principal point with
+    it (monodepth2's augmentation; the paper's release had none)."""
     num_workers: int = 2
     """DataLoader worker processes (0 reads in the training process)."""
 

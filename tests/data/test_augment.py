@@ -9,6 +9,7 @@ from vid2depth.data.augment import (
     AugmentParams,
     augment_example,
     example_rng,
+    flip_horizontally,
     photometric_augment,
     sample_augment_params,
     zoom_and_crop,
@@ -106,6 +107,38 @@ class TestZoomAndCrop:
             zoom_and_crop(torch.rand(2, 3, 16, 48), K, 16, 48, 0, 0, torch.rand(2, 1, 16, 40))
 
 
+class TestFlip:
+    def test_mirrors_image_depth_and_principal_point(self) -> None:
+        images = ramp_images(3, 16, 48)
+        depth = torch.rand(3, 1, 16, 48)
+        out, out_K, out_depth = flip_horizontally(images, K, depth)
+        torch.testing.assert_close(out[..., 5], images[..., 48 - 1 - 5])
+        torch.testing.assert_close(out_depth[..., 0], depth[..., -1])
+        torch.testing.assert_close(out_K[0, 2], torch.tensor(48 - 1 - 23.5))
+        torch.testing.assert_close(out_K[[0, 1, 1], [0, 1, 2]], K[[0, 1, 1], [0, 1, 2]])
+        twice = flip_horizontally(out, out_K, out_depth)
+        torch.testing.assert_close(twice[0], images)
+        torch.testing.assert_close(twice[1], K)
+
+    def test_mirrored_point_projects_onto_mirrored_pixel(self) -> None:
+        """The flipped image is the image of the mirrored world (x -> -x) with the new K."""
+        _, out_K, _ = flip_horizontally(torch.rand(1, 3, 16, 48), K.double())
+        points = torch.tensor([[0.3, -0.2, 2.0], [-1.0, 0.4, 5.0]], dtype=torch.float64)
+        mirrored = points * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+        uv = (K.double() @ points.T).T
+        uv_flip = (out_K @ mirrored.T).T
+        torch.testing.assert_close(uv_flip[:, 0] / uv_flip[:, 2], 47 - uv[:, 0] / uv[:, 2])
+        torch.testing.assert_close(uv_flip[:, 1] / uv_flip[:, 2], uv[:, 1] / uv[:, 2])
+
+    def test_augment_example_flips_after_the_crop(self) -> None:
+        images = ramp_images(2, 16, 48).float().clamp(0, 1)
+        unflipped = augment_example(images, K, AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 20, 60, 2, 5))
+        flipped = augment_example(images, K, AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 20, 60, 2, 5, True))
+        expected = flip_horizontally(unflipped[0], unflipped[1])
+        torch.testing.assert_close(flipped[0], expected[0])
+        torch.testing.assert_close(flipped[1], expected[1])
+
+
 class TestSampling:
     config = DataConfig()
 
@@ -122,6 +155,15 @@ class TestSampling:
         draw = lambda s, e, i: sample_augment_params(example_rng(s, e, i), self.config, 128, 416)  # noqa: E731
         assert draw(1, 2, 3) == draw(1, 2, 3)
         assert len({draw(1, 2, 3), draw(1, 2, 4), draw(1, 3, 3), draw(2, 2, 3)}) == 4
+
+    def test_flip_is_drawn_only_when_on(self) -> None:
+        """With data.flip off the draws are the release's (and never flip); on, half the examples flip."""
+        on = DataConfig(flip=True)
+        off = [sample_augment_params(example_rng(0, 0, i), self.config, 128, 416) for i in range(400)]
+        both = [sample_augment_params(example_rng(0, 0, i), on, 128, 416) for i in range(400)]
+        assert not any(p.flip for p in off)
+        assert [p.__class__(**{**p.__dict__, "flip": False}) for p in both] == off
+        assert 150 < sum(p.flip for p in both) < 250
 
     def test_fixed_ranges_give_fixed_params(self) -> None:
         config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0))

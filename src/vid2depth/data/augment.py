@@ -4,7 +4,8 @@ One example is `N` frames of the same clip; every transform is applied identical
 frames (a different colour or crop per frame would break photometric consistency). Order, as
 in the release: gamma, brightness, per-channel colour, clip to [0, 1]; then a random zoom of
 each axis by a factor in [1, 1.15] followed by a random crop back to the original size, with
-the intrinsics scaled and shifted to match.
+the intrinsics scaled and shifted to match; then, where `data.flip` is on, a horizontal flip of
+every frame with probability 1/2 (monodepth2's augmentation), with the principal point mirrored.
 
 Randomness comes from an explicit `numpy.random.Generator` seeded by (seed, epoch, index)
 (`example_rng`), so an example's augmentation does not depend on worker processes, on the
@@ -43,6 +44,8 @@ class AugmentParams:
     """First row of the crop in the zoomed image."""
     left: int
     """First column of the crop in the zoomed image."""
+    flip: bool = False
+    """Mirror every frame left to right after the crop."""
 
 
 def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -62,7 +65,9 @@ def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: 
     zoom_width = max(width, math.floor(width * scale_x))
     top = int(rng.integers(0, zoom_height - height + 1))
     left = int(rng.integers(0, zoom_width - width + 1))
-    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left)  # type: ignore[arg-type]
+    # Drawn last and only when asked for, so that the other draws stay those of the release.
+    flip = bool(rng.random() < 0.5) if config.flip else False
+    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, flip)  # type: ignore[arg-type]
 
 
 def photometric_augment(
@@ -123,6 +128,27 @@ def zoom_and_crop(
     return out_images.contiguous(), out_K, None if out_depth is None else out_depth.contiguous()
 
 
+def flip_horizontally(
+    images: torch.Tensor, K: torch.Tensor, depth: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Mirror every frame left to right, with the intrinsics that describe the mirrored image.
+
+    Column `u` moves to `W - 1 - u` (pixel centres at integers), so `cx' = W - 1 - cx`; the
+    focal lengths stay. The mirrored video is that of a mirrored world, in which every motion
+    is as rigid as in the original: the photometric and 3D losses hold unchanged.
+
+    Args:
+        images: `(N, C, H, W)`; K: `(3, 3)`; depth: optional `(N, 1, H, W)`.
+    Returns:
+        images `(N, C, H, W)`, intrinsics `(3, 3)`, depth `(N, 1, H, W)` or None.
+    """
+    width = check_shape(images, ("N", "C", "H", "W"), "images")["W"]
+    check_shape(K, (3, 3), "K")
+    out_K = K.clone()
+    out_K[0, 2] = (width - 1) - K[0, 2]
+    return images.flip(-1), out_K, None if depth is None else depth.flip(-1)
+
+
 def augment_example(
     images: torch.Tensor, K: torch.Tensor, params: AugmentParams, depth: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -134,4 +160,5 @@ def augment_example(
         images `(N, 3, H, W)` in [0, 1], intrinsics `(3, 3)`, depth `(N, 1, H, W)` or None.
     """
     images = photometric_augment(images, params.gamma, params.brightness, params.color)
-    return zoom_and_crop(images, K, params.zoom_height, params.zoom_width, params.top, params.left, depth)
+    images, K, depth = zoom_and_crop(images, K, params.zoom_height, params.zoom_width, params.top, params.left, depth)
+    return flip_horizontally(images, K, depth) if params.flip else (images, K, depth)
