@@ -35,8 +35,8 @@ from vid2depth.demo.pipeline import (  # noqa: E402
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.eval.evaluate import evaluate_pose_snippets  # noqa: E402
-from vid2depth.eval.infer import predict_depth  # noqa: E402
-from vid2depth.eval.pose import ate_over_snippets  # noqa: E402
+from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
+from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts  # noqa: E402
 from vid2depth.models import build_models  # noqa: E402
 from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
@@ -65,6 +65,29 @@ def _networks(state: dict, weights: str) -> tuple[torch.nn.Module, torch.nn.Modu
     return depth_net.eval(), pose_net.eval(), config
 
 
+def motion_errors(pose_net: torch.nn.Module, frames: np.ndarray, poses: np.ndarray, height: int, width: int) -> dict:
+    """What the ATE is made of, over the first motion of every 3-frame snippet of a sequence.
+
+    - ``direction_deg``: mean angle between the predicted and the true translation direction
+      (the ATE aligns the scale of each snippet, so only directions and ratios are left);
+    - ``lateral_bias``: mean predicted minus true sideways component of the unit direction;
+    - ``yaw_gain``: least-squares slope of the predicted yaw on the true yaw (1: turns learned
+      at full size, 0: not at all).
+    """
+    starts = list(snippet_starts(len(frames), SEQ_LENGTH))
+    predicted = predict_snippet_motions(pose_net, frames, starts, SEQ_LENGTH, height, width)[:, 0]
+    true = np.stack([invert_rigid(poses[s]) @ poses[s + 1] for s in starts])
+    unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
+    d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
+    cos = np.clip((d_pred * d_true).sum(-1), -1.0, 1.0)
+    yaw_pred, yaw_true = predicted[:, 0, 2], true[:, 0, 2]  # R[0, 2] = sin(yaw) for small pitch and roll
+    yaw_true_c = yaw_true - yaw_true.mean()
+    gain = float(((yaw_pred - yaw_pred.mean()) * yaw_true_c).sum() / max((yaw_true_c**2).sum(), 1e-12))
+    return {"direction_deg": float(np.degrees(np.arccos(cos)).mean()),
+            "lateral_bias": float((d_pred[:, 0] - d_true[:, 0]).mean()),
+            "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean())}
+
+
 def evaluate_run(run_dir: Path, data_root: Path) -> dict:
     frames, gts, sequences = _test_frames(data_root)
     sequence = sequences[0]
@@ -81,7 +104,8 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
             pose = evaluate_pose_snippets(pose_net, sequence.frames, sequence.poses, SEQ_LENGTH, height, width, progress=False)
             rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
                          "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
-                         "ate_std": pose["ate_sfmlearner"]["std"]})
+                         "ate_std": pose["ate_sfmlearner"]["std"],
+                         **motion_errors(pose_net, sequence.frames, sequence.poses, height, width)})
             print(json.dumps(rows[-1]), flush=True)
     return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],
             "rows": rows}

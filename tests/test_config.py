@@ -57,6 +57,8 @@ class TestValidation:
             (lambda: DataConfig(gamma_range=(1.2, 0.8)), "data.gamma_range"),
             (lambda: DataConfig(brightness_range=(0.0, 1.0)), "data.brightness_range"),
             (lambda: DataConfig(scale_range=(0.9, 1.1)), "data.scale_range"),
+            (lambda: DataConfig(rotation_deg=-1.0), "data.rotation_deg"),
+            (lambda: DataConfig(rotation_deg=15.0), "data.rotation_deg"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),
             (lambda: Config(data=DataConfig(height=100)), "divisible"),

@@ -145,6 +145,9 @@ class DataConfig:
     flip: bool = False
     """Mirror each training example left to right with probability 1/2, its principal point with
     it (monodepth2's augmentation; the paper's release had none)."""
+    rotation_deg: float = 0.0
+    """Turn each frame's camera by its own random rotation, each of (rx, ry, rz) uniform in
+    +-this many degrees, by warping the frame with `K R K^-1` (exact for a rotation); 0: off."""
     num_workers: int = 2
     """DataLoader worker processes (0 reads in the training process)."""
 
@@ -170,6 +173,8 @@ class DataConfig:
             low, high = getattr(self, name)
             if not 0 < low <= high:
                 raise ValueError(f"data.{name} must be (low, high) with 0 < low <= high, got {(low, high)}")
+        if not (0 <= self.rotation_deg <= 10):
+            raise ValueError(f"data.rotation_deg must be in [0, 10] degrees, got {self.rotation_deg}")
         if self.scale_range[0] < 1:
             raise ValueError(
                 f"data.scale_range must start at >= 1 so that the zoomed image covers the crop, "

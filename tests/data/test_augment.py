@@ -5,12 +5,15 @@ import pytest
 import torch
 
 from vid2depth.config import DataConfig
+from vid2depth.geometry.pose import pose_vec_to_mat
+from vid2depth.geometry.warp import inverse_warp
 from vid2depth.data.augment import (
     AugmentParams,
     augment_example,
     example_rng,
     flip_horizontally,
     photometric_augment,
+    rotate_cameras,
     sample_augment_params,
     zoom_and_crop,
 )
@@ -139,6 +142,40 @@ class TestFlip:
         torch.testing.assert_close(flipped[1], expected[1])
 
 
+class TestRotateCameras:
+    def test_no_rotation_returns_the_frames(self) -> None:
+        images = torch.rand(3, 3, 16, 48, dtype=torch.float64)
+        torch.testing.assert_close(rotate_cameras(images, K, torch.zeros(3, 3)), images)
+
+    def test_equals_the_warp_of_a_pure_rotation_at_any_depth(self) -> None:
+        """Turning the camera is the warp by T = [R | 0], which depends on no depth: the losses'
+        own warp, with two unrelated depth maps, gives the same frames."""
+        images = torch.rand(2, 3, 16, 48, dtype=torch.float64)
+        angles = torch.tensor([[0.01, -0.02, 0.005], [-0.015, 0.01, -0.01]], dtype=torch.float64)
+        rotated = rotate_cameras(images, K, angles)
+        T = pose_vec_to_mat(torch.cat([torch.zeros(2, 3, dtype=torch.float64), angles], dim=1))
+        for depth in (torch.full((2, 1, 16, 48), 3.0, dtype=torch.float64), 1 + 20 * torch.rand(2, 1, 16, 48, dtype=torch.float64)):
+            warped, _ = inverse_warp(images, depth, T, K.double().expand(2, 3, 3))
+            torch.testing.assert_close(rotated, warped)
+
+    def test_a_turn_and_its_inverse_restore_the_interior(self) -> None:
+        images = ramp_images(1, 16, 48)  # affine in (u, v): bilinear resampling is exact on it
+        angle = torch.tensor([[0.0, 0.03, 0.0]], dtype=torch.float64)
+        there = rotate_cameras(images, K, angle)
+        back = rotate_cameras(there, K, -angle)
+        # A yaw of 0.03 rad moves pixels by about fx * 0.03 = 1.2 px: away from the edges both
+        # passes sample inside the image, and the affine ramp is reproduced to rounding.
+        torch.testing.assert_close(back[..., 3:-3, 4:-4], images[..., 3:-3, 4:-4], atol=2e-3, rtol=0)
+        assert (there - images).abs().max() > 0.005
+
+    def test_augment_example_refuses_depth_it_cannot_turn(self) -> None:
+        params = AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 16, 48, 0, 0, False, ((0.0, 0.01, 0.0),) * 2)
+        out, out_K, _ = augment_example(torch.rand(2, 3, 16, 48), K, params)
+        torch.testing.assert_close(out_K, K)
+        with pytest.raises(ValueError, match="rotation_deg"):
+            augment_example(torch.rand(2, 3, 16, 48), K, params, torch.rand(2, 1, 16, 48))
+
+
 class TestSampling:
     config = DataConfig()
 
@@ -164,6 +201,17 @@ class TestSampling:
         assert not any(p.flip for p in off)
         assert [p.__class__(**{**p.__dict__, "flip": False}) for p in both] == off
         assert 150 < sum(p.flip for p in both) < 250
+
+    def test_rotations_are_drawn_per_frame_within_the_bound(self) -> None:
+        config = DataConfig(rotation_deg=0.5, num_frames=3)
+        draws = [sample_augment_params(example_rng(0, 0, i), config, 128, 416) for i in range(100)]
+        angles = np.array([p.rotations for p in draws])  # (100, 3 frames, 3 angles)
+        assert angles.shape == (100, 3, 3)
+        assert np.abs(angles).max() <= np.radians(0.5) and np.abs(angles).max() > 0.9 * np.radians(0.5)
+        assert not np.allclose(angles[:, 0], angles[:, 1])  # each frame its own rotation
+        off = [sample_augment_params(example_rng(0, 0, i), self.config, 128, 416) for i in range(100)]
+        assert all(p.rotations == () for p in off)
+        assert [p.__class__(**{**p.__dict__, "rotations": ()}) for p in draws] == off
 
     def test_fixed_ranges_give_fixed_params(self) -> None:
         config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0))

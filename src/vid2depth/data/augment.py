@@ -5,7 +5,10 @@ frames (a different colour or crop per frame would break photometric consistency
 in the release: gamma, brightness, per-channel colour, clip to [0, 1]; then a random zoom of
 each axis by a factor in [1, 1.15] followed by a random crop back to the original size, with
 the intrinsics scaled and shifted to match; then, where `data.flip` is on, a horizontal flip of
-every frame with probability 1/2 (monodepth2's augmentation), with the principal point mirrored.
+every frame with probability 1/2 (monodepth2's augmentation), with the principal point mirrored;
+then, where `data.rotation_deg` is above 0, each frame as seen by its camera turned by a small
+random rotation of its own (`rotate_cameras`), which widens the range of rotations the
+ego-motion network learns from without changing anything else the losses rely on.
 
 Randomness comes from an explicit `numpy.random.Generator` seeded by (seed, epoch, index)
 (`example_rng`), so an example's augmentation does not depend on worker processes, on the
@@ -22,7 +25,8 @@ import torch
 import torch.nn.functional as F
 
 from vid2depth.config import DataConfig
-from vid2depth.geometry.camera import crop_intrinsics, scale_intrinsics
+from vid2depth.geometry.camera import crop_intrinsics, invert_intrinsics, pixel_grid, scale_intrinsics
+from vid2depth.geometry.pose import euler_to_rotation
 from vid2depth.geometry.shapes import check_shape
 
 
@@ -46,6 +50,8 @@ class AugmentParams:
     """First column of the crop in the zoomed image."""
     flip: bool = False
     """Mirror every frame left to right after the crop."""
+    rotations: tuple[tuple[float, float, float], ...] = ()
+    """Per frame, the `(rx, ry, rz)` radians its camera is turned by (`rotate_cameras`); empty: none."""
 
 
 def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -67,7 +73,11 @@ def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: 
     left = int(rng.integers(0, zoom_width - width + 1))
     # Drawn last and only when asked for, so that the other draws stay those of the release.
     flip = bool(rng.random() < 0.5) if config.flip else False
-    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, flip)  # type: ignore[arg-type]
+    rotations: tuple[tuple[float, float, float], ...] = ()
+    if config.rotation_deg > 0:
+        bound = math.radians(config.rotation_deg)
+        rotations = tuple(tuple(float(a) for a in rng.uniform(-bound, bound, size=3)) for _ in range(config.num_frames))
+    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, flip, rotations)  # type: ignore[arg-type]
 
 
 def photometric_augment(
@@ -149,6 +159,40 @@ def flip_horizontally(
     return images.flip(-1), out_K, None if depth is None else depth.flip(-1)
 
 
+def rotate_cameras(images: torch.Tensor, K: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """Each frame as its camera would have seen it turned about its centre by a rotation of its own.
+
+    A rotation about the centre of projection moves every pixel by the homography `K R K^-1`,
+    whatever the depth of the scene, so the new frames are exact images of the same rigid scene
+    from cameras `C_k R_k` (up to the resampling and the few border pixels the turned view
+    newly sees, which repeat the edge). The motion between neighbours becomes
+    `R_k^-1 T_k_{k+1} R_{k+1}`, still rigid: the photometric and 3D losses hold unchanged, and
+    the ego-motion network sees rotations it would otherwise rarely see.
+
+    Args:
+        images: `(N, C, H, W)`; K: `(3, 3)`; angles: `(N, 3)` per frame `(rx, ry, rz)` radians,
+            `R_k = Rx Ry Rz` (the pose vectors' convention), mapping the turned camera's
+            coordinates to the original camera's.
+    Returns:
+        `(N, C, H, W)`.
+    """
+    dims = check_shape(images, ("N", "C", "H", "W"), "images")
+    check_shape(K, (3, 3), "K")
+    check_shape(angles, (dims["N"], 3), "rotation angles")
+    height, width = dims["H"], dims["W"]
+    work = torch.float64
+    K64 = K.to(work)
+    homography = K64 @ euler_to_rotation(angles.to(work)) @ invert_intrinsics(K64[None])  # (N, 3, 3)
+    grid = pixel_grid(height, width, images.device, work)
+    rays = torch.cat([grid, torch.ones_like(grid[..., :1])], dim=-1).reshape(-1, 3)  # (H W, 3)
+    source = torch.einsum("nij,pj->npi", homography, rays)
+    pixels = source[..., :2] / source[..., 2:]  # (N, H W, 2), absolute, pixel centres at integers
+    # grid_sample's align_corners=True puts -1 and +1 on the centres of the first and last pixels.
+    scale = torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=work, device=images.device)
+    normalized = (pixels * scale - 1.0).reshape(dims["N"], height, width, 2).to(images.dtype)
+    return F.grid_sample(images, normalized, mode="bilinear", padding_mode="border", align_corners=True)
+
+
 def augment_example(
     images: torch.Tensor, K: torch.Tensor, params: AugmentParams, depth: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -161,4 +205,12 @@ def augment_example(
     """
     images = photometric_augment(images, params.gamma, params.brightness, params.color)
     images, K, depth = zoom_and_crop(images, K, params.zoom_height, params.zoom_width, params.top, params.left, depth)
-    return flip_horizontally(images, K, depth) if params.flip else (images, K, depth)
+    if params.flip:
+        images, K, depth = flip_horizontally(images, K, depth)
+    if params.rotations:
+        if depth is not None:
+            raise ValueError("the rotation augmentation (data.rotation_deg) does not turn ground-truth depth; "
+                             "train without depth or with data.rotation_deg=0")
+        angles = torch.tensor(params.rotations, dtype=torch.float64)
+        images = rotate_cameras(images, K, angles)
+    return images, K, depth
