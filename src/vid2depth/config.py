@@ -20,6 +20,7 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
+CROPS = ("random", "principal_point")
 
 
 @dataclass(frozen=True)
@@ -142,6 +143,12 @@ class DataConfig:
     """Random per-channel colour factor, each of R, G, B uniform in this range."""
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range, then a random crop back to height x width."""
+    crop: str = "random"
+    """Where the crop after the zoom lies: "random" (the release's) or "principal_point", the
+    offset that keeps the principal point where it was (to half a pixel). A random crop moves
+    the principal point by up to 7% of the frame, and with it the focus of expansion of a
+    forward motion; the ego-motion network never sees the intrinsics, so it cannot tell that
+    shift from a sideways motion of the camera (docs/ego_motion.md)."""
     flip: bool = False
     """Mirror each training example left to right with probability 1/2, its principal point with
     it (monodepth2's augmentation; the paper's release had none)."""
@@ -173,6 +180,8 @@ class DataConfig:
             low, high = getattr(self, name)
             if not 0 < low <= high:
                 raise ValueError(f"data.{name} must be (low, high) with 0 < low <= high, got {(low, high)}")
+        if self.crop not in CROPS:
+            raise ValueError(f"data.crop must be one of {CROPS}, got {self.crop!r}")
         if not (0 <= self.rotation_deg <= 10):
             raise ValueError(f"data.rotation_deg must be in [0, 10] degrees, got {self.rotation_deg}")
         if self.scale_range[0] < 1:

@@ -213,6 +213,23 @@ class TestSampling:
         assert all(p.rotations == () for p in off)
         assert [p.__class__(**{**p.__dict__, "rotations": ()}) for p in draws] == off
 
+    @pytest.mark.parametrize("cx, cy", [(207.5, 63.5), (190.25, 70.0)])
+    def test_principal_point_crop_keeps_the_principal_point(self, cx, cy) -> None:
+        config = DataConfig(crop="principal_point")
+        K_example = torch.tensor([[200.0, 0.0, cx], [0.0, 200.0, cy], [0.0, 0.0, 1.0]])
+        images = torch.rand(2, 3, 128, 416)
+        for index in range(20):
+            params = sample_augment_params(example_rng(0, 0, index), config, 128, 416, K_example)
+            _, out_K, _ = augment_example(images, K_example, params)
+            assert abs(float(out_K[0, 2]) - cx) <= 0.5 + 1e-4 and abs(float(out_K[1, 2]) - cy) <= 0.5 + 1e-4
+            assert out_K[0, 0] >= 200.0  # the zoom still changes the focal length
+        # The random crop of the release moves it by several pixels.
+        moved = [abs(float(augment_example(images, K_example, sample_augment_params(example_rng(0, 0, i), self.config, 128, 416))[1][0, 2]) - cx)
+                 for i in range(20)]
+        assert max(moved) > 5
+        with pytest.raises(ValueError, match="intrinsics"):
+            sample_augment_params(example_rng(0, 0, 0), config, 128, 416)
+
     def test_fixed_ranges_give_fixed_params(self) -> None:
         config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0))
         p = sample_augment_params(np.random.default_rng(0), config, 32, 96)

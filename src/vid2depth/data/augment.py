@@ -4,7 +4,8 @@ One example is `N` frames of the same clip; every transform is applied identical
 frames (a different colour or crop per frame would break photometric consistency). Order, as
 in the release: gamma, brightness, per-channel colour, clip to [0, 1]; then a random zoom of
 each axis by a factor in [1, 1.15] followed by a random crop back to the original size, with
-the intrinsics scaled and shifted to match; then, where `data.flip` is on, a horizontal flip of
+the intrinsics scaled and shifted to match (with `data.crop="principal_point"` the crop keeps the
+principal point where it was, see `DataConfig.crop`); then, where `data.flip` is on, a horizontal flip of
 every frame with probability 1/2 (monodepth2's augmentation), with the principal point mirrored;
 then, where `data.rotation_deg` is above 0, each frame as seen by its camera turned by a small
 random rotation of its own (`rotate_cameras`), which widens the range of rotations the
@@ -59,8 +60,13 @@ def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     return np.random.default_rng([seed, epoch, index])
 
 
-def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: int, width: int) -> AugmentParams:
-    """Draw the augmentation of one `height x width` example from the ranges in `config`."""
+def sample_augment_params(
+    rng: np.random.Generator, config: DataConfig, height: int, width: int, K: torch.Tensor | None = None
+) -> AugmentParams:
+    """Draw the augmentation of one `height x width` example from the ranges in `config`.
+
+    `K` (the example's `(3, 3)` intrinsics) is needed where `config.crop` is "principal_point".
+    """
     gamma = float(rng.uniform(*config.gamma_range))
     brightness = float(rng.uniform(*config.brightness_range))
     color = tuple(float(c) for c in rng.uniform(*config.color_range, size=3))
@@ -71,6 +77,13 @@ def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: 
     zoom_width = max(width, math.floor(width * scale_x))
     top = int(rng.integers(0, zoom_height - height + 1))
     left = int(rng.integers(0, zoom_width - width + 1))
+    if config.crop == "principal_point":
+        if K is None:
+            raise ValueError('data.crop="principal_point" needs the example\'s intrinsics')
+        # After the zoom the principal point lies at s (c + 0.5) - 0.5; cropping at the nearest
+        # whole pixel to s (c + 0.5) - 0.5 - c puts it back within half a pixel of c.
+        left = _offset_keeping(float(K[0, 2]), zoom_width / width, zoom_width - width)
+        top = _offset_keeping(float(K[1, 2]), zoom_height / height, zoom_height - height)
     # Drawn last and only when asked for, so that the other draws stay those of the release.
     flip = bool(rng.random() < 0.5) if config.flip else False
     rotations: tuple[tuple[float, float, float], ...] = ()
@@ -78,6 +91,11 @@ def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: 
         bound = math.radians(config.rotation_deg)
         rotations = tuple(tuple(float(a) for a in rng.uniform(-bound, bound, size=3)) for _ in range(config.num_frames))
     return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, flip, rotations)  # type: ignore[arg-type]
+
+
+def _offset_keeping(centre: float, scale: float, most: int) -> int:
+    """The crop offset, in `[0, most]`, that leaves coordinate `centre` where it was after a zoom by `scale`."""
+    return min(max(round((scale - 1.0) * (centre + 0.5)), 0), most)
 
 
 def photometric_augment(
