@@ -35,7 +35,9 @@ from vid2depth.demo.pipeline import (  # noqa: E402
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.eval.evaluate import evaluate_pose_snippets  # noqa: E402
-from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
+from vid2depth.data.augment import rotate_cameras  # noqa: E402
+from vid2depth.geometry.camera import scale_intrinsics  # noqa: E402
+from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions  # noqa: E402
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts  # noqa: E402
 from vid2depth.models import build_models  # noqa: E402
 from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
@@ -88,6 +90,33 @@ def motion_errors(pose_net: torch.nn.Module, frames: np.ndarray, poses: np.ndarr
             "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean())}
 
 
+YAW_PROBE = 0.01
+"""Radians of yaw that `yaw_response` adds between neighbouring frames (1.2 px at the demo's size)."""
+
+
+@torch.no_grad()
+def yaw_response(pose_net: torch.nn.Module, frames: np.ndarray, K: np.ndarray, height: int, width: int) -> float:
+    """How much of a rotation added to the frames the pose network sees: the change of its
+    predicted yaw when frame j of every snippet is turned by `j * YAW_PROBE` (so that each
+    neighbour pair turns by `YAW_PROBE` more), divided by `YAW_PROBE`. 1: the network measures
+    rotation from the frames; 0: its yaw ignores the image motion (and comes from elsewhere,
+    e.g. the curve of the road it sees).
+    """
+    pose_net.eval()
+    images = images_to_tensor(frames, height, width).double()
+    # K is the sequence's, at the size it was stored; the network sees height x width.
+    K_t = scale_intrinsics(torch.as_tensor(K, dtype=torch.float64), width / frames.shape[2], height / frames.shape[1])
+    stacks = {sign: [] for sign in (-1.0, 1.0)}
+    for start in snippet_starts(len(frames), SEQ_LENGTH):
+        snippet = images[start:start + SEQ_LENGTH]
+        for sign in stacks:
+            angles = torch.tensor([[0.0, sign * j * YAW_PROBE, 0.0] for j in range(SEQ_LENGTH)], dtype=torch.float64)
+            stacks[sign].append(rotate_cameras(snippet, K_t, angles).float().reshape(-1, height, width))
+    device = next(pose_net.parameters()).device
+    yaw = {sign: pose_net(torch.stack(batch).to(device))[:, :, 4].mean().item() for sign, batch in stacks.items()}
+    return (yaw[1.0] - yaw[-1.0]) / (2 * YAW_PROBE)
+
+
 def evaluate_run(run_dir: Path, data_root: Path) -> dict:
     frames, gts, sequences = _test_frames(data_root)
     sequence = sequences[0]
@@ -105,7 +134,8 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
             rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
                          "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
                          "ate_std": pose["ate_sfmlearner"]["std"],
-                         **motion_errors(pose_net, sequence.frames, sequence.poses, height, width)})
+                         **motion_errors(pose_net, sequence.frames, sequence.poses, height, width),
+                         "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)
     return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],
             "rows": rows}
