@@ -177,11 +177,12 @@ class TestRotateCameras:
 
 
 class TestSampling:
-    config = DataConfig()
+    config = DataConfig(crop="random")  # the release's draws, which need no intrinsics
 
     def test_within_ranges(self) -> None:
+        release = DataConfig(crop="random")
         for index in range(200):
-            p = sample_augment_params(example_rng(0, 0, index), self.config, 128, 416)
+            p = sample_augment_params(example_rng(0, 0, index), release, 128, 416)
             assert 0.8 <= p.gamma <= 1.2
             assert 0.5 <= p.brightness <= 2.0
             assert all(0.8 <= c <= 1.2 for c in p.color)
@@ -195,7 +196,7 @@ class TestSampling:
 
     def test_flip_is_drawn_only_when_on(self) -> None:
         """With data.flip off the draws are the release's (and never flip); on, half the examples flip."""
-        on = DataConfig(flip=True)
+        on = DataConfig(flip=True, crop="random")
         off = [sample_augment_params(example_rng(0, 0, i), self.config, 128, 416) for i in range(400)]
         both = [sample_augment_params(example_rng(0, 0, i), on, 128, 416) for i in range(400)]
         assert not any(p.flip for p in off)
@@ -203,7 +204,7 @@ class TestSampling:
         assert 150 < sum(p.flip for p in both) < 250
 
     def test_rotations_are_drawn_per_frame_within_the_bound(self) -> None:
-        config = DataConfig(rotation_deg=0.5, num_frames=3)
+        config = DataConfig(rotation_deg=0.5, num_frames=3, crop="random")
         draws = [sample_augment_params(example_rng(0, 0, i), config, 128, 416) for i in range(100)]
         angles = np.array([p.rotations for p in draws])  # (100, 3 frames, 3 angles)
         assert angles.shape == (100, 3, 3)
@@ -224,14 +225,15 @@ class TestSampling:
             assert abs(float(out_K[0, 2]) - cx) <= 0.5 + 1e-4 and abs(float(out_K[1, 2]) - cy) <= 0.5 + 1e-4
             assert out_K[0, 0] >= 200.0  # the zoom still changes the focal length
         # The random crop of the release moves it by several pixels.
-        moved = [abs(float(augment_example(images, K_example, sample_augment_params(example_rng(0, 0, i), self.config, 128, 416))[1][0, 2]) - cx)
+        release = DataConfig(crop="random")
+        moved = [abs(float(augment_example(images, K_example, sample_augment_params(example_rng(0, 0, i), release, 128, 416))[1][0, 2]) - cx)
                  for i in range(20)]
         assert max(moved) > 5
         with pytest.raises(ValueError, match="intrinsics"):
             sample_augment_params(example_rng(0, 0, 0), config, 128, 416)
 
     def test_fixed_ranges_give_fixed_params(self) -> None:
-        config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0))
+        config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0), crop="random")
         p = sample_augment_params(np.random.default_rng(0), config, 32, 96)
         assert p == AugmentParams(1.1, 0.7, (1.0, 1.0, 1.0), 32, 96, 0, 0)
 
