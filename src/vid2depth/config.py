@@ -143,9 +143,9 @@ class DataConfig:
     """Random per-channel colour factor, each of R, G, B uniform in this range."""
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range, then a random crop back to height x width."""
-    crop: str = "principal_point"
-    """Where the crop after the zoom lies: "principal_point", the offset that keeps the principal
-    point where it was (to half a pixel), or "random" (the release's). A random crop moves the
+    crop: str = "random"
+    """Where the crop after the zoom lies: "random" (the release's) or "principal_point", the
+    offset that keeps the principal point where it was (to half a pixel). A random crop moves the
     principal point by up to 7.5% of the frame, and with it the focus of expansion of a forward
     motion; the ego-motion network never sees the intrinsics, so it cannot tell that shift from a
     sideways motion of the camera (docs/ego_motion.md §8)."""
