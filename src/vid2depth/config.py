@@ -20,6 +20,7 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
+CROPS = ("random", "principal_point")
 UNKNOWN_CAMERA_HFOV_DEG = 60.0
 """The horizontal field of view assumed for a camera nobody knows: the nominal intrinsics of
 `prepare video --unknown-intrinsics` and the start of the learned intrinsics
@@ -151,6 +152,18 @@ class DataConfig:
     """Random per-channel colour factor, each of R, G, B uniform in this range."""
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range, then a random crop back to height x width."""
+    crop: str = "random"
+    """Where the crop after the zoom lies: "random" (the release's) or "principal_point", the
+    offset that keeps the principal point where it was (to half a pixel). A random crop moves the
+    principal point by up to 7.5% of the frame, and with it the focus of expansion of a forward
+    motion; the ego-motion network never sees the intrinsics, so it cannot tell that shift from a
+    sideways motion of the camera (docs/ego_motion.md §8)."""
+    flip: bool = False
+    """Mirror each training example left to right with probability 1/2, its principal point with
+    it (monodepth2's augmentation; the paper's release had none)."""
+    rotation_deg: float = 0.0
+    """Turn each frame's camera by its own random rotation, each of (rx, ry, rz) uniform in
+    +-this many degrees, by warping the frame with `K R K^-1` (exact for a rotation); 0: off."""
     num_workers: int = 2
     """DataLoader worker processes (0 reads in the training process)."""
 
@@ -176,6 +189,10 @@ class DataConfig:
             low, high = getattr(self, name)
             if not 0 < low <= high:
                 raise ValueError(f"data.{name} must be (low, high) with 0 < low <= high, got {(low, high)}")
+        if self.crop not in CROPS:
+            raise ValueError(f"data.crop must be one of {CROPS}, got {self.crop!r}")
+        if not (0 <= self.rotation_deg <= 10):
+            raise ValueError(f"data.rotation_deg must be in [0, 10] degrees, got {self.rotation_deg}")
         if self.scale_range[0] < 1:
             raise ValueError(
                 f"data.scale_range must start at >= 1 so that the zoomed image covers the crop, "
