@@ -43,7 +43,7 @@ def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: in
         config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6))
     run_dir = settings.out / "runs" / f"{pipeline._slug(name)}_{steps}"
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
-    result = pipeline._evaluate(run_dir, root, "cpu")
+    result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
     np.save(run_dir / "preds.npy", result["preds"])
     depth = result["depth"]["caps"]["80"]
     row = {"abs_rel": depth["abs_rel"], "ate": result["pose"]["ate_sfmlearner"]["mean"], "run_dir": str(run_dir)}
