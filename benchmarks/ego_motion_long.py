@@ -34,10 +34,9 @@ from vid2depth.demo.pipeline import (  # noqa: E402
 )
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
-from vid2depth.eval.evaluate import evaluate_pose_snippets  # noqa: E402
 from vid2depth.data.augment import rotate_cameras  # noqa: E402
 from vid2depth.geometry.camera import scale_intrinsics  # noqa: E402
-from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions  # noqa: E402
+from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions, snippet_poses  # noqa: E402
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts  # noqa: E402
 from vid2depth.models import build_models  # noqa: E402
 from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
@@ -67,8 +66,11 @@ def _networks(state: dict, weights: str) -> tuple[torch.nn.Module, torch.nn.Modu
     return depth_net.eval(), pose_net.eval(), config
 
 
-def motion_errors(pose_net: torch.nn.Module, frames: np.ndarray, poses: np.ndarray, height: int, width: int) -> dict:
+def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
     """What the ATE is made of, over the first motion of every 3-frame snippet of a sequence.
+
+    `motions`: `(S, 2, 4, 4)` predicted motions of the snippets (`predict_snippet_motions`);
+    `poses`: `(N, 4, 4)` the sequence's ground truth.
 
     - ``direction_deg``: mean angle between the predicted and the true translation direction
       (the ATE aligns the scale of each snippet, so only directions and ratios are left);
@@ -76,8 +78,8 @@ def motion_errors(pose_net: torch.nn.Module, frames: np.ndarray, poses: np.ndarr
     - ``yaw_gain``: least-squares slope of the predicted yaw on the true yaw (1: turns learned
       at full size, 0: not at all).
     """
-    starts = list(snippet_starts(len(frames), SEQ_LENGTH))
-    predicted = predict_snippet_motions(pose_net, frames, starts, SEQ_LENGTH, height, width)[:, 0]
+    starts = snippet_starts(len(poses), SEQ_LENGTH)
+    predicted = motions[:, 0]
     true = np.stack([invert_rigid(poses[s]) @ poses[s + 1] for s in starts])
     unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
     d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
@@ -130,11 +132,14 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
             height, width = config.data.height, config.data.width
             preds = predict_depth(depth_net, frames, height, width, progress=False)
             depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)["caps"][f"{MAX_DEPTH:g}"]
-            pose = evaluate_pose_snippets(pose_net, sequence.frames, sequence.poses, SEQ_LENGTH, height, width, progress=False)
+            # The snippets' motions once, for the ATE and for what it is made of.
+            starts = list(snippet_starts(len(sequence.frames), SEQ_LENGTH))
+            motions = predict_snippet_motions(pose_net, sequence.frames, starts, SEQ_LENGTH, height, width)
+            pose = ate_over_snippets(sequence.poses, snippet_poses(motions))
             rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
                          "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
                          "ate_std": pose["ate_sfmlearner"]["std"],
-                         **motion_errors(pose_net, sequence.frames, sequence.poses, height, width),
+                         **motion_errors(motions, sequence.poses),
                          "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)
     return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],

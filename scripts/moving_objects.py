@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings  # noqa: E402
+from vid2depth.eval.metrics import depth_spread  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
 
 STATIC_ROW = "Paper's loss, static street"
@@ -46,20 +47,21 @@ def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: in
     result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
     np.save(run_dir / "preds.npy", result["preds"])
     depth = result["depth"]["caps"]["80"]
-    row = {"abs_rel": depth["abs_rel"], "ate": result["pose"]["ate_sfmlearner"]["mean"], "run_dir": str(run_dir)}
+    row = {"abs_rel": depth["abs_rel"], "ate": result["pose"]["ate_sfmlearner"]["mean"], "run_dir": str(run_dir),
+           "depth_spread": float(np.mean([depth_spread(pred) for pred in result["preds"]]))}
     for region, values in depth.get("regions", {}).items():
         row[region] = {key: values[key] for key in ("abs_rel", "rmse", "a1", "median_ratio")}
     return row
 
 
 def _table(results: dict) -> str:
-    lines = ["| Loss | Abs Rel | Abs Rel, moving pixels | Abs Rel, static pixels | depth ratio, moving | ATE (SfMLearner) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| Loss | Abs Rel | Abs Rel, moving pixels | Abs Rel, static pixels | depth ratio, moving | ATE (SfMLearner) "
+             "| depth spread (std / mean) |", "|---|---|---|---|---|---|---|"]
     for name, row in results.items():
         moving, static = row.get("moving"), row.get("static")
         cells = [f"{row['abs_rel']:.3f}", f"{moving['abs_rel']:.3f}" if moving else "–",
                  f"{static['abs_rel']:.3f}" if static else "–", f"{moving['median_ratio']:.2f}" if moving else "–",
-                 f"{row['ate']:.4f}"]
+                 f"{row['ate']:.4f}", f"{row['depth_spread']:.2f}"]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -77,6 +77,7 @@ def sample_augment_params(
     zoom_width = max(width, math.floor(width * scale_x))
     top = int(rng.integers(0, zoom_height - height + 1))
     left = int(rng.integers(0, zoom_width - width + 1))
+    # The offsets are drawn in either crop mode, so that the draws after them stay the same.
     if config.crop == "principal_point":
         if K is None:
             raise ValueError('data.crop="principal_point" needs the example\'s intrinsics')
