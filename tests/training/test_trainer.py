@@ -536,6 +536,10 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
         "train.collapse_check_from=150",  # the run's one validation, at its end
+        # fp32, not auto: bf16's rounding differs between CPUs (AMX on Intel, AVX512-BF16 on AMD),
+        # and this 150-step run is sensitive to it (on an AMD EPYC, auto = bf16 ended at Abs Rel
+        # 0.409 against the 0.382 needed; fp32 passes there and on the Intel machines).
+        "train.precision=fp32",
     )
     torch.manual_seed(config.train.seed)
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from
