@@ -32,7 +32,7 @@ from vid2depth.data.synthetic import load_sequence  # noqa: E402
 from vid2depth.eval.evaluate import synthetic_sequence_dirs  # noqa: E402
 from vid2depth.losses.total import compute_losses  # noqa: E402
 from vid2depth.models.blocks import NORMS  # noqa: E402
-from vid2depth.models.pose_net import PoseNet  # noqa: E402
+from vid2depth.models.pose_net import MOTION_FEATURES, PoseNet  # noqa: E402
 
 BATCH = 4
 NUM_FRAMES = 3
@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--every", type=int, default=50, help="steps between reports (default 50)")
     parser.add_argument("--norm", choices=NORMS, default="batch", help="the pose network's normalisation (default batch)")
     parser.add_argument("--max-angle", type=float, default=0.02, help="largest angle per axis and frame, radians (default 0.02)")
+    parser.add_argument("--motion-features", choices=MOTION_FEATURES, default="stack",
+                        help="what the ego-motion network's convs see (default stack, the paper's)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     args = parser.parse_args(argv)
@@ -57,7 +59,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    net = PoseNet(NUM_FRAMES, 1.0, args.norm)
+    net = PoseNet(NUM_FRAMES, 1.0, args.norm, motion_features=args.motion_features)
     optimizer = torch.optim.Adam(net.parameters(), lr=args.lr)
     loss_config = dataclasses.replace(Config().loss, icp_weight=0.0, smoothness_weight=0.0)
     disps = [[torch.full((BATCH, 1, height >> s, width >> s), 0.1) for s in range(loss_config.num_scales)]

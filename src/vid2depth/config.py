@@ -20,6 +20,9 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
+POSE_INPUTS = ("stack", "correlation", "normal_flow")
+"""`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
+keeps equal: the config does not import the models)."""
 CROPS = ("random", "principal_point")
 UNKNOWN_CAMERA_HFOV_DEG = 60.0
 """The horizontal field of view assumed for a camera nobody knows: the nominal intrinsics of
@@ -43,6 +46,11 @@ class ModelConfig:
     """Normalisation in the ego-motion network: "batch" (the paper's), "none" (convs with biases,
     as SfMLearner's pose network) or "group" (per example). On the demo "none" gives a better
     ATE and a worse depth at equal steps (docs/ego_motion.md)."""
+    pose_input: str = "stack"
+    """What the ego-motion network sees (`vid2depth.models.pose_net.MOTION_FEATURES`): "stack",
+    the frames on channels (the paper's); "normal_flow", the stack and, per neighbour pair, the
+    normal flow of its grey images at three blurs; "correlation", the stack and a local
+    correlation volume of learned features after the first conv."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
@@ -57,6 +65,8 @@ class ModelConfig:
                 raise ValueError(f"model.{name} must be > 0, got {getattr(self, name)}")
         if self.pose_norm not in POSE_NORMS:
             raise ValueError(f"model.pose_norm must be one of {POSE_NORMS}, got {self.pose_norm!r}")
+        if self.pose_input not in POSE_INPUTS:
+            raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
 
 
 @dataclass(frozen=True)
@@ -95,6 +105,16 @@ class LossConfig:
     source does (monodepth2's auto-masking, with its 1e-5 Gaussian tie-break noise on the
     identity error): drops objects that move with the camera and frames where it stands still.
     Off is the paper's loss."""
+    rotation_consistency_weight: float = 0.0
+    """Weight of the rotation-consistency loss (`vid2depth.losses.rotation`, not in the paper):
+    every training snippet is also shown to the ego-motion network with each frame's camera
+    turned by a random rotation, and its prediction must match the original's composed with
+    those rotations. Teaches the network to measure rotation from the frames. 0 (the paper's)
+    leaves it out."""
+    rotation_consistency_angle: float = 0.01
+    """Largest angle, radians, about each axis of each frame's random turn for the
+    rotation-consistency loss (0.01 rad moves a 416-pixel-wide frame's centre by ~3 pixels at a
+    60-degree field of view)."""
     icp_mask_moving: bool = False
     """Leave out of ICP's correspondences the target-frame points that the auto-mask drops (a
     rigid alignment cannot explain what moves; the mask is computed for this even where
@@ -103,7 +123,9 @@ class LossConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
             raise ValueError(f"loss.num_scales must be in [1, 6], got {self.num_scales}")
-        for name in ("reconstruction_weight", "ssim_weight", "smoothness_weight", "icp_weight"):
+        if not 0 < self.rotation_consistency_angle <= 0.1:
+            raise ValueError(f"loss.rotation_consistency_angle must be in (0, 0.1] radians, got {self.rotation_consistency_angle}")
+        for name in ("reconstruction_weight", "ssim_weight", "smoothness_weight", "icp_weight", "rotation_consistency_weight"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {value}")
@@ -359,6 +381,13 @@ class Config:
         problem = frame_size_problem(self.data.height, self.data.width, self.loss.num_scales)
         if problem:
             raise ValueError(problem)
+        if self.model.learn_intrinsics and self.loss.rotation_consistency_weight > 0:
+            # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
+            # with a wrong K they are not rotations of the true camera.
+            raise ValueError(
+                "loss.rotation_consistency_weight > 0 turns the frames with the data's intrinsics, which "
+                "model.learn_intrinsics replaces; set loss.rotation_consistency_weight=0 to learn intrinsics"
+            )
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict of builtin types (tuples become lists), safe for YAML and checkpoints."""

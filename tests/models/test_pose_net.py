@@ -166,3 +166,67 @@ def test_intrinsics_are_float32_under_bfloat16_autocast_and_get_gradients():
 def test_intrinsics_asked_of_a_net_without_the_head():
     with pytest.raises(ValueError, match="without learn_intrinsics"):
         PoseNet(3, WIDTH)(torch.rand(1, 9, 32, 96), with_intrinsics=True)
+
+
+@pytest.mark.parametrize("with_intrinsics", [False, True])
+def test_extra_stacks_get_the_motions_a_separate_call_gives(with_intrinsics):
+    """The rotation-consistency loss's stacks (another size) ride along in the same call."""
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, learn_intrinsics=with_intrinsics).eval()
+    stack, extra = torch.rand(2, 9, 32, 96), torch.rand(4, 9, 24, 80)
+    with torch.no_grad():
+        outputs = net(stack, with_intrinsics=with_intrinsics, extra=extra)
+        assert len(outputs) == (3 if with_intrinsics else 2)
+        torch.testing.assert_close(outputs[0], net(stack))
+        torch.testing.assert_close(outputs[-1], net(extra))
+        if with_intrinsics:
+            torch.testing.assert_close(outputs[1], net(stack, with_intrinsics=True)[1])
+
+
+def test_pose_inputs_of_the_config_are_the_networks():
+    from vid2depth.config import POSE_INPUTS
+    from vid2depth.models.pose_net import MOTION_FEATURES
+
+    assert POSE_INPUTS == MOTION_FEATURES
+
+
+@pytest.mark.parametrize("shift", [0.5, -1.0, 2.0])
+def test_normal_flow_of_a_shifted_ramp_is_the_shift(shift):
+    """Grey level 0.05 x (a ramp along x) moved right by `shift` pixels: It = -0.05 shift and
+    Ix = 0.05 everywhere, so u = shift Ix^2 / (Ix^2 + eps) and v = 0, at every blur."""
+    from vid2depth.models.pose_net import NORMAL_FLOW_EPS, normal_flow
+
+    x = torch.arange(20, dtype=torch.float64)
+    first = (0.05 * x + 0.02).expand(1, 3, 8, 20)
+    second = (0.05 * (x - shift) + 0.1).expand(1, 3, 8, 20)  # a brighter start: It includes it
+    second = second - 0.08  # ... and take it back, so the images differ by the shift alone
+    expected_u = shift * 0.05**2 / (0.05**2 + NORMAL_FLOW_EPS)
+    for blur in (1, 3):
+        flow = normal_flow(first, second, blur)
+        assert flow.shape == (1, 2, 8, 20)
+        # Blurring a ramp with count_include_pad=False shifts it at the borders: look inside.
+        inner = flow[..., blur:-blur] if blur > 1 else flow
+        torch.testing.assert_close(inner[:, 0], torch.full_like(inner[:, 0], expected_u))
+        torch.testing.assert_close(inner[:, 1], torch.zeros_like(inner[:, 1]))
+
+
+def test_normal_flow_is_zero_for_still_frames_and_clipped_where_flat():
+    from vid2depth.models.pose_net import NORMAL_FLOW_LIMIT, normal_flow
+
+    image = torch.rand(2, 3, 16, 24, generator=torch.Generator().manual_seed(0))
+    assert normal_flow(image, image, 1).abs().max() == 0
+    flat_then_brighter = normal_flow(torch.full((1, 3, 4, 4), 0.5), torch.full((1, 3, 4, 4), 0.9), 1)
+    assert flat_then_brighter.abs().max() <= NORMAL_FLOW_LIMIT
+
+
+@pytest.mark.parametrize("pose_input", ["normal_flow", "correlation"])
+def test_motion_inputs_keep_the_output_and_train(pose_input):
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, motion_features=pose_input)
+    stack = torch.rand(2, 9, 32, 96, requires_grad=True)
+    motion = net(stack)
+    assert motion.shape == (2, 2, 6)
+    motion.sum().backward()
+    assert all(p.grad is not None for p in net.parameters())
+    with pytest.raises(ValueError, match="motion_features"):
+        PoseNet(3, WIDTH, motion_features="flow")

@@ -140,6 +140,17 @@ class TestRun:
         assert state["step"] == 8
         assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
 
+    def test_rotation_consistency_trains_and_is_logged(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(
+            corridor_root, "train.max_steps=3", "loss.rotation_consistency_weight=1.0", "model.pose_input=normal_flow"
+        )
+        train(config, tmp_path / "run")
+        logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+        assert all(row["rotation_consistency"] > 0 for row in logged if "loss" in row)
+        # Validation leaves it out: its turns are random.
+        metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+        assert not any("rotation_consistency" in key for row in metrics for key in row.get("val", {}))
+
     def test_collapse_warning_rule(self) -> None:
         config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
         assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)

@@ -15,6 +15,10 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
     return (
         DepthNet(width=cfg.width, batch_norm=cfg.batch_norm),
         PoseNet(
-            num_frames=cfg.num_frames, width=cfg.pose_width, norm=cfg.pose_norm, learn_intrinsics=cfg.learn_intrinsics
+            num_frames=cfg.num_frames,
+            width=cfg.pose_width,
+            norm=cfg.pose_norm,
+            learn_intrinsics=cfg.learn_intrinsics,
+            motion_features=cfg.pose_input,
         ),
     )

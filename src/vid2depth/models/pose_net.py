@@ -20,6 +20,32 @@ OUTPUT_SCALE = 0.01
 """SfMLearner found that scaling the prediction by a small constant helps training; the release
 kept it. It makes the initial motions near zero, i.e. near the identity transform."""
 
+CORRELATION_CHANNELS = 32
+"""Channels of the per-frame features that the correlation layer compares."""
+
+CORRELATION_RADIUS = 3
+"""The correlation layer compares each feature with its neighbours up to this many
+half-resolution pixels away on each axis (+-6 pixels of the input)."""
+
+NORMAL_FLOW_BLURS = (1, 3, 7)
+"""Box-blur sizes (pixels) of the grey images whose normal flow the "normal_flow" input adds: the
+unblurred images measure shifts of about a pixel, the blurred ones shifts up to a few pixels."""
+
+NORMAL_FLOW_EPS = 1e-4
+"""Added to the squared gradient (grey levels in [0, 1] per pixel) before dividing by it, so that
+flat regions give no flow rather than noise."""
+
+NORMAL_FLOW_LIMIT = 4.0
+"""Normal flow is clipped to this many pixels (where the gradient is weak it is unreliable)."""
+
+MOTION_FEATURES = ("stack", "correlation", "normal_flow")
+"""What the ego-motion network's strided convs see: "stack", the frames concatenated on channels
+(the paper's and SfMLearner's); "correlation", the same after its first conv with, for each
+neighbouring pair, a local correlation volume of learned per-frame features added (as optical-
+flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
+each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
+(`normal_flow`) added."""
+
 PRINCIPAL_POINT_RANGE = 0.1
 """The learned principal point stays within this fraction of the image size of the centre
 (real lenses are within a few per cent; KITTI's cy is 3.8 % off)."""
@@ -75,6 +101,53 @@ class IntrinsicsHead(nn.Module):
         return K
 
 
+def local_correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Tensor:
+    """Correlation of `a` with `b` shifted by every displacement within `radius`.
+
+    Channel `(dy + radius) * (2 radius + 1) + (dx + radius)` at pixel `(y, x)` is the mean over
+    channels of `a[:, :, y, x] * b[:, :, y + dy, x + dx]`, zero where `b` is out of bounds.
+
+    Args:
+        a, b: `(B, C, H, W)`.
+    Returns:
+        `(B, (2 radius + 1)^2, H, W)`.
+    """
+    check_shape(b, tuple(a.shape), "correlated features")
+    height, width = a.shape[2:]
+    padded = F.pad(b, (radius, radius, radius, radius))
+    size = 2 * radius + 1
+    return torch.stack(
+        [(a * padded[:, :, dy:dy + height, dx:dx + width]).mean(dim=1) for dy in range(size) for dx in range(size)],
+        dim=1,
+    )
+
+
+def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.Tensor:
+    """Per pixel, the image motion from `first` to `second` along the brightness gradient.
+
+    Brightness constancy `Ix u + Iy v + It = 0` determines, at each pixel, only the motion's
+    component along the gradient (the aperture problem): `-It (Ix, Iy) / |grad I|^2`, Horn and
+    Schunck's normal flow. A camera's rotation moves the whole image alike, so the normal flow
+    holds it linearly; a network that must otherwise learn to multiply intensity differences by
+    gradients is given the product.
+
+    Args:
+        first, second: `(B, 3, H, W)` RGB in `[0, 1]`; blur: box-blur size (odd) applied first.
+    Returns:
+        `(B, 2, H, W)`: `(u, v)` in pixels, clipped to +-`NORMAL_FLOW_LIMIT`.
+    """
+    grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
+    if blur > 1:
+        grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
+    mean = grey.mean(dim=1, keepdim=True)
+    # Central differences inside, one-sided at the borders.
+    ix = torch.gradient(mean, dim=3)[0]
+    iy = torch.gradient(mean, dim=2)[0]
+    it = grey[:, 1:] - grey[:, :1]
+    scale = -it / (ix * ix + iy * iy + NORMAL_FLOW_EPS)
+    return (torch.cat([ix, iy], dim=1) * scale).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
+
+
 class PoseNet(nn.Module):
     """Ego-motion network.
 
@@ -84,24 +157,46 @@ class PoseNet(nn.Module):
         norm: normalisation after every conv but the prediction, one of `NORMS` ("batch" is the
             paper's).
         learn_intrinsics: also build an `IntrinsicsHead` on the bottleneck.
+        motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
     """
 
     def __init__(
-        self, num_frames: int = 3, width: float = 1.0, norm: str = "batch", learn_intrinsics: bool = False
+        self,
+        num_frames: int = 3,
+        width: float = 1.0,
+        norm: str = "batch",
+        learn_intrinsics: bool = False,
+        motion_features: str = "stack",
     ) -> None:
         super().__init__()
         if num_frames < 2:
             raise ValueError(f"PoseNet needs at least 2 frames, got num_frames={num_frames}")
         if norm not in NORMS:
             raise ValueError(f"PoseNet norm must be one of {NORMS}, got {norm!r}")
+        if motion_features not in MOTION_FEATURES:
+            raise ValueError(f"PoseNet motion_features must be one of {MOTION_FEATURES}, got {motion_features!r}")
         self.num_frames = num_frames
+        self.motion_features = motion_features
         layers = []
         in_ch = 3 * num_frames
-        for channels, kernel in zip(CHANNELS, KERNELS):
+        if motion_features == "normal_flow":
+            in_ch += 2 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)
+        for i, (channels, kernel) in enumerate(zip(CHANNELS, KERNELS)):
             out_ch = scaled_channels(channels, width)
+            if i == 1 and motion_features == "correlation":
+                in_ch += (num_frames - 1) * (2 * CORRELATION_RADIUS + 1) ** 2
             layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2, norm))
             in_ch = out_ch
         self.convs = nn.Sequential(*layers)
+        # Per-frame features at half resolution for the correlation: the same weights for every frame.
+        self.frame_features = (
+            nn.Sequential(
+                conv_bn_relu(3, scaled_channels(CORRELATION_CHANNELS, width), 3, 2, norm),
+                conv_bn_relu(scaled_channels(CORRELATION_CHANNELS, width), scaled_channels(CORRELATION_CHANNELS, width), 3, 1, norm),
+            )
+            if motion_features == "correlation"
+            else None
+        )
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)
         init_weights(self)
         # Built after the initialisation, which it leaves alone (and which then draws the same
@@ -109,8 +204,8 @@ class PoseNet(nn.Module):
         self.intrinsics = IntrinsicsHead(in_ch) if learn_intrinsics else None
 
     def forward(
-        self, stack: torch.Tensor, with_intrinsics: bool = False
-    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
+    ) -> torch.Tensor | tuple[torch.Tensor, ...]:
         """Motion between each pair of neighbouring frames (and the camera's intrinsics).
 
         Args:
@@ -118,17 +213,55 @@ class PoseNet(nn.Module):
                 sequence order.
             with_intrinsics: also return the `IntrinsicsHead`'s prediction (a keyword of
                 `forward`, so that DistributedDataParallel sees the head's gradients).
+            extra: `(B', 3N, H', W')`, more stacks of any size whose motions to return as well
+                (the rotation-consistency loss's; one call, so that DistributedDataParallel sees
+                one forward per step).
         Returns:
             `(B, N - 1, 6)`; vector `k` is `(tx, ty, tz, rx, ry, rz)` of `T_k_{k+1}`, which maps
             points of frame `k + 1` into frame `k` (docs/conventions.md). With `with_intrinsics`,
-            `(motion, K)` with K `(B, 3, 3)` of the `H x W` frames.
+            `(motion, K)` with K `(B, 3, 3)` of the `H x W` frames. With `extra`, its motions
+            `(B', N - 1, 6)` come last.
         """
         dims = check_shape(stack, ("B", 3 * self.num_frames, "H", "W"), "frame stack")
         if with_intrinsics and self.intrinsics is None:
             raise ValueError("this PoseNet was built without learn_intrinsics, so it predicts no intrinsics")
-        features = self.convs(normalize_image(stack))  # (B, C, h, w)
+        features = self._features(stack)
+        motion = self._motion(features)
+        outputs = (motion, self.intrinsics(features, dims["H"], dims["W"])) if with_intrinsics else (motion,)
+        if extra is not None:
+            check_shape(extra, ("B'", 3 * self.num_frames, "H'", "W'"), "extra frame stack")
+            outputs += (self._motion(self._features(extra)),)
+        return outputs[0] if len(outputs) == 1 else outputs
+
+    def _features(self, stack: torch.Tensor) -> torch.Tensor:
+        """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
+        if self.motion_features == "normal_flow":
+            return self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
+        images = normalize_image(stack)
+        return self.convs(images) if self.frame_features is None else self._correlated_features(images)
+
+    @float32_island
+    def _normal_flows(self, stack: torch.Tensor) -> torch.Tensor:
+        """`(B, 2 len(NORMAL_FLOW_BLURS) (N - 1), H, W)`: every neighbour pair's normal flows,
+        divided by `NORMAL_FLOW_LIMIT` to lie in [-1, 1] as the images do."""
+        frames = stack.float().split(3, dim=1)
+        flows = [
+            normal_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
+        ]
+        return torch.cat(flows, dim=1).to(stack.dtype) / NORMAL_FLOW_LIMIT
+
+    def _motion(self, features: torch.Tensor) -> torch.Tensor:
         pred = self.pred(features)  # (B, 6 (N-1), h, w)
-        motion = OUTPUT_SCALE * pred.mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
-        if not with_intrinsics:
-            return motion
-        return motion, self.intrinsics(features, dims["H"], dims["W"])
+        return OUTPUT_SCALE * pred.mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
+
+    def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
+        """The bottleneck with the correlation volumes of neighbouring frames joined after the
+        first conv (both at half resolution)."""
+        batch, _, height, width = images.shape
+        per_frame = self.frame_features(images.reshape(batch * self.num_frames, 3, height, width))
+        per_frame = per_frame.reshape(batch, self.num_frames, *per_frame.shape[1:])  # (B, N, C, h, w)
+        volumes = [
+            local_correlation(per_frame[:, k], per_frame[:, k + 1], CORRELATION_RADIUS) for k in range(self.num_frames - 1)
+        ]
+        features = self.convs[0](images)
+        return self.convs[1:](torch.cat([features, *volumes], dim=1))

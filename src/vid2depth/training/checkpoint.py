@@ -112,6 +112,7 @@ def _fill_older_model_fields(config: dict[str, Any]) -> None:
     model = config.setdefault("model", {})
     model.setdefault("pose_width", model.get("width", 1.0))
     model.setdefault("pose_norm", "batch" if model.get("batch_norm", True) else "none")
+    model.setdefault("pose_input", "stack")
 
 
 def load_models(

@@ -58,7 +58,9 @@ from vid2depth.data.format import intrinsics_known
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics, depth_spread
 from vid2depth.geometry.camera import fields_of_view, transfer_intrinsics
 from vid2depth.losses.total import compute_losses
+from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
 from vid2depth.models import build_models, disp_to_depth
+from vid2depth.models.pose_net import OUTPUT_SCALE as POSE_OUTPUT_SCALE
 from vid2depth.fileio import atomic_write
 from vid2depth.precision import autocast, resolve_precision
 from vid2depth.training.checkpoint import init_weights_from, load_checkpoint, save_checkpoint
@@ -178,6 +180,7 @@ def forward_losses(
     precision: str,
     loss_config: LossConfig | None = None,
     K_reference: torch.Tensor | None = None,
+    rotation_consistency: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
     """Both networks and the loss on one batch.
 
@@ -193,6 +196,8 @@ def forward_losses(
         loss_config: overrides `config.loss` (validation turns ICP off).
         K_reference: `(3, 3)` intrinsics of the data's un-augmented frames (the training split's
             median); needed, and only used, with `model.learn_intrinsics`.
+        rotation_consistency: add the rotation-consistency term where its weight is on (training
+            does; validation does not, since its turns are random).
     Returns:
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`;
         with learned intrinsics the terms include `INTRINSICS_TERMS`, the camera of the batch.
@@ -206,7 +211,17 @@ def forward_losses(
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
         stack = images.reshape(batch, frames * 3, height, width)
-        egomotion, K_predicted = pose_net(stack, with_intrinsics=True) if learn else (pose_net(stack), None)
+        consistency = rotation_consistency and (loss_config or config.loss).rotation_consistency_weight > 0
+        extra, angles = None, None
+        if consistency:
+            # The learned camera is not known before the forward pass; the data's turns the frames.
+            original, turned, angles = turned_snippets(images, K, (loss_config or config.loss).rotation_consistency_angle)
+            extra = torch.cat([original, turned])
+        outputs = pose_net(stack, with_intrinsics=learn, extra=extra)
+        outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+        egomotion = outputs[0]
+        K_predicted = outputs[1] if learn else None
+        extra_motion = outputs[-1] if consistency else None
     # The geometry, the photometric losses and ICP run in float32 whatever the networks ran in.
     flat_disps = [d.float() for d in flat_disps]
     egomotion = egomotion.float()
@@ -223,6 +238,11 @@ def forward_losses(
     loss, terms, visuals = compute_losses(
         [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
     )
+    if consistency:
+        original_motion, turned_predicted = extra_motion.float().chunk(2)
+        term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+        loss = loss + (loss_config or config.loss).rotation_consistency_weight * term
+        terms = {**terms, "rotation_consistency": term.detach()}
     if learn:
         terms = {**terms, **{name: K_camera[index].detach() for name, index in INTRINSICS_TERMS.items()}}
     return loss, terms, visuals, disps
@@ -260,7 +280,7 @@ def train_step(
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
     loss, terms, visuals, disps = forward_losses(
-        depth_net, pose_net, images, K, config, precision, K_reference=K_reference
+        depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
     )
     disp = disps[0][0].detach()
     loss.backward()
