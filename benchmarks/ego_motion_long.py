@@ -10,6 +10,10 @@ evaluated too. It writes OUT/ego_motion_long.json and OUT/ego_motion_long.png.
 
     .venv/bin/python benchmarks/ego_motion_long.py [--out runs/ego_motion_long] [--budget 1800]
         [--every 100] [--set train.ema_decay=null ...] [--evaluate-only]
+        [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
+
+The world's size options (`vid2depth demo`'s) default to the demo's; its smoke test passes a tiny
+world and `--set train.max_steps=2`.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from vid2depth.demo.pipeline import (  # noqa: E402
-    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _test_frames, mean_motion_snippets,
+    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _test_frames, add_world_arguments, mean_motion_snippets,
+    world_settings,
 )
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
@@ -53,6 +58,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                         help="override a field of the demo's config (repeatable)")
     parser.add_argument("--evaluate-only", action="store_true", help="evaluate the checkpoints of an existing run")
+    add_world_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -169,7 +175,7 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
-    settings = DemoSettings(out=args.out).resolved()
+    settings = DemoSettings(out=args.out, **world_settings(args)).resolved()
     data_root = _dataset(settings, "street", "drive")
     run_dir = args.out / "run"
     if not args.evaluate_only:

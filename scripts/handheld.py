@@ -2,11 +2,12 @@
 
     python scripts/handheld.py --out handheld_out --steps 300 --runs bike-every1,bike-every3
         [--set loss.automask=true --tag automask] [--every 50] [--figure docs/images/handheld.png]
-    python scripts/handheld.py --parallax
+        [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
+    python scripts/handheld.py --parallax [--parallax-frames 100]
 
 `--parallax` only prints the parallax that `prepare video --every auto` measures at each stride
 on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps hand-held
-ride and the car, and the stride it chooses for each.
+ride and the car, and the stride it chooses for each (`--parallax-frames` renders fewer frames).
 
 Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
 1, 3 and 6) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
@@ -22,7 +23,8 @@ evaluates every checkpoint:
 
 Finished runs are reused (a run folder that already has the steps is only evaluated). Writes
 OUT/handheld_<steps>.json, prints a Markdown table of the last checkpoints, and with `--figure`
-draws the curves of every run in OUT/handheld_<steps>.json.
+draws the curves of every run in OUT/handheld_<steps>.json. The world's size options (`vid2depth
+demo`'s) default to the demo's CPU world; the script's smoke test passes a tiny one.
 """
 
 from __future__ import annotations
@@ -73,6 +75,10 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set")
     parser.add_argument("--figure", type=Path, default=None, help="draw the curves of every run in the results")
     parser.add_argument("--parallax", action="store_true", help="only print the parallax of each motion and stride")
+    parser.add_argument("--parallax-frames", type=int, default=ANALYSED_FRAMES,
+                        help=f"frames rendered and measured per motion with --parallax (default: {ANALYSED_FRAMES}, "
+                        "what --every auto measures)")
+    pipeline.add_world_arguments(parser)
     args = parser.parse_args(argv)
     args.runs = [name for name in args.runs.split(",") if name]
     unknown = [name for name in args.runs if name not in RUNS]
@@ -193,12 +199,12 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def parallax_table() -> str:
+def parallax_table(num_frames: int = ANALYSED_FRAMES) -> str:
     lines = ["| Motion | " + " | ".join(f"every {k}" for k in range(1, MAX_EVERY + 1)) + " | --every auto |",
              "|---|" + "---|" * (MAX_EVERY + 1)]
     for motion in ("bike", "handheld", "drive"):
         settings = SynthSettings(kind="street", motion=motion, height=128, width=416)
-        frames = render_sequence(settings, ANALYSED_FRAMES, seed=0).frames
+        frames = render_sequence(settings, num_frames, seed=0).frames
         parallax, width = measure_parallax(frames, settings.intrinsics())
         cells = [f"{parallax[k]:.1f}" if k in parallax else "–" for k in range(1, MAX_EVERY + 1)]
         lines.append(f"| {motion} | " + " | ".join(cells) + f" | {choose_every(parallax, width)} |")
@@ -208,9 +214,9 @@ def parallax_table() -> str:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
     if args.parallax:
-        print(parallax_table())
+        print(parallax_table(args.parallax_frames))
         return {}
-    settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1).resolved()
+    settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1, **pipeline.world_settings(args)).resolved()
     results_path = args.out / f"handheld_{args.steps}.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for name in args.runs:

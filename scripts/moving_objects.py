@@ -1,7 +1,7 @@
 """The robust losses on the moving street world, at equal steps: the README's moving-objects table.
 
     python scripts/moving_objects.py --steps 250 --out moving_out [--rows "Paper's loss;+ both"]
-        [--figure docs/images/moving_hole.png]
+        [--figure docs/images/moving_hole.png] [--height 64 --width 208 --width-mult 0.25 --scenes 6 --frames 60]
 
 Renders the demo's street world (at the demo's CPU size, 64x208, width multiplier 0.25, lr 1e-3,
 mean-normalised smoothness) with `--moving-objects` vehicles per scene and the same street
@@ -10,6 +10,8 @@ loss on the static street) for exactly `--steps` steps, and scores depth on the 
 scene overall, on moving-object pixels and on static pixels, and ego-motion by snippet ATE.
 Finished runs are reused. Prints the Markdown table and writes `OUT/results_<steps>.json`;
 `--figure` draws a test frame with a lead car: input, truth, the paper's loss, both options.
+The world's size options (`vid2depth demo`'s) default to the table's world; its smoke test
+passes a tiny one.
 """
 
 from __future__ import annotations
@@ -26,16 +28,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vid2depth.demo import pipeline  # noqa: E402
-from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings  # noqa: E402
+from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings, add_world_arguments, world_settings  # noqa: E402
 from vid2depth.eval.metrics import depth_spread  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
 
 STATIC_ROW = "Paper's loss, static street"
 
 
-def _settings(out: Path, moving: int, scenes: int) -> DemoSettings:
-    return DemoSettings(out=out, moving_objects=moving, device="cpu", workers=1, train_scenes=scenes,
-                        frames_per_scene=60).resolved()
+def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
+    return DemoSettings(out=args.out, moving_objects=moving, device="cpu", workers=1, **world_settings(args)).resolved()
 
 
 def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int) -> dict:
@@ -99,30 +100,31 @@ def _figure(results: dict, root: Path, path: Path) -> None:
     plt.close(fig)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, required=True, help="training steps per row")
     parser.add_argument("--out", type=Path, default=Path("moving_out"))
     parser.add_argument("--moving-objects", type=int, default=3, help="vehicles per scene (default: 3)")
-    parser.add_argument("--scenes", type=int, default=6, help="training scenes of 60 frames (default: 6)")
+    add_world_arguments(parser, scenes=6)
     parser.add_argument("--rows", help=f"';'-separated rows to run (default: all, and {STATIC_ROW!r})")
     parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     wanted = None if args.rows is None else args.rows.split(";")
     results = {}
-    moving = _settings(args.out, args.moving_objects, args.scenes)
+    moving = _settings(args, args.moving_objects)
     moving_root = pipeline._dataset(moving, "street", "drive")
     for name, changes in MOVING_ABLATIONS.items():
         if wanted is None or name in wanted:
             results[name] = _run(moving, moving_root, name, changes, args.steps)
             print(name, json.dumps(results[name]), flush=True)
     if wanted is None or STATIC_ROW in wanted:
-        static = _settings(args.out, 0, args.scenes)
+        static = _settings(args, 0)
         results[STATIC_ROW] = _run(static, pipeline._dataset(static, "street", "drive"), STATIC_ROW, {}, args.steps)
     (args.out / f"results_{args.steps}.json").write_text(json.dumps(results, indent=2))
     print(_table(results))
     if args.figure is not None:
         _figure(results, moving_root, args.figure)
+    return results
 
 
 if __name__ == "__main__":

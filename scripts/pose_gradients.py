@@ -7,7 +7,7 @@ transform and residual parts) it prints the RMS of d(term)/d(ego-motion) over th
 and the rotation components of the `(B, N - 1, 6)` output, and the gradient norm over the pose
 network's parameters. DATA_ROOT is a prepared training folder (e.g. the demo's
 demo_out/data/street_drive_64x208). Without a checkpoint the networks are freshly initialised
-with the demo's model settings.
+with the demo's CPU model settings at the frame size of DATA_ROOT (its manifest's).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from vid2depth.data.dataset import ExampleDataset
+from vid2depth.data.format import read_manifest
 from vid2depth.demo.pipeline import DemoSettings, Experiment, _config
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models
@@ -36,17 +37,28 @@ def term_configs(loss):
     }
 
 
-def main() -> None:
+def frame_size(data: Path) -> tuple[int, int]:
+    """(height, width) of a synthetic dataset, from its manifest.json."""
+    manifest = read_manifest(data)
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("synthetic"), dict):
+        raise SystemExit(f"{data}: no synthetic dataset's manifest.json here (make one with `vid2depth synth` or the "
+                         "demo), or pass --checkpoint")
+    return manifest["synthetic"]["height"], manifest["synthetic"]["width"]
+
+
+def main(argv: list[str] | None = None) -> dict[str, list[float]]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("data", type=Path)
     parser.add_argument("--checkpoint", type=Path)
     parser.add_argument("--batches", type=int, default=4)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.checkpoint:
         depth_net, pose_net, config = load_models(args.checkpoint, "cpu")
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, roots=(str(args.data),)))
     else:
-        config = _config(DemoSettings(out=args.data.parent.parent).resolved(), Experiment(args.data, "street"))
+        height, width = frame_size(args.data)
+        settings = DemoSettings(out=args.data.parent.parent, device="cpu", height=height, width=width).resolved()
+        config = _config(settings, Experiment(args.data, "street"))
         depth_net, pose_net = build_models(config.model)
     # Training mode as in a step (batch statistics), without updating anything.
     depth_net.train()
@@ -80,6 +92,7 @@ def main() -> None:
         n = args.batches
         print(f"{name:<16}{t / n:>12.3e}{r / n:>12.3e}{p / n:>14.3e}")
     print(f"last batch's output: |t| mean {output[..., :3].abs().mean():.3e}, |r| mean {output[..., 3:].abs().mean():.3e}")
+    return {name: [value / args.batches for value in values] for name, values in sums.items()}
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
 """Draw a few synthetic frames with their ground-truth depth: docs/images/synth_frames.png.
 
-    python scripts/synth_figure.py [--out docs/images/synth_frames.png]
+    python scripts/synth_figure.py [--out docs/images/synth_frames.png] [--height 128 --width 416]
 
 Two frames of a street scene seen while driving and two of a park seen from a hand-held camera,
-each beside its depth map (inverse depth, so near is bright; sky, which has no depth, is black).
+each beside its depth map (inverse depth, so near is bright; sky, which has no depth, is black),
+rendered at the synthetic world's default size (its smoke test renders a tiny one).
 """
 
 from __future__ import annotations
@@ -30,13 +31,17 @@ def depth_to_rgb(depth: np.ndarray) -> np.ndarray:
     return np.where((depth > 0)[..., None], rgb, 0.0)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    defaults = SynthSettings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("docs/images/synth_frames.png"))
-    args = parser.parse_args()
+    parser.add_argument("--height", type=int, default=defaults.height, help=f"frame height (default: {defaults.height})")
+    parser.add_argument("--width", type=int, default=defaults.width, help=f"frame width (default: {defaults.width})")
+    args = parser.parse_args(argv)
     panels = []
     for kind, motion, seed, frames in ROWS:
-        sequence = render_sequence(SynthSettings(kind=kind, motion=motion), max(frames) + 1, seed=seed)
+        settings = SynthSettings(kind=kind, motion=motion, height=args.height, width=args.width)
+        sequence = render_sequence(settings, max(frames) + 1, seed=seed)
         for k in frames:
             panels.append((f"{kind} / {motion}, frame {k}", sequence.frames[k], sequence.depths[k]))
     fig, axes = plt.subplots(len(panels), 2, figsize=(8.6, 1.45 * len(panels)), dpi=100)
@@ -52,6 +57,7 @@ def main() -> None:
     fig.tight_layout(pad=0.3)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out)
+    plt.close(fig)
     # A 256-colour palette keeps the committed PNG small at no visible cost.
     with Image.open(args.out) as image:
         image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(args.out, optimize=True)

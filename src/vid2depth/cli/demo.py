@@ -9,7 +9,7 @@ from vid2depth.cli import add_precision_flag
 
 
 def register(subparsers) -> None:
-    from vid2depth.demo.pipeline import DemoSettings
+    from vid2depth.demo.pipeline import DemoSettings, add_world_arguments
 
     defaults = DemoSettings()
     parser = subparsers.add_parser(
@@ -26,13 +26,8 @@ def register(subparsers) -> None:
     parser.add_argument("--max-steps", type=int, default=None,
                         help="also stop each model after this many steps, a budget that ignores the machine's load "
                         "(default: none, the time budget alone)")
-    parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
-    parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
-    parser.add_argument("--width-mult", type=float, default=None,
-                        help="depth-network width multiplier (default: 0.25 on CPU, 1.0 on GPU; the pose network stays at full width)")
+    add_world_arguments(parser)
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-3)")
-    parser.add_argument("--scenes", type=int, default=None, help="training scenes (default: 10)")
-    parser.add_argument("--frames", type=int, default=None, help="frames per scene (default: 60)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the world, the weights and the data order (default: 0)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     add_precision_flag(parser)
@@ -55,7 +50,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vid2depth.demo.pipeline import DemoSettings, run_demo
+    from vid2depth.demo.pipeline import DemoSettings, run_demo, world_settings
     from vid2depth.fileio import check_writable
 
     check_writable(args.out, "--out")
@@ -64,12 +59,8 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         train_budget_s=args.budget if args.budget is not None else defaults.train_budget_s,
         max_steps=args.max_steps,
-        height=args.height,
-        width=args.width,
-        width_mult=args.width_mult,
+        **world_settings(args),
         lr=args.lr if args.lr is not None else defaults.lr,
-        train_scenes=args.scenes if args.scenes is not None else defaults.train_scenes,
-        frames_per_scene=args.frames if args.frames is not None else defaults.frames_per_scene,
         seed=args.seed,
         device=args.device,
         precision=args.precision,

@@ -11,6 +11,7 @@ reader sees how much was learned.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import time
@@ -131,6 +132,28 @@ class DemoSettings:
             width=self.width or (416 if gpu else 208),
             width_mult=self.width_mult or (1.0 if gpu else 0.25),
         )
+
+
+def add_world_arguments(parser: argparse.ArgumentParser, scenes: int | None = None) -> None:
+    """The options that size the demo's world and its depth network: --height, --width,
+    --width-mult, --scenes and --frames, shared by `vid2depth demo` and the scripts and benchmarks
+    that train on that world (a tiny world makes their smoke tests quick); `world_settings` reads
+    them back. `scenes` is the default number of training scenes (None: the demo's)."""
+    defaults = DemoSettings()
+    scenes = defaults.train_scenes if scenes is None else scenes
+    parser.add_argument("--height", type=int, default=None, help="frame height (default: 64 on CPU, 128 on GPU)")
+    parser.add_argument("--width", type=int, default=None, help="frame width (default: 208 on CPU, 416 on GPU)")
+    parser.add_argument("--width-mult", type=float, default=None,
+                        help="depth-network width multiplier (default: 0.25 on CPU, 1.0 on GPU; the pose network stays at full width)")
+    parser.add_argument("--scenes", type=int, default=scenes, help=f"training scenes (default: {scenes})")
+    parser.add_argument("--frames", type=int, default=defaults.frames_per_scene,
+                        help=f"frames per scene (default: {defaults.frames_per_scene})")
+
+
+def world_settings(args: argparse.Namespace) -> dict:
+    """The `DemoSettings` fields of the options that `add_world_arguments` added."""
+    return dict(height=args.height, width=args.width, width_mult=args.width_mult, train_scenes=args.scenes,
+                frames_per_scene=args.frames)
 
 
 def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
