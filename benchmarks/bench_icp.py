@@ -1,7 +1,7 @@
 """ICP and the 3D loss: milliseconds per cloud pair, and the loss's share of a training step.
 
 The clouds are a street-like box (road 1.65 m below the camera, house fronts 6 m to either side,
-a wall 60 m ahead) rendered analytically at 128x416 with KITTI-like intrinsics from two cameras
+a wall 60 m ahead) rendered analytically at 128x416 (`--height`, `--width`) with KITTI-like intrinsics from two cameras
 0.9 m apart with a small turn; P is moved by the true ego-motion plus a small error, so ICP has
 a real correction to find. ICP runs a fixed 10 iterations (tolerance 0: no early stop), normals
 of both clouds included, on torch's CPU threads (2 by default, as the target asks).
@@ -19,6 +19,7 @@ Rows:
   3D loss adds, from steps with `icp_weight` 0 and 0.1 alternated.
 
     .venv/bin/python benchmarks/bench_icp.py [--threads 2] [--repeats 15] [--model-width 1.0] [--skip-step]
+        [--height 128 --width 416]
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from vid2depth.geometry.pose import euler_to_rotation, mat_to_pose_vec, pose_vec
 from vid2depth.losses.icp import SOLVE_POINTS, icp_loss
 from vid2depth.models import build_models
 
-H, W = 128, 416
+HEIGHT, WIDTH = 128, 416
 # (outward normal, offset): the inside of the box is n . x < offset (x right, y down, z forward).
 _STREET = [((0.0, 1.0, 0.0), 1.65), ((0.0, -1.0, 0.0), 12.0), ((1.0, 0.0, 0.0), 6.0), ((-1.0, 0.0, 0.0), 6.0),
            ((0.0, 0.0, 1.0), 60.0), ((0.0, 0.0, -1.0), 5.0), ((0.5, 0.0, 0.866), 30.0)]
@@ -52,10 +53,12 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=15, help="timed calls per figure (the minimum is kept)")
     parser.add_argument("--model-width", type=float, default=1.0, help="network width for the step share")
     parser.add_argument("--skip-step", action="store_true", help="skip the full training-step comparison")
+    parser.add_argument("--height", type=int, default=HEIGHT, help=f"frame height (default {HEIGHT})")
+    parser.add_argument("--width", type=int, default=WIDTH, help=f"frame width (default {WIDTH})")
     return parser.parse_args(list(argv))
 
 
-def _K(batch: int) -> torch.Tensor:
+def _K(batch: int, H: int, W: int) -> torch.Tensor:
     # KITTI's intrinsics relative to the image size, as bench_train_step.
     K = torch.tensor([[0.58 * W, 0, (W - 1) / 2], [0, 1.92 * H, (H - 1) / 2], [0, 0, 1.0]])
     return K.expand(batch, 3, 3).contiguous()
@@ -68,7 +71,7 @@ def _pose(vec: Sequence[float]) -> torch.Tensor:
     return T
 
 
-def _render(T_world_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+def _render(T_world_cam: torch.Tensor, K: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """Depth `(1, 1, H, W)` of the street box seen from `T_world_cam`."""
     rays = backproject(torch.ones(1, 1, H, W, dtype=torch.float64), invert_intrinsics(K[:1].double()))[0]
     directions = rays @ T_world_cam[:3, :3].T
@@ -82,13 +85,13 @@ def _render(T_world_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return depth[None, None].float()
 
 
-def _clouds(batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _clouds(batch: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """P (frame j), Q (frame i), depth_j, the perturbed ego-motion vector of T_i_j, and K."""
-    K = _K(batch)
+    K = _K(batch, H, W)
     T_world_i = _pose([0.0, 0.0, 0.0, 0.01, 0.05, 0.0])
     T_i_j = _pose([0.02, 0.01, 0.9, 0.002, -0.01, 0.001])
-    depth_i = _render(T_world_i, K).expand(batch, 1, H, W).contiguous()
-    depth_j = _render(T_world_i @ T_i_j, K).expand(batch, 1, H, W).contiguous()
+    depth_i = _render(T_world_i, K, H, W).expand(batch, 1, H, W).contiguous()
+    depth_j = _render(T_world_i @ T_i_j, K, H, W).expand(batch, 1, H, W).contiguous()
     Q = backproject(depth_i, invert_intrinsics(K))
     P = backproject(depth_j, invert_intrinsics(K))
     error = torch.tensor([[0.03, -0.02, 0.05, 0.004, -0.006, 0.003]])
@@ -108,10 +111,13 @@ def _time(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return min(wall), min(cpu)
 
 
-def _icp_rows(repeats: int) -> list[dict]:
+def _icp_rows(repeats: int, H: int, W: int) -> list[dict]:
     rows = []
+    stride = max(1, math.isqrt(H * W // SOLVE_POINTS))  # as `icp` subsamples P for its solve
+    solved = len(range(0, H, stride)) * len(range(0, W, stride))
     cases = [
-        ("point_to_plane", "projective", SOLVE_POINTS, 4, "the 3D loss's setting (solve on 13k of 53k points)"),
+        ("point_to_plane", "projective", SOLVE_POINTS, 4,
+         f"the 3D loss's setting (solve on {solved / 1000:.0f}k of {H * W / 1000:.0f}k points)"),
         ("point_to_plane", "projective", None, 4, "every point in the solve"),
         ("point_to_plane", "projective", SOLVE_POINTS, 1, "batch 1"),
         ("point_to_plane", "projective", None, 1, "batch 1, every point in the solve"),
@@ -119,7 +125,7 @@ def _icp_rows(repeats: int) -> list[dict]:
         ("point_to_point", "nearest", None, 1, "the release's ICP: scipy kd-tree, batch 1"),
     ]
     for metric, correspondence, solve_points, batch, note in cases:
-        P, Q, _, egomotion, K = _clouds(batch)
+        P, Q, _, egomotion, K = _clouds(batch, H, W)
         P_moved = transform_points(pose_vec_to_mat(egomotion), P)
         result = icp(P_moved, Q, K, metric, correspondence, 10, tolerance=0, min_solve_points=solve_points)
 
@@ -134,7 +140,7 @@ def _icp_rows(repeats: int) -> list[dict]:
                 value=1e3 * wall / batch,
                 unit="ms",
                 notes=(
-                    f"128x416, 10 iterations, batch {batch}, "
+                    f"{H}x{W}, 10 iterations, batch {batch}, "
                     f"{'normals of both clouds included' if metric == 'point_to_plane' else 'no normals'}; {note}; "
                     f"CPU time {1e3 * cpu / batch:.1f} ms; |T'| = {result.transform_vec.abs().mean():.4f}"
                 ),
@@ -143,9 +149,9 @@ def _icp_rows(repeats: int) -> list[dict]:
     return rows
 
 
-def _loss_inputs(batch: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
+def _loss_inputs(batch: int, H: int, W: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
     """(depth_j leaf, egomotion leaf, Q, K) for the 4 scales x 4 ordered pairs of a 3-frame step."""
-    P, Q, depth_j, egomotion, K = _clouds(batch)
+    P, Q, depth_j, egomotion, K = _clouds(batch, H, W)
     inputs = []
     for s in range(4):
         size = (H // 2**s, W // 2**s)
@@ -158,9 +164,9 @@ def _loss_inputs(batch: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Ten
     return inputs
 
 
-def _loss_rows(repeats: int) -> list[dict]:
+def _loss_rows(repeats: int, H: int, W: int) -> list[dict]:
     batch = 4
-    inputs = _loss_inputs(batch)
+    inputs = _loss_inputs(batch, H, W)
 
     def icp_step() -> None:
         total_loss = 0.0
@@ -178,21 +184,21 @@ def _loss_rows(repeats: int) -> list[dict]:
             value=1e3 * wall,
             unit="ms",
             notes=(
-                "4 scales x 4 ordered pairs x batch 4 = 64 cloud pairs (16 at 128x416), forward + "
+                f"4 scales x 4 ordered pairs x batch 4 = 64 cloud pairs (16 at {H}x{W}), forward + "
                 f"backward, point-to-plane, projective, 10 iterations; CPU time {1e3 * cpu:.0f} ms"
             ),
         )
     ]
 
 
-def _step_rows(repeats: int, model_width: float) -> list[dict]:
+def _step_rows(repeats: int, model_width: float, H: int, W: int) -> list[dict]:
     """Full training steps with the 3D loss off and on, alternated so both see the same load."""
     torch.manual_seed(0)
     depth_net, pose_net = (m.train() for m in build_models(ModelConfig(3, model_width)))
     optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=2e-4)
     B, N = 4, 3
     images = [torch.rand(B, 3, H, W) for _ in range(N)]
-    K = _K(B)
+    K = _K(B, H, W)
     configs = {"off": LossConfig(icp_weight=0.0), "on": LossConfig(icp_weight=0.1)}
 
     def step(cfg: LossConfig) -> None:
@@ -216,7 +222,7 @@ def _step_rows(repeats: int, model_width: float) -> list[dict]:
             cpu[name].append(time.process_time() - c0)
     off, on = min(wall["off"]), min(wall["on"])
     cpu_off, cpu_on = min(cpu["off"]), min(cpu["on"])
-    setting = f"128x416, batch 4, 3 frames, width {model_width:g}, min of {repeats} alternated steps"
+    setting = f"{H}x{W}, batch 4, 3 frames, width {model_width:g}, min of {repeats} alternated steps"
     return [
         dict(benchmark="icp_step", metric="step without 3D loss", value=off, unit="s",
              notes=f"{setting}; CPU time {cpu_off:.2f} s"),
@@ -232,9 +238,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     args = _parse(argv or [])
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
-    rows = _icp_rows(args.repeats) + _loss_rows(max(3, args.repeats // 3))
+    size = (args.height, args.width)
+    rows = _icp_rows(args.repeats, *size) + _loss_rows(max(3, args.repeats // 3), *size)
     if not args.skip_step:
-        rows += _step_rows(max(2, args.repeats // 5), args.model_width)
+        rows += _step_rows(max(2, args.repeats // 5), args.model_width, *size)
     for row in rows:
         row["notes"] += f"; {torch.get_num_threads()} threads, load average {load:.1f} at start"
     return rows

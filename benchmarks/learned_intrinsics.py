@@ -18,7 +18,10 @@ the average over the validation split) are compared with the truth. Writes OUT/l
 and OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
-        [--runs learned,true,wrong,street]
+        [--runs learned,true,wrong,street] [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
+
+The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the smoke test
+passes a tiny one.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                         help=f"comma-separated runs out of {','.join(RUNS)} (default learned,true,wrong,street); "
                         "empty: only the baselines of the worlds already run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the worlds, weights and data order (default 0)")
+    pipeline.add_world_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -172,7 +176,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     unknown = [n for n in names if n not in RUNS]
     if unknown:
         raise SystemExit(f"--runs: unknown run(s) {unknown}; choose from {list(RUNS)}")
-    settings = DemoSettings(out=args.out, device="cpu", workers=1, seed=args.seed).resolved()
+    settings = DemoSettings(out=args.out, device="cpu", workers=1, seed=args.seed,
+                            **pipeline.world_settings(args)).resolved()
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "learned_intrinsics.json"
     rows: dict[str, dict] = {}

@@ -8,9 +8,11 @@ bench` does not run it; it takes about 15 minutes on 2 busy cores).
    ONNX Runtime int8 (`export --int8`, calibrated on frames rendered from the synthetic world).
 
     .venv/bin/python benchmarks/precision_parity.py [--steps 400] [--out /tmp/precision_parity] [--threads 1] [--seed 0]
+        [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
 
 A run folder that already holds a run is continued (so a second call with more steps extends
-both runs).
+both runs). The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the
+smoke test passes a tiny one.
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vid2depth.demo.pipeline import MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _evaluate, _test_frames
+from vid2depth.demo.pipeline import (
+    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _evaluate, _test_frames, add_world_arguments,
+    world_settings,
+)
 from vid2depth.eval.depth import evaluate_depth_arrays
 from vid2depth.eval.export import export_onnx, synthetic_calibration_frames
 from vid2depth.eval.infer import images_to_tensor
@@ -40,6 +45,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1, help="CPU threads (1 is faster on a busy machine)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the weights and the data order (the world stays seed 0); one --out per seed")
+    add_world_arguments(parser)
     return parser.parse_args(list(argv))
 
 
@@ -60,7 +66,7 @@ def _int8_abs_rel(checkpoint: str, data_root: Path, out: Path) -> float:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(args.threads)
-    settings = DemoSettings(out=args.out, device="cpu").resolved()
+    settings = DemoSettings(out=args.out, device="cpu", **world_settings(args)).resolved()
     root = _dataset(settings, "street", "drive")
     cap = f"{MAX_DEPTH:g}"
     results: dict = {"steps": args.steps, "train": {}, "infer": {}}

@@ -2,11 +2,16 @@
 
 Each `bench_*.py` exposes `main() -> list[dict]`; every row has at least `benchmark`, `metric`,
 `value` and `unit` and may add `notes`. The combined table goes to stdout and to
-`benchmarks/results.md` with the machine it was measured on.
+`benchmarks/results.md` (`--out`) with the machine it was measured on.
+
+    python benchmarks/run_all.py [NAME ...] [--out benchmarks/results.md]
+
+NAMEs pick the benchmarks whose file name contains one of them (default: all).
 """
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import importlib.util
 import os
@@ -54,10 +59,14 @@ def format_table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    names = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("names", nargs="*", help="run only the benchmarks whose file name contains one of these")
+    parser.add_argument("--out", type=Path, default=HERE / "results.md",
+                        help="where the table goes (default: benchmarks/results.md)")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     paths = sorted(HERE.glob("bench_*.py"))
-    if names:
-        paths = [p for p in paths if any(n in p.stem for n in names)]
+    if args.names:
+        paths = [p for p in paths if any(n in p.stem for n in args.names)]
     import torch
 
     machine = machine_description()  # before any benchmark changes the thread count
@@ -72,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     stamp = datetime.date.today().isoformat()
     table = format_table(rows)
     text = f"Measured {stamp} on: {machine}\n\n{table}\n"
-    (HERE / "results.md").write_text(text)
+    args.out.write_text(text)
     print()
     print(text)
     return 0

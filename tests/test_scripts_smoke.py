@@ -1,0 +1,244 @@
+"""Smoke tests of `scripts/` and `benchmarks/`: every entry point run to the end on the tiniest
+input it takes.
+
+Nothing else imports these files, so without this module a renamed option or a changed library
+signature breaks them silently until the next real run (scripts/moving_objects.py did, once).
+Each is imported by path and its `main(argv)` called in this process: starting a Python with torch
+costs ~5 s here, more than most of these runs. The figures are not checked (on 32x96 frames, a
+step or two of training and one timed call they mean nothing), only that each run finishes and
+returns or writes what its docstring promises.
+
+The scripts that train share one tiny rendered street world (`world`): they all take `--out` and
+find its data there, and their runs have distinct names in it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import json
+import re
+import shlex
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+import torch
+from PIL import Image
+
+from vid2depth.demo import pipeline
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_WORLD = ["--height", "32", "--width", "96", "--width-mult", "0.125", "--scenes", "1", "--frames", "8"]
+"""The world's size options of the scripts that train: 1 training scene of 8 frames at 32x96."""
+
+
+def load(relative: str) -> ModuleType:
+    """The script or benchmark at `relative` (to the repository), imported under its own name."""
+    path = ROOT / relative
+    spec = importlib.util.spec_from_file_location(f"smoke_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """Tiny convolutions on two busy cores run faster on one thread; benchmarks that set their
+    own thread count are put back afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An `--out` folder holding the demo's street world at `TINY_WORLD`'s size."""
+    out = tmp_path_factory.mktemp("world")
+    settings = pipeline.DemoSettings(out=out, height=32, width=96, width_mult=0.125, train_scenes=1,
+                                     frames_per_scene=8, workers=1, device="cpu").resolved()
+    pipeline._dataset(settings, "street", "drive")
+    return out
+
+
+@pytest.fixture(scope="module")
+def street_data(world: Path) -> Path:
+    return world / "data" / "street_drive_32x96"
+
+
+@pytest.fixture(scope="module")
+def ego_motion_run(world: Path) -> dict:
+    """benchmarks/ego_motion_long.py: 2 steps with a checkpoint each, and a moving average of the
+    weights, so that the raw weights are evaluated too."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # module fixtures start before `one_thread`
+    try:
+        return load("benchmarks/ego_motion_long.py").main(
+            ["--out", str(world), "--budget", "600", "--every", "1", *TINY_WORLD,
+             "--set", "train.max_steps=2", "--set", "train.ema_decay=0.5"])
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_synth_figure(tmp_path: Path):
+    out = tmp_path / "frames.png"
+    load("scripts/synth_figure.py").main(["--out", str(out), "--height", "32", "--width", "96"])
+    with Image.open(out) as image:
+        assert image.mode == "P"  # quantised to a palette, as committed
+
+
+def test_moving_objects(world: Path, tmp_path: Path):
+    rows = ["Paper's loss", "+ both", "Paper's loss, static street"]
+    figure = tmp_path / "hole.png"
+    results = load("scripts/moving_objects.py").main(
+        ["--steps", "1", "--out", str(world), *TINY_WORLD, "--rows", ";".join(rows), "--figure", str(figure)])
+    assert list(results) == rows
+    assert "moving" in results["+ both"] and "moving" not in results["Paper's loss, static street"]
+    assert json.loads((world / "results_1.json").read_text()).keys() == results.keys()
+    assert figure.stat().st_size > 0
+
+
+def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
+    figure = tmp_path / "handheld.png"
+    results = load("scripts/handheld.py").main(
+        ["--out", str(world), "--steps", "2", "--every", "1", "--runs", "bike-every3", *TINY_WORLD,
+         "--figure", str(figure)])
+    run = results["bike-every3"]
+    assert run["steps"] == 2 and [row["step"] for row in run["checkpoints"]] == [1, 2]
+    assert {"rotation_error_deg", "own", "street"} <= run["chosen"].keys()
+    assert json.loads((world / "handheld_2.json").read_text()) == json.loads(json.dumps(results))
+    assert figure.stat().st_size > 0
+
+
+def test_handheld_parallax(capsys):
+    assert load("scripts/handheld.py").main(["--parallax", "--parallax-frames", "3"]) == {}
+    table = capsys.readouterr().out
+    assert all(f"| {motion} |" in table for motion in ("bike", "handheld", "drive"))
+
+
+def test_pose_gradients(street_data: Path, ego_motion_run: dict, world: Path):
+    module = load("scripts/pose_gradients.py")
+    fresh = module.main([str(street_data), "--batches", "1"])
+    trained = module.main([str(street_data), "--batches", "1", "--checkpoint", str(world / "run/checkpoints/last.pt")])
+    for sums in (fresh, trained):
+        assert set(sums) == {"reconstruction", "ssim", "smoothness", "icp"}
+        assert sums["reconstruction"][2] > 0  # the photometric loss reaches the pose network
+
+
+def test_pose_gradients_names_a_folder_without_a_manifest(tmp_path: Path):
+    with pytest.raises(SystemExit, match="no synthetic dataset"):
+        load("scripts/pose_gradients.py").main([str(tmp_path)])
+
+
+def test_pose_rotation_probe(street_data: Path):
+    rows = load("scripts/pose_rotation_probe.py").main(["--data", str(street_data), "--steps", "1", "--every", "1"])
+    assert [row["step"] for row in rows] == [0, 1] and "loss" in rows[0]
+
+
+def test_ego_motion_long(ego_motion_run: dict, world: Path):
+    names = {(row["checkpoint"], row["weights"]) for row in ego_motion_run["rows"]}
+    assert {("step_0000001.pt", "raw"), ("step_0000002.pt", "eval"), ("last.pt", "eval"), ("best.pt", "raw")} <= names
+    assert ego_motion_run["baseline_ate"] > 0
+    assert (world / "ego_motion_long.png").stat().st_size > 0
+
+
+def test_learned_intrinsics(world: Path):
+    rows = load("benchmarks/learned_intrinsics.py").main(
+        ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", *TINY_WORLD])
+    assert set(rows) == {"learned_1", "wrong_1", "baseline_park"}
+    assert rows["learned_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
+    assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
+
+
+def test_precision_parity(world: Path):
+    results = load("benchmarks/precision_parity.py").main(["--out", str(world), "--steps", "1", *TINY_WORLD])
+    assert set(results["train"]) == {"fp32", "bf16"}
+    assert set(results["infer"]) == {"fp32", "bf16", "int8 (ONNX Runtime)"}
+    assert json.loads((world / "parity.json").read_text()) == results
+
+
+def check_rows(rows: list[dict], benchmark: str | None = None) -> None:
+    """The row format that `run_all.py` tabulates."""
+    assert rows
+    for row in rows:
+        assert {"benchmark", "metric", "value", "unit"} <= row.keys(), row
+        assert benchmark is None or row["benchmark"] == benchmark
+
+
+def test_bench_icp():
+    rows = load("benchmarks/bench_icp.py").main(
+        ["--threads", "1", "--repeats", "1", "--model-width", "0.125", "--height", "32", "--width", "96"])
+    check_rows(rows)
+    assert {row["benchmark"] for row in rows} == {"icp", "icp_loss", "icp_step"}
+    assert "32x96" in rows[0]["notes"]
+
+
+def test_bench_infer():
+    rows = load("benchmarks/bench_infer.py").main(
+        ["--height", "32", "--width", "96", "--model-width", "0.125", "--iterations", "1", "--batches", "1",
+         "--threads", "1"])
+    check_rows(rows, "infer")
+    assert any("ONNX Runtime int8" in row["metric"] for row in rows)
+
+
+def test_bench_train_step():
+    rows = load("benchmarks/bench_train_step.py").main(["--settings", "demo", "--steps", "1", "--threads", "1"])
+    check_rows(rows, "train_step")
+    assert any(row["metric"].startswith("data loader") for row in rows)
+    assert any(row["metric"].startswith("bf16 speed-up over fp32,") for row in rows)
+
+
+def test_bench_render():
+    check_rows(load("benchmarks/bench_render.py").main(["--frames", "2"]), "synth_render")
+
+
+def test_bench_prepare():
+    # 18 frames: every 6th keeps 3, one example.
+    check_rows(load("benchmarks/bench_prepare.py").main(["--seconds", "0.6"]), "prepare_video")
+
+
+def test_run_all_writes_its_table_where_told(tmp_path: Path, monkeypatch):
+    run_all = load("benchmarks/run_all.py")
+    tiny = {"bench_render": ["--frames", "2"], "bench_prepare": ["--seconds", "0.6"]}
+    loaded = []
+    real_load = run_all.load
+
+    def load_tiny(path: Path) -> ModuleType:
+        module = real_load(path)
+        inspect.signature(module.main).bind()  # `make bench` calls main() with no arguments
+        main = module.main
+        monkeypatch.setattr(module, "main", lambda: main(tiny[path.stem]))
+        loaded.append(path.stem)
+        return module
+
+    monkeypatch.setattr(run_all, "load", load_tiny)
+    results = ROOT / "benchmarks" / "results.md"
+    before = results.read_bytes()
+    out = tmp_path / "results.md"
+    assert run_all.main(["render", "prepare", "--out", str(out)]) == 0
+    assert loaded == ["bench_prepare", "bench_render"]
+    text = out.read_text()
+    assert text.startswith("Measured ") and "| synth_render |" in text and "| prepare_video |" in text
+    assert results.read_bytes() == before
+
+
+def test_every_benchmark_runs_from_make_bench():
+    """`make bench` (run_all.py) calls each `bench_*.py`'s main() with no arguments."""
+    for path in sorted((ROOT / "benchmarks").glob("bench_*.py")):
+        inspect.signature(load(f"benchmarks/{path.name}").main).bind()
+
+
+def test_gpu_check_parses_and_passes_options_the_benchmarks_take():
+    script = ROOT / "benchmarks" / "gpu_check.sh"
+    result = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    calls = re.findall(r'"\$PY" (benchmarks/\S+\.py) ([^|\n]*)', script.read_text())
+    assert {path for path, _ in calls} == {"benchmarks/bench_train_step.py", "benchmarks/bench_infer.py"}
+    for path, options in calls:
+        # CUDA is not needed to parse them: a renamed or removed option fails here.
+        load(path)._parse(shlex.split(options))
