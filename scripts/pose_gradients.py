@@ -47,6 +47,7 @@ def frame_size(data: Path) -> tuple[int, int]:
 
 
 def main(argv: list[str] | None = None) -> dict[str, list[float]]:
+    """Print the table; returns each term's [RMS dL/dt, RMS dL/dr, |dL/dθ_pose|], means over the batches."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("data", type=Path)
     parser.add_argument("--checkpoint", type=Path)
