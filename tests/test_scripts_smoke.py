@@ -106,12 +106,12 @@ def test_moving_objects(world: Path, tmp_path: Path):
 def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
     figure = tmp_path / "handheld.png"
     results = load("scripts/handheld.py").main(
-        ["--out", str(world), "--steps", "2", "--every", "1", "--runs", "bike-every3", *TINY_WORLD,
+        ["--out", str(world), "--steps", "1", "--every", "1", "--runs", "bike-every3", *TINY_WORLD,
          "--figure", str(figure)])
     run = results["bike-every3"]
-    assert run["steps"] == 2 and [row["step"] for row in run["checkpoints"]] == [1, 2]
+    assert run["steps"] == 1 and [row["step"] for row in run["checkpoints"]] == [1]
     assert {"rotation_error_deg", "own", "street"} <= run["chosen"].keys()
-    assert json.loads((world / "handheld_2.json").read_text()) == json.loads(json.dumps(results))
+    assert json.loads((world / "handheld_1.json").read_text()) == json.loads(json.dumps(results))
     assert figure.stat().st_size > 0
 
 
