@@ -309,6 +309,12 @@ class TrainConfig:
     video, a near-constant depth and the right rotation explain most of a frame pair, so the pose
     network can learn the rotation before depth starts absorbing it (docs/handheld.md). 0: both
     from the start, as the paper."""
+    rotation_pretrain_steps: int = 0
+    """Train only the ego-motion network, on the rotation-consistency loss alone
+    (`loss.rotation_consistency_weight`'s, unweighted; no depth network runs), for this many first
+    steps, each a few per cent of a full step: the network learns to measure rotation from the
+    frames before the photometric loss lets it read the motion off the scene's look
+    (docs/ego_motion.md section 9). They count as steps of `max_steps`. 0: none, as the paper."""
     collapse_spread: float = 0.3
     """Warn that the depth network has collapsed to a near-constant depth when the validation's
     ``depth_spread`` (the predicted depth's std / mean per image, averaged) is below this at a
@@ -346,6 +352,8 @@ class TrainConfig:
             raise ValueError(f"train.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"train.ema_decay must be in (0, 1) or None, got {self.ema_decay}")
+        if self.rotation_pretrain_steps < 0:
+            raise ValueError(f"train.rotation_pretrain_steps must be >= 0, got {self.rotation_pretrain_steps}")
         if self.pose_warmup_steps < 0:
             raise ValueError(f"train.pose_warmup_steps must be >= 0, got {self.pose_warmup_steps}")
         if not self.collapse_spread >= 0:
@@ -381,12 +389,13 @@ class Config:
         problem = frame_size_problem(self.data.height, self.data.width, self.loss.num_scales)
         if problem:
             raise ValueError(problem)
-        if self.model.learn_intrinsics and self.loss.rotation_consistency_weight > 0:
+        if self.model.learn_intrinsics and (self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0):
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
             # with a wrong K they are not rotations of the true camera.
             raise ValueError(
-                "loss.rotation_consistency_weight > 0 turns the frames with the data's intrinsics, which "
-                "model.learn_intrinsics replaces; set loss.rotation_consistency_weight=0 to learn intrinsics"
+                "the rotation-consistency loss (loss.rotation_consistency_weight, train.rotation_pretrain_steps) "
+                "turns the frames with the data's intrinsics, which model.learn_intrinsics replaces; turn it off "
+                "to learn intrinsics"
             )
 
     def to_dict(self) -> dict[str, dict[str, Any]]:

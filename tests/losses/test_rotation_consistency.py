@@ -110,7 +110,9 @@ def test_loss_gradient_reaches_both_predictions():
 def test_config_refuses_it_with_learned_intrinsics():
     from vid2depth.config import load_config
 
-    with pytest.raises(ValueError, match="rotation_consistency_weight"):
+    with pytest.raises(ValueError, match="rotation-consistency loss"):
         load_config(None, ["model.learn_intrinsics=true", "loss.rotation_consistency_weight=0.1"])
     with pytest.raises(ValueError, match="rotation_consistency_angle"):
         load_config(None, ["loss.rotation_consistency_weight=0.1", "loss.rotation_consistency_angle=0"])
+    with pytest.raises(ValueError, match="rotation-consistency loss"):
+        load_config(None, ["model.learn_intrinsics=true", "train.rotation_pretrain_steps=5"])

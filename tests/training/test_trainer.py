@@ -151,6 +151,24 @@ class TestRun:
         metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
         assert not any("rotation_consistency" in key for row in metrics for key in row.get("val", {}))
 
+    def test_rotation_pretraining_trains_only_the_pose_network_on_the_turns(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root, "train.epochs=2", "train.rotation_pretrain_steps=3", "train.image_log_every=1")
+        torch.manual_seed(config.train.seed)
+        initial_depth, initial_pose = build_models(config.model)
+        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=3)), tmp_path / "pre")
+        state = load_checkpoint(tmp_path / "pre" / "checkpoints" / "last.pt")
+        for name, param in initial_depth.named_parameters():
+            assert torch.equal(state["depth_net"][name], param), name
+        for name, buffer in initial_depth.named_buffers():  # the depth network did not even run
+            assert torch.equal(state["depth_net"][name], buffer), name
+        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
+        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
+        assert [sorted(k for k in row if k not in ("step", "grad_norm", "examples_per_s")) for row in logged] == [["loss", "rotation_consistency"]] * 3
+        # Then the full loss.
+        train(config, tmp_path / "pre", resume=True)
+        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
+        assert "reconstruction" in logged[-1] and "rotation_consistency" not in logged[-1]
+
     def test_collapse_warning_rule(self) -> None:
         config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
         assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)

@@ -152,8 +152,9 @@ class StepOutcome:
     loss: torch.Tensor
     terms: dict[str, torch.Tensor]
     visuals: dict[str, torch.Tensor]
-    disp: torch.Tensor
-    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
+    disp: torch.Tensor | None
+    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs (None on a
+    rotation-only step, which runs no depth network)."""
     grad_norm: torch.Tensor
     skipped: str | None = None
     """None, "loss" or "gradient": what was non-finite."""
@@ -248,6 +249,25 @@ def forward_losses(
     return loss, terms, visuals, disps
 
 
+def rotation_consistency_only(
+    pose_net: nn.Module, images: torch.Tensor, K: torch.Tensor, config: Config, precision: str
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The rotation-consistency loss alone, from the ego-motion network alone
+    (`train.rotation_pretrain_steps`): no depth, no warp, a few per cent of a full step.
+
+    Args:
+        images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
+    Returns:
+        `(loss, terms)`, the loss being the unweighted term (it is the only one).
+    """
+    original, turned, angles = turned_snippets(images, K, config.loss.rotation_consistency_angle)
+    with autocast(precision, images.device):
+        motion = pose_net(torch.cat([original, turned]))  # one forward, as DistributedDataParallel needs
+    original_motion, turned_predicted = motion.float().chunk(2)
+    term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+    return term, {"rotation_consistency": term.detach()}
+
+
 def _buffers(*modules: nn.Module) -> list[torch.Tensor]:
     return [b for m in modules for b in m.buffers()]
 
@@ -263,11 +283,14 @@ def train_step(
     info: DistInfo = DistInfo(),
     K_reference: torch.Tensor | None = None,
     train_depth: bool = True,
+    rotation_only: bool = False,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
     `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). With `train_depth`
-    False only the pose network is updated (`train.pose_warmup_steps`).
+    False only the pose network is updated (`train.pose_warmup_steps`). With `rotation_only`
+    the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
+    network does not run, and the outcome's `disp` is None.
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -279,10 +302,14 @@ def train_step(
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
-    loss, terms, visuals, disps = forward_losses(
-        depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
-    )
-    disp = disps[0][0].detach()
+    if rotation_only:
+        loss, terms = rotation_consistency_only(pose_net, images, K, config, precision)
+        visuals, disp = {}, None
+    else:
+        loss, terms, visuals, disps = forward_losses(
+            depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
+        )
+        disp = disps[0][0].detach()
     loss.backward()
     if not train_depth:
         # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
@@ -601,6 +628,8 @@ def collapse_warning(spread: float, config: TrainConfig, step: int) -> str | Non
 
 
 def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
+    if outcome.disp is None:
+        return
     disp = outcome.disp[0]  # (1, H, W), first example, first frame
     writer.add_image("depth/disp_frame0", (disp - disp.min()) / (disp.max() - disp.min() + 1e-12), step)
     for name, visual in outcome.visuals.items():
@@ -972,6 +1001,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
                     run.K_reference,
                     progress.step >= cfg.pose_warmup_steps,  # train_depth
+                    progress.step < cfg.rotation_pretrain_steps,  # rotation_only
                 )
                 progress.step += 1
                 bar.update(1)
