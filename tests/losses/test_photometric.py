@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 from skimage.metrics import structural_similarity
 
-from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, pool_mask, reconstruction_map, ssim_map
+from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, box_mean3x3, pool_mask, reconstruction_map, ssim_map
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -42,6 +42,38 @@ class TestReconstructionMap:
             reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
         with pytest.raises(ValueError, match="mask"):
             reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 4), torch.ones(1, 3, 4, 4))
+
+
+class TestBoxMean3x3:
+    @pytest.mark.parametrize("shape", [(1, 1, 3, 3), (2, 3, 5, 9), (3, 2, 17, 4)])
+    def test_equals_avg_pool_values_and_gradients(self, shape):
+        x = torch.rand(*shape, dtype=torch.float64, requires_grad=True)
+        weights = torch.rand(shape[0], shape[1], shape[2] - 2, shape[3] - 2, dtype=torch.float64)
+        ours, reference = box_mean3x3(x), F.avg_pool2d(x, 3, 1)
+        torch.testing.assert_close(ours, reference, atol=1e-15, rtol=0)
+        (grad,) = torch.autograd.grad((ours * weights).sum(), x)
+        (expected,) = torch.autograd.grad((reference * weights).sum(), x)
+        torch.testing.assert_close(grad, expected, atol=1e-15, rtol=0)
+
+    def test_float32_within_rounding_of_avg_pool(self):
+        x = torch.rand(2, 3, 40, 56)
+        torch.testing.assert_close(box_mean3x3(x), F.avg_pool2d(x, 3, 1), atol=1e-6, rtol=0)
+
+    def test_hand_computed(self):
+        x = torch.arange(12.0).reshape(1, 1, 3, 4)  # rows 0..3, 4..7, 8..11
+        torch.testing.assert_close(box_mean3x3(x), torch.tensor([[[[5.0, 6.0]]]]))
+        assert torch.equal(x, torch.arange(12.0).reshape(1, 1, 3, 4))  # input untouched
+
+    def test_gradcheck(self):
+        x = torch.rand(2, 2, 4, 5, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(box_mean3x3, (x,))
+        assert torch.autograd.gradgradcheck(box_mean3x3, (x,))
+
+    def test_bad_inputs_raise(self):
+        with pytest.raises(ValueError, match="3x3"):
+            box_mean3x3(torch.rand(1, 1, 2, 5))
+        with pytest.raises(ValueError, match="x"):
+            box_mean3x3(torch.rand(3, 5))
 
 
 class TestSsimMap:

@@ -38,6 +38,46 @@ def reconstruction_map(
     return error * mask
 
 
+def _box_sum3x3(x: torch.Tensor) -> torch.Tensor:
+    """Sums over 3x3 windows without padding, `(..., H, W) -> (..., H-2, W-2)`, as a row pass then a
+    column pass of shifted adds (a fresh tensor; `x` is not modified)."""
+    rows = x[..., :, :-2] + x[..., :, 1:-1]
+    rows += x[..., :, 2:]
+    out = rows[..., :-2, :] + rows[..., 1:-1, :]
+    out += rows[..., 2:, :]
+    return out
+
+
+class _BoxMean3x3(torch.autograd.Function):
+    """3x3 mean pooling without padding, equal to `F.avg_pool2d(x, 3, 1)` within float rounding.
+
+    On the CPU, torch's avg_pool2d and its backward run a 3x3 window per output element; the
+    separable sums here are about 10x faster at 128x416 (they were the largest part of SSIM's
+    time). The backward is the adjoint: each window's gradient spread over its 9 pixels, i.e.
+    the 3x3 sums of the zero-padded gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        return _box_sum3x3(x).mul_(1 / 9)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        return _box_sum3x3(F.pad(grad, (2, 2, 2, 2))).mul_(1 / 9)
+
+
+def box_mean3x3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 window means without padding ("VALID"), `(B, C, H, W) -> (B, C, H-2, W-2)`, `H, W >= 3`.
+
+    Entry `[v, u]` is the mean of the window centred on pixel `(v + 1, u + 1)`, as
+    `F.avg_pool2d(x, 3, 1)`, which it replaces for speed (see `_BoxMean3x3`).
+    """
+    check_shape(x, ("B", "C", "H", "W"), "x")
+    if x.shape[-2] < 3 or x.shape[-1] < 3:
+        raise ValueError(f"box_mean3x3 needs at least 3x3 pixels, got {x.shape[-2]}x{x.shape[-1]}")
+    return _BoxMean3x3.apply(x)
+
+
 def pool_mask(mask: torch.Tensor) -> torch.Tensor:
     """A mask on the grid of `ssim_map`: its 3x3 mean, no padding, `(B, 1, H, W) -> (B, 1, H-2, W-2)`.
 
@@ -45,7 +85,7 @@ def pool_mask(mask: torch.Tensor) -> torch.Tensor:
     minimum would drop such windows altogether).
     """
     check_shape(mask, ("B", 1, "H", "W"), "mask")
-    return F.avg_pool2d(mask, kernel_size=3, stride=1)
+    return box_mean3x3(mask)
 
 
 @float32_island
@@ -73,10 +113,10 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None)
     # SSIM needs the variances only as their sum, so four window means suffice, and each
     # product is formed once: SSIM's pooling and products are the largest part of the loss's
     # time (profiled at 128x416).
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    mean_squares = F.avg_pool2d(torch.addcmul(x * x, y, y), 3, 1)  # E[x^2 + y^2]
-    mean_xy = F.avg_pool2d(x * y, 3, 1)
+    mu_x = box_mean3x3(x)
+    mu_y = box_mean3x3(y)
+    mean_squares = box_mean3x3(torch.addcmul(x * x, y, y))  # E[x^2 + y^2]
+    mean_xy = box_mean3x3(x * y)
     mu_xy = mu_x * mu_y
     mu_squares = torch.addcmul(mu_x * mu_x, mu_y, mu_y)
     numerator = (2 * mu_xy + SSIM_C1) * (2 * (mean_xy - mu_xy) + SSIM_C2)
