@@ -88,6 +88,65 @@ def pool_mask(mask: torch.Tensor) -> torch.Tensor:
     return box_mean3x3(mask)
 
 
+class _SsimDissimilarity(torch.autograd.Function):
+    """`clip((1 - SSIM) / 2, 0, 1)` averaged over channels, `(B, C, H, W) x 2 -> (B, 1, H-2, W-2)`,
+    with its gradient written out: autograd's graph of the same formula keeps about twenty
+    full-size intermediates and runs about three times as many passes over them in the backward
+    (the 2D loss's largest part at 128x416 after the networks).
+
+    SSIM needs the two variances only as their sum, so four window means suffice:
+    `SSIM = a b / (c d)` with `a = 2 mu_x mu_y + C1`, `b = 2 (E[xy] - mu_x mu_y) + C2`,
+    `c = mu_x^2 + mu_y^2 + C1` and `d = E[x^2 + y^2] - (mu_x^2 + mu_y^2) + C2`. Its partial
+    derivatives by the window means are
+    `dS/dmu_x = (2 mu_y (b - a) - 2 mu_x S (d - c)) / (c d)`, `dS/dE[xy] = 2 a / (c d)` and
+    `dS/dE[x^2 + y^2] = -S / d`; a window mean's gradient reaches each of its 9 pixels with
+    weight 1/9 (and `E[xy]`'s times `y`, `E[x^2 + y^2]`'s times `2 x`). The clip passes the
+    gradient where `-1 <= S <= 1`, as `clamp`'s does.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        mu_x = _box_sum3x3(x).mul_(1 / 9)
+        mu_y = _box_sum3x3(y).mul_(1 / 9)
+        mean_squares = _box_sum3x3(torch.addcmul(x * x, y, y)).mul_(1 / 9)  # E[x^2 + y^2]
+        mean_xy = _box_sum3x3(x * y).mul_(1 / 9)
+        mu_xy = mu_x * mu_y
+        mu_squares = torch.addcmul(mu_x * mu_x, mu_y, mu_y)
+        a = mu_xy.mul(2).add_(SSIM_C1)
+        b = mean_xy.sub_(mu_xy).mul_(2).add_(SSIM_C2)
+        c = mu_squares.add(SSIM_C1)
+        d = mean_squares.sub_(mu_squares).add_(SSIM_C2)  # sigma_x + sigma_y + C2
+        ssim = (a * b).div_(c * d)
+        ctx.save_for_backward(x, y, mu_x, mu_y, a, b, c, d, ssim)
+        return ((1 - ssim) / 2).clamp_(0, 1).mean(dim=1, keepdim=True)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:  # type: ignore[override]
+        x, y, mu_x, mu_y, a, b, c, d, ssim = ctx.saved_tensors
+        want_x, want_y = ctx.needs_input_grad
+        # dL/dS per channel, with the channel mean's 1/C, the -1/2 and the window means' 1/9.
+        grad_ssim = ((ssim >= -1) & (ssim <= 1)).to(ssim.dtype).mul_(grad).mul_(-1 / (18 * x.shape[1]))
+        over_cd = grad_ssim / (c * d)
+        b_minus_a, d_minus_c = b - a, d - c
+        # The gradients by the window means E[x^2 + y^2], E[xy], mu_x (if wanted), mu_y (if
+        # wanted), each zero-padded by 2 pixels, so that one 3x3 sum spreads them over their
+        # windows' pixels.
+        height, width = x.shape[-2:]
+        windows = grad.new_empty(2 + want_x + want_y, *x.shape[:2], height + 2, width + 2)
+        for border in (windows[..., :2, :], windows[..., -2:, :], windows[..., :2], windows[..., -2:]):
+            border.zero_()
+        inner = windows[..., 2:-2, 2:-2]
+        torch.mul(grad_ssim, ssim, out=inner[0]).div_(d).neg_()
+        torch.mul(over_cd, a, out=inner[1]).mul_(2)
+        for row, (mu_own, mu_other) in enumerate(((mu_x, mu_y),) * want_x + ((mu_y, mu_x),) * want_y, start=2):
+            torch.mul(mu_other, b_minus_a, out=inner[row]).sub_(mu_own * ssim * d_minus_c).mul_(over_cd).mul_(2)
+        spread = _box_sum3x3(windows)  # (2 + want_x + want_y, B, C, H, W)
+        grad_x = torch.addcmul(spread[2], x, spread[0], value=2).addcmul_(y, spread[1]) if want_x else None
+        grad_y = torch.addcmul(spread[-1], y, spread[0], value=2).addcmul_(x, spread[1]) if want_y else None
+        return grad_x, grad_y
+
+
 @float32_island
 def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Structural dissimilarity `clip((1 - SSIM) / 2, 0, 1)` over 3x3 windows, channel-averaged.
@@ -110,19 +169,7 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None)
         raise ValueError(f"ssim_map needs images of at least 3x3 pixels, got {dims['H']}x{dims['W']}")
     if mask is not None:
         check_shape(mask, ("B", 1, "H", "W"), "mask", dims)
-    # SSIM needs the variances only as their sum, so four window means suffice, and each
-    # product is formed once: SSIM's pooling and products are the largest part of the loss's
-    # time (profiled at 128x416).
-    mu_x = box_mean3x3(x)
-    mu_y = box_mean3x3(y)
-    mean_squares = box_mean3x3(torch.addcmul(x * x, y, y))  # E[x^2 + y^2]
-    mean_xy = box_mean3x3(x * y)
-    mu_xy = mu_x * mu_y
-    mu_squares = torch.addcmul(mu_x * mu_x, mu_y, mu_y)
-    numerator = (2 * mu_xy + SSIM_C1) * (2 * (mean_xy - mu_xy) + SSIM_C2)
-    # sigma_x + sigma_y = E[x^2 + y^2] - (mu_x^2 + mu_y^2)
-    denominator = (mu_squares + SSIM_C1) * (mean_squares - mu_squares + SSIM_C2)
-    dissimilarity = ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+    dissimilarity = _SsimDissimilarity.apply(x, y)
     if mask is None:
         return dissimilarity
     return dissimilarity * pool_mask(mask)
