@@ -65,6 +65,32 @@ def upconv_bn_relu(in_channels: int, out_channels: int, norm: str = "batch") -> 
     )
 
 
+def conv_of_concat(block: nn.Sequential, features: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+    """`block(torch.cat([features, extra], dim=1))` for a `conv_bn_relu` block, without the concatenation.
+
+    The conv is split over its input channels, `conv(features, W[:, :C]) + conv(extra, W[:, C:])`,
+    the same weights and the same result within rounding. The decoder's stages that take a
+    coarser disparity see 17, 65 and 129 channels; oneDNN's bfloat16 kernels work on blocks of 16
+    input channels, so such a count pads to the next block, and the padded concatenation is
+    reordered into blocks forward and backward. Split, the 16, 64 and 128 feature channels fill
+    whole blocks (a bf16 DepthNet forward + backward at 128x416 ran about 7 % faster on an AMD
+    EPYC CPU; in float32 it made no measurable difference).
+
+    Args:
+        block: `conv_bn_relu(C + E, ...)`, a stride-1 conv first.
+        features: `(B, C, H, W)`; extra: `(B, E, H, W)`.
+    """
+    conv, rest = block[0], block[1:]
+    channels = features.shape[1]
+    if conv.in_channels != channels + extra.shape[1]:
+        raise ValueError(
+            f"the conv takes {conv.in_channels} channels, got {channels} + {extra.shape[1]}"
+        )
+    out = conv._conv_forward(features, conv.weight[:, :channels], conv.bias)
+    out = out + conv._conv_forward(extra, conv.weight[:, channels:], None)
+    return rest(out)
+
+
 def init_weights(module: nn.Module) -> None:
     """Glorot-uniform conv weights and zero biases, the slim defaults the release trained with."""
     for layer in module.modules():

@@ -15,6 +15,7 @@ from torch import nn
 from vid2depth.geometry.shapes import check_shape
 from vid2depth.models.blocks import (
     conv_bn_relu,
+    conv_of_concat,
     init_weights,
     normalize_image,
     scaled_channels,
@@ -129,10 +130,11 @@ class DepthNet(nn.Module):
         x = features[-1]
         for i, (upconv, iconv) in enumerate(zip(self.upconvs, self.iconvs)):
             up = _resize_to(upconv(x), sizes[i], mode="nearest")
-            parts = [up] if skips[i] is None else [up, skips[i]]
+            features = up if skips[i] is None else torch.cat([up, skips[i]], dim=1)
             if disps:
-                parts.append(_resize_to(disps[-1], sizes[i], mode="bilinear"))
-            x = iconv(torch.cat(parts, dim=1))
+                x = conv_of_concat(iconv, features, _resize_to(disps[-1], sizes[i], mode="bilinear"))
+            else:
+                x = iconv(features)
             if i >= first_head:
                 disps.append(self.heads[i - first_head](x))
         return disps[::-1]
