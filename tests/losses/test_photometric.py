@@ -142,6 +142,47 @@ class TestSsimMap:
             assert err_ours <= 2 * err_five + 1e-7 * float(ref.abs().max()), (k, err_ours, err_five)
             torch.testing.assert_close(results["ours"][k], results["five"][k], atol=3 * err_five + 1e-6, rtol=0)
 
+    @staticmethod
+    def _autograd_reference(x, y):
+        # The four-moment formula as autograd differentiates it (ssim_map before its gradient
+        # was written out), on torch's own avg_pool2d.
+        mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+        mean_squares = F.avg_pool2d(x * x + y * y, 3, 1)
+        mean_xy = F.avg_pool2d(x * y, 3, 1)
+        mu_squares = mu_x * mu_x + mu_y * mu_y
+        numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * (mean_xy - mu_x * mu_y) + SSIM_C2)
+        denominator = (mu_squares + SSIM_C1) * (mean_squares - mu_squares + SSIM_C2)
+        return ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+
+    @pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+    @pytest.mark.parametrize("case", ["random", "nearly_equal", "opposite", "constant"])
+    def test_written_out_gradient_equals_autograd(self, dtype, atol, case):
+        generator = torch.Generator().manual_seed(11)
+        y = torch.rand(2, 3, 12, 15, generator=generator, dtype=torch.float64)
+        x = {
+            "random": torch.rand(2, 3, 12, 15, generator=generator, dtype=torch.float64),
+            "nearly_equal": (y + 1e-3 * torch.randn(2, 3, 12, 15, generator=generator, dtype=torch.float64)).clamp(0, 1),
+            "opposite": 1 - y,
+            "constant": torch.full_like(y, 0.4),
+        }[case]
+        weights = torch.rand(2, 1, 10, 13, generator=generator, dtype=torch.float64).to(dtype)
+        results = []
+        for fn in (ssim_map, self._autograd_reference):
+            a, b = x.to(dtype).requires_grad_(), y.to(dtype).requires_grad_()
+            out = fn(a, b)
+            results.append((out, *torch.autograd.grad((out * weights).sum(), (a, b))))
+        for ours, expected in zip(*results):
+            torch.testing.assert_close(ours, expected, atol=atol, rtol=0)
+
+    def test_gradient_of_either_input_alone(self):
+        x = _smooth_noise(1, 3, 6, 7, seed=12, dtype=torch.float64)
+        y = _smooth_noise(1, 3, 6, 7, seed=13, dtype=torch.float64)
+        (grad_x,) = torch.autograd.grad(ssim_map(x.requires_grad_(), y).sum(), x)
+        (grad_y,) = torch.autograd.grad(ssim_map(x.detach(), y.requires_grad_()).sum(), y)
+        expected = torch.autograd.grad(self._autograd_reference(x, y).sum(), (x, y))
+        torch.testing.assert_close(grad_x, expected[0], atol=1e-12, rtol=0)
+        torch.testing.assert_close(grad_y, expected[1], atol=1e-12, rtol=0)
+
     def test_mask_weight_is_the_3x3_mean_of_the_mask(self):
         x, y = torch.rand(2, 3, 6, 7), torch.rand(2, 3, 6, 7)
         mask = (torch.rand(2, 1, 6, 7) > 0.5).float()
@@ -171,6 +212,7 @@ class TestSsimMap:
         mask = torch.ones(1, 1, 5, 6, dtype=torch.float64)
         mask[..., 0, 0] = 0
         assert torch.autograd.gradcheck(lambda a: ssim_map(a, y, mask), (x,))
+        assert torch.autograd.gradcheck(lambda a, b: ssim_map(a, b, mask), (x, y.requires_grad_()))
 
     def test_bad_inputs_raise(self):
         with pytest.raises(ValueError, match="3x3"):

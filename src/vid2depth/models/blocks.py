@@ -73,8 +73,9 @@ def conv_of_concat(block: nn.Sequential, features: torch.Tensor, extra: torch.Te
     coarser disparity see 17, 65 and 129 channels; oneDNN's bfloat16 kernels work on blocks of 16
     input channels, so such a count pads to the next block, and the padded concatenation is
     reordered into blocks forward and backward. Split, the 16, 64 and 128 feature channels fill
-    whole blocks (a bf16 DepthNet forward + backward at 128x416 ran about 7 % faster on an AMD
-    EPYC CPU; in float32 it made no measurable difference).
+    whole blocks. Measured at 128x416 on a 2-core AMD EPYC (AVX512-BF16, no AMX), 1 thread:
+    channels_last inference about 20 % faster per image in bf16 and 10-20 % in float32; a
+    contiguous training step within noise (+-3 %).
 
     Args:
         block: `conv_bn_relu(C + E, ...)`, a stride-1 conv first.
