@@ -1,7 +1,9 @@
 import pytest
 import torch
 
-from vid2depth.geometry.camera import make_intrinsics
+import torch.nn.functional as F
+
+from vid2depth.geometry.camera import backproject, invert_intrinsics, make_intrinsics, project, transform_points
 from vid2depth.geometry.pose import invert_pose, pose_vec_to_mat
 from vid2depth.geometry.warp import inverse_warp, pixels_to_grid, principled_mask
 
@@ -70,6 +72,38 @@ def test_forward_backward_consistency():
     twice, mask2 = inverse_warp(once, depth, invert_pose(T), K)
     both = (mask2 > 0) & (inverse_warp(mask1, depth, invert_pose(T), K)[0] > 0.999)
     torch.testing.assert_close(twice[both], image[both], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+def test_equals_backproject_transform_project(dtype, atol):
+    # inverse_warp folds the three steps into one matrix; the composition is the reference,
+    # values, mask and the gradients by depth, pose and intrinsics. A smooth image keeps the
+    # float32 comparison away from the kinks of bilinear sampling at pixel borders.
+    generator = torch.Generator().manual_seed(3)
+    rows = torch.linspace(0, 3, 12, dtype=torch.float64)[:, None]
+    cols = torch.linspace(0, 5, 17, dtype=torch.float64)[None, :]
+    image = torch.stack([torch.sin(rows + cols), torch.cos(rows - 0.5 * cols)]).expand(2, 2, 12, 17)
+    depth = 2 + 3 * torch.rand(2, 1, 12, 17, generator=generator, dtype=torch.float64)
+    vec = 0.05 * torch.randn(2, 6, generator=generator, dtype=torch.float64)
+    K = torch.stack([make_intrinsics(14.0, 13.0, 8.2, 5.4, dtype=torch.float64),
+                     make_intrinsics(9.0, 9.5, 7.9, 6.1, dtype=torch.float64)])
+
+    def composed(src_image, tgt_depth, T_src_tgt, K):
+        points = transform_points(T_src_tgt, backproject(tgt_depth, invert_intrinsics(K)))
+        pixels, in_front = project(points, K)
+        grid = pixels_to_grid(pixels, 12, 17)
+        warped = F.grid_sample(src_image, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return warped, principled_mask(pixels, in_front, 12, 17)
+
+    results = []
+    for fn in (inverse_warp, composed):
+        inputs = [t.to(dtype).requires_grad_() for t in (image, depth, vec, K)]
+        warped, mask = fn(inputs[0], inputs[1], pose_vec_to_mat(inputs[2]), inputs[3])
+        grads = torch.autograd.grad((warped * mask).sum(), inputs)
+        results.append((warped, mask, *grads))
+    assert results[0][1].sum() > 100  # most pixels stay inside
+    for ours, expected in zip(*results):
+        torch.testing.assert_close(ours, expected, atol=atol * max(1.0, float(expected.abs().max())), rtol=0)
 
 
 def test_gradcheck():
