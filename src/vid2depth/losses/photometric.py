@@ -51,10 +51,11 @@ def _box_sum3x3(x: torch.Tensor) -> torch.Tensor:
 class _BoxMean3x3(torch.autograd.Function):
     """3x3 mean pooling without padding, equal to `F.avg_pool2d(x, 3, 1)` within float rounding.
 
-    On the CPU, torch's avg_pool2d and its backward run a 3x3 window per output element; the
-    separable sums here are about 10x faster at 128x416 (they were the largest part of SSIM's
-    time). The backward is the adjoint: each window's gradient spread over its 9 pixels, i.e.
-    the 3x3 sums of the zero-padded gradient.
+    On the CPU, torch's avg_pool2d and its backward visit a 3x3 window per output element; the
+    separable sums here ran forward + backward about 6x faster on SSIM's `(16, 3, 128, 416)`
+    inputs (1 thread), and the pooling had been the largest part of SSIM's time. The backward is
+    the adjoint: each window's gradient spread over its 9 pixels, i.e. the 3x3 sums of the
+    zero-padded gradient.
     """
 
     @staticmethod
@@ -90,9 +91,10 @@ def pool_mask(mask: torch.Tensor) -> torch.Tensor:
 
 class _SsimDissimilarity(torch.autograd.Function):
     """`clip((1 - SSIM) / 2, 0, 1)` averaged over channels, `(B, C, H, W) x 2 -> (B, 1, H-2, W-2)`,
-    with its gradient written out: autograd's graph of the same formula keeps about twenty
-    full-size intermediates and runs about three times as many passes over them in the backward
-    (the 2D loss's largest part at 128x416 after the networks).
+    with its gradient written out. Autograd's graph of the same formula keeps every intermediate
+    and differentiates op by op; this keeps the inputs and seven window maps and spreads the
+    window gradients with one 3x3 sum (SSIM forward + backward over a 128x416 step's four scales,
+    1 thread: 143 vs 153 ms through autograd on the same separable sums, 375 ms before either).
 
     SSIM needs the two variances only as their sum, so four window means suffice:
     `SSIM = a b / (c d)` with `a = 2 mu_x mu_y + C1`, `b = 2 (E[xy] - mu_x mu_y) + C2`,
