@@ -103,7 +103,7 @@ def test_equals_backproject_transform_project(dtype, atol):
         results.append((warped, mask, *grads))
     assert results[0][1].sum() > 100  # most pixels stay inside
     for ours, expected in zip(*results):
-        torch.testing.assert_close(ours, expected, atol=atol * max(1.0, float(expected.abs().max())), rtol=0)
+        torch.testing.assert_close(ours, expected, atol=atol * max(1.0, float(expected.detach().abs().max())), rtol=0)
 
 
 def test_gradcheck():
