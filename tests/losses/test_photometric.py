@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 from skimage.metrics import structural_similarity
 
-from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, pool_mask, reconstruction_map, ssim_map
+from vid2depth.losses.photometric import SSIM_C1, SSIM_C2, box_mean3x3, pool_mask, reconstruction_map, ssim_map
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -42,6 +42,38 @@ class TestReconstructionMap:
             reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
         with pytest.raises(ValueError, match="mask"):
             reconstruction_map(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 4), torch.ones(1, 3, 4, 4))
+
+
+class TestBoxMean3x3:
+    @pytest.mark.parametrize("shape", [(1, 1, 3, 3), (2, 3, 5, 9), (3, 2, 17, 4)])
+    def test_equals_avg_pool_values_and_gradients(self, shape):
+        x = torch.rand(*shape, dtype=torch.float64, requires_grad=True)
+        weights = torch.rand(shape[0], shape[1], shape[2] - 2, shape[3] - 2, dtype=torch.float64)
+        ours, reference = box_mean3x3(x), F.avg_pool2d(x, 3, 1)
+        torch.testing.assert_close(ours, reference, atol=1e-15, rtol=0)
+        (grad,) = torch.autograd.grad((ours * weights).sum(), x)
+        (expected,) = torch.autograd.grad((reference * weights).sum(), x)
+        torch.testing.assert_close(grad, expected, atol=1e-15, rtol=0)
+
+    def test_float32_within_rounding_of_avg_pool(self):
+        x = torch.rand(2, 3, 40, 56)
+        torch.testing.assert_close(box_mean3x3(x), F.avg_pool2d(x, 3, 1), atol=1e-6, rtol=0)
+
+    def test_hand_computed(self):
+        x = torch.arange(12.0).reshape(1, 1, 3, 4)  # rows 0..3, 4..7, 8..11
+        torch.testing.assert_close(box_mean3x3(x), torch.tensor([[[[5.0, 6.0]]]]))
+        assert torch.equal(x, torch.arange(12.0).reshape(1, 1, 3, 4))  # input untouched
+
+    def test_gradcheck(self):
+        x = torch.rand(2, 2, 4, 5, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(box_mean3x3, (x,))
+        assert torch.autograd.gradgradcheck(box_mean3x3, (x,))
+
+    def test_bad_inputs_raise(self):
+        with pytest.raises(ValueError, match="3x3"):
+            box_mean3x3(torch.rand(1, 1, 2, 5))
+        with pytest.raises(ValueError, match="x"):
+            box_mean3x3(torch.rand(3, 5))
 
 
 class TestSsimMap:
@@ -110,6 +142,47 @@ class TestSsimMap:
             assert err_ours <= 2 * err_five + 1e-7 * float(ref.abs().max()), (k, err_ours, err_five)
             torch.testing.assert_close(results["ours"][k], results["five"][k], atol=3 * err_five + 1e-6, rtol=0)
 
+    @staticmethod
+    def _autograd_reference(x, y):
+        # The four-moment formula as autograd differentiates it (ssim_map before its gradient
+        # was written out), on torch's own avg_pool2d.
+        mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+        mean_squares = F.avg_pool2d(x * x + y * y, 3, 1)
+        mean_xy = F.avg_pool2d(x * y, 3, 1)
+        mu_squares = mu_x * mu_x + mu_y * mu_y
+        numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * (mean_xy - mu_x * mu_y) + SSIM_C2)
+        denominator = (mu_squares + SSIM_C1) * (mean_squares - mu_squares + SSIM_C2)
+        return ((1 - numerator / denominator) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+
+    @pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+    @pytest.mark.parametrize("case", ["random", "nearly_equal", "opposite", "constant"])
+    def test_written_out_gradient_equals_autograd(self, dtype, atol, case):
+        generator = torch.Generator().manual_seed(11)
+        y = torch.rand(2, 3, 12, 15, generator=generator, dtype=torch.float64)
+        x = {
+            "random": torch.rand(2, 3, 12, 15, generator=generator, dtype=torch.float64),
+            "nearly_equal": (y + 1e-3 * torch.randn(2, 3, 12, 15, generator=generator, dtype=torch.float64)).clamp(0, 1),
+            "opposite": 1 - y,
+            "constant": torch.full_like(y, 0.4),
+        }[case]
+        weights = torch.rand(2, 1, 10, 13, generator=generator, dtype=torch.float64).to(dtype)
+        results = []
+        for fn in (ssim_map, self._autograd_reference):
+            a, b = x.to(dtype).requires_grad_(), y.to(dtype).requires_grad_()
+            out = fn(a, b)
+            results.append((out, *torch.autograd.grad((out * weights).sum(), (a, b))))
+        for ours, expected in zip(*results):
+            torch.testing.assert_close(ours, expected, atol=atol, rtol=0)
+
+    def test_gradient_of_either_input_alone(self):
+        x = _smooth_noise(1, 3, 6, 7, seed=12, dtype=torch.float64)
+        y = _smooth_noise(1, 3, 6, 7, seed=13, dtype=torch.float64)
+        (grad_x,) = torch.autograd.grad(ssim_map(x.requires_grad_(), y).sum(), x)
+        (grad_y,) = torch.autograd.grad(ssim_map(x.detach(), y.requires_grad_()).sum(), y)
+        expected = torch.autograd.grad(self._autograd_reference(x, y).sum(), (x, y))
+        torch.testing.assert_close(grad_x, expected[0], atol=1e-12, rtol=0)
+        torch.testing.assert_close(grad_y, expected[1], atol=1e-12, rtol=0)
+
     def test_mask_weight_is_the_3x3_mean_of_the_mask(self):
         x, y = torch.rand(2, 3, 6, 7), torch.rand(2, 3, 6, 7)
         mask = (torch.rand(2, 1, 6, 7) > 0.5).float()
@@ -139,6 +212,7 @@ class TestSsimMap:
         mask = torch.ones(1, 1, 5, 6, dtype=torch.float64)
         mask[..., 0, 0] = 0
         assert torch.autograd.gradcheck(lambda a: ssim_map(a, y, mask), (x,))
+        assert torch.autograd.gradcheck(lambda a, b: ssim_map(a, b, mask), (x, y.requires_grad_()))
 
     def test_bad_inputs_raise(self):
         with pytest.raises(ValueError, match="3x3"):
