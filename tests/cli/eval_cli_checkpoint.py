@@ -14,13 +14,15 @@ from vid2depth.training.checkpoint import save_checkpoint
 HEIGHT, WIDTH = 32, 64
 
 
-def write_tiny_checkpoint(path: Path, num_frames: int = 3, seed: int = 0, train_intrinsics=None) -> Path:
+def write_tiny_checkpoint(
+    path: Path, num_frames: int = 3, seed: int = 0, train_intrinsics=None, pose_input: str = "stack"
+) -> Path:
     """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored."""
     torch.manual_seed(seed)
     config = Config.from_dict(
         {
             "data": {"height": HEIGHT, "width": WIDTH, "num_frames": num_frames},
-            "model": {"num_frames": num_frames, "width": 0.25},
+            "model": {"num_frames": num_frames, "width": 0.25, "pose_input": pose_input},
         }
     )
     depth_net, pose_net = build_models(config.model)

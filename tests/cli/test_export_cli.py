@@ -12,8 +12,9 @@ from vid2depth.training.checkpoint import load_models
 ort = pytest.importorskip("onnxruntime")
 
 
-def test_export_matches_pytorch(tmp_path):
-    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt")
+@pytest.mark.parametrize("pose_input", ["stack", "normal_flow", "correlation"])
+def test_export_matches_pytorch(tmp_path, pose_input):
+    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt", pose_input=pose_input)
     assert main(["export", "--checkpoint", str(ckpt), "--onnx", str(tmp_path / "onnx")]) == 0
     meta = json.loads((tmp_path / "onnx" / "onnx_models.json").read_text())
     assert (meta["height"], meta["width"], meta["num_frames"]) == (HEIGHT, WIDTH, 3)

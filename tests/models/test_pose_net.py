@@ -210,6 +210,14 @@ def test_normal_flow_of_a_shifted_ramp_is_the_shift(shift):
         torch.testing.assert_close(inner[:, 1], torch.zeros_like(inner[:, 1]))
 
 
+def test_derivative_is_torch_gradients():
+    from vid2depth.models.pose_net import _derivative
+
+    image = torch.rand(2, 1, 5, 7, dtype=torch.float64)
+    for dim in (2, 3):
+        torch.testing.assert_close(_derivative(image, dim), torch.gradient(image, dim=dim)[0], rtol=0, atol=1e-15)
+
+
 def test_normal_flow_is_zero_for_still_frames_and_clipped_where_flat():
     from vid2depth.models.pose_net import NORMAL_FLOW_LIMIT, normal_flow
 

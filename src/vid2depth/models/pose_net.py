@@ -122,6 +122,16 @@ def local_correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Te
     )
 
 
+def _derivative(image: torch.Tensor, dim: int) -> torch.Tensor:
+    """Central differences inside, one-sided at the borders (`torch.gradient`'s, which the ONNX
+    exporter does not know)."""
+    n = image.shape[dim]
+    inside = (image.narrow(dim, 2, n - 2) - image.narrow(dim, 0, n - 2)) / 2
+    first = image.narrow(dim, 1, 1) - image.narrow(dim, 0, 1)
+    last = image.narrow(dim, n - 1, 1) - image.narrow(dim, n - 2, 1)
+    return torch.cat([first, inside, last], dim=dim)
+
+
 def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.Tensor:
     """Per pixel, the image motion from `first` to `second` along the brightness gradient.
 
@@ -140,9 +150,8 @@ def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.T
     if blur > 1:
         grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
     mean = grey.mean(dim=1, keepdim=True)
-    # Central differences inside, one-sided at the borders.
-    ix = torch.gradient(mean, dim=3)[0]
-    iy = torch.gradient(mean, dim=2)[0]
+    ix = _derivative(mean, dim=3)
+    iy = _derivative(mean, dim=2)
     it = grey[:, 1:] - grey[:, :1]
     scale = -it / (ix * ix + iy * iy + NORMAL_FLOW_EPS)
     return (torch.cat([ix, iy], dim=1) * scale).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
