@@ -135,9 +135,12 @@ def test_pose_gradients_names_a_folder_without_a_manifest(tmp_path: Path):
         load("scripts/pose_gradients.py").main([str(tmp_path)])
 
 
-def test_pose_rotation_probe(street_data: Path):
-    rows = load("scripts/pose_rotation_probe.py").main(["--data", str(street_data), "--steps", "1", "--every", "1"])
-    assert [row["step"] for row in rows] == [0, 1] and "loss" in rows[0]
+@pytest.mark.parametrize("loss", ["photometric", "consistency"])
+def test_pose_rotation_probe(street_data: Path, loss: str):
+    rows = load("scripts/pose_rotation_probe.py").main(
+        ["--data", str(street_data), "--steps", "1", "--every", "1", "--loss", loss, "--motion-features", "normal_flow"]
+    )
+    assert [row["step"] for row in rows] == [0, 1] and rows[0]["loss"] > 0
 
 
 def test_ego_motion_long(ego_motion_run: dict, world: Path):
