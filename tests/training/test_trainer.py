@@ -140,6 +140,35 @@ class TestRun:
         assert state["step"] == 8
         assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
 
+    def test_rotation_consistency_trains_and_is_logged(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(
+            corridor_root, "train.max_steps=3", "loss.rotation_consistency_weight=1.0", "model.pose_input=normal_flow"
+        )
+        train(config, tmp_path / "run")
+        logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+        assert all(row["rotation_consistency"] > 0 for row in logged if "loss" in row)
+        # Validation leaves it out: its turns are random.
+        metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+        assert not any("rotation_consistency" in key for row in metrics for key in row.get("val", {}))
+
+    def test_rotation_pretraining_trains_only_the_pose_network_on_the_turns(self, corridor_root: Path, tmp_path: Path) -> None:
+        config = tiny_config(corridor_root, "train.epochs=2", "train.rotation_pretrain_steps=3", "train.image_log_every=1")
+        torch.manual_seed(config.train.seed)
+        initial_depth, initial_pose = build_models(config.model)
+        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=3)), tmp_path / "pre")
+        state = load_checkpoint(tmp_path / "pre" / "checkpoints" / "last.pt")
+        for name, param in initial_depth.named_parameters():
+            assert torch.equal(state["depth_net"][name], param), name
+        for name, buffer in initial_depth.named_buffers():  # the depth network did not even run
+            assert torch.equal(state["depth_net"][name], buffer), name
+        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
+        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
+        assert [sorted(k for k in row if k not in ("step", "grad_norm", "examples_per_s")) for row in logged] == [["loss", "rotation_consistency"]] * 3
+        # Then the full loss.
+        train(config, tmp_path / "pre", resume=True)
+        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
+        assert "reconstruction" in logged[-1] and "rotation_consistency" not in logged[-1]
+
     def test_collapse_warning_rule(self) -> None:
         config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
         assert "at step 300" in trainer_module.collapse_warning(0.099, config, 300)
@@ -536,6 +565,10 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
         "train.collapse_check_from=150",  # the run's one validation, at its end
+        # fp32, not auto: bf16's rounding differs between CPUs (AMX on Intel, AVX512-BF16 on AMD),
+        # and this 150-step run is sensitive to it (on an AMD EPYC, auto = bf16 ended at Abs Rel
+        # 0.409 against the 0.382 needed; fp32 passes there and on the Intel machines).
+        "train.precision=fp32",
     )
     torch.manual_seed(config.train.seed)
     depth_net, pose_net = build_models(config.model)  # the same initial weights train() starts from

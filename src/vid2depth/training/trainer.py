@@ -58,7 +58,9 @@ from vid2depth.data.format import intrinsics_known
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics, depth_spread
 from vid2depth.geometry.camera import fields_of_view, transfer_intrinsics
 from vid2depth.losses.total import compute_losses
+from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
 from vid2depth.models import build_models, disp_to_depth
+from vid2depth.models.pose_net import OUTPUT_SCALE as POSE_OUTPUT_SCALE
 from vid2depth.fileio import atomic_write
 from vid2depth.precision import autocast, resolve_precision
 from vid2depth.training.checkpoint import init_weights_from, load_checkpoint, save_checkpoint
@@ -150,8 +152,9 @@ class StepOutcome:
     loss: torch.Tensor
     terms: dict[str, torch.Tensor]
     visuals: dict[str, torch.Tensor]
-    disp: torch.Tensor
-    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
+    disp: torch.Tensor | None
+    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs (None on a
+    rotation-only step, which runs no depth network)."""
     grad_norm: torch.Tensor
     skipped: str | None = None
     """None, "loss" or "gradient": what was non-finite."""
@@ -178,6 +181,7 @@ def forward_losses(
     precision: str,
     loss_config: LossConfig | None = None,
     K_reference: torch.Tensor | None = None,
+    rotation_consistency: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
     """Both networks and the loss on one batch.
 
@@ -193,6 +197,8 @@ def forward_losses(
         loss_config: overrides `config.loss` (validation turns ICP off).
         K_reference: `(3, 3)` intrinsics of the data's un-augmented frames (the training split's
             median); needed, and only used, with `model.learn_intrinsics`.
+        rotation_consistency: add the rotation-consistency term where its weight is on (training
+            does; validation does not, since its turns are random).
     Returns:
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`;
         with learned intrinsics the terms include `INTRINSICS_TERMS`, the camera of the batch.
@@ -206,7 +212,17 @@ def forward_losses(
         flat_disps = depth_net(images.reshape(batch * frames, 3, height, width))
         # (B, N, 3, H, W) -> (B, 3N, H, W): frame 0's RGB, then frame 1's, in sequence order.
         stack = images.reshape(batch, frames * 3, height, width)
-        egomotion, K_predicted = pose_net(stack, with_intrinsics=True) if learn else (pose_net(stack), None)
+        consistency = rotation_consistency and (loss_config or config.loss).rotation_consistency_weight > 0
+        extra, angles = None, None
+        if consistency:
+            # The learned camera is not known before the forward pass; the data's turns the frames.
+            original, turned, angles = turned_snippets(images, K, (loss_config or config.loss).rotation_consistency_angle)
+            extra = torch.cat([original, turned])
+        outputs = pose_net(stack, with_intrinsics=learn, extra=extra)
+        outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+        egomotion = outputs[0]
+        K_predicted = outputs[1] if learn else None
+        extra_motion = outputs[-1] if consistency else None
     # The geometry, the photometric losses and ICP run in float32 whatever the networks ran in.
     flat_disps = [d.float() for d in flat_disps]
     egomotion = egomotion.float()
@@ -223,9 +239,33 @@ def forward_losses(
     loss, terms, visuals = compute_losses(
         [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
     )
+    if consistency:
+        original_motion, turned_predicted = extra_motion.float().chunk(2)
+        term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+        loss = loss + (loss_config or config.loss).rotation_consistency_weight * term
+        terms = {**terms, "rotation_consistency": term.detach()}
     if learn:
         terms = {**terms, **{name: K_camera[index].detach() for name, index in INTRINSICS_TERMS.items()}}
     return loss, terms, visuals, disps
+
+
+def rotation_consistency_only(
+    pose_net: nn.Module, images: torch.Tensor, K: torch.Tensor, config: Config, precision: str
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The rotation-consistency loss alone, from the ego-motion network alone
+    (`train.rotation_pretrain_steps`): no depth, no warp, a few per cent of a full step.
+
+    Args:
+        images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
+    Returns:
+        `(loss, terms)`, the loss being the unweighted term (it is the only one).
+    """
+    original, turned, angles = turned_snippets(images, K, config.loss.rotation_consistency_angle)
+    with autocast(precision, images.device):
+        motion = pose_net(torch.cat([original, turned]))  # one forward, as DistributedDataParallel needs
+    original_motion, turned_predicted = motion.float().chunk(2)
+    term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+    return term, {"rotation_consistency": term.detach()}
 
 
 def _buffers(*modules: nn.Module) -> list[torch.Tensor]:
@@ -243,11 +283,14 @@ def train_step(
     info: DistInfo = DistInfo(),
     K_reference: torch.Tensor | None = None,
     train_depth: bool = True,
+    rotation_only: bool = False,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
     `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). With `train_depth`
-    False only the pose network is updated (`train.pose_warmup_steps`).
+    False only the pose network is updated (`train.pose_warmup_steps`). With `rotation_only`
+    the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
+    network does not run, and the outcome's `disp` is None.
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -259,10 +302,14 @@ def train_step(
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
-    loss, terms, visuals, disps = forward_losses(
-        depth_net, pose_net, images, K, config, precision, K_reference=K_reference
-    )
-    disp = disps[0][0].detach()
+    if rotation_only:
+        loss, terms = rotation_consistency_only(pose_net, images, K, config, precision)
+        visuals, disp = {}, None
+    else:
+        loss, terms, visuals, disps = forward_losses(
+            depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
+        )
+        disp = disps[0][0].detach()
     loss.backward()
     if not train_depth:
         # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
@@ -581,6 +628,8 @@ def collapse_warning(spread: float, config: TrainConfig, step: int) -> str | Non
 
 
 def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
+    if outcome.disp is None:
+        return
     disp = outcome.disp[0]  # (1, H, W), first example, first frame
     writer.add_image("depth/disp_frame0", (disp - disp.min()) / (disp.max() - disp.min() + 1e-12), step)
     for name, visual in outcome.visuals.items():
@@ -952,6 +1001,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
                     run.K_reference,
                     progress.step >= cfg.pose_warmup_steps,  # train_depth
+                    progress.step < cfg.rotation_pretrain_steps,  # rotation_only
                 )
                 progress.step += 1
                 bar.update(1)
