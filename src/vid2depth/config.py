@@ -20,7 +20,7 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
-POSE_INPUTS = ("stack", "correlation", "normal_flow")
+POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow")
 """`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
 keeps equal: the config does not import the models)."""
 CROPS = ("random", "principal_point")
@@ -50,7 +50,8 @@ class ModelConfig:
     """What the ego-motion network sees (`vid2depth.models.pose_net.MOTION_FEATURES`): "stack",
     the frames on channels (the paper's); "normal_flow", the stack and, per neighbour pair, the
     normal flow of its grey images at three blurs; "correlation", the stack and a local
-    correlation volume of learned features after the first conv."""
+    correlation volume of learned features after the first conv; "affine_flow", "normal_flow"'s
+    input and each pair's least-squares affine image motion beside the bottleneck."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and

@@ -12,7 +12,7 @@ from vid2depth.training.checkpoint import load_models
 ort = pytest.importorskip("onnxruntime")
 
 
-@pytest.mark.parametrize("pose_input", ["stack", "normal_flow", "correlation"])
+@pytest.mark.parametrize("pose_input", ["stack", "normal_flow", "correlation", "affine_flow"])
 def test_export_matches_pytorch(tmp_path, pose_input):
     ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt", pose_input=pose_input)
     assert main(["export", "--checkpoint", str(ckpt), "--onnx", str(tmp_path / "onnx")]) == 0

@@ -227,7 +227,61 @@ def test_normal_flow_is_zero_for_still_frames_and_clipped_where_flat():
     assert flat_then_brighter.abs().max() <= NORMAL_FLOW_LIMIT
 
 
-@pytest.mark.parametrize("pose_input", ["normal_flow", "correlation"])
+def test_solve_spd_is_a_linear_solve():
+    from vid2depth.models.pose_net import _solve_spd
+
+    g = torch.Generator().manual_seed(0)
+    M = torch.randn(5, 6, 6, dtype=torch.float64, generator=g)
+    A = M @ M.transpose(1, 2) + 0.01 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(5, 6, dtype=torch.float64, generator=g)
+    torch.testing.assert_close(_solve_spd(A, b), torch.linalg.solve(A, b), rtol=1e-9, atol=1e-9)
+
+
+def _texture(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """A smooth grey pattern in [0.2, 0.8] at positions x, y (pixels), as an RGB image."""
+    grey = 0.5 + 0.1 * torch.sin(0.31 * x + 0.17 * y) + 0.1 * torch.cos(0.23 * x - 0.41 * y + 1.0) + 0.1 * torch.sin(0.13 * y)
+    return grey.expand(1, 3, *grey.shape)
+
+
+@pytest.mark.parametrize("shift", [(0.3, 0.0), (-0.8, 0.4)])
+def test_affine_flow_of_a_shifted_pattern_is_the_shift(shift):
+    """The pattern moved by (sx, sy) pixels: second(x, y) = first(x - sx, y - sy), so the flow is
+    the constant (sx, sy): a0 = sx, b0 = sy and no change over the image, to within the
+    linearisation's error (second order in the shift)."""
+    from vid2depth.models.pose_net import affine_flow
+
+    ys, xs = torch.meshgrid(torch.arange(40, dtype=torch.float64), torch.arange(120, dtype=torch.float64), indexing="ij")
+    first, second = _texture(xs, ys), _texture(xs - shift[0], ys - shift[1])
+    for blur in (1, 3, 7):
+        a0, a1, a2, b0, b1, b2 = affine_flow(first, second, blur)[0].tolist()
+        assert (a0, b0) == pytest.approx(shift, rel=0.07, abs=0.02)
+        assert max(abs(a1), abs(a2), abs(b1), abs(b2)) < 0.04
+
+
+def test_affine_flow_of_a_zoom_is_its_divergence():
+    """Zoomed by 1 + e about the image centre: the flow is e times each pixel's offset from the
+    centre, so a1 = b2 = e * (half the width), and the rest ~0."""
+    from vid2depth.models.pose_net import affine_flow
+
+    height, width, e = 40, 120, 0.01
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij")
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    first = _texture(xs, ys)
+    second = _texture(cx + (xs - cx) / (1 + e), cy + (ys - cy) / (1 + e))
+    a0, a1, a2, b0, b1, b2 = affine_flow(first, second, 1)[0].tolist()
+    assert a1 == pytest.approx(e * width / 2, rel=0.05) and b2 == pytest.approx(e * width / 2, rel=0.05)
+    assert max(abs(a0), abs(a2), abs(b0), abs(b1)) < 0.02
+
+
+def test_affine_flow_of_still_or_flat_frames_is_zero():
+    from vid2depth.models.pose_net import affine_flow
+
+    image = torch.rand(2, 3, 16, 24, generator=torch.Generator().manual_seed(0))
+    assert affine_flow(image, image, 1).abs().max() == 0
+    assert affine_flow(torch.full((1, 3, 8, 8), 0.5), torch.full((1, 3, 8, 8), 0.9), 1).abs().max() == 0
+
+
+@pytest.mark.parametrize("pose_input", ["normal_flow", "correlation", "affine_flow"])
 def test_motion_inputs_keep_the_output_and_train(pose_input):
     torch.manual_seed(0)
     net = PoseNet(3, WIDTH, motion_features=pose_input)

@@ -38,13 +38,18 @@ flat regions give no flow rather than noise."""
 NORMAL_FLOW_LIMIT = 4.0
 """Normal flow is clipped to this many pixels (where the gradient is weak it is unreliable)."""
 
-MOTION_FEATURES = ("stack", "correlation", "normal_flow")
+AFFINE_RIDGE = 1e-3
+"""Ridge of the affine flow fit, relative to the mean diagonal of its normal equations: an image
+without texture along some direction gives that direction's parameters ~0, not noise."""
+
+MOTION_FEATURES = ("stack", "correlation", "normal_flow", "affine_flow")
 """What the ego-motion network's strided convs see: "stack", the frames concatenated on channels
 (the paper's and SfMLearner's); "correlation", the same after its first conv with, for each
 neighbouring pair, a local correlation volume of learned per-frame features added (as optical-
 flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
-(`normal_flow`) added."""
+(`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
+and blur, the whole image's least-squares affine flow (`affine_flow`) beside the bottleneck."""
 
 PRINCIPAL_POINT_RANGE = 0.1
 """The learned principal point stays within this fraction of the image size of the centre
@@ -157,6 +162,57 @@ def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.T
     return (torch.cat([ix, iy], dim=1) * scale).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
 
 
+def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """`A^-1 b` for a batch of small symmetric positive definite `A` `(..., n, n)`, `b` `(..., n)`,
+    by Gaussian elimination without pivoting (stable for SPD matrices) unrolled over the fixed
+    `n`: plain tensor ops, which the ONNX exporter knows (it has no linear solve)."""
+    n = A.shape[-1]
+    M = torch.cat([A, b.unsqueeze(-1)], dim=-1)  # (..., n, n + 1)
+    rows = list(M.unbind(dim=-2))
+    for i in range(n):
+        rows[i] = rows[i] / rows[i][..., i:i + 1]
+        for j in range(n):
+            if j != i:
+                rows[j] = rows[j] - rows[j][..., i:i + 1] * rows[i]
+    return torch.stack([row[..., n] for row in rows], dim=-1)
+
+
+def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.Tensor:
+    """The affine image motion from `first` to `second` that best explains their difference.
+
+    Brightness constancy `Ix u + Iy v + It = 0` at every pixel, with the motion affine in the
+    pixel's position, `u = a0 + a1 x + a2 y`, `v = b0 + b1 x + b2 y`, is one linear equation in
+    the six parameters per pixel; their least-squares solution over the whole image (the
+    classical direct method; with `AFFINE_RIDGE`) measures a global shift to a small fraction of
+    a pixel, where each pixel's normal flow alone is noisy and blind along its edge. A camera's
+    small rotation moves the image by such a shift (yaw, pitch) and turn (roll); a forward
+    motion adds the divergence `a1 = b2`.
+
+    Args:
+        first, second: `(B, 3, H, W)` RGB in `[0, 1]`; blur: box-blur size (odd) applied first.
+    Returns:
+        `(B, 6)`: `(a0, a1, a2, b0, b1, b2)`, the shift in pixels and its change per half image
+        width (x, y are the pixel's offset from the centre divided by half the width).
+    """
+    grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
+    if blur > 1:
+        grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
+    height, width = grey.shape[2:]
+    mean = grey.mean(dim=1, keepdim=True)
+    ix = _derivative(mean, dim=3).flatten(1)
+    iy = _derivative(mean, dim=2).flatten(1)
+    it = (grey[:, 1:] - grey[:, :1]).flatten(1)
+    half = width / 2
+    x = ((torch.arange(width, dtype=grey.dtype, device=grey.device) - (width - 1) / 2) / half).expand(height, width)
+    y = ((torch.arange(height, dtype=grey.dtype, device=grey.device) - (height - 1) / 2) / half)[:, None].expand(height, width)
+    x, y = x.flatten(), y.flatten()
+    J = torch.stack([ix, ix * x, ix * y, iy, iy * x, iy * y], dim=-1)  # (B, HW, 6)
+    A = J.transpose(1, 2) @ J  # (B, 6, 6)
+    ridge = AFFINE_RIDGE * A.diagonal(dim1=1, dim2=2).mean(dim=1) + 1e-12  # (B,)
+    A = A + ridge[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device)
+    return _solve_spd(A, -(J * it.unsqueeze(-1)).sum(dim=1))
+
+
 class PoseNet(nn.Module):
     """Ego-motion network.
 
@@ -188,7 +244,7 @@ class PoseNet(nn.Module):
         self.motion_features = motion_features
         layers = []
         in_ch = 3 * num_frames
-        if motion_features == "normal_flow":
+        if motion_features in ("normal_flow", "affine_flow"):
             in_ch += 2 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)
         for i, (channels, kernel) in enumerate(zip(CHANNELS, KERNELS)):
             out_ch = scaled_channels(channels, width)
@@ -206,6 +262,8 @@ class PoseNet(nn.Module):
             if motion_features == "correlation"
             else None
         )
+        if motion_features == "affine_flow":
+            in_ch += 6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)  # beside the bottleneck
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)
         init_weights(self)
         # Built after the initialisation, which it leaves alone (and which then draws the same
@@ -246,6 +304,10 @@ class PoseNet(nn.Module):
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
         if self.motion_features == "normal_flow":
             return self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
+        if self.motion_features == "affine_flow":
+            features = self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
+            affine = self._affine_flows(stack).to(features.dtype)[:, :, None, None]
+            return torch.cat([features, affine.expand(-1, -1, *features.shape[2:])], dim=1)
         images = normalize_image(stack)
         return self.convs(images) if self.frame_features is None else self._correlated_features(images)
 
@@ -258,6 +320,16 @@ class PoseNet(nn.Module):
             normal_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
         ]
         return torch.cat(flows, dim=1).to(stack.dtype) / NORMAL_FLOW_LIMIT
+
+    @float32_island
+    def _affine_flows(self, stack: torch.Tensor) -> torch.Tensor:
+        """`(B, 6 len(NORMAL_FLOW_BLURS) (N - 1))`: every neighbour pair's affine flows
+        (`affine_flow`), clipped to and divided by `NORMAL_FLOW_LIMIT`."""
+        frames = stack.float().split(3, dim=1)
+        flows = [
+            affine_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
+        ]
+        return torch.cat(flows, dim=1).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT) / NORMAL_FLOW_LIMIT
 
     def _motion(self, features: torch.Tensor) -> torch.Tensor:
         pred = self.pred(features)  # (B, 6 (N-1), h, w)
