@@ -281,6 +281,25 @@ def test_affine_flow_of_still_or_flat_frames_is_zero():
     assert affine_flow(torch.full((1, 3, 8, 8), 0.5), torch.full((1, 3, 8, 8), 0.9), 1).abs().max() == 0
 
 
+def test_affine_path_starts_at_zero_and_adds_its_linear_map():
+    """A fresh "affine_flow" network predicts what its convs alone predict; its linear layer then
+    adds `AFFINE_OUTPUT_SCALE` times its map of the pixel flows."""
+    from vid2depth.models.pose_net import AFFINE_OUTPUT_SCALE, NORMAL_FLOW_BLURS, OUTPUT_SCALE
+
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, motion_features="affine_flow").eval()
+    stack = torch.rand(2, 9, 32, 96)
+    with torch.no_grad():
+        convs_alone = OUTPUT_SCALE * net.pred(net._features(stack)).mean(dim=(2, 3)).view(2, 2, 6)
+        torch.testing.assert_close(net(stack), convs_alone)
+        net.affine_pred.weight[4, 0] = 1.0  # pair 0's ry from pair 0's a0 at the first blur
+        flows = net._affine_flows(stack)
+        assert flows.shape == (2, 6 * len(NORMAL_FLOW_BLURS) * 2)
+        expected = convs_alone.clone()
+        expected[:, 0, 4] += AFFINE_OUTPUT_SCALE * flows[:, 0]
+        torch.testing.assert_close(net(stack), expected)
+
+
 @pytest.mark.parametrize("pose_input", ["normal_flow", "correlation", "affine_flow"])
 def test_motion_inputs_keep_the_output_and_train(pose_input):
     torch.manual_seed(0)

@@ -49,7 +49,16 @@ neighbouring pair, a local correlation volume of learned per-frame features adde
 flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
 (`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
-and blur, the whole image's least-squares affine flow (`affine_flow`) beside the bottleneck."""
+and blur, the whole image's least-squares affine flow (`affine_flow`), mapped to the motion by a
+linear layer of its own (`AFFINE_OUTPUT_SCALE`) added to the convs' prediction."""
+
+AFFINE_OUTPUT_SCALE = 0.1
+"""The "affine_flow" input's linear layer maps pixels to the motion through this factor, and
+starts at zero. A rotation of theta moves the image by about f theta pixels, so the weight that
+turns the shift into a rotation is 1 / (f AFFINE_OUTPUT_SCALE), ~0.1 for f of 100 to 300 pixels:
+a few dozen Adam steps of 1e-3 from zero (measured: with the flows scaled as the images, into
+the convs' prediction under `OUTPUT_SCALE`, the weight had to grow to ~3 and the network
+measured half a rotation after 400 steps)."""
 
 PRINCIPAL_POINT_RANGE = 0.1
 """The learned principal point stays within this fraction of the image size of the centre
@@ -262,10 +271,13 @@ class PoseNet(nn.Module):
             if motion_features == "correlation"
             else None
         )
-        if motion_features == "affine_flow":
-            in_ch += 6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)  # beside the bottleneck
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)
         init_weights(self)
+        self.affine_pred = None
+        if motion_features == "affine_flow":
+            self.affine_pred = nn.Linear(6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1), POSE_VEC_SIZE * (num_frames - 1))
+            nn.init.zeros_(self.affine_pred.weight)
+            nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
         # random numbers as without it).
         self.intrinsics = IntrinsicsHead(in_ch) if learn_intrinsics else None
@@ -293,21 +305,17 @@ class PoseNet(nn.Module):
         if with_intrinsics and self.intrinsics is None:
             raise ValueError("this PoseNet was built without learn_intrinsics, so it predicts no intrinsics")
         features = self._features(stack)
-        motion = self._motion(features)
+        motion = self._motion(features, stack)
         outputs = (motion, self.intrinsics(features, dims["H"], dims["W"])) if with_intrinsics else (motion,)
         if extra is not None:
             check_shape(extra, ("B'", 3 * self.num_frames, "H'", "W'"), "extra frame stack")
-            outputs += (self._motion(self._features(extra)),)
+            outputs += (self._motion(self._features(extra), extra),)
         return outputs[0] if len(outputs) == 1 else outputs
 
     def _features(self, stack: torch.Tensor) -> torch.Tensor:
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
-        if self.motion_features == "normal_flow":
+        if self.motion_features in ("normal_flow", "affine_flow"):
             return self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
-        if self.motion_features == "affine_flow":
-            features = self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
-            affine = self._affine_flows(stack).to(features.dtype)[:, :, None, None]
-            return torch.cat([features, affine.expand(-1, -1, *features.shape[2:])], dim=1)
         images = normalize_image(stack)
         return self.convs(images) if self.frame_features is None else self._correlated_features(images)
 
@@ -324,16 +332,18 @@ class PoseNet(nn.Module):
     @float32_island
     def _affine_flows(self, stack: torch.Tensor) -> torch.Tensor:
         """`(B, 6 len(NORMAL_FLOW_BLURS) (N - 1))`: every neighbour pair's affine flows
-        (`affine_flow`), clipped to and divided by `NORMAL_FLOW_LIMIT`."""
+        (`affine_flow`, pixels), clipped to +-`NORMAL_FLOW_LIMIT`."""
         frames = stack.float().split(3, dim=1)
         flows = [
             affine_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
         ]
-        return torch.cat(flows, dim=1).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT) / NORMAL_FLOW_LIMIT
+        return torch.cat(flows, dim=1).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
 
-    def _motion(self, features: torch.Tensor) -> torch.Tensor:
-        pred = self.pred(features)  # (B, 6 (N-1), h, w)
-        return OUTPUT_SCALE * pred.mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
+    def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
+        pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3))  # (B, 6 (N-1))
+        if self.affine_pred is not None:
+            pred = pred + AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
+        return pred.view(-1, self.num_frames - 1, POSE_VEC_SIZE)
 
     def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
         """The bottleneck with the correlation volumes of neighbouring frames joined after the
