@@ -283,7 +283,7 @@ def test_affine_flow_of_still_or_flat_frames_is_zero():
 
 def test_affine_path_starts_at_zero_and_adds_its_linear_map():
     """A fresh "affine_flow" network predicts what its convs alone predict; its linear layer then
-    adds `AFFINE_OUTPUT_SCALE` times its map of the pixel flows."""
+    adds `AFFINE_OUTPUT_SCALE` times its map of the pixel flows to the rotations only."""
     from vid2depth.models.pose_net import AFFINE_OUTPUT_SCALE, NORMAL_FLOW_BLURS, OUTPUT_SCALE
 
     torch.manual_seed(0)
@@ -292,7 +292,8 @@ def test_affine_path_starts_at_zero_and_adds_its_linear_map():
     with torch.no_grad():
         convs_alone = OUTPUT_SCALE * net.pred(net._features(stack)).mean(dim=(2, 3)).view(2, 2, 6)
         torch.testing.assert_close(net(stack), convs_alone)
-        net.affine_pred.weight[4, 0] = 1.0  # pair 0's ry from pair 0's a0 at the first blur
+        assert net.affine_pred.out_features == 3 * 2  # rotations only
+        net.affine_pred.weight[1, 0] = 1.0  # pair 0's ry from pair 0's a0 at the first blur
         flows = net._affine_flows(stack)
         assert flows.shape == (2, 6 * len(NORMAL_FLOW_BLURS) * 2)
         expected = convs_alone.clone()

@@ -50,7 +50,7 @@ flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the st
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
 (`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
 and blur, the whole image's least-squares affine flow (`affine_flow`), mapped to the motion by a
-linear layer of its own (`AFFINE_OUTPUT_SCALE`) added to the convs' prediction."""
+linear layer of its own (`AFFINE_OUTPUT_SCALE`) added to the convs' predicted rotations."""
 
 AFFINE_OUTPUT_SCALE = 0.1
 """The "affine_flow" input's linear layer maps pixels to the motion through this factor, and
@@ -275,7 +275,10 @@ class PoseNet(nn.Module):
         init_weights(self)
         self.affine_pred = None
         if motion_features == "affine_flow":
-            self.affine_pred = nn.Linear(6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1), POSE_VEC_SIZE * (num_frames - 1))
+            # Rotation only: a small rotation moves the whole image by the same affine flow at any
+            # depth, while a translation's image motion scales with inverse depth, which one
+            # global fit cannot know (it would read a turn as a sideways step as readily).
+            self.affine_pred = nn.Linear(6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1), 3 * (num_frames - 1))
             nn.init.zeros_(self.affine_pred.weight)
             nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
@@ -340,10 +343,11 @@ class PoseNet(nn.Module):
         return torch.cat(flows, dim=1).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
 
     def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
-        pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3))  # (B, 6 (N-1))
-        if self.affine_pred is not None:
-            pred = pred + AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
-        return pred.view(-1, self.num_frames - 1, POSE_VEC_SIZE)
+        pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
+        if self.affine_pred is None:
+            return pred
+        rotation = AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
+        return torch.cat([pred[..., :3], pred[..., 3:] + rotation.view(-1, self.num_frames - 1, 3)], dim=-1)
 
     def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
         """The bottleneck with the correlation volumes of neighbouring frames joined after the
