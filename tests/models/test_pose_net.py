@@ -258,6 +258,18 @@ def test_affine_flow_of_a_shifted_pattern_is_the_shift(shift):
         assert max(abs(a1), abs(a2), abs(b1), abs(b2)) < 0.04
 
 
+def test_affine_flow_of_a_pooled_level_is_in_pixels_of_the_input():
+    """A shift of (6, -2) pixels measured on the image averaged over 4 x 4 pixels, where it is
+    (1.5, -0.5) of that image's pixels, and given back in the input's pixels."""
+    from vid2depth.models.pose_net import affine_flow
+
+    ys, xs = torch.meshgrid(torch.arange(80, dtype=torch.float64), torch.arange(240, dtype=torch.float64), indexing="ij")
+    first, second = _texture(xs / 4, ys / 4), _texture((xs - 6.0) / 4, (ys + 2.0) / 4)
+    a0, a1, a2, b0, b1, b2 = affine_flow(first, second, 1, pool=4)[0].tolist()
+    assert (a0, b0) == pytest.approx((6.0, -2.0), rel=0.1)
+    assert max(abs(a1), abs(a2), abs(b1), abs(b2)) < 0.3
+
+
 def test_affine_flow_of_a_zoom_is_its_divergence():
     """Zoomed by 1 + e about the image centre: the flow is e times each pixel's offset from the
     centre, so a1 = b2 = e * (half the width), and the rest ~0."""
@@ -284,7 +296,7 @@ def test_affine_flow_of_still_or_flat_frames_is_zero():
 def test_affine_path_starts_at_zero_and_adds_its_linear_map():
     """A fresh "affine_flow" network predicts what its convs alone predict; its linear layer then
     adds `AFFINE_OUTPUT_SCALE` times its map of the pixel flows to the rotations only."""
-    from vid2depth.models.pose_net import AFFINE_OUTPUT_SCALE, NORMAL_FLOW_BLURS, OUTPUT_SCALE
+    from vid2depth.models.pose_net import AFFINE_LEVELS, AFFINE_OUTPUT_SCALE, OUTPUT_SCALE
 
     torch.manual_seed(0)
     net = PoseNet(3, WIDTH, motion_features="affine_flow").eval()
@@ -295,7 +307,7 @@ def test_affine_path_starts_at_zero_and_adds_its_linear_map():
         assert net.affine_pred.out_features == 3 * 2  # rotations only
         net.affine_pred.weight[1, 0] = 1.0  # pair 0's ry from pair 0's a0 at the first blur
         flows = net._affine_flows(stack)
-        assert flows.shape == (2, 6 * len(NORMAL_FLOW_BLURS) * 2)
+        assert flows.shape == (2, 6 * len(AFFINE_LEVELS) * 2)
         expected = convs_alone.clone()
         expected[:, 0, 4] += AFFINE_OUTPUT_SCALE * flows[:, 0]
         torch.testing.assert_close(net(stack), expected)

@@ -49,8 +49,15 @@ neighbouring pair, a local correlation volume of learned per-frame features adde
 flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
 (`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
-and blur, the whole image's least-squares affine flow (`affine_flow`), mapped to the motion by a
+and level of `AFFINE_LEVELS`, the whole image's least-squares affine flow (`affine_flow`), mapped to the motion by a
 linear layer of its own (`AFFINE_OUTPUT_SCALE`) added to the convs' predicted rotations."""
+
+AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
+"""The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
+over `pool` x `pool` pixels, then box-blurred by `blur`. The linearised fit measures shifts up to
+a pixel or two of the image it sees, so the 4x-pooled levels reach the 2-3 degrees between frames
+of a hand-held ride at a stride of 3 (about 9 pixels at 208 across), and the full-resolution ones
+measure a car's turns to a fraction of a pixel."""
 
 AFFINE_OUTPUT_SCALE = 0.1
 """The "affine_flow" input's linear layer maps pixels to the motion through this factor, and
@@ -186,7 +193,7 @@ def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack([row[..., n] for row in rows], dim=-1)
 
 
-def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.Tensor:
+def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int = 1) -> torch.Tensor:
     """The affine image motion from `first` to `second` that best explains their difference.
 
     Brightness constancy `Ix u + Iy v + It = 0` at every pixel, with the motion affine in the
@@ -198,12 +205,17 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.T
     motion adds the divergence `a1 = b2`.
 
     Args:
-        first, second: `(B, 3, H, W)` RGB in `[0, 1]`; blur: box-blur size (odd) applied first.
+        first, second: `(B, 3, H, W)` RGB in `[0, 1]`; blur: box-blur size (odd) applied after
+        averaging over `pool` x `pool` pixels (for larger motions: the linearisation holds for
+        shifts of a pixel or two of the image fitted).
     Returns:
-        `(B, 6)`: `(a0, a1, a2, b0, b1, b2)`, the shift in pixels and its change per half image
-        width (x, y are the pixel's offset from the centre divided by half the width).
+        `(B, 6)`: `(a0, a1, a2, b0, b1, b2)`, the shift in pixels of the input images and its
+        change per half image width (x, y are the pixel's offset from the centre divided by half
+        the width).
     """
     grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
+    if pool > 1:
+        grey = F.avg_pool2d(grey, pool, ceil_mode=True)
     if blur > 1:
         grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
     height, width = grey.shape[2:]
@@ -219,7 +231,7 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.T
     A = J.transpose(1, 2) @ J  # (B, 6, 6)
     ridge = AFFINE_RIDGE * A.diagonal(dim1=1, dim2=2).mean(dim=1) + 1e-12  # (B,)
     A = A + ridge[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device)
-    return _solve_spd(A, -(J * it.unsqueeze(-1)).sum(dim=1))
+    return pool * _solve_spd(A, -(J * it.unsqueeze(-1)).sum(dim=1))
 
 
 class PoseNet(nn.Module):
@@ -278,7 +290,7 @@ class PoseNet(nn.Module):
             # Rotation only: a small rotation moves the whole image by the same affine flow at any
             # depth, while a translation's image motion scales with inverse depth, which one
             # global fit cannot know (it would read a turn as a sideways step as readily).
-            self.affine_pred = nn.Linear(6 * len(NORMAL_FLOW_BLURS) * (num_frames - 1), 3 * (num_frames - 1))
+            self.affine_pred = nn.Linear(6 * len(AFFINE_LEVELS) * (num_frames - 1), 3 * (num_frames - 1))
             nn.init.zeros_(self.affine_pred.weight)
             nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
@@ -334,13 +346,16 @@ class PoseNet(nn.Module):
 
     @float32_island
     def _affine_flows(self, stack: torch.Tensor) -> torch.Tensor:
-        """`(B, 6 len(NORMAL_FLOW_BLURS) (N - 1))`: every neighbour pair's affine flows
-        (`affine_flow`, pixels), clipped to +-`NORMAL_FLOW_LIMIT`."""
+        """`(B, 6 len(AFFINE_LEVELS) (N - 1))`: every neighbour pair's affine flows
+        (`affine_flow`, pixels) at each level, clipped to +-`NORMAL_FLOW_LIMIT` pixels of the
+        level's pooled image."""
         frames = stack.float().split(3, dim=1)
         flows = [
-            affine_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
+            affine_flow(frames[k], frames[k + 1], blur, pool).clamp(-NORMAL_FLOW_LIMIT * pool, NORMAL_FLOW_LIMIT * pool)
+            for k in range(self.num_frames - 1)
+            for pool, blur in AFFINE_LEVELS
         ]
-        return torch.cat(flows, dim=1).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
+        return torch.cat(flows, dim=1)
 
     def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
         pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
