@@ -51,7 +51,8 @@ class ModelConfig:
     the frames on channels (the paper's); "normal_flow", the stack and, per neighbour pair, the
     normal flow of its grey images at three blurs; "correlation", the stack and a local
     correlation volume of learned features after the first conv; "affine_flow", "normal_flow"'s
-    input and each pair's least-squares affine image motion beside the bottleneck."""
+    input and each pair's least-squares affine image motion, mapped to the rotation by a linear
+    layer of its own."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
