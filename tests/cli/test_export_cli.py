@@ -19,6 +19,8 @@ def test_export_matches_pytorch(tmp_path, pose_input):
     meta = json.loads((tmp_path / "onnx" / "onnx_models.json").read_text())
     assert (meta["height"], meta["width"], meta["num_frames"]) == (HEIGHT, WIDTH, 3)
     depth_net, pose_net, _ = load_models(ckpt, "cpu")
+    depth_session = ort.InferenceSession(str(tmp_path / "onnx" / "depth_net.onnx"), providers=["CPUExecutionProvider"])
+    pose_session = ort.InferenceSession(str(tmp_path / "onnx" / "pose_net.onnx"), providers=["CPUExecutionProvider"])
     torch.manual_seed(1)
     for batch in (1, 3):  # the batch dimension is dynamic
         image = torch.rand(batch, 3, HEIGHT, WIDTH)
@@ -26,10 +28,8 @@ def test_export_matches_pytorch(tmp_path, pose_input):
         with torch.no_grad():
             want_depth = disp_to_depth(depth_net(image)[0]).numpy()
             want_pose = pose_net(stack).numpy()
-        session = ort.InferenceSession(str(tmp_path / "onnx" / "depth_net.onnx"), providers=["CPUExecutionProvider"])
-        (got_depth,) = session.run(["depth"], {"image": image.numpy()})
-        session = ort.InferenceSession(str(tmp_path / "onnx" / "pose_net.onnx"), providers=["CPUExecutionProvider"])
-        (got_pose,) = session.run(["egomotion"], {"frames": stack.numpy()})
+        (got_depth,) = depth_session.run(["depth"], {"image": image.numpy()})
+        (got_pose,) = pose_session.run(["egomotion"], {"frames": stack.numpy()})
         assert got_depth.shape == (batch, 1, HEIGHT, WIDTH) and got_pose.shape == (batch, 2, 6)
         np.testing.assert_allclose(got_depth, want_depth, atol=1e-4, rtol=1e-4)
         np.testing.assert_allclose(got_pose, want_pose, atol=1e-4)

@@ -313,6 +313,23 @@ def test_affine_path_starts_at_zero_and_adds_its_linear_map():
         torch.testing.assert_close(net(stack), expected)
 
 
+def test_affine_flows_are_every_pair_at_every_level_in_order():
+    """The pairs go through the fit together along the batch; the layout is pair-major, then
+    level, then the six parameters, each clipped to the level's range."""
+    from vid2depth.models.pose_net import AFFINE_LEVELS, NORMAL_FLOW_LIMIT, affine_flow
+
+    net = PoseNet(3, WIDTH, motion_features="affine_flow")
+    g = torch.Generator().manual_seed(2)
+    stack = torch.rand(3, 9, 32, 96, generator=g)
+    stack[:, 3:6] = stack[:, :3].roll(2, dims=3)  # pair 0 a clear shift, pair 1 noise
+    frames = stack.split(3, dim=1)
+    want = torch.cat([
+        affine_flow(frames[k], frames[k + 1], blur, pool).clamp(-NORMAL_FLOW_LIMIT * pool, NORMAL_FLOW_LIMIT * pool)
+        for k in range(2) for pool, blur in AFFINE_LEVELS
+    ], dim=1)
+    torch.testing.assert_close(net._affine_flows(stack), want)
+
+
 @pytest.mark.parametrize("pose_input", ["normal_flow", "correlation", "affine_flow"])
 def test_motion_inputs_keep_the_output_and_train(pose_input):
     torch.manual_seed(0)

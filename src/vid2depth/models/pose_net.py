@@ -184,13 +184,13 @@ def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     `n`: plain tensor ops, which the ONNX exporter knows (it has no linear solve)."""
     n = A.shape[-1]
     M = torch.cat([A, b.unsqueeze(-1)], dim=-1)  # (..., n, n + 1)
-    rows = list(M.unbind(dim=-2))
+    eye = torch.eye(n, dtype=M.dtype, device=M.device)
     for i in range(n):
-        rows[i] = rows[i] / rows[i][..., i:i + 1]
-        for j in range(n):
-            if j != i:
-                rows[j] = rows[j] - rows[j][..., i:i + 1] * rows[i]
-    return torch.stack([row[..., n] for row in rows], dim=-1)
+        pivot_row = M[..., i, :] / M[..., i, i:i + 1]  # (..., n + 1)
+        # Every row j loses M[j, i] times the pivot row; row i itself becomes the pivot row
+        # (M[i] - (M[i, i] - 1) pivot_row = pivot_row): one product per step for the ONNX graph.
+        M = M - (M[..., :, i] - eye[i]).unsqueeze(-1) * pivot_row.unsqueeze(-2)
+    return M[..., n]
 
 
 def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int = 1) -> torch.Tensor:
@@ -350,12 +350,14 @@ class PoseNet(nn.Module):
         (`affine_flow`, pixels) at each level, clipped to +-`NORMAL_FLOW_LIMIT` pixels of the
         level's pooled image."""
         frames = stack.float().split(3, dim=1)
-        flows = [
-            affine_flow(frames[k], frames[k + 1], blur, pool).clamp(-NORMAL_FLOW_LIMIT * pool, NORMAL_FLOW_LIMIT * pool)
-            for k in range(self.num_frames - 1)
+        # Every neighbour pair at once, along the batch: (N - 1) B pairs, pair-major.
+        firsts, seconds = torch.cat(frames[:-1], dim=0), torch.cat(frames[1:], dim=0)
+        levels = [
+            affine_flow(firsts, seconds, blur, pool).clamp(-NORMAL_FLOW_LIMIT * pool, NORMAL_FLOW_LIMIT * pool)
             for pool, blur in AFFINE_LEVELS
         ]
-        return torch.cat(flows, dim=1)
+        flows = torch.stack(levels, dim=1).view(self.num_frames - 1, -1, len(AFFINE_LEVELS) * 6)  # (N - 1, B, 6 L)
+        return flows.transpose(0, 1).reshape(-1, (self.num_frames - 1) * len(AFFINE_LEVELS) * 6)
 
     def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
         pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
