@@ -18,7 +18,7 @@ the average over the validation split) are compared with the truth. Writes OUT/l
 and OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
-        [--runs learned,true,wrong,street] [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
+        [--runs learned,true,wrong,street] [--hold-steps 300] [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
 
 The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the smoke test
 passes a tiny one.
@@ -74,6 +74,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                         help=f"comma-separated runs out of {','.join(RUNS)} (default learned,true,wrong,street); "
                         "empty: only the baselines of the worlds already run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the worlds, weights and data order (default 0)")
+    parser.add_argument("--hold-steps", type=int, default=0,
+                        help="train.intrinsics_hold_steps of the learning runs: the camera held at its start for "
+                        "this many first steps (default 0; the runs' names and labels say it)")
     pipeline.add_world_arguments(parser)
     return parser.parse_args(argv)
 
@@ -102,8 +105,14 @@ def true_intrinsics(root: Path) -> np.ndarray:
     return read_intrinsics(ref.cam_path(root))
 
 
-def run_one(name: str, settings: DemoSettings, steps: int) -> dict:
+def run_key(name: str, steps: int, hold: int) -> str:
+    """The results' key of a run (its folder's name too)."""
+    return f"{name}-hold{hold}_{steps}" if hold and RUNS[name][2] == "learned" else f"{name}_{steps}"
+
+
+def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0) -> dict:
     kind, motion, intrinsics = RUNS[name]
+    hold = hold if intrinsics == "learned" else 0
     root = pipeline._dataset(settings, kind, motion)
     train_root = wrong_copy(root, root.with_name(root.name + "_wrongK"), WRONG_FACTOR) if intrinsics == "wrong" else root
     config = pipeline._config(settings, Experiment(train_root, f"{kind}/{motion}"))
@@ -111,16 +120,16 @@ def run_one(name: str, settings: DemoSettings, steps: int) -> dict:
         config,
         model=dataclasses.replace(config.model, learn_intrinsics=intrinsics == "learned"),
         train=dataclasses.replace(config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps,
-                                  image_log_every=10**6),
+                                  image_log_every=10**6, intrinsics_hold_steps=hold),
     )
-    run_dir = settings.out / "runs" / f"{name}_{steps}"
+    run_dir = settings.out / "runs" / run_key(name, steps, hold)
     started = time.monotonic()
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
     seconds = time.monotonic() - started
     result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
     truth = true_intrinsics(root)
     row = {
-        "label": LABELS[name], "steps": steps, "train_s": seconds, "run_dir": str(run_dir),
+        "label": LABELS[name] + (f", K held {hold} steps" if hold else ""), "steps": steps, "train_s": seconds, "run_dir": str(run_dir),
         "abs_rel": result["depth"]["caps"]["80"]["abs_rel"], "a1": result["depth"]["caps"]["80"]["a1"],
         "ate": result["pose"]["ate_sfmlearner"]["mean"],
         "true_fx": float(truth[0, 0]), "true_fy": float(truth[1, 1]),
@@ -182,15 +191,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     results_path = args.out / "learned_intrinsics.json"
     rows: dict[str, dict] = {}
     for name in names:
-        row = run_one(name, settings, args.steps)
+        row = run_one(name, settings, args.steps, args.hold_steps)
         # Read again: another process of this script may share the folder (one run each).
         rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
-        rows[f"{name}_{args.steps}"] = row
+        rows[run_key(name, args.steps, args.hold_steps)] = row
         results_path.write_text(json.dumps(rows, indent=2) + "\n")
         (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")
         print(table(rows), flush=True)
     rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    for kind, motion in sorted({RUNS[key.rsplit("_", 1)[0]][:2] for key, row in rows.items() if "fx" in row}):
+    for kind, motion in sorted({RUNS[key.rsplit("_", 1)[0].split("-hold")[0]][:2] for key, row in rows.items() if "fx" in row}):
         rows[f"baseline_{kind}"] = baseline(settings, kind, motion)
     results_path.write_text(json.dumps(rows, indent=2) + "\n")
     (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")

@@ -152,9 +152,10 @@ def test_ego_motion_long(ego_motion_run: dict, world: Path):
 
 def test_learned_intrinsics(world: Path):
     rows = load("benchmarks/learned_intrinsics.py").main(
-        ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", *TINY_WORLD])
-    assert set(rows) == {"learned_1", "wrong_1", "baseline_park"}
-    assert rows["learned_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
+        ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", "--hold-steps", "1", *TINY_WORLD])
+    assert set(rows) == {"learned-hold1_1", "wrong_1", "baseline_park"}
+    assert "K held 1 steps" in rows["learned-hold1_1"]["label"]
+    assert rows["learned-hold1_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
     assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
 
 

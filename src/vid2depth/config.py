@@ -317,6 +317,12 @@ class TrainConfig:
     steps, each a few per cent of a full step: the network learns to measure rotation from the
     frames before the photometric loss lets it read the motion off the scene's look
     (docs/ego_motion.md section 9). They count as steps of `max_steps`. 0: none, as the paper."""
+    intrinsics_hold_steps: int = 0
+    """With `model.learn_intrinsics`: the intrinsics head gets no update for this many first
+    steps, so the camera stays at its start (`UNKNOWN_CAMERA_HFOV_DEG`) while depth and
+    ego-motion begin to learn. Early on a shorter focal length shrinks every predicted flow and
+    lowers the loss whatever the truth (the README's "Learned intrinsics"); the focal length
+    is determined by rotation once the motion is learned. 0: learned from the first step."""
     collapse_spread: float = 0.3
     """Warn that the depth network has collapsed to a near-constant depth when the validation's
     ``depth_spread`` (the predicted depth's std / mean per image, averaged) is below this at a
@@ -358,6 +364,8 @@ class TrainConfig:
             raise ValueError(f"train.rotation_pretrain_steps must be >= 0, got {self.rotation_pretrain_steps}")
         if self.pose_warmup_steps < 0:
             raise ValueError(f"train.pose_warmup_steps must be >= 0, got {self.pose_warmup_steps}")
+        if self.intrinsics_hold_steps < 0:
+            raise ValueError(f"train.intrinsics_hold_steps must be >= 0, got {self.intrinsics_hold_steps}")
         if not self.collapse_spread >= 0:
             raise ValueError(f"train.collapse_spread must be >= 0, got {self.collapse_spread}")
         if self.collapse_check_from < 0:
@@ -391,6 +399,8 @@ class Config:
         problem = frame_size_problem(self.data.height, self.data.width, self.loss.num_scales)
         if problem:
             raise ValueError(problem)
+        if self.train.intrinsics_hold_steps > 0 and not self.model.learn_intrinsics:
+            raise ValueError("train.intrinsics_hold_steps holds the learned intrinsics; it needs model.learn_intrinsics")
         if self.model.learn_intrinsics and (self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0):
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
             # with a wrong K they are not rotations of the true camera.

@@ -148,6 +148,29 @@ def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, c
     np.testing.assert_array_equal(passed["train_intrinsics"], K)
 
 
+def test_intrinsics_hold_keeps_the_camera_at_its_start_then_learns(corridor_root: Path, tmp_path: Path) -> None:
+    """`train.intrinsics_hold_steps`: the head's weights are untouched (so the camera is exactly the
+    60-degree start) for the held steps while the rest of the pose network learns; then it learns."""
+    config = tiny_config(corridor_root, "model.learn_intrinsics=true", "train.epochs=3", "train.max_steps=3",
+                         "train.intrinsics_hold_steps=3")
+    train(config, tmp_path / "run")
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    head = {k: v for k, v in state["pose_net"].items() if k.startswith("intrinsics.")}
+    assert head and all(torch.count_nonzero(v) == 0 for v in head.values())  # as built: zeros
+    start = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG)
+    np.testing.assert_allclose(np.array(state["learned_intrinsics"]), np.asarray(start, dtype=np.float64), rtol=1e-6)
+    assert any(torch.count_nonzero(v) > 0 for k, v in state["pose_net"].items() if k.startswith("pred."))
+    train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=5)), tmp_path / "run", resume=True)
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert state["step"] == 5
+    assert any(torch.count_nonzero(v) > 0 for k, v in state["pose_net"].items() if k.startswith("intrinsics."))
+
+
+def test_intrinsics_hold_needs_learned_intrinsics(corridor_root: Path) -> None:
+    with pytest.raises(ValueError, match="intrinsics_hold_steps.*model.learn_intrinsics"):
+        tiny_config(corridor_root, "train.intrinsics_hold_steps=10")
+
+
 def test_intrinsics_of_a_checkpoint_that_did_not_learn(corridor_root: Path, tmp_path: Path, capsys) -> None:
     result = train(tiny_config(corridor_root, "train.max_steps=1"), tmp_path / "run")
     state = load_checkpoint(result.last_checkpoint)

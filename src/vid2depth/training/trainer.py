@@ -284,11 +284,13 @@ def train_step(
     K_reference: torch.Tensor | None = None,
     train_depth: bool = True,
     rotation_only: bool = False,
+    train_intrinsics: bool = True,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
     `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). With `train_depth`
-    False only the pose network is updated (`train.pose_warmup_steps`). With `rotation_only`
+    False only the pose network is updated (`train.pose_warmup_steps`); with `train_intrinsics`
+    False its intrinsics head is not (`train.intrinsics_hold_steps`). With `rotation_only`
     the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
     network does not run, and the outcome's `disp` is None.
 
@@ -314,6 +316,10 @@ def train_step(
     if not train_depth:
         # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
         for p in depth_net.parameters():
+            p.grad = None
+    head = getattr(getattr(pose_net, "module", pose_net), "intrinsics", None)  # under DDP, the module's
+    if not train_intrinsics and head is not None:
+        for p in head.parameters():
             p.grad = None
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
     grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
@@ -1002,6 +1008,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     run.K_reference,
                     progress.step >= cfg.pose_warmup_steps,  # train_depth
                     progress.step < cfg.rotation_pretrain_steps,  # rotation_only
+                    progress.step >= cfg.intrinsics_hold_steps,  # train_intrinsics
                 )
                 progress.step += 1
                 bar.update(1)
