@@ -49,8 +49,8 @@ neighbouring pair, a local correlation volume of learned per-frame features adde
 flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
 (`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
-and level of `AFFINE_LEVELS`, the whole image's least-squares affine flow (`affine_flow`), mapped to the motion by a
-linear layer of its own (`AFFINE_OUTPUT_SCALE`) added to the convs' predicted rotations."""
+and level of `AFFINE_LEVELS`, the whole image's least-squares affine flow (`affine_flow`), which
+a linear layer of its own (`AFFINE_OUTPUT_SCALE`) adds to the convs' predicted rotations."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -60,7 +60,7 @@ of a hand-held ride at a stride of 3 (about 9 pixels at 208 across), and the ful
 measure a car's turns to a fraction of a pixel."""
 
 AFFINE_OUTPUT_SCALE = 0.1
-"""The "affine_flow" input's linear layer maps pixels to the motion through this factor, and
+"""The "affine_flow" input's linear layer maps pixels to the rotation through this factor, and
 starts at zero. A rotation of theta moves the image by about f theta pixels, so the weight that
 turns the shift into a rotation is 1 / (f AFFINE_OUTPUT_SCALE), ~0.1 for f of 100 to 300 pixels:
 a few dozen Adam steps of 1e-3 from zero (measured: with the flows scaled as the images, into
