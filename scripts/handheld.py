@@ -49,6 +49,7 @@ from vid2depth.data.synthetic import SynthSettings, generate_dataset  # noqa: E4
 from vid2depth.data.synthetic.dataset import render_sequence  # noqa: E402
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
+from vid2depth.fileio import atomic_write  # noqa: E402
 from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
 from vid2depth.eval.metrics import depth_spread, valid_mask  # noqa: E402
 from vid2depth.eval.pose import invert_rigid, snippet_starts  # noqa: E402
@@ -221,8 +222,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for name in args.runs:
         key = f"{name}-{args.tag}" if args.tag else name
-        results[key] = run(settings, name, args.steps, args.every, args.set, args.tag)
-        results_path.write_text(json.dumps(results, indent=1))
+        result = run(settings, name, args.steps, args.every, args.set, args.tag)
+        # Read again before writing: another process of this script may share OUT (one run each),
+        # and a run takes minutes.
+        results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+        results[key] = result
+        text = json.dumps(results, indent=1)
+        atomic_write(results_path, lambda handle: handle.write(text.encode()))
     print(table(results))
     if args.figure is not None:
         plot(results, args.figure)
