@@ -153,6 +153,21 @@ def _derivative(image: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([first, inside, last], dim=dim)
 
 
+def _brightness_derivatives(
+    first: torch.Tensor, second: torch.Tensor, blur: int, pool: int = 1
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`(Ix, Iy, It)`, each `(B, 1, H', W')`, of two RGB frames' grey images, averaged over `pool`
+    x `pool` pixels and then box-blurred by `blur` (odd): the spatial derivatives of their mean
+    and the difference from `first` to `second`."""
+    grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
+    if pool > 1:
+        grey = F.avg_pool2d(grey, pool, ceil_mode=True)
+    if blur > 1:
+        grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
+    mean = grey.mean(dim=1, keepdim=True)
+    return _derivative(mean, dim=3), _derivative(mean, dim=2), grey[:, 1:] - grey[:, :1]
+
+
 def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.Tensor:
     """Per pixel, the image motion from `first` to `second` along the brightness gradient.
 
@@ -167,13 +182,7 @@ def normal_flow(first: torch.Tensor, second: torch.Tensor, blur: int) -> torch.T
     Returns:
         `(B, 2, H, W)`: `(u, v)` in pixels, clipped to +-`NORMAL_FLOW_LIMIT`.
     """
-    grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
-    if blur > 1:
-        grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
-    mean = grey.mean(dim=1, keepdim=True)
-    ix = _derivative(mean, dim=3)
-    iy = _derivative(mean, dim=2)
-    it = grey[:, 1:] - grey[:, :1]
+    ix, iy, it = _brightness_derivatives(first, second, blur)
     scale = -it / (ix * ix + iy * iy + NORMAL_FLOW_EPS)
     return (torch.cat([ix, iy], dim=1) * scale).clamp(-NORMAL_FLOW_LIMIT, NORMAL_FLOW_LIMIT)
 
@@ -213,19 +222,12 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int 
         change per half image width (x, y are the pixel's offset from the centre divided by half
         the width).
     """
-    grey = torch.stack([first.mean(dim=1), second.mean(dim=1)], dim=1)  # (B, 2, H, W)
-    if pool > 1:
-        grey = F.avg_pool2d(grey, pool, ceil_mode=True)
-    if blur > 1:
-        grey = F.avg_pool2d(grey, blur, stride=1, padding=blur // 2, count_include_pad=False)
-    height, width = grey.shape[2:]
-    mean = grey.mean(dim=1, keepdim=True)
-    ix = _derivative(mean, dim=3).flatten(1)
-    iy = _derivative(mean, dim=2).flatten(1)
-    it = (grey[:, 1:] - grey[:, :1]).flatten(1)
+    ix, iy, it = _brightness_derivatives(first, second, blur, pool)
+    height, width = it.shape[2:]
+    ix, iy, it = ix.flatten(1), iy.flatten(1), it.flatten(1)
     half = width / 2
-    x = ((torch.arange(width, dtype=grey.dtype, device=grey.device) - (width - 1) / 2) / half).expand(height, width)
-    y = ((torch.arange(height, dtype=grey.dtype, device=grey.device) - (height - 1) / 2) / half)[:, None].expand(height, width)
+    x = ((torch.arange(width, dtype=it.dtype, device=it.device) - (width - 1) / 2) / half).expand(height, width)
+    y = ((torch.arange(height, dtype=it.dtype, device=it.device) - (height - 1) / 2) / half)[:, None].expand(height, width)
     x, y = x.flatten(), y.flatten()
     J = torch.stack([ix, ix * x, ix * y, iy, iy * x, iy * y], dim=-1)  # (B, HW, 6)
     A = J.transpose(1, 2) @ J  # (B, 6, 6)

@@ -38,7 +38,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -282,15 +282,14 @@ def train_step(
     precision: str,
     info: DistInfo = DistInfo(),
     K_reference: torch.Tensor | None = None,
-    train_depth: bool = True,
+    frozen: Sequence[nn.Module] = (),
     rotation_only: bool = False,
-    train_intrinsics: bool = True,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
-    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). With `train_depth`
-    False only the pose network is updated (`train.pose_warmup_steps`); with `train_intrinsics`
-    False its intrinsics head is not (`train.intrinsics_hold_steps`). With `rotation_only`
+    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). The parameters of
+    the modules in `frozen` get no update (`train.pose_warmup_steps` freezes the depth network,
+    `train.intrinsics_hold_steps` the pose network's intrinsics head). With `rotation_only`
     the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
     network does not run, and the outcome's `disp` is None.
 
@@ -313,13 +312,9 @@ def train_step(
         )
         disp = disps[0][0].detach()
     loss.backward()
-    if not train_depth:
+    for module in frozen:
         # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
-        for p in depth_net.parameters():
-            p.grad = None
-    head = getattr(getattr(pose_net, "module", pose_net), "intrinsics", None)  # under DDP, the module's
-    if not train_intrinsics and head is not None:
-        for p in head.parameters():
+        for p in module.parameters():
             p.grad = None
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
     grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
@@ -767,6 +762,15 @@ class _Run:
         """The networks validation and checkpoints use: the moving averages when there are."""
         return (self.ema[0].module, self.ema[1].module) if self.ema else self.nets
 
+    def frozen_at(self, step: int) -> list[nn.Module]:
+        """The modules that get no update at `step` (`train_step`'s `frozen`): the depth network
+        during `train.pose_warmup_steps`, the intrinsics head during `train.intrinsics_hold_steps`."""
+        cfg = self.config.train
+        frozen = [self.depth_net] if step < cfg.pose_warmup_steps else []
+        if step < cfg.intrinsics_hold_steps and self.pose_net.intrinsics is not None:
+            frozen.append(self.pose_net.intrinsics)
+        return frozen
+
     def update_ema(self) -> None:
         for ema, net in zip(self.ema, self.nets):
             ema.update_parameters(net)
@@ -1006,9 +1010,8 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 outcome = train_step(
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
                     run.K_reference,
-                    progress.step >= cfg.pose_warmup_steps,  # train_depth
+                    run.frozen_at(progress.step),
                     progress.step < cfg.rotation_pretrain_steps,  # rotation_only
-                    progress.step >= cfg.intrinsics_hold_steps,  # train_intrinsics
                 )
                 progress.step += 1
                 bar.update(1)
