@@ -8,7 +8,8 @@ mean-normalised smoothness) with `--moving-objects` vehicles per scene and the s
 without them, trains each row of `vid2depth.demo.pipeline.MOVING_ABLATIONS` (and the paper's
 loss on the static street) for exactly `--steps` steps, and scores depth on the held-out test
 scene overall, on moving-object pixels and on static pixels, and ego-motion by snippet ATE.
-Finished runs are reused. Prints the Markdown table and writes `OUT/results_<steps>.json`;
+Finished runs are reused. Prints the Markdown table and writes `OUT/results_<steps>.json` (merged
+with the rows already there, so that `--rows` can split the table between processes);
 `--figure` draws a test frame with a lead car: input, truth, the paper's loss, both options.
 The world's size options (`vid2depth demo`'s) default to the table's world; its smoke test
 passes a tiny one.
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import matplotlib
@@ -32,7 +34,11 @@ from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings, add_world_ar
 from vid2depth.eval.metrics import depth_spread  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
 
-STATIC_ROW = "Paper's loss, static street"
+STATIC_SUFFIX = ", static street"
+STATIC_ROW = "Paper's loss" + STATIC_SUFFIX
+"""The paper's loss on the same street without moving vehicles; with `--static-rows all`, every
+row of `MOVING_ABLATIONS` also runs there, so that each recipe's static-pixel error on the moving
+world can be set against the same recipe on the static street (the issue's "within 10 %")."""
 
 
 def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
@@ -56,12 +62,13 @@ def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: in
 
 
 def _table(results: dict) -> str:
-    lines = ["| Loss | Abs Rel | Abs Rel, moving pixels | Abs Rel, static pixels | depth ratio, moving | ATE (SfMLearner) "
-             "| depth spread (std / mean) |", "|---|---|---|---|---|---|---|"]
+    lines = ["| Loss | Abs Rel | Abs Rel, moving pixels | Abs Rel, static pixels | depth ratio, moving | Abs Rel, lead car "
+             "| depth ratio, lead car | ATE (SfMLearner) | depth spread (std / mean) |", "|---|---|---|---|---|---|---|---|---|"]
     for name, row in results.items():
-        moving, static = row.get("moving"), row.get("static")
+        moving, static, lead = row.get("moving"), row.get("static"), row.get("lead")
         cells = [f"{row['abs_rel']:.3f}", f"{moving['abs_rel']:.3f}" if moving else "–",
                  f"{static['abs_rel']:.3f}" if static else "–", f"{moving['median_ratio']:.2f}" if moving else "–",
+                 f"{lead['abs_rel']:.3f}" if lead else "–", f"{lead['median_ratio']:.2f}" if lead else "–",
                  f"{row['ate']:.4f}", f"{row['depth_spread']:.2f}"]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -106,24 +113,40 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("moving_out"))
     parser.add_argument("--moving-objects", type=int, default=3, help="vehicles per scene (default: 3)")
     add_world_arguments(parser, scenes=6)
-    parser.add_argument("--rows", help=f"';'-separated rows to run (default: all, and {STATIC_ROW!r})")
+    parser.add_argument("--rows", help=f"';'-separated rows to run (default: all, and {STATIC_ROW!r}); a row's "
+                        f"name with {STATIC_SUFFIX!r} runs that recipe on the static street")
+    parser.add_argument("--static-rows", choices=("paper", "all"), default="paper",
+                        help="recipes also trained on the static street (default: the paper's loss only)")
     parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
     args = parser.parse_args(argv)
     wanted = None if args.rows is None else args.rows.split(";")
     results = {}
     moving = _settings(args, args.moving_objects)
-    moving_root = pipeline._dataset(moving, "street", "drive")
+    moving_root = None  # rendered on first use: a process given only static rows needs none
     for name, changes in MOVING_ABLATIONS.items():
         if wanted is None or name in wanted:
+            moving_root = moving_root or pipeline._dataset(moving, "street", "drive")
             results[name] = _run(moving, moving_root, name, changes, args.steps)
             print(name, json.dumps(results[name]), flush=True)
-    if wanted is None or STATIC_ROW in wanted:
-        static = _settings(args, 0)
-        results[STATIC_ROW] = _run(static, pipeline._dataset(static, "street", "drive"), STATIC_ROW, {}, args.steps)
-    (args.out / f"results_{args.steps}.json").write_text(json.dumps(results, indent=2))
+    static = _settings(args, 0)
+    for name, changes in MOVING_ABLATIONS.items():
+        static_name = name + STATIC_SUFFIX
+        if (static_name in (wanted or ()) or (wanted is None and (args.static_rows == "all" or static_name == STATIC_ROW))):
+            results[static_name] = _run(static, pipeline._dataset(static, "street", "drive"), static_name, changes,
+                                        args.steps)
+            print(static_name, json.dumps(results[static_name]), flush=True)
+    # Merged with the rows of earlier or parallel invocations (`--rows`), written whole or not at all.
+    path = args.out / f"results_{args.steps}.json"
+    merged = json.loads(path.read_text()) if path.is_file() else {}
+    merged.update(results)
+    order = [*MOVING_ABLATIONS, *(name + STATIC_SUFFIX for name in MOVING_ABLATIONS)]
+    results = {name: merged[name] for name in sorted(merged, key=lambda n: order.index(n) if n in order else len(order))}
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    partial.write_text(json.dumps(results, indent=2))
+    partial.replace(path)
     print(_table(results))
     if args.figure is not None:
-        _figure(results, moving_root, args.figure)
+        _figure(results, moving_root or pipeline._dataset(moving, "street", "drive"), args.figure)
     return results
 
 

@@ -99,8 +99,14 @@ def test_moving_objects(world: Path, tmp_path: Path):
         ["--steps", "1", "--out", str(world), *TINY_WORLD, "--rows", ";".join(rows), "--figure", str(figure)])
     assert list(results) == rows
     assert "moving" in results["+ both"] and "moving" not in results["Paper's loss, static street"]
+    assert "lead" in results["+ both"]  # the masks tell the vehicles' kinds
     assert json.loads((world / "results_1.json").read_text()).keys() == results.keys()
     assert figure.stat().st_size > 0
+    # A second invocation with another recipe on the static street adds its row to the file.
+    more = load("scripts/moving_objects.py").main(
+        ["--steps", "1", "--out", str(world), *TINY_WORLD, "--rows", "+ both, static street"])
+    assert list(more) == ["Paper's loss", "+ both", "Paper's loss, static street", "+ both, static street"]
+    assert json.loads((world / "results_1.json").read_text()).keys() == more.keys()
 
 
 def test_handheld_runs_and_figure(world: Path, tmp_path: Path):

@@ -120,7 +120,7 @@ def test_demo_with_moving_objects_reports_moving_and_static_pixels(tmp_path: Pat
     report = tmp_path / "report"
     table = (report / "metrics.md").read_text()
     for row in ("| All losses | moving | 80 m |", "| All losses | static | 80 m |",
-                "| Train set mean (constant depth) | moving | 80 m |"):
+                "| Train set mean (constant depth) | moving | 80 m |", "| All losses | lead | 80 m |"):
         assert row in table
     assert "Depth on moving objects" in (report / "index.html").read_text()
     regions = json.loads((report / "metrics.json").read_text())["experiments"]["All losses"]["depth"]["caps"]["80"]

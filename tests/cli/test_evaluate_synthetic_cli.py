@@ -6,6 +6,7 @@ import pytest
 from eval_cli_checkpoint import write_tiny_checkpoint, one_thread  # noqa: F401 (autouse fixture)
 from vid2depth.cli import main
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
+from vid2depth.data.synthetic.scene import VEHICLE_KINDS
 from vid2depth.eval.evaluate import evaluate_synthetic_depth_predictions, synthetic_sequence_dirs
 
 FRAMES = 5
@@ -98,6 +99,22 @@ def test_moving_and_static_pixels_are_scored_apart(moving_world):
     assert static["abs_rel"] == pytest.approx(0.0, abs=1e-6) and static["a1"] == 1.0
     assert moving["abs_rel"] == pytest.approx(1.0, rel=1e-5) and moving["median_ratio"] == pytest.approx(2.0)
     assert moving["a1"] == 0.0
+
+
+def test_each_vehicle_kind_is_scored_apart(moving_world):
+    # Only the lead cars predicted twice too far: their region shows it, the other kinds do not.
+    sequence = load_sequence(moving_world / "sequences" / "test_000")
+    lead = sequence.vehicle_kind == VEHICLE_KINDS.index("lead")
+    assert lead.any()
+    preds = np.where(lead, 2.0 * sequence.depths, sequence.depths) + (sequence.depths == 0)
+    regions = evaluate_synthetic_depth_predictions(moving_world, preds)["caps"]["80"]["regions"]
+    assert set(regions) == {"moving", "static", *VEHICLE_KINDS}
+    assert regions["lead"]["median_ratio"] == pytest.approx(2.0) and regions["lead"]["a1"] == 0.0
+    assert regions["lead"]["count"] == int(lead.any(axis=(1, 2)).sum())
+    others = [kind for kind in VEHICLE_KINDS if kind != "lead" and regions[kind]["count"]]
+    assert others  # the test scene shows an oncoming or crossing vehicle too
+    for kind in others:
+        assert regions[kind]["median_ratio"] == pytest.approx(1.0) and regions[kind]["abs_rel"] < 1e-6
 
 
 def test_cli_prints_the_region_table(moving_world, checkpoint, capsys, world):

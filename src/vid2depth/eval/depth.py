@@ -124,11 +124,13 @@ REGION_METRICS: tuple[str, ...] = ("abs_rel", "rmse", "a1", "median_ratio")
 
 def format_region_table(results_by_method: dict[str, dict]) -> str:
     """Per-region metrics, one row per method, cap and region, of `evaluate_depth_arrays`
-    results with regions; "" when none has any."""
+    results with regions (a region no image has pixels in is left out); "" when none has any."""
     lines = []
     for method, results in results_by_method.items():
         for key, metrics in results["caps"].items():
             for region, values in metrics.get("regions", {}).items():
+                if not values["count"]:
+                    continue  # e.g. no crossing vehicle in the test frames
                 cells = [f"{values[name]:.3f}" for name in REGION_METRICS]
                 lines.append(f"| {method} | {region} | {key} m | " + " | ".join(cells) + f" | {values['count']} |")
     if not lines:

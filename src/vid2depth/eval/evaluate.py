@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from vid2depth.data.synthetic import Sequence as SyntheticSequence
 from vid2depth.data.synthetic import load_sequence
+from vid2depth.data.synthetic.scene import VEHICLE_KINDS
 from vid2depth.eval.depth import DEFAULT_CAPS, evaluate_depth_arrays
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, predict_depth, predict_snippet_motions, read_image, snippet_poses
 from vid2depth.eval.kitti_depth import KittiFrame, VelodyneGroundTruth
@@ -179,11 +180,22 @@ def evaluate_synthetic_depth_predictions(
 
 
 def moving_regions(sequences: Sequence[SyntheticSequence]) -> list[dict[str, np.ndarray]] | None:
-    """Per frame of the sequences, in order, ``{"moving": mask, "static": ~mask}``; None unless
-    every sequence has moving-object masks (a mix would average unlike things)."""
+    """Per frame of the sequences, in order, ``{"moving": mask, "static": ~mask}``, and where every
+    sequence's masks tell the vehicles' kinds, one region per kind too (``"lead"``: the cars ahead
+    at the camera's speed, whose depth the paper's loss drives to infinity; ``"oncoming"``,
+    ``"crossing"``); None unless every sequence has moving-object masks (a mix would average
+    unlike things)."""
     if not sequences or any(sequence.moving is None for sequence in sequences):
         return None
-    return [{"moving": mask, "static": ~mask} for sequence in sequences for mask in sequence.moving]
+    with_kinds = all(sequence.vehicle_kind is not None for sequence in sequences)
+    regions = []
+    for sequence in sequences:
+        for k, mask in enumerate(sequence.moving):
+            frame = {"moving": mask, "static": ~mask}
+            if with_kinds:
+                frame.update({kind: sequence.vehicle_kind[k] == i for i, kind in enumerate(VEHICLE_KINDS)})
+            regions.append(frame)
+    return regions
 
 
 def evaluate_synthetic_pose(

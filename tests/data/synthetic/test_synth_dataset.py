@@ -18,6 +18,7 @@ from PIL import Image
 
 from vid2depth.data.synthetic import dataset as synth_dataset
 from vid2depth.data.synthetic.dataset import (
+    KIND_LEVELS,
     SynthSettings,
     generate_dataset,
     load_sequence,
@@ -172,6 +173,24 @@ class TestMovingObjects:
         assert rendered.moving.any() and rendered.moving.dtype == bool
         np.testing.assert_array_equal(loaded.moving, rendered.moving)
         np.testing.assert_array_equal(loaded.depths, rendered.depths)
+        # The vehicles' kinds too, as the masks' grey levels.
+        np.testing.assert_array_equal(loaded.vehicle_kind, rendered.vehicle_kind)
+        np.testing.assert_array_equal(rendered.vehicle_kind != -1, rendered.moving)
+        levels = np.asarray(Image.open(tmp_path / "sequences" / "train_000" / "moving" / "000000.png"))
+        assert set(np.unique(levels)) <= {0, *KIND_LEVELS} and len(np.unique(levels)) > 1
+
+    def test_masks_of_older_datasets_read_as_moving_of_unknown_kind(self, tmp_path):
+        # Older versions wrote 255 on every vehicle: the mask reads back, the kinds are unknown.
+        settings = SynthSettings(height=24, width=64, moving_objects=3)
+        generate_dataset(tmp_path, settings, num_scenes=1, frames_per_scene=3, seed=2, num_test_scenes=0,
+                         progress=False)
+        directory = tmp_path / "sequences" / "train_000"
+        new = load_sequence(directory)
+        for path in sorted((directory / "moving").glob("*.png")):
+            Image.fromarray((np.asarray(Image.open(path)) > 0).astype(np.uint8) * 255).save(path)
+        old = load_sequence(directory)
+        np.testing.assert_array_equal(old.moving, new.moving)
+        assert new.vehicle_kind is not None and old.vehicle_kind is None
 
     def test_moving_objects_keep_the_static_scene(self):
         # The traffic draws from its own random stream: the camera path and, away from the

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from vid2depth.data.synthetic.dataset import SynthSettings, render_sequence
 from vid2depth.data.synthetic.render import NEAR, Renderer
-from vid2depth.data.synthetic.scene import (Material, Route, Scene, ShapeType, Traffic, _ObjectList, make_street,
-                                            make_traffic)
+from vid2depth.data.synthetic.scene import (UNKNOWN_KIND, VEHICLE_KINDS, Material, Route, Scene, ShapeType, Traffic,
+                                            _ObjectList, make_street, make_traffic)
 from vid2depth.data.synthetic.textures import ValueNoise
 from vid2depth.data.synthetic.trajectory import camera_poses, motion_profile, rotation_ry_rx_rz
 from vid2depth.geometry.camera import backproject, invert_intrinsics, transform_points
@@ -301,6 +303,39 @@ class TestMovingObjects:
             _, depth, moving = renderer.render_with_mask(traffic.scene_at(scene, frame), T)
             assert moving.sum() > 20
             np.testing.assert_array_equal(moving, depth != static_depth)
+
+    def test_labels_tell_each_vehicle_its_kind(self):
+        # The label map is the mask with each vehicle's kind on it. On a street with two vehicles of
+        # each kind, every kind shows, and a pixel labelled k sees a vehicle of kind k: rendered
+        # with only the vehicles of kind k, the pixel still sees one of them, at the same depth.
+        settings = SynthSettings(height=32, width=104)
+        scene = make_street(np.random.default_rng(5), 20.0)
+        distances = np.arange(10, dtype=np.float64)
+        scene, traffic = make_traffic(np.random.default_rng(1), scene, distances, 1.75, 6)
+        poses = camera_poses(scene.route, motion_profile("drive"), distances, 1.75, np.random.default_rng(2))
+        renderer = Renderer(settings.height, settings.width, settings.intrinsics())
+        seen = set()
+        for frame in (0, 5, 9):
+            framed = traffic.scene_at(scene, frame)
+            _, depth, labels = renderer.render_with_labels(framed, poses[frame])
+            _, _, moving = renderer.render_with_mask(framed, poses[frame])
+            np.testing.assert_array_equal(labels != -1, moving)
+            assert labels.dtype == np.int8 and set(np.unique(labels)) <= {-1, 0, 1, 2}
+            for kind in range(len(VEHICLE_KINDS)):
+                alone = dataclasses.replace(traffic, active=traffic.active & (traffic.kind == kind)[:, None])
+                _, alone_depth, alone_labels = renderer.render_with_labels(alone.scene_at(scene, frame), poses[frame])
+                assert set(np.unique(alone_labels)) <= {-1, kind}
+                # Where the full scene sees this kind, the kind alone is seen at the same depth.
+                np.testing.assert_array_equal(alone_labels[labels == kind], kind)
+                np.testing.assert_array_equal(alone_depth[labels == kind], depth[labels == kind])
+                seen.update(np.unique(labels[labels == kind]).tolist())
+        assert seen == {0, 1, 2}
+
+    def test_moving_objects_without_kinds_are_labelled_unknown(self):
+        traffic = _one_vehicle([10.0])
+        framed = dataclasses.replace(traffic.scene_at(_straight_scene(_ObjectList()), 0), moving_kinds=())
+        _, _, labels = Renderer(48, 96, K_SMALL).render_with_labels(framed, _pose())
+        assert (labels == UNKNOWN_KIND).sum() > 50 and set(np.unique(labels)) == {-1, UNKNOWN_KIND}
 
     def test_vehicle_kinds_move_as_specified(self):
         scene = make_street(np.random.default_rng(0), 200.0)

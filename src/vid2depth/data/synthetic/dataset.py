@@ -12,8 +12,11 @@ Dataset layout written by `generate_dataset(out, ...)`:
       sequences/<scene>/depth/%06d.npy  float32 (H, W) z-depth in metres, 0 where invalid (sky)
       sequences/<scene>/poses.txt       camera-to-world poses, KITTI odometry format (12 numbers
                                         a line: the 3x4 [R | t] rows), world = the first camera
-      sequences/<scene>/moving/%06d.png only with moving objects: 8-bit mask, 255 where the pixel
-                                        sees a moving vehicle (its depth is the vehicle's at that frame)
+      sequences/<scene>/moving/%06d.png only with moving objects: 8-bit mask, non-zero where the
+                                        pixel sees a moving vehicle (its depth is the vehicle's at that
+                                        frame), the value telling its kind: 64 lead, 128 oncoming,
+                                        192 crossing (`KIND_LEVELS`; datasets of older versions
+                                        wrote 255 for every vehicle, which reads as kind unknown)
       sequences/<scene>/cam.txt         intrinsics, 9 numbers
       sequences/<scene>/sequence.json   kind, motion, seed, fps
       sequences/<scene>/video.mp4       optional, H.264
@@ -54,7 +57,7 @@ from vid2depth.data.format import (
     write_split,
 )
 from vid2depth.data.synthetic.render import Renderer
-from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, make_scene, make_traffic
+from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, VEHICLE_KINDS, make_scene, make_traffic
 from vid2depth.data.synthetic.trajectory import (
     MOTION_KINDS,
     camera_poses,
@@ -135,6 +138,14 @@ class Sequence:
     K: np.ndarray  # (3, 3) float64
     fps: float
     moving: np.ndarray | None = None  # (N, H, W) bool, true on moving objects; None for a static world
+    vehicle_kind: np.ndarray | None = None
+    """(N, H, W) int8: on moving pixels the vehicle's kind (index into `VEHICLE_KINDS`), -1
+    elsewhere; None for a static world and for masks that do not tell kinds (older datasets)."""
+
+
+KIND_LEVELS: tuple[int, ...] = tuple(64 * (k + 1) for k in range(len(VEHICLE_KINDS)))
+"""The grey level of each vehicle kind in the `moving/` masks (lead 64, oncoming 128, crossing
+192): distinct, visible when the mask is viewed, and all non-zero, so "moving" is "> 0"."""
 
 
 def render_sequence(
@@ -166,16 +177,18 @@ def render_sequence(
     renderer = Renderer(settings.height, settings.width, K)
     frames = np.empty((num_frames, settings.height, settings.width, 3), dtype=np.uint8)
     depths = np.empty((num_frames, settings.height, settings.width), dtype=np.float32)
-    moving = np.zeros((num_frames, settings.height, settings.width), dtype=bool)
+    kinds = np.full((num_frames, settings.height, settings.width), -1, dtype=np.int8)
     for k in range(num_frames):
         frame_scene = scene if traffic is None else traffic.scene_at(scene, k)
-        image, depths[k], moving[k] = renderer.render_with_mask(frame_scene, poses[k], exposure=float(gains[k]))
+        image, depths[k], kinds[k] = renderer.render_with_labels(frame_scene, poses[k], exposure=float(gains[k]))
         frames[k] = np.round(image * 255.0).astype(np.uint8)
         if progress is not None:
             progress.update(1)
     relative = np.linalg.inv(poses[0]) @ poses
     relative[0] = np.eye(4)  # exactly, rather than up to rounding
-    return Sequence(frames, depths, relative, K, motion.fps / settings.every, None if traffic is None else moving)
+    if traffic is None:
+        return Sequence(frames, depths, relative, K, motion.fps / settings.every)
+    return Sequence(frames, depths, relative, K, motion.fps / settings.every, kinds != -1, kinds)
 
 
 def write_video(frames: np.ndarray, path: Path, fps: float) -> None:
@@ -214,7 +227,13 @@ def write_sequence(directory: Path, sequence: Sequence, info: dict) -> None:
     if sequence.moving is not None:
         (directory / "moving").mkdir(exist_ok=True)
         for k, mask in enumerate(sequence.moving):
-            Image.fromarray(mask.astype(np.uint8) * 255).save(directory / "moving" / f"{k:06d}.png")
+            if sequence.vehicle_kind is None:
+                levels = mask.astype(np.uint8) * 255  # moving, kind unknown
+            else:
+                # A kind outside VEHICLE_KINDS (a moving object of no kind) is written as unknown.
+                known = np.asarray((*KIND_LEVELS, 255), dtype=np.uint8)
+                levels = np.where(mask, known[np.clip(sequence.vehicle_kind[k], 0, len(KIND_LEVELS))], 0)
+            Image.fromarray(levels.astype(np.uint8)).save(directory / "moving" / f"{k:06d}.png")
     (directory / "cam.txt").write_text(format_intrinsics(sequence.K))
     (directory / "sequence.json").write_text(json.dumps({**info, "fps": sequence.fps}, indent=2) + "\n")
     write_poses(directory / "poses.txt", sequence.poses)
@@ -249,11 +268,18 @@ def load_sequence(directory: Path) -> Sequence:
         masks = []
         for path in mask_paths:
             with Image.open(path) as mask:
-                masks.append(np.asarray(mask.convert("L")) > 127)
+                masks.append(np.asarray(mask.convert("L")))
         if any(m.shape != frames[0].shape[:2] for m in masks):
             raise FormatError(f"{directory}: moving-object masks and images differ in size")
-        moving = np.stack(masks)
-    return Sequence(np.stack(frames), np.stack(depths), poses, K, fps, moving)
+        levels = np.stack(masks)
+        moving = levels > 0
+        lookup = np.full(256, -1, dtype=np.int8)
+        lookup[list(KIND_LEVELS)] = np.arange(len(KIND_LEVELS))
+        kinds = lookup[levels]
+        # Kinds only where every moving pixel has a kind's level (older datasets wrote 255).
+        vehicle_kind = kinds if (kinds[moving] != -1).all() else None
+        return Sequence(np.stack(frames), np.stack(depths), poses, K, fps, moving, vehicle_kind)
+    return Sequence(np.stack(frames), np.stack(depths), poses, K, fps)
 
 
 def _scene_complete(out: Path, name: str, num_frames: int) -> bool:

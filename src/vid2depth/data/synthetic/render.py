@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from vid2depth.data.synthetic.materials import SurfaceHits, ground_albedo, object_albedo, sky_color
-from vid2depth.data.synthetic.scene import Scene, ShapeType
+from vid2depth.data.synthetic.scene import UNKNOWN_KIND, Scene, ShapeType
 
 NEAR = 0.05
 """Nearest hit distance (m); also the near plane used to clip bounding boxes before projecting."""
@@ -72,23 +72,34 @@ class Renderer:
 
     def render(self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame: image (H, W, 3) and depth (H, W), as `render_with_mask` returns them."""
-        image, depth, _ = self.render_with_mask(scene, T_world_cam, exposure)
+        image, depth, _ = self.render_with_labels(scene, T_world_cam, exposure)
         return image, depth
 
     def render_with_mask(
         self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Render one frame, with the mask of the pixels that see a moving object.
+        """Render one frame, with the mask of the pixels that see a moving object: image, depth
+        and moving (H, W) bool, true where `render_with_labels`' label is not -1."""
+        image, depth, labels = self.render_with_labels(scene, T_world_cam, exposure)
+        return image, depth, labels != -1
+
+    def render_with_labels(
+        self, scene: Scene, T_world_cam: np.ndarray, exposure: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render one frame, with what moving object each pixel sees.
 
         Args:
-            scene: the scene; its first `scene.num_moving` objects are the moving ones.
+            scene: the scene; its first `scene.num_moving` objects are the moving ones, of the
+                vehicle kinds `scene.moving_kinds` where it has them.
             T_world_cam: (4, 4) camera-to-world pose in the scene's world frame.
             exposure: gain applied to the linear colour before clipping.
 
         Returns:
             image (H, W, 3) float32 in [0, 1]; depth (H, W) float32 z-depth in metres, 0 where a
-            ray hits nothing (sky); moving (H, W) bool, true where the pixel centre's ray hits a
-            moving object (so exactly where the depth is a moving object's).
+            ray hits nothing (sky); labels (H, W) int8: -1 where the pixel centre's ray hits no
+            moving object, else the kind (index into `VEHICLE_KINDS`) of the vehicle it hits, or
+            `UNKNOWN_KIND` for a moving object without one (so exactly where the depth is a
+            moving object's, labels != -1).
         """
         T = np.asarray(T_world_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -101,7 +112,14 @@ class Renderer:
         t, ids = self._trace(scene, origin, dirs, bounds)
         centre = self._shade(scene, origin, t, ids, dirs).reshape(H, W, 3)
         depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(H, W)
-        moving = ((ids >= 0) & (ids < scene.num_moving)).reshape(H, W)
+        hit = (ids >= 0) & (ids < scene.num_moving)
+        labels = np.full(ids.shape, -1, dtype=np.int8)
+        if hit.any():
+            if len(scene.moving_kinds) != scene.num_moving:
+                labels[hit] = UNKNOWN_KIND
+            else:
+                labels[hit] = np.asarray(scene.moving_kinds, dtype=np.int8)[ids[hit]]
+        labels = labels.reshape(H, W)
 
         # Corners whose 4 surrounding centres (edge-replicated at the border) do not agree.
         around = np.pad(ids.reshape(H, W), 1, mode="edge")
@@ -126,7 +144,7 @@ class Renderer:
             for dj in (0, 1):
                 blend += 0.125 * np.where(needed[pi + di, pj + dj][:, None], corner[pi + di, pj + dj], own)
         image[pi, pj] = blend
-        return np.clip(image * np.float32(exposure), 0.0, 1.0), depth, moving
+        return np.clip(image * np.float32(exposure), 0.0, 1.0), depth, labels
 
     def _screen_bounds(self, scene: Scene, R: np.ndarray, origin: np.ndarray):
         """Objects that may be visible (n,), their screen rectangles (u0, u1, v0, v1) and nearest z."""

@@ -197,6 +197,9 @@ class Scene:
     """(3,) unit vector towards the sun, world frame."""
     num_moving: int = 0
     """Objects [0, num_moving) are moving vehicles at this frame (see `Traffic.scene_at`)."""
+    moving_kinds: tuple[int, ...] = ()
+    """Per moving object, its vehicle's kind (an index into `VEHICLE_KINDS`); empty for a scene
+    built without `Traffic`, whose moving objects have no kind."""
 
 
 class _ObjectList:
@@ -366,6 +369,8 @@ def make_park(rng: np.random.Generator, length: float) -> Scene:
 VEHICLE_KINDS: tuple[str, ...] = ("lead", "oncoming", "crossing")
 """Moving vehicles, assigned in turn: ahead in the camera's lane at its speed, in the other lane
 towards it, and across the street."""
+UNKNOWN_KIND: int = len(VEHICLE_KINDS)
+"""The label of a moving object whose vehicle kind is not known (see `Renderer.render_with_labels`)."""
 LEAD_SPEED_TOLERANCE = 0.03
 """A lead car's speed differs from the camera's by at most this fraction of the camera's mean step."""
 CROSSING_REACH = 30.0
@@ -410,7 +415,9 @@ class Traffic:
     def scene_at(self, scene: Scene, frame: int) -> Scene:
         """`scene` with the vehicles at `frame` as its first `num_moving` objects."""
         moving = self.objects_at(scene.route, frame)
-        return dataclasses.replace(scene, objects=Objects.concatenate(moving, scene.objects), num_moving=len(moving))
+        kinds = np.repeat(self.kind[self.active[:, frame]], 2)  # a body and a cabin per vehicle, as objects_at
+        return dataclasses.replace(scene, objects=Objects.concatenate(moving, scene.objects), num_moving=len(moving),
+                                   moving_kinds=tuple(int(k) for k in kinds))
 
 
 def make_traffic(
