@@ -1,7 +1,8 @@
 """The robust losses on the moving street world, at equal steps: the README's moving-objects table.
 
     python scripts/moving_objects.py --steps 250 --out moving_out [--rows "Paper's loss;+ both"]
-        [--figure docs/images/moving_hole.png] [--height 64 --width 208 --width-mult 0.25 --scenes 6 --frames 60]
+        [--static-rows all] [--seed 0] [--figure docs/images/moving_hole.png]
+        [--height 64 --width 208 --width-mult 0.25 --scenes 6 --frames 60]
 
 Renders the demo's street world (at the demo's CPU size, 64x208, width multiplier 0.25, lr 1e-3,
 mean-normalised smoothness) with `--moving-objects` vehicles per scene and the same street
@@ -42,7 +43,8 @@ world can be set against the same recipe on the static street (the issue's "with
 
 
 def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
-    return DemoSettings(out=args.out, moving_objects=moving, device="cpu", workers=1, **world_settings(args)).resolved()
+    return DemoSettings(out=args.out, moving_objects=moving, device="cpu", workers=1, seed=args.seed,
+                        **world_settings(args)).resolved()
 
 
 def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int) -> dict:
@@ -113,6 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("moving_out"))
     parser.add_argument("--moving-objects", type=int, default=3, help="vehicles per scene (default: 3)")
     add_world_arguments(parser, scenes=6)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the worlds' and the training's seed (default: 0); give each seed its own --out")
     parser.add_argument("--rows", help=f"';'-separated rows to run (default: all, and {STATIC_ROW!r}); a row's "
                         f"name with {STATIC_SUFFIX!r} runs that recipe on the static street")
     parser.add_argument("--static-rows", choices=("paper", "all"), default="paper",
