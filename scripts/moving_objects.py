@@ -29,6 +29,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+
+from vid2depth.config import LossConfig  # noqa: E402
 
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings, add_world_arguments, world_settings  # noqa: E402
@@ -122,7 +125,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--static-rows", choices=("paper", "all"), default="paper",
                         help="recipes also trained on the static street (default: the paper's loss only)")
     parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
+    parser.add_argument("--loss", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a LossConfig change for every row, e.g. automask_full_resolution=true (repeatable; "
+                             "give such a variant its own --out)")
     args = parser.parse_args(argv)
+    extra = {}
+    for item in args.loss:
+        field, _, value = item.partition("=")
+        if field not in {f.name for f in dataclasses.fields(LossConfig)} or not value:
+            raise SystemExit(f"--loss {item!r}: expected FIELD=VALUE with a LossConfig field")
+        extra[field] = yaml.safe_load(value)
     wanted = None if args.rows is None else args.rows.split(";")
     results = {}
     moving = _settings(args, args.moving_objects)
@@ -130,14 +142,14 @@ def main(argv: list[str] | None = None) -> dict:
     for name, changes in MOVING_ABLATIONS.items():
         if wanted is None or name in wanted:
             moving_root = moving_root or pipeline._dataset(moving, "street", "drive")
-            results[name] = _run(moving, moving_root, name, changes, args.steps)
+            results[name] = _run(moving, moving_root, name, {**changes, **extra}, args.steps)
             print(name, json.dumps(results[name]), flush=True)
     static = _settings(args, 0)
     for name, changes in MOVING_ABLATIONS.items():
         static_name = name + STATIC_SUFFIX
         if (static_name in (wanted or ()) or (wanted is None and (args.static_rows == "all" or static_name == STATIC_ROW))):
-            results[static_name] = _run(static, pipeline._dataset(static, "street", "drive"), static_name, changes,
-                                        args.steps)
+            results[static_name] = _run(static, pipeline._dataset(static, "street", "drive"), static_name,
+                                        {**changes, **extra}, args.steps)
             print(static_name, json.dumps(results[static_name]), flush=True)
     # Merged with the rows of earlier or parallel invocations (`--rows`), written whole or not at all.
     path = args.out / f"results_{args.steps}.json"

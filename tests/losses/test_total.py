@@ -11,6 +11,7 @@ from vid2depth.geometry.camera import intrinsics_pyramid
 from vid2depth.geometry.pose import invert_pose, pose_vec_to_mat
 from vid2depth.geometry.warp import inverse_warp
 from vid2depth.losses.photometric import SSIM_C1
+from vid2depth.losses import total
 from vid2depth.losses.total import compute_losses
 
 CFG_2D = LossConfig(icp_weight=0.0)
@@ -552,6 +553,54 @@ class TestAutomask:
         assert (visuals["automask/1_from_0"][..., 10:20, 40:64] == 0).all()
         _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
         assert terms["reconstruction"] < 0.05 * paper["reconstruction"]
+
+    @pytest.mark.parametrize("min_reprojection", [False, True])
+    def test_full_resolution_mask_weights_the_coarser_scales(self, monkeypatch, min_reprojection):
+        # Each coarser scale is weighted by the area average of the finest scale's mask, not by a
+        # mask of its own; the finest scale is as without the option.
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        calls = []
+        original = total._photometric_terms
+
+        def recording(*args):
+            result = original(*args)
+            calls.append((args[-1], result[2]))
+            return result
+
+        monkeypatch.setattr(total, "_photometric_terms", recording)
+        cfg = replace(CFG_2D, automask=True, min_reprojection=min_reprojection, automask_full_resolution=True)
+        torch.manual_seed(0)
+        _, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
+        assert calls[0][0] is None and len(calls) == cfg.num_scales
+        finest = calls[0][1]
+        for s, (given, used) in enumerate(calls[1:], start=1):
+            expected = F.interpolate(finest, size=disps[0][s].shape[-2:], mode="area")
+            torch.testing.assert_close(given, expected)
+            torch.testing.assert_close(used, expected)
+        assert (calls[1][0][..., 5:10, 20:32] == 0).all()  # the passenger, at half resolution
+        torch.manual_seed(0)
+        _, own, _ = compute_losses(images, disps, egomotion, K, replace(cfg, automask_full_resolution=False))
+        torch.testing.assert_close(terms["total/scale0"], own["total/scale0"])
+
+    @pytest.mark.parametrize("min_reprojection", [False, True])
+    def test_a_given_mask_of_ones_or_zeros(self, min_reprojection):
+        # A given mask of ones counts every pixel (the loss without the auto-mask); zeros, none.
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        pairs = total._adjacent_pairs(egomotion)
+        sources = torch.cat([images[pair.source] for pair in pairs])
+        targets = torch.cat([images[pair.target] for pair in pairs])
+        depth = torch.cat([total.disp_to_depth(disps[pair.target][0]) for pair in pairs])
+        warped, mask = inverse_warp(sources, depth, torch.cat([pair.T_src_tgt for pair in pairs]),
+                                    K.repeat(len(pairs), 1, 1))
+        weights = {"reconstruction": CFG_2D.reconstruction_weight, "ssim": CFG_2D.ssim_weight}
+        args = (warped, sources, targets, mask, pairs, B)
+        cfg = replace(CFG_2D, min_reprojection=min_reprojection)
+        plain = total._photometric_terms(*args, cfg, weights, True)
+        masked = replace(cfg, automask=True)
+        ones = total._photometric_terms(*args, masked, weights, True, torch.ones_like(mask))
+        zeros = total._photometric_terms(*args, masked, weights, True, torch.zeros_like(mask))
+        torch.testing.assert_close(ones[:2], plain[:2])
+        assert zeros[0] == 0 and zeros[1] == 0 and plain[0] > 0
 
     def test_off_computes_no_mask(self):
         images, disps, egomotion, K = _scene_with_a_passenger()

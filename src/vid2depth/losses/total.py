@@ -19,7 +19,9 @@ are off by default (the paper's loss):
   noise N(0, 1e-5^2) breaking ties (a still camera). With `min_reprojection` both sides are minima
   over the target's sources, as monodepth2; without it the rule applies to each pair. monodepth2
   keeps the identity error's value at a masked pixel (the minimum over both kinds); here the
-  pixel counts as zero, which changes the loss by a constant without gradient.
+  pixel counts as zero, which changes the loss by a constant without gradient. With
+  `automask_full_resolution` the finest scale's mask, area-averaged, weights the coarser scales
+  (monodepth2 scores every scale at full resolution, where the mask sees full-resolution motion).
 
 SSIM's map covers (H-2) x (W-2) window centres; for the per-pixel error it is edge-padded back
 to H x W (a border pixel takes its nearest window's value; monodepth2 reflection-pads the images).
@@ -132,12 +134,16 @@ def _photometric_terms(
     cfg: LossConfig,
     weights: dict[str, float],
     use_ssim: bool,
+    given_keep: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The reconstruction and SSIM terms of one scale (module docstring), and the auto-mask.
 
     Args:
         warped, sources, targets: `(P * B, 3, h, w)`, the ordered pairs stacked in `pairs` order.
         mask: `(P * B, 1, h, w)` principled masks (all ones when they are off).
+        given_keep: `(P * B, 1, h, w)` in [0, 1], an auto-mask to use instead of this scale's own
+            (`automask_full_resolution`: the finest scale's, area-averaged); as the computed one,
+            with `min_reprojection` equal for the pairs of one target frame.
     Returns:
         the two terms (scalars, summed over pairs as the paper's) and the auto-mask `(P * B, 1,
         h, w)` in {0, 1} (1 = the warp explains the pixel better than no motion; with
@@ -151,11 +157,11 @@ def _photometric_terms(
         return num_pairs * reconstruction_map(warped, targets, mask).mean(), ssim, None
     error, l1, dssim = _pixel_error(warped, targets, weights, use_ssim)
     identity = None
-    if want_automask:
+    if want_automask and given_keep is None:
         identity, _, _ = _pixel_error(sources, targets, weights, use_ssim)
         identity = identity + AUTOMASK_NOISE * torch.randn_like(identity)
     if not cfg.min_reprojection:
-        keep = (error < identity).to(mask.dtype)
+        keep = (error < identity).to(mask.dtype) if given_keep is None else given_keep
         counted = mask * keep if cfg.automask else mask
         ssim = num_pairs * ssim_map(warped, targets, counted).mean() if use_ssim else mask.new_zeros(())
         return num_pairs * reconstruction_map(warped, targets, counted).mean(), ssim, keep
@@ -177,7 +183,10 @@ def _photometric_terms(
 
         counted = valid.any(dim=0).to(mask.dtype)
         if want_automask:
-            target_keep = (chosen(error) < stacked(identity).min(dim=0).values).to(mask.dtype)
+            if given_keep is None:
+                target_keep = (chosen(error) < stacked(identity).min(dim=0).values).to(mask.dtype)
+            else:
+                target_keep = given_keep[index[0] * batch : (index[0] + 1) * batch]
             for i in index:
                 keep[i * batch : (i + 1) * batch] = target_keep
             if cfg.automask:
@@ -237,6 +246,7 @@ def compute_losses(
     loss = zero
     terms: dict[str, torch.Tensor] = {}
     visuals: dict[str, torch.Tensor] = {}
+    finest_keep = None
     for s in range(cfg.num_scales):
         height, width = disps[0][s].shape[-2:]
         # (width / W) equals 1 / 2^s whenever the size divides evenly; otherwise it is the exact
@@ -268,9 +278,14 @@ def compute_losses(
         warped, mask = inverse_warp(sources, torch.cat([depths_s[pair.target] for pair in pairs]), T_src_tgt, K_stack)
         if not cfg.use_principled_masks:
             mask = torch.ones_like(mask)
+        given_keep = None
+        if s > 0 and cfg.automask_full_resolution and finest_keep is not None:
+            given_keep = F.interpolate(finest_keep, size=(height, width), mode="area")
         per_scale["reconstruction"], per_scale["ssim"], keep = _photometric_terms(
-            warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim
+            warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim, given_keep
         )
+        if s == 0:
+            finest_keep = keep
         if cfg.use_icp:
             # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
             # that the warp used, then aligned to Q = cloud of the source frame i.
@@ -282,7 +297,7 @@ def compute_losses(
                 metric=cfg.icp_metric,
                 correspondence=cfg.icp_correspondence,
                 iterations=cfg.icp_iterations,
-                valid_tgt=keep[:, 0] > 0 if cfg.icp_mask_moving else None,
+                valid_tgt=keep[:, 0] >= 0.5 if cfg.icp_mask_moving else None,  # binary, or an area average
             )
             per_scale["icp_transform"] = num_pairs * transform_loss / 2**s
             per_scale["icp_residual"] = num_pairs * residual_loss / 2**s
