@@ -1,7 +1,7 @@
 """The robust losses on the moving street world, at equal steps: the README's moving-objects table.
 
     python scripts/moving_objects.py --steps 250 --out moving_out [--rows "Paper's loss;+ both"]
-        [--static-rows all] [--seed 0] [--figure docs/images/moving_hole.png]
+        [--static-rows all] [--seed 0] [--set train.automask_warmup_steps=300] [--figure docs/images/moving_hole.png]
         [--height 64 --width 208 --width-mult 0.25 --scenes 6 --frames 60]
 
 Renders the demo's street world (at the demo's CPU size, 64x208, width multiplier 0.25, lr 1e-3,
@@ -31,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
-from vid2depth.config import LossConfig  # noqa: E402
+from vid2depth.config import LossConfig, TrainConfig  # noqa: E402
 
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings, add_world_arguments, world_settings  # noqa: E402
@@ -50,10 +50,11 @@ def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
                         **world_settings(args)).resolved()
 
 
-def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int) -> dict:
+def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int, train_changes: dict) -> dict:
     config = pipeline._config(settings, pipeline.Experiment(root, "street", changes))
     config = dataclasses.replace(config, train=dataclasses.replace(
-        config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6))
+        config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6,
+        **train_changes))
     run_dir = settings.out / "runs" / f"{pipeline._slug(name)}_{steps}"
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
     result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
@@ -125,16 +126,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--static-rows", choices=("paper", "all"), default="paper",
                         help="recipes also trained on the static street (default: the paper's loss only)")
     parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
-    parser.add_argument("--loss", action="append", default=[], metavar="FIELD=VALUE",
-                        help="a LossConfig change for every row, e.g. automask_full_resolution=true (repeatable; "
-                             "give such a variant its own --out)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="a loss or train change for every row, e.g. train.automask_warmup_steps=300 "
+                             "(repeatable; give such a variant its own --out)")
     args = parser.parse_args(argv)
-    extra = {}
-    for item in args.loss:
-        field, _, value = item.partition("=")
-        if field not in {f.name for f in dataclasses.fields(LossConfig)} or not value:
-            raise SystemExit(f"--loss {item!r}: expected FIELD=VALUE with a LossConfig field")
-        extra[field] = yaml.safe_load(value)
+    extra, train_extra = {}, {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        section, _, field = key.partition(".")
+        known = {"loss": LossConfig, "train": TrainConfig}.get(section)
+        if known is None or field not in {f.name for f in dataclasses.fields(known)} or not value:
+            raise SystemExit(f"--set {item!r}: expected loss.FIELD=VALUE or train.FIELD=VALUE")
+        (extra if section == "loss" else train_extra)[field] = yaml.safe_load(value)
     wanted = None if args.rows is None else args.rows.split(";")
     results = {}
     moving = _settings(args, args.moving_objects)
@@ -142,14 +145,14 @@ def main(argv: list[str] | None = None) -> dict:
     for name, changes in MOVING_ABLATIONS.items():
         if wanted is None or name in wanted:
             moving_root = moving_root or pipeline._dataset(moving, "street", "drive")
-            results[name] = _run(moving, moving_root, name, {**changes, **extra}, args.steps)
+            results[name] = _run(moving, moving_root, name, {**changes, **extra}, args.steps, train_extra)
             print(name, json.dumps(results[name]), flush=True)
     static = _settings(args, 0)
     for name, changes in MOVING_ABLATIONS.items():
         static_name = name + STATIC_SUFFIX
         if (static_name in (wanted or ()) or (wanted is None and (args.static_rows == "all" or static_name == STATIC_ROW))):
             results[static_name] = _run(static, pipeline._dataset(static, "street", "drive"), static_name,
-                                        {**changes, **extra}, args.steps)
+                                        {**changes, **extra}, args.steps, train_extra)
             print(static_name, json.dumps(results[static_name]), flush=True)
     # Merged with the rows of earlier or parallel invocations (`--rows`), written whole or not at all.
     path = args.out / f"results_{args.steps}.json"

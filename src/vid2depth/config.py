@@ -324,6 +324,13 @@ class TrainConfig:
     steps, each a few per cent of a full step: the network learns to measure rotation from the
     frames before the photometric loss lets it read the motion off the scene's look
     (docs/ego_motion.md section 9). They count as steps of `max_steps`. 0: none, as the paper."""
+    automask_warmup_steps: int = 0
+    """With `loss.automask` or `loss.icp_mask_moving`: train this many first steps without the
+    auto-mask (the paper's photometric terms and 3D loss; `min_reprojection` stays as set). The
+    mask drops every pixel whose unwarped source beats its warp, and early on the warp is wrong
+    nearly everywhere, so a region whose depth starts wrong (the near road) is dropped and never
+    corrected; with the warm-up the static scene is learned first and the mask then drops what
+    moves with the camera. 0: the mask from the start, as monodepth2."""
     intrinsics_hold_steps: int = 0
     """With `model.learn_intrinsics`: the intrinsics head gets no update for this many first
     steps, so the camera stays at its start (`UNKNOWN_CAMERA_HFOV_DEG`) while depth and
@@ -371,6 +378,8 @@ class TrainConfig:
             raise ValueError(f"train.rotation_pretrain_steps must be >= 0, got {self.rotation_pretrain_steps}")
         if self.pose_warmup_steps < 0:
             raise ValueError(f"train.pose_warmup_steps must be >= 0, got {self.pose_warmup_steps}")
+        if self.automask_warmup_steps < 0:
+            raise ValueError(f"train.automask_warmup_steps must be >= 0, got {self.automask_warmup_steps}")
         if self.intrinsics_hold_steps < 0:
             raise ValueError(f"train.intrinsics_hold_steps must be >= 0, got {self.intrinsics_hold_steps}")
         if not self.collapse_spread >= 0:

@@ -140,6 +140,33 @@ class TestRun:
         assert state["step"] == 8
         assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
 
+    def test_automask_warmup_trains_the_first_steps_without_the_mask(
+        self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        # The training steps' losses (those with gradients; validation runs without) have the
+        # auto-mask, for the photometric terms and for ICP, only after the warm-up.
+        seen = []
+        original = trainer_module.compute_losses
+
+        def recording(images, disps, egomotion, K, cfg):
+            if torch.is_grad_enabled():
+                seen.append((cfg.automask, cfg.icp_mask_moving))
+            return original(images, disps, egomotion, K, cfg)
+
+        monkeypatch.setattr(trainer_module, "compute_losses", recording)
+        config = tiny_config(corridor_root, "train.max_steps=5", "train.epochs=3", "loss.automask=true",
+                             "loss.icp_mask_moving=true",
+                             "loss.icp_weight=0.1", "train.automask_warmup_steps=2")
+        train(config, tmp_path / "run")
+        assert seen == [(False, False)] * 2 + [(True, True)] * 3
+        # Resumed past the warm-up, the mask stays on.
+        seen.clear()
+        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=6)), tmp_path / "run",
+              resume=True)
+        assert seen == [(True, True)]
+        with pytest.raises(ValueError, match="automask_warmup_steps"):
+            tiny_config(corridor_root, "train.automask_warmup_steps=-1")
+
     def test_rotation_consistency_trains_and_is_logged(self, corridor_root: Path, tmp_path: Path) -> None:
         config = tiny_config(
             corridor_root, "train.max_steps=3", "loss.rotation_consistency_weight=1.0", "model.pose_input=normal_flow"

@@ -284,6 +284,7 @@ def train_step(
     K_reference: torch.Tensor | None = None,
     frozen: Sequence[nn.Module] = (),
     rotation_only: bool = False,
+    loss_config: LossConfig | None = None,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
@@ -291,7 +292,8 @@ def train_step(
     the modules in `frozen` get no update (`train.pose_warmup_steps` freezes the depth network,
     `train.intrinsics_hold_steps` the pose network's intrinsics head). With `rotation_only`
     the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
-    network does not run, and the outcome's `disp` is None.
+    network does not run, and the outcome's `disp` is None. `loss_config` replaces
+    `config.loss` for this step (`train.automask_warmup_steps`; see `_Run.loss_config_at`).
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -308,7 +310,8 @@ def train_step(
         visuals, disp = {}, None
     else:
         loss, terms, visuals, disps = forward_losses(
-            depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
+            depth_net, pose_net, images, K, config, precision, K_reference=K_reference, loss_config=loss_config,
+            rotation_consistency=True,
         )
         disp = disps[0][0].detach()
     loss.backward()
@@ -771,6 +774,14 @@ class _Run:
             frozen.append(self.pose_net.intrinsics)
         return frozen
 
+    def loss_config_at(self, step: int) -> LossConfig:
+        """The loss of the training step `step`: `config.loss`, without the auto-mask (for the
+        photometric terms and for ICP) during `train.automask_warmup_steps`."""
+        loss = self.config.loss
+        if step < self.config.train.automask_warmup_steps:
+            return dataclasses.replace(loss, automask=False, icp_mask_moving=False)
+        return loss
+
     def update_ema(self) -> None:
         for ema, net in zip(self.ema, self.nets):
             ema.update_parameters(net)
@@ -1012,6 +1023,7 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                     run.K_reference,
                     run.frozen_at(progress.step),
                     progress.step < cfg.rotation_pretrain_steps,  # rotation_only
+                    run.loss_config_at(progress.step),
                 )
                 progress.step += 1
                 bar.update(1)
