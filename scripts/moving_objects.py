@@ -32,7 +32,6 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from vid2depth.config import LossConfig, TrainConfig  # noqa: E402
-
 from vid2depth.demo import pipeline  # noqa: E402
 from vid2depth.demo.pipeline import MOVING_ABLATIONS, DemoSettings, add_world_arguments, world_settings  # noqa: E402
 from vid2depth.eval.metrics import depth_spread  # noqa: E402
