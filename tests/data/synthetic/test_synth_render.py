@@ -245,6 +245,16 @@ def _straight_scene(objects: _ObjectList) -> Scene:
                  np.ones(3, dtype=np.float32), np.array([0.3, -0.8, 0.52]) / np.linalg.norm([0.3, -0.8, 0.52]))
 
 
+def _street_with_traffic():
+    """A 20 m street with 6 vehicles (two of each kind) over 10 frames: scene, traffic, poses, renderer."""
+    settings = SynthSettings(height=32, width=104)
+    scene = make_street(np.random.default_rng(5), 20.0)
+    distances = np.arange(10, dtype=np.float64)
+    scene, traffic = make_traffic(np.random.default_rng(1), scene, distances, 1.75, 6)
+    poses = camera_poses(scene.route, motion_profile("drive"), distances, 1.75, np.random.default_rng(2))
+    return scene, traffic, poses, Renderer(settings.height, settings.width, settings.intrinsics())
+
+
 def _one_vehicle(arclengths, length=4.0, width=1.8, body=3.0, cabin=0.5, cabin_length=2.0) -> Traffic:
     """One vehicle on the centre line at the given arclength per frame; a body taller than the
     camera's 1.65 m, so from behind only the body's rear face and the cabin's rear face show."""
@@ -291,12 +301,7 @@ class TestMovingObjects:
     def test_mask_is_exactly_where_the_vehicles_change_the_depth(self):
         # On a real street, rendering each frame with and without the vehicles differs exactly on
         # the masked pixels (the mask is not a dilated or box-shaped approximation).
-        settings = SynthSettings(height=32, width=104)
-        scene = make_street(np.random.default_rng(5), 20.0)
-        distances = np.arange(10, dtype=np.float64)
-        scene, traffic = make_traffic(np.random.default_rng(1), scene, distances, 1.75, 6)
-        poses = camera_poses(scene.route, motion_profile("drive"), distances, 1.75, np.random.default_rng(2))
-        renderer = Renderer(settings.height, settings.width, settings.intrinsics())
+        scene, traffic, poses, renderer = _street_with_traffic()
         for frame in (0, 9):
             T = poses[frame]
             _, static_depth = renderer.render(scene, T)
@@ -308,12 +313,7 @@ class TestMovingObjects:
         # The label map is the mask with each vehicle's kind on it. On a street with two vehicles of
         # each kind, every kind shows, and a pixel labelled k sees a vehicle of kind k: rendered
         # with only the vehicles of kind k, the pixel still sees one of them, at the same depth.
-        settings = SynthSettings(height=32, width=104)
-        scene = make_street(np.random.default_rng(5), 20.0)
-        distances = np.arange(10, dtype=np.float64)
-        scene, traffic = make_traffic(np.random.default_rng(1), scene, distances, 1.75, 6)
-        poses = camera_poses(scene.route, motion_profile("drive"), distances, 1.75, np.random.default_rng(2))
-        renderer = Renderer(settings.height, settings.width, settings.intrinsics())
+        scene, traffic, poses, renderer = _street_with_traffic()
         seen = set()
         for frame in (0, 5, 9):
             framed = traffic.scene_at(scene, frame)
@@ -328,7 +328,7 @@ class TestMovingObjects:
                 # Where the full scene sees this kind, the kind alone is seen at the same depth.
                 np.testing.assert_array_equal(alone_labels[labels == kind], kind)
                 np.testing.assert_array_equal(alone_depth[labels == kind], depth[labels == kind])
-                seen.update(np.unique(labels[labels == kind]).tolist())
+            seen.update(np.unique(labels[labels != -1]).tolist())
         assert seen == {0, 1, 2}
 
     def test_moving_objects_without_kinds_are_labelled_unknown(self):
