@@ -25,6 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 import torch
 from PIL import Image
@@ -107,6 +108,25 @@ def test_moving_objects(world: Path, tmp_path: Path):
         ["--steps", "1", "--out", str(world), *TINY_WORLD, "--rows", "+ both, static street"])
     assert list(more) == ["Paper's loss", "+ both", "Paper's loss, static street", "+ both, static street"]
     assert json.loads((world / "results_1.json").read_text()).keys() == more.keys()
+
+
+def test_automask_diagnosis(tmp_path: Path):
+    from vid2depth.data.synthetic import SynthSettings, generate_dataset
+
+    data = tmp_path / "moving"
+    generate_dataset(data, SynthSettings(height=32, width=64, moving_objects=3), num_scenes=1, frames_per_scene=4,
+                     num_test_scenes=1, progress=False)
+    gts = pipeline._test_frames(data)[1]
+    run = tmp_path / "run"
+    run.mkdir()
+    # Right up to scale (half the truth, at most 40 m) where the truth is valid; the sky at the cap.
+    np.save(run / "preds.npy", np.where(gts > 0, 0.5 * np.minimum(gts, 80.0), 100.0))
+    result = load("scripts/automask_diagnosis.py").main(["--data", str(data), "--runs", str(run)])
+    shares = result["masked_at_truth"]
+    assert sorted(shares) == [0, 1, 2, 3] and all(0 <= shares[s]["static"] <= 1 for s in shares)
+    profile = result["runs"][str(run)]
+    assert all(abs(value - 1) < 1e-6 for value in profile["ratio_by_depth"].values() if value == value)
+    assert profile["at_depth_cap"] == pytest.approx((gts == 0).mean())
 
 
 def test_handheld_runs_and_figure(world: Path, tmp_path: Path):

@@ -126,8 +126,9 @@ class LossConfig:
     average, instead of comparing each scale's own downsampled images. monodepth2 scores every
     scale at the input resolution (upsampled disparities), so its mask sees full-resolution motion;
     at scale s the motion is 2^-s pixels per pixel, and the unwarped source beats even the exact
-    warp on more static pixels (the demo's moving street at its true depth and motion: 22 % of
-    static pixels at scale 0, 26, 37 and 45 % at scales 1-3; its lead cars 92-94 % at each)."""
+    warp on more static pixels (the demo's moving street at its true depth and motion: 24 % of
+    static pixels at scale 0, 29, 38 and 46 % at scales 1-3; its lead cars 95-96 % at each;
+    `scripts/automask_diagnosis.py`)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
