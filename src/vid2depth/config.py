@@ -129,6 +129,17 @@ class LossConfig:
     warp on more static pixels (the demo's moving street at its true depth and motion: 24 % of
     static pixels at scale 0, 29, 38 and 46 % at scales 1-3; its lead cars 95-96 % at each;
     `scripts/automask_diagnosis.py`)."""
+    automask_stationary: float = 0.0
+    """With `automask` or `icp_mask_moving`: also drop every pixel whose identity error (the
+    unwarped source against the target, with `min_reprojection` the minimum over its sources) is
+    below this fraction of the image's median identity error: pixels that do not change between
+    frames whatever the depth, such as a car driving ahead at the camera's speed. Not in
+    monodepth2 (whose mask compares against the current warp, so a car whose depth has run to
+    infinity warps like no motion and the mask keeps half of it, pulling it further out); this rule
+    does not depend on the prediction. 0 (off) is monodepth2's auto-mask. At 0.2, on the demo's
+    moving street this drops 73, 73, 70 and 54 % of the lead cars' pixels at scales 0-3, and 21-13 %
+    of the static ones, texture-less or far pixels whose error hardly depends on depth
+    (`scripts/automask_diagnosis.py`)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
@@ -148,6 +159,10 @@ class LossConfig:
             )
         if self.icp_iterations < 1:
             raise ValueError(f"loss.icp_iterations must be >= 1, got {self.icp_iterations}")
+        if not 0 <= self.automask_stationary < 1:
+            raise ValueError(f"loss.automask_stationary must be in [0, 1), got {self.automask_stationary}")
+        if self.automask_stationary and not (self.automask or self.icp_mask_moving):
+            raise ValueError("loss.automask_stationary needs loss.automask or loss.icp_mask_moving")
 
     @property
     def use_icp(self) -> bool:

@@ -602,6 +602,45 @@ class TestAutomask:
         torch.testing.assert_close(ones[:2], plain[:2])
         assert zeros[0] == 0 and zeros[1] == 0 and plain[0] > 0
 
+    def test_stationary_hand_computed(self):
+        # Medians 0.2 and 0.0: at fraction 0.5 the first image keeps what exceeds 0.1, the second
+        # what exceeds 0 (an unchanged pixel never counts); fraction 0 keeps everything.
+        identity = torch.tensor([[0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5], [0.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3]])
+        identity = identity.reshape(2, 1, 1, 7)
+        expected = torch.tensor([[0, 0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1, 1]], dtype=torch.bool)
+        torch.testing.assert_close(total._moves(identity, 0.5), expected.reshape(2, 1, 1, 7))
+        assert total._moves(identity, 0.0).all()
+
+    @pytest.mark.parametrize("min_reprojection", [False, True])
+    def test_stationary_drops_a_passenger_whose_depth_ran_to_infinity(self, min_reprojection):
+        # A passenger predicted at (nearly) infinite depth warps like no motion: the auto-mask's
+        # comparison is then a coin toss (the tie-break noise), and the pixels it keeps pull the
+        # depth further out. The stationary rule drops every one of them, whatever the depth.
+        images, disps, egomotion, K = _scene_with_a_passenger()
+        for frame in disps:
+            frame[0][..., 10:20, 40:64] = 1e-6
+        cfg = replace(CFG_2D, automask=True, use_ssim=False, min_reprojection=min_reprojection)
+        keys = ("1_from_0", "0_from_1", "2_from_1", "1_from_2")
+        torch.manual_seed(0)
+        _, _, plain = compute_losses(images, disps, egomotion, K, cfg)
+        torch.manual_seed(0)
+        _, _, stationary = compute_losses(images, disps, egomotion, K, replace(cfg, automask_stationary=0.2))
+        kept = torch.stack([plain[f"automask/{key}"][..., 10:20, 40:64] for key in keys])
+        assert 0.1 < kept.mean() < 0.8  # with min_reprojection, noise on the identity's side is a minimum of two
+        for key in keys:
+            keep, valid = stationary[f"automask/{key}"], stationary[f"mask/{key}"] > 0
+            assert (keep[..., 10:20, 40:64] == 0).all()
+            static = valid.clone()
+            static[..., 2:28, 24:80] = False
+            assert keep[static].mean() > 0.9  # the moving texture's identity errors are mostly large
+
+    def test_stationary_needs_a_mask_and_a_fraction_below_one(self):
+        with pytest.raises(ValueError, match="automask_stationary needs"):
+            LossConfig(automask_stationary=0.2)
+        with pytest.raises(ValueError, match=r"must be in \[0, 1\)"):
+            LossConfig(automask=True, automask_stationary=1.0)
+        LossConfig(icp_mask_moving=True, automask_stationary=0.2)
+
     def test_off_computes_no_mask(self):
         images, disps, egomotion, K = _scene_with_a_passenger()
         _, _, visuals = compute_losses(images, disps, egomotion, K, CFG_2D)

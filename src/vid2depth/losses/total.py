@@ -22,6 +22,8 @@ are off by default (the paper's loss):
   pixel counts as zero, which changes the loss by a constant without gradient. With
   `automask_full_resolution` the finest scale's mask, area-averaged, weights the coarser scales
   (monodepth2 scores every scale at full resolution, where the mask sees full-resolution motion).
+  `automask_stationary` (not monodepth2's) also drops the pixels whose identity error is below a
+  fraction of the image's median: what does not change between frames whatever the depth.
 
 SSIM's map covers (H-2) x (W-2) window centres; for the per-pixel error it is edge-padded back
 to H x W (a border pixel takes its nearest window's value; monodepth2 reflection-pads the images).
@@ -124,6 +126,16 @@ def _pixel_error(
     return weights["reconstruction"] * l1 + weights["ssim"] * dssim, l1, dssim
 
 
+def _moves(identity: torch.Tensor, fraction: float) -> torch.Tensor:
+    """`(N, 1, h, w)` bool: where the identity error (without the tie-break noise) exceeds
+    `fraction` of its image's median (`loss.automask_stationary`), so a pixel that does not
+    change at all never counts; all True when `fraction` is 0 (the option off)."""
+    if not fraction:
+        return torch.ones_like(identity, dtype=torch.bool)
+    median = identity.flatten(1).median(dim=1).values
+    return identity > fraction * median[:, None, None, None]
+
+
 def _photometric_terms(
     warped: torch.Tensor,
     sources: torch.Tensor,
@@ -156,12 +168,15 @@ def _photometric_terms(
         ssim = num_pairs * ssim_map(warped, targets, mask).mean() if use_ssim else mask.new_zeros(())
         return num_pairs * reconstruction_map(warped, targets, mask).mean(), ssim, None
     error, l1, dssim = _pixel_error(warped, targets, weights, use_ssim)
-    identity = None
+    identity = unchanged = None
     if want_automask and given_keep is None:
-        identity, _, _ = _pixel_error(sources, targets, weights, use_ssim)
-        identity = identity + AUTOMASK_NOISE * torch.randn_like(identity)
+        unchanged, _, _ = _pixel_error(sources, targets, weights, use_ssim)  # the identity error
+        identity = unchanged + AUTOMASK_NOISE * torch.randn_like(unchanged)
     if not cfg.min_reprojection:
-        keep = (error < identity).to(mask.dtype) if given_keep is None else given_keep
+        if given_keep is None:
+            keep = ((error < identity) & _moves(unchanged, cfg.automask_stationary)).to(mask.dtype)
+        else:
+            keep = given_keep
         counted = mask * keep if cfg.automask else mask
         ssim = num_pairs * ssim_map(warped, targets, counted).mean() if use_ssim else mask.new_zeros(())
         return num_pairs * reconstruction_map(warped, targets, counted).mean(), ssim, keep
@@ -184,7 +199,10 @@ def _photometric_terms(
         counted = valid.any(dim=0).to(mask.dtype)
         if want_automask:
             if given_keep is None:
-                target_keep = (chosen(error) < stacked(identity).min(dim=0).values).to(mask.dtype)
+                least_identity = stacked(identity).min(dim=0).values
+                moves = _moves(stacked(unchanged).min(dim=0).values, cfg.automask_stationary)
+                target_keep = (chosen(error) < least_identity) & moves
+                target_keep = target_keep.to(mask.dtype)
             else:
                 target_keep = given_keep[index[0] * batch : (index[0] + 1) * batch]
             for i in index:
