@@ -140,6 +140,14 @@ class LossConfig:
     moving street this drops 73, 73, 70 and 54 % of the lead cars' pixels at scales 0-3, and 21-13 %
     of the static ones, texture-less or far pixels whose error hardly depends on depth
     (`scripts/automask_diagnosis.py`)."""
+    automask_margin: float = 0.0
+    """With `automask` or `icp_mask_moving`: a pixel counts only where the warp's error is below
+    `(1 - margin)` times the identity error, not merely below it. Not in monodepth2: there a pixel
+    whose warp is no better than no motion is a coin toss (the tie-break noise) and the half it
+    keeps is pulled towards the warp that equals no motion, infinite depth, so a car driving with
+    the camera drifts out once its depth is large. With a margin such pixels are dropped whatever
+    their depth. 0 (off) is monodepth2's rule. At 0.1, on the demo's moving street at its true depth
+    and motion, the mask drops 29 % of static pixels instead of 26 % (scale 0)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
@@ -161,8 +169,11 @@ class LossConfig:
             raise ValueError(f"loss.icp_iterations must be >= 1, got {self.icp_iterations}")
         if not 0 <= self.automask_stationary < 1:
             raise ValueError(f"loss.automask_stationary must be in [0, 1), got {self.automask_stationary}")
-        if self.automask_stationary and not (self.automask or self.icp_mask_moving):
-            raise ValueError("loss.automask_stationary needs loss.automask or loss.icp_mask_moving")
+        if not 0 <= self.automask_margin < 1:
+            raise ValueError(f"loss.automask_margin must be in [0, 1), got {self.automask_margin}")
+        for name in ("automask_stationary", "automask_margin"):
+            if getattr(self, name) and not (self.automask or self.icp_mask_moving):
+                raise ValueError(f"loss.{name} needs loss.automask or loss.icp_mask_moving")
 
     @property
     def use_icp(self) -> bool:

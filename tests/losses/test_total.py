@@ -517,6 +517,17 @@ def _scene_with_a_passenger(shift_px=8):
     return images, disps, egomotion, K
 
 
+def _stacked_pairs(images, disps, egomotion, K):
+    """Scale 0's warped sources, sources, targets and masks, stacked in pair order, and the pairs."""
+    pairs = total._adjacent_pairs(egomotion)
+    sources = torch.cat([images[pair.source] for pair in pairs])
+    targets = torch.cat([images[pair.target] for pair in pairs])
+    depth = torch.cat([total.disp_to_depth(disps[pair.target][0]) for pair in pairs])
+    warped, mask = inverse_warp(sources, depth, torch.cat([pair.T_src_tgt for pair in pairs]),
+                                K.repeat(len(pairs), 1, 1))
+    return warped, sources, targets, mask, pairs
+
+
 class TestAutomask:
     def test_masks_what_moves_with_the_camera(self):
         images, disps, egomotion, K = _scene_with_a_passenger()
@@ -586,12 +597,7 @@ class TestAutomask:
     def test_a_given_mask_of_ones_or_zeros(self, min_reprojection):
         # A given mask of ones counts every pixel (the loss without the auto-mask); zeros, none.
         images, disps, egomotion, K = _scene_with_a_passenger()
-        pairs = total._adjacent_pairs(egomotion)
-        sources = torch.cat([images[pair.source] for pair in pairs])
-        targets = torch.cat([images[pair.target] for pair in pairs])
-        depth = torch.cat([total.disp_to_depth(disps[pair.target][0]) for pair in pairs])
-        warped, mask = inverse_warp(sources, depth, torch.cat([pair.T_src_tgt for pair in pairs]),
-                                    K.repeat(len(pairs), 1, 1))
+        warped, sources, targets, mask, pairs = _stacked_pairs(images, disps, egomotion, K)
         weights = {"reconstruction": CFG_2D.reconstruction_weight, "ssim": CFG_2D.ssim_weight}
         args = (warped, sources, targets, mask, pairs, B)
         cfg = replace(CFG_2D, min_reprojection=min_reprojection)
@@ -611,11 +617,36 @@ class TestAutomask:
         torch.testing.assert_close(total._moves(identity, 0.5), expected.reshape(2, 1, 1, 7))
         assert total._moves(identity, 0.0).all()
 
+    def test_margin_drops_ties(self):
+        # A still camera and changing frames: warped and unwarped sources are the same image, so
+        # monodepth2's rule keeps about half the pixels (the noise) and a margin keeps none.
+        images, disps, egomotion, K = _constant_frames([0.2, 0.5, 0.6], dtype=torch.float32)
+        for min_reprojection in (False, True):
+            cfg = replace(CFG_2D, automask=True, automask_margin=0.1, min_reprojection=min_reprojection)
+            _, terms, visuals = compute_losses(images, disps, egomotion, K, cfg)
+            assert all(v.sum() == 0 for k, v in visuals.items() if k.startswith("automask/"))
+            assert terms["reconstruction"] == 0 and terms["ssim"] == 0
+
+    def test_margin_keeps_what_the_warp_explains_well_enough(self):
+        # Hand-computed rule: kept where error < (1 - margin) * identity.
+        images, disps, egomotion, K = _sliding_scene()
+        cfg = replace(CFG_2D, automask=True, use_ssim=False)
+        warped, sources, targets, mask, pairs = _stacked_pairs(images, disps, egomotion, K)
+        weights = {"reconstruction": cfg.reconstruction_weight, "ssim": 0.0}
+        error = total._pixel_error(warped, targets, weights, False)[0]
+        identity = total._pixel_error(sources, targets, weights, False)[0]
+        keep = total._photometric_terms(warped, sources, targets, mask, pairs, B, replace(cfg, automask_margin=0.3),
+                                        weights, False)[2]
+        torch.testing.assert_close(keep, (error < 0.7 * identity).float())  # no tie-break noise
+        assert 0.5 < keep.mean() < 1
+
+    @pytest.mark.parametrize("option", [{"automask_stationary": 0.2}, {"automask_margin": 0.1}])
     @pytest.mark.parametrize("min_reprojection", [False, True])
-    def test_stationary_drops_a_passenger_whose_depth_ran_to_infinity(self, min_reprojection):
+    def test_passenger_whose_depth_ran_to_infinity(self, min_reprojection, option):
         # A passenger predicted at (nearly) infinite depth warps like no motion: the auto-mask's
         # comparison is then a coin toss (the tie-break noise), and the pixels it keeps pull the
-        # depth further out. The stationary rule drops every one of them, whatever the depth.
+        # depth further out. The stationary rule (identity error ~ 0) and the margin (error no
+        # better than no motion) drop every one of them, whatever the depth.
         images, disps, egomotion, K = _scene_with_a_passenger()
         for frame in disps:
             frame[0][..., 10:20, 40:64] = 1e-6
@@ -624,7 +655,7 @@ class TestAutomask:
         torch.manual_seed(0)
         _, _, plain = compute_losses(images, disps, egomotion, K, cfg)
         torch.manual_seed(0)
-        _, _, stationary = compute_losses(images, disps, egomotion, K, replace(cfg, automask_stationary=0.2))
+        _, _, stationary = compute_losses(images, disps, egomotion, K, replace(cfg, **option))
         kept = torch.stack([plain[f"automask/{key}"][..., 10:20, 40:64] for key in keys])
         assert 0.1 < kept.mean() < 0.8  # with min_reprojection, noise on the identity's side is a minimum of two
         for key in keys:
@@ -634,12 +665,13 @@ class TestAutomask:
             static[..., 2:28, 24:80] = False
             assert keep[static].mean() > 0.9  # the moving texture's identity errors are mostly large
 
-    def test_stationary_needs_a_mask_and_a_fraction_below_one(self):
-        with pytest.raises(ValueError, match="automask_stationary needs"):
-            LossConfig(automask_stationary=0.2)
-        with pytest.raises(ValueError, match=r"must be in \[0, 1\)"):
-            LossConfig(automask=True, automask_stationary=1.0)
-        LossConfig(icp_mask_moving=True, automask_stationary=0.2)
+    @pytest.mark.parametrize("name", ["automask_stationary", "automask_margin"])
+    def test_variants_need_a_mask_and_a_fraction_below_one(self, name):
+        with pytest.raises(ValueError, match=f"{name} needs"):
+            LossConfig(**{name: 0.2})
+        with pytest.raises(ValueError, match=rf"{name} must be in \[0, 1\)"):
+            LossConfig(automask=True, **{name: 1.0})
+        LossConfig(icp_mask_moving=True, **{name: 0.2})
 
     def test_off_computes_no_mask(self):
         images, disps, egomotion, K = _scene_with_a_passenger()

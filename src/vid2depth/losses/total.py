@@ -24,6 +24,9 @@ are off by default (the paper's loss):
   (monodepth2 scores every scale at full resolution, where the mask sees full-resolution motion).
   `automask_stationary` (not monodepth2's) also drops the pixels whose identity error is below a
   fraction of the image's median: what does not change between frames whatever the depth.
+  `automask_margin` (not monodepth2's) asks the warp to beat no motion by that fraction of the
+  identity error, so a pixel whose warp is no better than no motion (a car at infinite depth, a
+  tie) is dropped, not kept half the time and pulled further out; it needs no tie-break noise.
 
 SSIM's map covers (H-2) x (W-2) window centres; for the per-pixel error it is edge-padded back
 to H x W (a border pixel takes its nearest window's value; monodepth2 reflection-pads the images).
@@ -171,10 +174,12 @@ def _photometric_terms(
     identity = unchanged = None
     if want_automask and given_keep is None:
         unchanged, _, _ = _pixel_error(sources, targets, weights, use_ssim)  # the identity error
-        identity = unchanged + AUTOMASK_NOISE * torch.randn_like(unchanged)
+        # With a margin there are no ties to break: error == identity is dropped.
+        identity = unchanged if cfg.automask_margin else unchanged + AUTOMASK_NOISE * torch.randn_like(unchanged)
     if not cfg.min_reprojection:
         if given_keep is None:
-            keep = ((error < identity) & _moves(unchanged, cfg.automask_stationary)).to(mask.dtype)
+            keep = ((error < (1 - cfg.automask_margin) * identity) & _moves(unchanged, cfg.automask_stationary))
+            keep = keep.to(mask.dtype)
         else:
             keep = given_keep
         counted = mask * keep if cfg.automask else mask
@@ -201,7 +206,7 @@ def _photometric_terms(
             if given_keep is None:
                 least_identity = stacked(identity).min(dim=0).values
                 moves = _moves(stacked(unchanged).min(dim=0).values, cfg.automask_stationary)
-                target_keep = (chosen(error) < least_identity) & moves
+                target_keep = (chosen(error) < (1 - cfg.automask_margin) * least_identity) & moves
                 target_keep = target_keep.to(mask.dtype)
             else:
                 target_keep = given_keep[index[0] * batch : (index[0] + 1) * batch]
