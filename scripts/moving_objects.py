@@ -11,7 +11,8 @@ loss on the static street) for exactly `--steps` steps, and scores depth on the 
 scene overall, on moving-object pixels and on static pixels, and ego-motion by snippet ATE.
 Finished runs are reused. Prints the Markdown table and writes `OUT/results_<steps>.json` (merged
 with the rows already there, so that `--rows` can split the table between processes);
-`--figure` draws a test frame with a lead car: input, truth, the paper's loss, both options.
+`--figure` draws a test frame with a lead car: input, truth, the paper's loss, both options with
+the auto-mask's margin (`FIX_ROW`; plain "+ both" where that row was not run).
 The world's size options (`vid2depth demo`'s) default to the table's world; its smoke test
 passes a tiny one.
 """
@@ -42,6 +43,10 @@ STATIC_ROW = "Paper's loss" + STATIC_SUFFIX
 """The paper's loss on the same street without moving vehicles; with `--static-rows all`, every
 row of `MOVING_ABLATIONS` also runs there, so that each recipe's static-pixel error on the moving
 world can be set against the same recipe on the static street (the issue's "within 10 %")."""
+
+
+FIX_ROW = "+ both, margin 0.1"
+"""The row the figure shows as the fix: both options, the auto-mask dropping ties."""
 
 
 def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
@@ -80,10 +85,11 @@ def _table(results: dict) -> str:
 
 
 def _figure(results: dict, root: Path, path: Path) -> None:
-    """The test frame whose moving pixels the paper's loss gets most wrong, with both options' fix."""
+    """The test frame whose moving pixels the paper's loss gets most wrong, with the fix."""
     frames, gts, sequences = pipeline._test_frames(root)
     moving = np.concatenate([s.moving for s in sequences])
-    preds = {name: np.load(Path(results[name]["run_dir"]) / "preds.npy") for name in ("Paper's loss", "+ both")}
+    fix = FIX_ROW if FIX_ROW in results else "+ both"
+    preds = {name: np.load(Path(results[name]["run_dir"]) / "preds.npy") for name in ("Paper's loss", fix)}
 
     def scaled(pred, gt):
         valid = (gt > 1e-3) & (gt < pipeline.MAX_DEPTH)
@@ -95,8 +101,8 @@ def _figure(results: dict, root: Path, path: Path) -> None:
     gt = gts[k]
     vmax = np.percentile(gt[gt > 0], 95)
     panels = [("input (moving vehicles outlined)", frames[k]), ("true depth", np.where(gt > 0, gt, np.nan)),
-              ("paper's loss", scaled(preds["Paper's loss"][k], gt)), ("+ min-reprojection + auto-mask",
-                                                                      scaled(preds["+ both"][k], gt))]
+              ("paper's loss", scaled(preds["Paper's loss"][k], gt)),
+              ("+ min-reprojection + auto-mask" + (", margin 0.1" if fix == FIX_ROW else ""), scaled(preds[fix][k], gt))]
     fig, axes = plt.subplots(1, 4, figsize=(16, 1.9))
     for ax, (title, image) in zip(axes, panels):
         if image.ndim == 3:

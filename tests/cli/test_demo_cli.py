@@ -130,7 +130,7 @@ def test_demo_with_moving_objects_reports_moving_and_static_pixels(tmp_path: Pat
 
 def test_moving_ablation_rows():
     assert list(pipeline.MOVING_ABLATIONS) == ["Paper's loss", "+ min-reprojection", "+ auto-mask", "+ both",
-                                               "+ both, masked 3D loss"]
+                                               "+ both, masked 3D loss", "+ both, margin 0.1"]
     for changes in pipeline.MOVING_ABLATIONS.values():
         _ = pipeline.LossConfig(**changes)  # every row is a valid loss config
 

@@ -50,8 +50,10 @@ MOVING_ABLATIONS: dict[str, dict] = {
     "+ auto-mask": {"automask": True},
     "+ both": {"min_reprojection": True, "automask": True},
     "+ both, masked 3D loss": {"min_reprojection": True, "automask": True, "icp_mask_moving": True},
+    "+ both, margin 0.1": {"min_reprojection": True, "automask": True, "automask_margin": 0.1},
 }
-"""With moving objects, `ablation` trains these instead: monodepth2's options (see `vid2depth.losses.total`)."""
+"""With moving objects, `ablation` trains these instead: monodepth2's options, and its auto-mask
+with a margin that drops ties (see `vid2depth.losses.total`)."""
 
 
 DEMO_OTHER_S = 20.0
