@@ -7,9 +7,10 @@
 1. At the true depth and motion (`--data`, a world rendered by `synth --moving-objects`, as
    `scripts/moving_objects.py` leaves it): per loss scale, the share of static pixels and of each
    vehicle kind's pixels where the unwarped source beats the exact warp, i.e. what monodepth2's
-   auto-mask (`loss.automask`) drops even with a perfect model, and the share that the stationary
-   rule (`loss.automask_stationary`, `--stationary`) drops: identity error below that fraction of
-   the image's median, whatever the model. Every third frame of every
+   auto-mask (`loss.automask`) drops even with a perfect model, the share it drops with a margin
+   (`loss.automask_margin`, `--margin`: the warp must beat no motion by that fraction), and the
+   share that the stationary rule (`loss.automask_stationary`, `--stationary`) drops: identity
+   error below that fraction of the image's median, whatever the model. Every third frame of every
    training and test scene, its previous frame as the source; images area-resized per scale and
    the intrinsics rescaled as the loss does (`vid2depth.losses.total.compute_losses`).
 2. For trained runs (`--runs`, folders with the `preds.npy` that `moving_objects.py` saves, scored
@@ -43,15 +44,17 @@ SKY_DEPTH = 1000.0
 """The depth the exact warp gives the sky (0 in the ground truth): far enough not to move."""
 
 
-def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, stationary: float = 0.2
-                    ) -> tuple[dict[int, dict[str, float]], dict[int, dict[str, float]]]:
+def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, margin: float = 0.1, stationary: float = 0.2
+                    ) -> tuple[dict[int, dict[str, float]], ...]:
     """Per scale, the share of static and of each vehicle kind's pixels (valid in the warp) that
-    the auto-mask drops at the true depth and motion, and the share the stationary rule drops."""
+    the auto-mask drops at the true depth and motion, and the shares that it drops with `margin`
+    and that the stationary rule drops."""
     cfg = LossConfig()
     weights = {"reconstruction": cfg.reconstruction_weight, "ssim": cfg.ssim_weight}
     regions = ("static", *VEHICLE_KINDS)
     dropped = {s: {name: [] for name in regions} for s in range(num_scales)}
     still = {s: {name: [] for name in regions} for s in range(num_scales)}
+    tied = {s: {name: [] for name in regions} for s in range(num_scales)}
     directories = [*synthetic_sequence_dirs(data, "train"), *synthetic_sequence_dirs(data, "test")]
     for directory in directories:
         sequence = load_sequence(directory)
@@ -74,6 +77,7 @@ def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, stationary:
                 error = _pixel_error(warped, target, weights, True)[0][0, 0]
                 identity = _pixel_error(source, target, weights, True)[0][0, 0]
                 drop = (identity < error).numpy()
+                drop_tied = ~(error < (1 - margin) * identity).numpy()
                 unchanged = (~_moves(identity[None, None], stationary))[0, 0].numpy()
                 labels = F.interpolate(kind, size=size, mode="nearest")[0, 0].numpy()
                 inside = valid[0, 0].numpy() > 0
@@ -81,12 +85,13 @@ def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, stationary:
                     where = inside & (labels == index - 1)  # -1 static, then the kinds in order
                     dropped[s][name].append(drop[where])
                     still[s][name].append(unchanged[where])
+                    tied[s][name].append(drop_tied[where])
 
     def shares(parts_by_scale: dict) -> dict[int, dict[str, float]]:
         return {s: {name: float(np.concatenate(parts).mean()) if sum(p.size for p in parts) else float("nan")
                     for name, parts in by_region.items()} for s, by_region in parts_by_scale.items()}
 
-    return shares(dropped), shares(still)
+    return shares(dropped), shares(tied), shares(still)
 
 
 def depth_profile(run: Path, test_data: Path) -> tuple[dict[str, float], float]:
@@ -113,12 +118,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--data", type=Path, required=True, help="a world rendered with synth --moving-objects")
     parser.add_argument("--runs", type=Path, nargs="*", default=[], help="run folders with preds.npy (default: none)")
     parser.add_argument("--test-data", type=Path, help="the world the runs were scored on (default: --data)")
+    parser.add_argument("--margin", type=float, default=0.1,
+                        help="the auto-mask's margin, a fraction of the identity error (default: 0.1)")
     parser.add_argument("--stationary", type=float, default=0.2,
                         help="the stationary rule's fraction of the median identity error (default: 0.2)")
     args = parser.parse_args(argv)
-    automask, stationary = masked_at_truth(args.data, stationary=args.stationary)
-    result = {"masked_at_truth": automask, "stationary_at_truth": stationary, "runs": {}}
-    for title, table in (("auto-mask", automask), (f"stationary rule at {args.stationary:g}", stationary)):
+    automask, margin, stationary = masked_at_truth(args.data, margin=args.margin, stationary=args.stationary)
+    result = {"masked_at_truth": automask, "margin_at_truth": margin, "stationary_at_truth": stationary, "runs": {}}
+    for title, table in (("auto-mask", automask), (f"auto-mask with margin {args.margin:g}", margin),
+                         (f"stationary rule at {args.stationary:g}", stationary)):
         print(f"\nDropped at the true depth and motion by the {title}:")
         print("| scale | " + " | ".join(table[0]) + " |")
         print("|---" * (1 + len(table[0])) + "|")

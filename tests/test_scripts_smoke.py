@@ -124,8 +124,10 @@ def test_automask_diagnosis(tmp_path: Path):
     result = load("scripts/automask_diagnosis.py").main(["--data", str(data), "--runs", str(run)])
     shares = result["masked_at_truth"]
     assert sorted(shares) == [0, 1, 2, 3] and all(0 <= shares[s]["static"] <= 1 for s in shares)
-    still = result["stationary_at_truth"]
-    assert sorted(still) == [0, 1, 2, 3] and all(0 <= still[s]["static"] <= 1 for s in still)
+    for key in ("margin_at_truth", "stationary_at_truth"):
+        assert sorted(result[key]) == [0, 1, 2, 3] and all(0 <= result[key][s]["static"] <= 1 for s in result[key])
+    # The margin only drops more.
+    assert all(result["margin_at_truth"][s]["static"] >= shares[s]["static"] for s in shares)
     profile = result["runs"][str(run)]
     assert all(abs(value - 1) < 1e-6 for value in profile["ratio_by_depth"].values() if value == value)
     assert profile["at_depth_cap"] == pytest.approx((gts == 0).mean())

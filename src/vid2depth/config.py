@@ -147,7 +147,8 @@ class LossConfig:
     keeps is pulled towards the warp that equals no motion, infinite depth, so a car driving with
     the camera drifts out once its depth is large. With a margin such pixels are dropped whatever
     their depth. 0 (off) is monodepth2's rule. At 0.1, on the demo's moving street at its true depth
-    and motion, the mask drops 29 % of static pixels instead of 26 % (scale 0)."""
+    and motion, the mask drops 28 % of static pixels instead of 24 % (scale 0; 53 % instead of 46 %
+    at scale 3: `scripts/automask_diagnosis.py`)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_scales <= 6:
