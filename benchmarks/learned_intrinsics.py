@@ -18,7 +18,8 @@ the average over the validation split) are compared with the truth. Writes OUT/l
 and OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
-        [--runs learned,true,wrong,street] [--hold-steps 300] [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
+        [--runs learned,true,wrong,street] [--hold-steps 300] [--set model.pose_input=affine_flow ...]
+        [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
 
 The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the smoke test
 passes a tiny one.
@@ -77,6 +78,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--hold-steps", type=int, default=0,
                         help="train.intrinsics_hold_steps of the learning runs: the camera held at its start for "
                         "this many first steps (default 0; the runs' names and labels say it)")
+    parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                        help="override a field of the demo's config in every run (repeatable; the labels say it, "
+                        "the runs' names do not: give such a variant its own --out)")
     pipeline.add_world_arguments(parser)
     return parser.parse_args(argv)
 
@@ -110,7 +114,7 @@ def run_key(name: str, steps: int, hold: int) -> str:
     return f"{name}-hold{hold}_{steps}" if hold and RUNS[name][2] == "learned" else f"{name}_{steps}"
 
 
-def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0) -> dict:
+def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overrides: Sequence[str] = ()) -> dict:
     kind, motion, intrinsics = RUNS[name]
     hold = hold if intrinsics == "learned" else 0
     root = pipeline._dataset(settings, kind, motion)
@@ -121,7 +125,7 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0) -> dic
         model=dataclasses.replace(config.model, learn_intrinsics=intrinsics == "learned"),
         train=dataclasses.replace(config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps,
                                   image_log_every=10**6, intrinsics_hold_steps=hold),
-    )
+    ).with_overrides(list(overrides))
     run_dir = settings.out / "runs" / run_key(name, steps, hold)
     started = time.monotonic()
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
@@ -129,7 +133,8 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0) -> dic
     result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
     truth = true_intrinsics(root)
     row = {
-        "label": LABELS[name] + (f", K held {hold} steps" if hold else ""), "steps": steps, "train_s": seconds, "run_dir": str(run_dir),
+        "label": LABELS[name] + (f", K held {hold} steps" if hold else "") + "".join(f", {o}" for o in overrides),
+        "steps": steps, "train_s": seconds, "run_dir": str(run_dir),
         "abs_rel": result["depth"]["caps"]["80"]["abs_rel"], "a1": result["depth"]["caps"]["80"]["a1"],
         "ate": result["pose"]["ate_sfmlearner"]["mean"],
         "true_fx": float(truth[0, 0]), "true_fy": float(truth[1, 1]),
@@ -191,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     results_path = args.out / "learned_intrinsics.json"
     rows: dict[str, dict] = {}
     for name in names:
-        row = run_one(name, settings, args.steps, args.hold_steps)
+        row = run_one(name, settings, args.steps, args.hold_steps, args.set)
         # Read again: another process of this script may share the folder (one run each).
         rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
         rows[run_key(name, args.steps, args.hold_steps)] = row
