@@ -103,6 +103,22 @@ class TestInferenceNet:
         assert all(p.dtype == torch.float32 for p in depth_net.parameters())
         assert next(depth_net.parameters()).is_contiguous()
 
+    @pytest.mark.parametrize("motion_features", ["normal_flow", "affine_flow", "correlation"])
+    def test_pose_inputs_beyond_the_stack_run_in_bf16(self, motion_features) -> None:
+        # The flows are computed in float32 (a float32 island) and must join the bfloat16 images
+        # before the first conv, whose weights are bfloat16.
+        torch.manual_seed(0)
+        net = PoseNet(3, width=0.25, motion_features=motion_features).eval()
+        if net.affine_pred is not None:
+            torch.nn.init.normal_(net.affine_pred.weight, std=0.01)  # zero-started: make it count
+        frames = torch.rand(1, 3, 32, 64).expand(3, -1, -1, -1)
+        stack = torch.cat([torch.roll(frames[k : k + 1], shifts=k, dims=-1) for k in range(3)], dim=1)
+        with torch.no_grad():
+            want = InferenceNet(net, "fp32")(stack)
+            got = InferenceNet(net, "bf16")(stack)
+        assert got.dtype == torch.float32
+        assert (got - want).abs().mean() < 3e-2 * want.abs().mean()
+
     def test_bf16_really_runs_in_bfloat16(self) -> None:
         torch.manual_seed(0)
         net = DepthNet(width=0.25).eval()

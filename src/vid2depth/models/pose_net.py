@@ -332,7 +332,10 @@ class PoseNet(nn.Module):
     def _features(self, stack: torch.Tensor) -> torch.Tensor:
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
         if self.motion_features in ("normal_flow", "affine_flow"):
-            return self.convs(torch.cat([normalize_image(stack), self._normal_flows(stack)], dim=1))
+            images = normalize_image(stack)
+            # The float32 island returns float32; the convs take the stack's dtype (bfloat16
+            # weights in bf16 inference).
+            return self.convs(torch.cat([images, self._normal_flows(stack).to(images.dtype)], dim=1))
         images = normalize_image(stack)
         return self.convs(images) if self.frame_features is None else self._correlated_features(images)
 
