@@ -655,11 +655,11 @@ class TestAutomask:
         torch.manual_seed(0)
         _, _, plain = compute_losses(images, disps, egomotion, K, cfg)
         torch.manual_seed(0)
-        _, _, stationary = compute_losses(images, disps, egomotion, K, replace(cfg, **option))
+        _, _, variant = compute_losses(images, disps, egomotion, K, replace(cfg, **option))
         kept = torch.stack([plain[f"automask/{key}"][..., 10:20, 40:64] for key in keys])
         assert 0.1 < kept.mean() < 0.8  # with min_reprojection, noise on the identity's side is a minimum of two
         for key in keys:
-            keep, valid = stationary[f"automask/{key}"], stationary[f"mask/{key}"] > 0
+            keep, valid = variant[f"automask/{key}"], variant[f"mask/{key}"] > 0
             assert (keep[..., 10:20, 40:64] == 0).all()
             static = valid.clone()
             static[..., 2:28, 24:80] = False
