@@ -144,26 +144,26 @@ class TestRun:
         self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ) -> None:
         # The training steps' losses (those with gradients; validation runs without) have the
-        # auto-mask, for the photometric terms and for ICP, only after the warm-up.
+        # auto-mask, for the photometric terms and for ICP, and its variants only after the warm-up.
         seen = []
         original = trainer_module.compute_losses
 
         def recording(images, disps, egomotion, K, cfg):
             if torch.is_grad_enabled():
-                seen.append((cfg.automask, cfg.icp_mask_moving))
+                seen.append((cfg.automask, cfg.icp_mask_moving, cfg.automask_margin, cfg.automask_stationary))
             return original(images, disps, egomotion, K, cfg)
 
         monkeypatch.setattr(trainer_module, "compute_losses", recording)
         config = tiny_config(corridor_root, "train.max_steps=5", "train.epochs=3", "loss.automask=true",
-                             "loss.icp_mask_moving=true",
+                             "loss.icp_mask_moving=true", "loss.automask_margin=0.1", "loss.automask_stationary=0.2",
                              "loss.icp_weight=0.1", "train.automask_warmup_steps=2")
         train(config, tmp_path / "run")
-        assert seen == [(False, False)] * 2 + [(True, True)] * 3
+        assert seen == [(False, False, 0.0, 0.0)] * 2 + [(True, True, 0.1, 0.2)] * 3
         # Resumed past the warm-up, the mask stays on.
         seen.clear()
         train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=6)), tmp_path / "run",
               resume=True)
-        assert seen == [(True, True)]
+        assert seen == [(True, True, 0.1, 0.2)]
         with pytest.raises(ValueError, match="automask_warmup_steps"):
             tiny_config(corridor_root, "train.automask_warmup_steps=-1")
 

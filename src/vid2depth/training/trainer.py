@@ -776,10 +776,12 @@ class _Run:
 
     def loss_config_at(self, step: int) -> LossConfig:
         """The loss of the training step `step`: `config.loss`, without the auto-mask (for the
-        photometric terms and for ICP) during `train.automask_warmup_steps`."""
+        photometric terms and for ICP, and so without its variants) during
+        `train.automask_warmup_steps`."""
         loss = self.config.loss
         if step < self.config.train.automask_warmup_steps:
-            return dataclasses.replace(loss, automask=False, icp_mask_moving=False)
+            return dataclasses.replace(loss, automask=False, icp_mask_moving=False, automask_margin=0.0,
+                                       automask_stationary=0.0)
         return loss
 
     def update_ema(self) -> None:
