@@ -45,16 +45,20 @@ SKY_DEPTH = 1000.0
 
 
 def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, margin: float = 0.1, stationary: float = 0.2
-                    ) -> tuple[dict[int, dict[str, float]], ...]:
-    """Per scale, the share of static and of each vehicle kind's pixels (valid in the warp) that
-    the auto-mask drops at the true depth and motion, and the shares that it drops with `margin`
-    and that the stationary rule drops."""
+                    ) -> dict[str, dict[int, dict[str, float]]]:
+    """Per rule ("automask", "margin", "stationary"), per scale, the share of static and of each
+    vehicle kind's pixels (valid in the warp) that the rule drops at the true depth and motion:
+    the auto-mask (a tie, which training breaks by noise, counts as kept), the auto-mask with
+    `margin`, the stationary rule at `stationary`."""
     cfg = LossConfig()
     weights = {"reconstruction": cfg.reconstruction_weight, "ssim": cfg.ssim_weight}
     regions = ("static", *VEHICLE_KINDS)
-    dropped = {s: {name: [] for name in regions} for s in range(num_scales)}
-    still = {s: {name: [] for name in regions} for s in range(num_scales)}
-    tied = {s: {name: [] for name in regions} for s in range(num_scales)}
+    rules = {
+        "automask": lambda error, identity: identity < error,
+        "margin": lambda error, identity: ~(error < (1 - margin) * identity),
+        "stationary": lambda error, identity: ~_moves(identity[None, None], stationary)[0, 0],
+    }
+    dropped = {rule: {s: {name: [] for name in regions} for s in range(num_scales)} for rule in rules}
     directories = [*synthetic_sequence_dirs(data, "train"), *synthetic_sequence_dirs(data, "test")]
     for directory in directories:
         sequence = load_sequence(directory)
@@ -76,22 +80,16 @@ def masked_at_truth(data: Path, num_scales: int = 4, every: int = 3, margin: flo
                                              T_src_tgt, K_s)
                 error = _pixel_error(warped, target, weights, True)[0][0, 0]
                 identity = _pixel_error(source, target, weights, True)[0][0, 0]
-                drop = (identity < error).numpy()
-                drop_tied = ~(error < (1 - margin) * identity).numpy()
-                unchanged = (~_moves(identity[None, None], stationary))[0, 0].numpy()
                 labels = F.interpolate(kind, size=size, mode="nearest")[0, 0].numpy()
                 inside = valid[0, 0].numpy() > 0
-                for index, name in enumerate(regions):
-                    where = inside & (labels == index - 1)  # -1 static, then the kinds in order
-                    dropped[s][name].append(drop[where])
-                    still[s][name].append(unchanged[where])
-                    tied[s][name].append(drop_tied[where])
-
-    def shares(parts_by_scale: dict) -> dict[int, dict[str, float]]:
-        return {s: {name: float(np.concatenate(parts).mean()) if sum(p.size for p in parts) else float("nan")
-                    for name, parts in by_region.items()} for s, by_region in parts_by_scale.items()}
-
-    return shares(dropped), shares(tied), shares(still)
+                for rule, drops in rules.items():
+                    drop = drops(error, identity).numpy()
+                    for index, name in enumerate(regions):
+                        where = inside & (labels == index - 1)  # -1 static, then the kinds in order
+                        dropped[rule][s][name].append(drop[where])
+    return {rule: {s: {name: float(np.concatenate(parts).mean()) if sum(p.size for p in parts) else float("nan")
+                       for name, parts in by_region.items()} for s, by_region in by_scale.items()}
+            for rule, by_scale in dropped.items()}
 
 
 def depth_profile(run: Path, test_data: Path) -> tuple[dict[str, float], float]:
@@ -123,15 +121,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--stationary", type=float, default=0.2,
                         help="the stationary rule's fraction of the median identity error (default: 0.2)")
     args = parser.parse_args(argv)
-    automask, margin, stationary = masked_at_truth(args.data, margin=args.margin, stationary=args.stationary)
-    result = {"masked_at_truth": automask, "margin_at_truth": margin, "stationary_at_truth": stationary, "runs": {}}
-    for title, table in (("auto-mask", automask), (f"auto-mask with margin {args.margin:g}", margin),
-                         (f"stationary rule at {args.stationary:g}", stationary)):
-        print(f"\nDropped at the true depth and motion by the {title}:")
+    shares = masked_at_truth(args.data, margin=args.margin, stationary=args.stationary)
+    result = {"masked_at_truth": shares["automask"], "margin_at_truth": shares["margin"],
+              "stationary_at_truth": shares["stationary"], "runs": {}}
+    titles = {"automask": "auto-mask", "margin": f"auto-mask with margin {args.margin:g}",
+              "stationary": f"stationary rule at {args.stationary:g}"}
+    for rule, table in shares.items():
+        print(f"\nDropped at the true depth and motion by the {titles[rule]}:")
         print("| scale | " + " | ".join(table[0]) + " |")
         print("|---" * (1 + len(table[0])) + "|")
-        for s, shares in table.items():
-            print(f"| {s} | " + " | ".join(f"{100 * v:.0f} %" for v in shares.values()) + " |")
+        for s, row in table.items():
+            print(f"| {s} | " + " | ".join(f"{100 * v:.0f} %" for v in row.values()) + " |")
     for run in args.runs:
         profile, capped = depth_profile(run, args.test_data or args.data)
         result["runs"][str(run)] = {"ratio_by_depth": profile, "at_depth_cap": capped}

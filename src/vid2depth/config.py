@@ -11,7 +11,7 @@ import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -179,6 +179,11 @@ class LossConfig:
     @property
     def use_icp(self) -> bool:
         return self.icp_weight > 0
+
+    def without_automask(self) -> LossConfig:
+        """This loss with the auto-mask off, for the photometric terms and for ICP, and so its
+        variants that need it (`train.automask_warmup_steps`)."""
+        return replace(self, automask=False, icp_mask_moving=False, automask_margin=0.0, automask_stationary=0.0)
 
 
 @dataclass(frozen=True)

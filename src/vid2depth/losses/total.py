@@ -178,7 +178,9 @@ def _photometric_terms(
         identity = unchanged if cfg.automask_margin else unchanged + AUTOMASK_NOISE * torch.randn_like(unchanged)
     if not cfg.min_reprojection:
         if given_keep is None:
-            keep = ((error < (1 - cfg.automask_margin) * identity) & _moves(unchanged, cfg.automask_stationary))
+            keep = error < (1 - cfg.automask_margin) * identity
+            if cfg.automask_stationary:
+                keep = keep & _moves(unchanged, cfg.automask_stationary)
             keep = keep.to(mask.dtype)
         else:
             keep = given_keep
@@ -204,9 +206,9 @@ def _photometric_terms(
         counted = valid.any(dim=0).to(mask.dtype)
         if want_automask:
             if given_keep is None:
-                least_identity = stacked(identity).min(dim=0).values
-                moves = _moves(stacked(unchanged).min(dim=0).values, cfg.automask_stationary)
-                target_keep = (chosen(error) < (1 - cfg.automask_margin) * least_identity) & moves
+                target_keep = chosen(error) < (1 - cfg.automask_margin) * stacked(identity).min(dim=0).values
+                if cfg.automask_stationary:
+                    target_keep = target_keep & _moves(stacked(unchanged).min(dim=0).values, cfg.automask_stationary)
                 target_keep = target_keep.to(mask.dtype)
             else:
                 target_keep = given_keep[index[0] * batch : (index[0] + 1) * batch]

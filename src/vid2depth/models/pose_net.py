@@ -347,7 +347,7 @@ class PoseNet(nn.Module):
         flows = [
             normal_flow(frames[k], frames[k + 1], blur) for k in range(self.num_frames - 1) for blur in NORMAL_FLOW_BLURS
         ]
-        return torch.cat(flows, dim=1).to(stack.dtype) / NORMAL_FLOW_LIMIT
+        return torch.cat(flows, dim=1) / NORMAL_FLOW_LIMIT
 
     @float32_island
     def _affine_flows(self, stack: torch.Tensor) -> torch.Tensor:

@@ -780,8 +780,7 @@ class _Run:
         `train.automask_warmup_steps`."""
         loss = self.config.loss
         if step < self.config.train.automask_warmup_steps:
-            return dataclasses.replace(loss, automask=False, icp_mask_moving=False, automask_margin=0.0,
-                                       automask_stationary=0.0)
+            return loss.without_automask()
         return loss
 
     def update_ema(self) -> None:
