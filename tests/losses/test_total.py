@@ -301,6 +301,24 @@ def test_with_the_real_icp_module(metric, correspondence):
     assert egomotion.grad.abs().sum() > 0
 
 
+def test_the_3d_loss_sends_no_gradient_to_learned_intrinsics():
+    """With `model.learn_intrinsics` K carries a gradient: the photometric terms send it one, the
+    3D loss's approximate gradient (for depth and ego-motion) must not leak into it through the
+    backprojection of P; the depth still gets the residuals' gradient."""
+    pytest.importorskip("vid2depth.losses.icp")
+    images, disps, egomotion, K = _sliding_scene()
+    disps = [[(d * (1 + 0.3 * torch.rand_like(d, generator=torch.Generator().manual_seed(1)))).requires_grad_()
+              for d in frame] for frame in disps]
+    icp_only = LossConfig(reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0, icp_iterations=3)
+    for cfg, reaches_K in ((icp_only, False), (CFG_2D, True)):
+        focal = torch.ones((), requires_grad=True)
+        K_learned = K * torch.stack([focal, focal, torch.ones(())]).reshape(1, 3, 1)  # fx, fy scaled
+        loss, _, _ = compute_losses(images, disps, egomotion * 1.1, K_learned, cfg)
+        gradients = torch.autograd.grad(loss, [focal, disps[2][0]], allow_unused=True)
+        assert (gradients[0] is not None and gradients[0].abs() > 0) == reaches_K, cfg
+        assert gradients[1] is not None and gradients[1].abs().sum() > 0
+
+
 def test_gradients_reach_every_disparity_and_the_egomotion():
     images, disps, egomotion, K = _sliding_scene()
     disps = [[(d * 1.2).requires_grad_() for d in frame] for frame in disps]

@@ -289,7 +289,11 @@ def compute_losses(
                 per_scale["smoothness"] = per_scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
 
         if cfg.use_icp:
-            K_inv_s = invert_intrinsics(K_s)
+            # The 3D loss's approximate gradient is for the depth and the ego-motion, never the
+            # camera (the paper's, `vid2depth.losses.icp`): with `model.learn_intrinsics` the
+            # residuals' gradient on P would otherwise reach the learned K through this
+            # backprojection, and it pushes the focal length shorter (README, "Learned intrinsics").
+            K_inv_s = invert_intrinsics(K_s).detach()
             points_s = [backproject(depth, K_inv_s) for depth in depths_s]  # (B, h, w, 3) each
 
         # Every ordered pair at once: the pairs are stacked on the batch axis, (P * B, ...), so
