@@ -119,6 +119,19 @@ class TestInferenceNet:
         assert got.dtype == torch.float32
         assert (got - want).abs().mean() < 3e-2 * want.abs().mean()
 
+    def test_focal_relative_motion_runs_its_head_in_bf16(self) -> None:
+        # With model.focal_relative_motion the intrinsics head runs on every call, whose weights
+        # a bf16 InferenceNet makes bfloat16 while its island feeds it float32 features.
+        torch.manual_seed(0)
+        net = PoseNet(3, width=0.25, learn_intrinsics=True, focal_relative_motion=True).eval()
+        torch.nn.init.normal_(net.intrinsics.linear.weight, std=1.0)  # zero-started: a camera off its start
+        stack = torch.rand(2, 9, 32, 64)
+        with torch.no_grad():
+            want = InferenceNet(net, "fp32")(stack)
+            got = InferenceNet(net, "bf16")(stack)
+        assert got.dtype == torch.float32
+        assert (got - want).abs().mean() < 3e-2 * want.abs().mean()
+
     def test_bf16_really_runs_in_bfloat16(self) -> None:
         torch.manual_seed(0)
         net = DepthNet(width=0.25).eval()

@@ -58,6 +58,12 @@ class ModelConfig:
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
     their batch average replaces the data's intrinsics in the warp and the 3D loss. Off is the
     paper's: the data's intrinsics. Needed for data prepared with `--unknown-intrinsics`."""
+    focal_relative_motion: bool = False
+    """With `learn_intrinsics`: the ego-motion network's sideways translations and pitch/yaw are
+    read in units of the learned focal length (times `f0 / fx` or `f0 / fy`, `f0` the head's
+    start), so that they move the image by the same pixels whatever the focal length, and the focal
+    length is learned from what only it explains (the rotation's flow growing towards the edges),
+    not as the cheapest knob that shrinks every flow. Off: the motions are metric whatever K."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -69,6 +75,9 @@ class ModelConfig:
             raise ValueError(f"model.pose_norm must be one of {POSE_NORMS}, got {self.pose_norm!r}")
         if self.pose_input not in POSE_INPUTS:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
+        if self.focal_relative_motion and not self.learn_intrinsics:
+            raise ValueError("model.focal_relative_motion reads the motions relative to the learned focal length; "
+                             "it needs model.learn_intrinsics")
 
 
 @dataclass(frozen=True)

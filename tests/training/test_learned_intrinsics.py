@@ -22,7 +22,7 @@ from vid2depth.eval.infer import checkpoint_intrinsics
 from vid2depth.geometry.camera import intrinsics_from_hfov, scale_intrinsics
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models
-from vid2depth.models.pose_net import IntrinsicsHead
+from vid2depth.models.pose_net import IntrinsicsHead, focal_relative, start_focal
 from vid2depth.training.checkpoint import load_checkpoint
 from vid2depth.training.trainer import forward_losses, train
 
@@ -93,6 +93,47 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     torch.testing.assert_close(loss_other, loss, rtol=1e-5, atol=1e-6)
     loss.backward()
     assert float(pose_net.intrinsics.linear.bias.grad.abs()[:2].sum()) > 0  # the focal lengths learn
+
+
+def test_focal_relative_motion_moves_the_image_alike_whatever_the_focal_length() -> None:
+    # focal_relative: tx, ry scale by f0 / fx, ty, rx by f0 / fy, tz and rz are kept; the identity
+    # at the head's start. A sideways step's pixel motion f tx / Z is then f0 tx_network / Z for
+    # any focal length.
+    f0 = start_focal(WIDTH)
+    motion = torch.tensor([[[0.1, 0.2, 0.3, 0.04, 0.05, 0.06]]])
+    K = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG)[None]
+    torch.testing.assert_close(focal_relative(motion, K, f0), motion)
+    K2 = K.clone()
+    K2[0, 0, 0], K2[0, 1, 1] = 2 * f0, 4 * f0
+    got = focal_relative(motion, K2, f0)
+    torch.testing.assert_close(got, torch.tensor([[[0.05, 0.05, 0.3, 0.01, 0.025, 0.06]]]))
+    depth = 5.0
+    assert float(K2[0, 0, 0] * got[0, 0, 0] / depth) == pytest.approx(float(f0 * motion[0, 0, 0] / depth))
+
+
+def test_focal_relative_motion_needs_learned_intrinsics(corridor_root: Path) -> None:
+    with pytest.raises(ValueError, match="focal_relative_motion.*needs model.learn_intrinsics"):
+        tiny_config(corridor_root, "model.focal_relative_motion=true")
+
+
+def test_focal_relative_motion_reaches_the_focal_length_but_not_through_the_3d_loss(corridor_root: Path) -> None:
+    # The pose network's motions carry the learned focal length: the photometric terms' gradient
+    # reaches the head through the warp's K and the motions' scale; the 3D loss's through neither.
+    config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true",
+                         "model.focal_relative_motion=true")
+    images, K = _batch()
+    icp_only = dataclasses.replace(config.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0,
+                                   icp_weight=0.1)
+    for loss_config, reaches in ((icp_only, False), (dataclasses.replace(config.loss, icp_weight=0.0), True)):
+        torch.manual_seed(0)
+        depth_net, pose_net = build_models(config.model)
+        torch.nn.init.normal_(pose_net.intrinsics.linear.weight, std=1.0)  # off the start: the scale is not 1
+        loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K, config, "fp32", loss_config, K_reference=K[0])
+        loss.backward()
+        focal_grad = float(pose_net.intrinsics.linear.weight.grad[:2].abs().sum())
+        assert (focal_grad > 1e-6) == reaches, (loss_config, focal_grad)
+        assert float(pose_net.pred.weight.grad.abs().sum()) > 0  # the motions learn from either
+        assert float(terms["intrinsics/fx"]) != pytest.approx(start_focal(WIDTH), rel=1e-3)
 
 
 def test_learning_needs_the_reference_intrinsics(corridor_root: Path) -> None:

@@ -229,6 +229,7 @@ def compute_losses(
     egomotion: torch.Tensor,
     K: torch.Tensor,
     cfg: LossConfig,
+    icp_egomotion: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """The weighted training loss and its parts.
 
@@ -239,6 +240,9 @@ def compute_losses(
         egomotion: `(B, N - 1, 6)`; vector `k` is `T_k_{k+1}` (as `PoseNet` returns it).
         K: `(B, 3, 3)` intrinsics of the full-resolution frames.
         cfg: weights and switches.
+        icp_egomotion: the same motions as `egomotion` for the 3D loss, whose gradient must not
+            reach what `egomotion` carries besides the network's motion (the learned focal length
+            with `model.focal_relative_motion`); default `egomotion`.
     Returns:
         loss: scalar, `sum_t weight_t * terms[t]` over the terms that are on.
         terms: detached scalars. `reconstruction`, `ssim`, `smoothness`, `icp` are the unweighted
@@ -266,6 +270,7 @@ def compute_losses(
         icp = importlib.import_module("vid2depth.losses.icp")
 
     pairs = _adjacent_pairs(egomotion)
+    icp_pairs = pairs if icp_egomotion is None else _adjacent_pairs(icp_egomotion)
     zero = egomotion.new_zeros(())
     sums = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
     loss = zero
@@ -320,7 +325,7 @@ def compute_losses(
             # that the warp used, then aligned to Q = cloud of the source frame i.
             transform_loss, residual_loss = icp.icp_loss(
                 points_tgt=torch.cat([points_s[pair.target] for pair in pairs]),
-                egomotion_vec=torch.cat([pair.egomotion_vec for pair in pairs]),
+                egomotion_vec=torch.cat([pair.egomotion_vec for pair in icp_pairs]),
                 points_src=torch.cat([points_s[pair.source] for pair in pairs]),
                 K=K_stack,
                 metric=cfg.icp_metric,

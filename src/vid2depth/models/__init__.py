@@ -19,6 +19,7 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             width=cfg.pose_width,
             norm=cfg.pose_norm,
             learn_intrinsics=cfg.learn_intrinsics,
+            focal_relative_motion=cfg.focal_relative_motion,
             motion_features=cfg.pose_input,
         ),
     )

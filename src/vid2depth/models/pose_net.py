@@ -110,9 +110,11 @@ class IntrinsicsHead(nn.Module):
             `(B, 3, 3)`.
         """
         check_shape(features, ("B", self.linear.in_features, "h", "w"), "features")
-        z = INTRINSICS_OUTPUT_SCALE * self.linear(features.mean(dim=(2, 3)))  # (B, 4)
-        f0 = (width / 2.0) / math.tan(math.radians(UNKNOWN_CAMERA_HFOV_DEG) / 2.0)
-        focal = f0 * F.softplus(z[:, :2]) / math.log(2.0)  # (B, 2): fx, fy; softplus(0) = log 2
+        # The weights too (bfloat16 in a bf16 `InferenceNet`, which runs the head with
+        # `model.focal_relative_motion`); a no-op in training, where they are float32.
+        weight, bias = self.linear.weight.float(), self.linear.bias.float()
+        z = INTRINSICS_OUTPUT_SCALE * F.linear(features.mean(dim=(2, 3)), weight, bias)  # (B, 4)
+        focal = start_focal(width) * F.softplus(z[:, :2]) / math.log(2.0)  # (B, 2): fx, fy; softplus(0) = log 2
         size = z.new_tensor([width, height])
         centre = (size - 1) / 2 + PRINCIPAL_POINT_RANGE * size * torch.tanh(z[:, 2:])  # (B, 2): cx, cy
         K = torch.zeros(z.shape[0], 3, 3, dtype=z.dtype, device=z.device)
@@ -120,6 +122,39 @@ class IntrinsicsHead(nn.Module):
         K[:, 0, 2], K[:, 1, 2] = centre[:, 0], centre[:, 1]
         K[:, 2, 2] = 1.0
         return K
+
+
+def start_focal(width: int) -> float:
+    """`f0`, the focal length (pixels) of a fresh `IntrinsicsHead` for frames `width` wide."""
+    return (width / 2.0) / math.tan(math.radians(UNKNOWN_CAMERA_HFOV_DEG) / 2.0)
+
+
+def focal_relative(motion: torch.Tensor, K: torch.Tensor, f0: float) -> torch.Tensor:
+    """Metric motions from a network's output read in units of the learned focal length.
+
+    A sideways translation `tx` moves a pixel by `fx tx / Z` and a yaw `ry` by about `fx ry`;
+    `ty` and the pitch `rx` likewise with `fy`; `tz` and the roll `rz` by amounts free of the focal
+    length. Multiplying `tx, ry` by `f0 / fx` and `ty, rx` by `f0 / fy` makes the network's output
+    stand for pixels of image motion, so that a change of the learned focal length moves the image
+    only through what the focal length alone explains: the rotation's flow growing as
+    `(u - cx)^2 / f` towards the edges. (With metric motions a shorter focal length shrinks every
+    sideways flow at once, the cheapest way to lower the loss while depth is poor; README,
+    "Learned intrinsics".) At the head's start (`fx = fy = f0`) it is the identity.
+
+    Args:
+        motion: `(B, M, 6)` `(tx, ty, tz, rx, ry, rz)`.
+        K: `(B, 3, 3)` the learned intrinsics of the same examples.
+        f0: the head's start focal length, `start_focal` of the frames' width.
+    Returns:
+        `(B, M, 6)` float32, carrying the gradient to K.
+    """
+    check_shape(K, (motion.shape[0], 3, 3), "K")
+    x, y = f0 / K[:, 0, 0], f0 / K[:, 1, 1]  # (B,)
+    one = torch.ones_like(x)
+    scale = torch.stack([x, y, one, y, x, one], dim=-1)  # (B, 6)
+    # In float32 whatever the network ran in: a bfloat16 product would quantise the focal
+    # length's gradient, which the head's float32 island is there to keep.
+    return motion.float() * scale[:, None].float()
 
 
 def local_correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Tensor:
@@ -245,6 +280,8 @@ class PoseNet(nn.Module):
         norm: normalisation after every conv but the prediction, one of `NORMS` ("batch" is the
             paper's).
         learn_intrinsics: also build an `IntrinsicsHead` on the bottleneck.
+        focal_relative_motion: with `learn_intrinsics`, return the motions in units of the learned
+            focal length (`focal_relative`).
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
     """
 
@@ -255,6 +292,7 @@ class PoseNet(nn.Module):
         norm: str = "batch",
         learn_intrinsics: bool = False,
         motion_features: str = "stack",
+        focal_relative_motion: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -263,6 +301,9 @@ class PoseNet(nn.Module):
             raise ValueError(f"PoseNet norm must be one of {NORMS}, got {norm!r}")
         if motion_features not in MOTION_FEATURES:
             raise ValueError(f"PoseNet motion_features must be one of {MOTION_FEATURES}, got {motion_features!r}")
+        if focal_relative_motion and not learn_intrinsics:
+            raise ValueError("PoseNet focal_relative_motion needs learn_intrinsics")
+        self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
         layers = []
@@ -314,7 +355,8 @@ class PoseNet(nn.Module):
                 one forward per step).
         Returns:
             `(B, N - 1, 6)`; vector `k` is `(tx, ty, tz, rx, ry, rz)` of `T_k_{k+1}`, which maps
-            points of frame `k + 1` into frame `k` (docs/conventions.md). With `with_intrinsics`,
+            points of frame `k + 1` into frame `k` (docs/conventions.md); with
+            `focal_relative_motion` already through `focal_relative`. With `with_intrinsics`,
             `(motion, K)` with K `(B, 3, 3)` of the `H x W` frames. With `extra`, its motions
             `(B', N - 1, 6)` come last.
         """
@@ -323,7 +365,10 @@ class PoseNet(nn.Module):
             raise ValueError("this PoseNet was built without learn_intrinsics, so it predicts no intrinsics")
         features = self._features(stack)
         motion = self._motion(features, stack)
-        outputs = (motion, self.intrinsics(features, dims["H"], dims["W"])) if with_intrinsics else (motion,)
+        K = self.intrinsics(features, dims["H"], dims["W"]) if with_intrinsics or self.focal_relative_motion else None
+        if self.focal_relative_motion:
+            motion = focal_relative(motion, K, start_focal(dims["W"]))
+        outputs = (motion, K) if with_intrinsics else (motion,)
         if extra is not None:
             check_shape(extra, ("B'", 3 * self.num_frames, "H'", "W'"), "extra frame stack")
             outputs += (self._motion(self._features(extra), extra),)

@@ -61,6 +61,7 @@ from vid2depth.losses.total import compute_losses
 from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
 from vid2depth.models import build_models, disp_to_depth
 from vid2depth.models.pose_net import OUTPUT_SCALE as POSE_OUTPUT_SCALE
+from vid2depth.models.pose_net import focal_relative, start_focal
 from vid2depth.fileio import atomic_write
 from vid2depth.precision import autocast, resolve_precision
 from vid2depth.training.checkpoint import init_weights_from, load_checkpoint, save_checkpoint
@@ -234,10 +235,17 @@ def forward_losses(
         # need a learned value per training sequence, which a new video could not use.
         K_camera = K_predicted.float().mean(dim=0)  # (3, 3)
         K = transfer_intrinsics(K_camera, K_reference, K)  # (B, 3, 3)
+    icp_egomotion = None
+    if config.model.focal_relative_motion:
+        # The motions came through `focal_relative`, so they carry a gradient to the learned K; the
+        # 3D loss's must not reach it (its approximate gradient is for depth and motion): the same
+        # motions with that scale's gradient cancelled (value unchanged: unit / unit = 1).
+        unit = focal_relative(torch.ones_like(egomotion), K_predicted.float(), start_focal(width))
+        icp_egomotion = egomotion * (unit.detach() / unit)
     per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
     disps = [[d[:, i] for d in per_scale] for i in range(frames)]
     loss, terms, visuals = compute_losses(
-        [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss
+        [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss, icp_egomotion
     )
     if consistency:
         original_motion, turned_predicted = extra_motion.float().chunk(2)
