@@ -459,13 +459,18 @@ class Config:
             raise ValueError(problem)
         if self.train.intrinsics_hold_steps > 0 and not self.model.learn_intrinsics:
             raise ValueError("train.intrinsics_hold_steps holds the learned intrinsics; it needs model.learn_intrinsics")
-        if self.model.learn_intrinsics and (self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0):
+        consistency = self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0
+        if self.model.learn_intrinsics and consistency and (
+            not self.model.focal_relative_motion or self.train.rotation_pretrain_steps > 0
+        ):
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
-            # with a wrong K they are not rotations of the true camera.
+            # with metric motions a turn of the data's camera is not one of the learned camera.
+            # With focal-relative motions the network's output stands for image motion, which the
+            # data's K reads as that camera's rotation whatever the learned K (forward_losses).
             raise ValueError(
-                "the rotation-consistency loss (loss.rotation_consistency_weight, train.rotation_pretrain_steps) "
-                "turns the frames with the data's intrinsics, which model.learn_intrinsics replaces; turn it off "
-                "to learn intrinsics"
+                "the rotation-consistency loss turns the frames with the data's intrinsics, which "
+                "model.learn_intrinsics replaces: with learned intrinsics it needs model.focal_relative_motion, "
+                "and train.rotation_pretrain_steps cannot be used"
             )
 
     def to_dict(self) -> dict[str, dict[str, Any]]:

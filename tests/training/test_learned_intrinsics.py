@@ -20,8 +20,10 @@ from vid2depth.data.synthetic.scene import make_scene
 from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
 from vid2depth.eval.infer import checkpoint_intrinsics
 from vid2depth.geometry.camera import intrinsics_from_hfov, scale_intrinsics
+from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
 from vid2depth.losses.total import compute_losses
 from vid2depth.models import build_models
+from vid2depth.models.pose_net import OUTPUT_SCALE as POSE_OUTPUT_SCALE
 from vid2depth.models.pose_net import IntrinsicsHead, focal_relative, start_focal
 from vid2depth.training.checkpoint import load_checkpoint
 from vid2depth.training.trainer import forward_losses, train
@@ -134,6 +136,47 @@ def test_focal_relative_motion_reaches_the_focal_length_but_not_through_the_3d_l
         assert (focal_grad > 1e-6) == reaches, (loss_config, focal_grad)
         assert float(pose_net.pred.weight.grad.abs().sum()) > 0  # the motions learn from either
         assert float(terms["intrinsics/fx"]) != pytest.approx(start_focal(WIDTH), rel=1e-3)
+
+
+def test_rotation_consistency_with_focal_relative_motion_reads_the_turns_with_the_datas_camera(
+    corridor_root: Path,
+) -> None:
+    # The extra stacks' motions are raw (image motion in units of f0) and the term reads them with
+    # the data's K, the camera the turns were rendered with, whatever the learned camera; the
+    # learned camera gets no gradient from it. Expected: the same network's raw motions (a metric
+    # network built alike has the same weights) through focal_relative with the data's K.
+    settings = ["train.precision=fp32", "loss.rotation_consistency_weight=1.0", "loss.rotation_consistency_angle=0.02"]
+    metric = tiny_config(corridor_root, *settings)
+    learning = tiny_config(corridor_root, *settings, "model.learn_intrinsics=true", "model.focal_relative_motion=true")
+    only = dataclasses.replace(learning.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0,
+                               icp_weight=0.0)
+    images, _ = _batch()
+    K_data = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG).expand(2, 3, 3).clone()
+    K_data[:, 0, 0] *= 1.25
+    K_data[:, 1, 1] *= 1.25
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(learning.model)
+    torch.nn.init.normal_(pose_net.intrinsics.linear.weight, std=1.0)  # the learned camera off its start
+    torch.manual_seed(1)
+    loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K_data, learning, "fp32", only,
+                                       K_reference=K_data[0], rotation_consistency=True)
+    loss.backward()
+    assert float(terms["intrinsics/fx"]) != pytest.approx(float(K_data[0, 0, 0]), rel=1e-3)
+    head = pose_net.intrinsics.linear.weight.grad
+    assert head is None or float(head.abs().sum()) == 0
+    assert float(pose_net.pred.weight.grad.abs().sum()) > 0
+
+    torch.manual_seed(0)
+    depth_net, raw_net = build_models(metric.model)
+    torch.manual_seed(1)
+    depth_net(images.reshape(6, 3, HEIGHT, WIDTH))  # draws no random numbers; as forward_losses
+    original, turned, angles = turned_snippets(images, K_data, 0.02)
+    raw = raw_net(torch.cat([original, turned]))
+    read = focal_relative(raw, K_data.repeat(2, 1, 1), start_focal(WIDTH))
+    expected = rotation_consistency_loss(*read.chunk(2), angles, POSE_OUTPUT_SCALE)
+    torch.testing.assert_close(terms["rotation_consistency"], expected.detach())
+    unread = rotation_consistency_loss(*raw.detach().chunk(2), angles, POSE_OUTPUT_SCALE)
+    assert abs(float(unread) - float(expected.detach())) > 1e-3 * float(expected.detach())  # the reading matters
 
 
 def test_learning_needs_the_reference_intrinsics(corridor_root: Path) -> None:

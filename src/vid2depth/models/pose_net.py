@@ -358,7 +358,8 @@ class PoseNet(nn.Module):
             points of frame `k + 1` into frame `k` (docs/conventions.md); with
             `focal_relative_motion` already through `focal_relative`. With `with_intrinsics`,
             `(motion, K)` with K `(B, 3, 3)` of the `H x W` frames. With `extra`, its motions
-            `(B', N - 1, 6)` come last.
+            `(B', N - 1, 6)` come last, never through `focal_relative` (the rotation-consistency
+            loss reads them with the camera its turns were made with).
         """
         dims = check_shape(stack, ("B", 3 * self.num_frames, "H", "W"), "frame stack")
         if with_intrinsics and self.intrinsics is None:

@@ -217,7 +217,8 @@ def forward_losses(
         extra, angles = None, None
         if consistency:
             # The learned camera is not known before the forward pass; the data's turns the frames.
-            original, turned, angles = turned_snippets(images, K, (loss_config or config.loss).rotation_consistency_angle)
+            K_turns = K
+            original, turned, angles = turned_snippets(images, K_turns, (loss_config or config.loss).rotation_consistency_angle)
             extra = torch.cat([original, turned])
         outputs = pose_net(stack, with_intrinsics=learn, extra=extra)
         outputs = outputs if isinstance(outputs, tuple) else (outputs,)
@@ -249,6 +250,15 @@ def forward_losses(
     )
     if consistency:
         original_motion, turned_predicted = extra_motion.float().chunk(2)
+        if config.model.focal_relative_motion:
+            # The extra stacks' motions come raw, in units of image motion: read them as motions
+            # of the camera the turns were rendered with (the data's K, `K_turns`), whose
+            # rotations the angles are. To first order a turn that moves the image by s pixels
+            # then teaches the raw output s / f0 whatever the camera, and the learned K reads it
+            # back as the real turn; the learned K gets no gradient from this term.
+            f0 = start_focal(width)
+            original_motion = focal_relative(original_motion, K_turns, f0)
+            turned_predicted = focal_relative(turned_predicted, K_turns, f0)
         term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
         loss = loss + (loss_config or config.loss).rotation_consistency_weight * term
         terms = {**terms, "rotation_consistency": term.detach()}
