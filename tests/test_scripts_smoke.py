@@ -180,13 +180,38 @@ def test_ego_motion_long(ego_motion_run: dict, world: Path):
     assert (world / "ego_motion_long.png").stat().st_size > 0
 
 
-def test_learned_intrinsics(world: Path):
-    rows = load("benchmarks/learned_intrinsics.py").main(
-        ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", "--hold-steps", "1", *TINY_WORLD])
+@pytest.fixture(scope="module")
+def learned_intrinsics_rows(world: Path) -> dict:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # module fixtures start before `one_thread`
+    try:
+        return load("benchmarks/learned_intrinsics.py").main(
+            ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", "--hold-steps", "1", *TINY_WORLD])
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_learned_intrinsics(world: Path, learned_intrinsics_rows: dict):
+    rows = learned_intrinsics_rows
     assert set(rows) == {"learned-hold1_1", "wrong_1", "baseline_park"}
     assert "K held 1 steps" in rows["learned-hold1_1"]["label"]
     assert rows["learned-hold1_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
     assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
+
+
+def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: Path):
+    checkpoint = world / "runs" / "learned-hold1_1" / "checkpoints" / "last.pt"
+    out = tmp_path / "focal.json"
+    results = load("scripts/focal_diagnosis.py").main(
+        ["--data", str(world / "data" / "park_handheld_32x96"), "--checkpoint", str(checkpoint), "--every", "2", "--scales", "0.8,1,1.2",
+         "--json", str(out)])
+    truth = results["truth"]
+    # The exact depth and motions reconstruct best with the true focal length.
+    assert truth["1"]["reconstruction"] < min(truth["0.8"]["reconstruction"], truth["1.2"]["reconstruction"])
+    pulls = results["checkpoints"][str(checkpoint)]
+    assert {"photometric, as predicted", "photometric, rotations only"} <= pulls.keys()
+    assert pulls.get("3D loss", 0.0) == 0.0  # its approximate gradient never reaches K
+    assert json.loads(out.read_text()) == results
 
 
 def test_precision_parity(world: Path):

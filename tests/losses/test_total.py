@@ -312,7 +312,8 @@ def test_the_3d_loss_sends_no_gradient_to_learned_intrinsics():
     icp_only = LossConfig(reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0, icp_iterations=3)
     for cfg, reaches_K in ((icp_only, False), (CFG_2D, True)):
         focal = torch.ones((), requires_grad=True)
-        K_learned = K * torch.stack([focal, focal, torch.ones(())]).reshape(1, 3, 1)  # fx, fy scaled
+        diagonal = torch.diag(torch.tensor([1.0, 1.0, 0.0]))
+        K_learned = K * (1 + diagonal * (focal - 1))  # fx, fy times `focal`
         loss, _, _ = compute_losses(images, disps, egomotion * 1.1, K_learned, cfg)
         gradients = torch.autograd.grad(loss, [focal, disps[2][0]], allow_unused=True)
         assert (gradients[0] is not None and gradients[0].abs() > 0) == reaches_K, cfg
