@@ -17,10 +17,11 @@ exact), in batches of 8.
    loss config: of the photometric terms (reconstruction and SSIM at their weights) with the
    motions as predicted, with their rotations only, their translations only, and without the
    sideways translation (tx, ty); and of the 3D loss at its weight (through the backprojection
-   of P, the only way its approximate gradient can reach K). Positive: a descent step shortens
-   the focal length. With `model.focal_relative_motion` in the checkpoint the motions' sideways
-   parts scale with `1 / f` as `vid2depth.models.pose_net.focal_relative` makes them, so
-   the derivative is the one training follows.
+   of P, the only way its approximate gradient can reach K); and of the photometric terms with
+   fx alone and fy alone scaled. Positive: a descent step shortens the focal length. With
+   `model.focal_relative_motion` in the checkpoint the motions' sideways parts scale with `1 / f`
+   as `vid2depth.models.pose_net.focal_relative` makes them, so the derivative is the one
+   training follows.
 """
 
 from __future__ import annotations
@@ -81,11 +82,12 @@ def batches(items: list) -> Iterator[tuple[torch.Tensor, ...]]:
         yield tuple(torch.stack(parts) for parts in zip(*items[start:end]))
 
 
-def scaled_focal(K: torch.Tensor, factor: torch.Tensor | float) -> torch.Tensor:
-    """`K` `(B, 3, 3)` with fx and fy times `factor` (differentiably)."""
+def scaled_focal(K: torch.Tensor, factor: torch.Tensor | float, axes: tuple[int, ...] = (0, 1)) -> torch.Tensor:
+    """`K` `(B, 3, 3)` with fx (axis 0) and fy (axis 1) times `factor` (differentiably)."""
     focal = torch.as_tensor(factor, dtype=K.dtype)
     diagonal = torch.zeros(3, 3, dtype=K.dtype)
-    diagonal[0, 0] = diagonal[1, 1] = 1.0
+    for axis in axes:
+        diagonal[axis, axis] = 1.0
     return K * (1 + diagonal * (focal - 1))
 
 
@@ -121,24 +123,31 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
             disps = [[d.float().reshape(b, n, 1, *d.shape[-2:])[:, i] for d in flat] for i in range(n)]
             motion = pose_net(images.reshape(b, n * 3, h, w))
             outputs.append((images, disps, motion.float(), K))
-    cases = {f"photometric, {part}": (photometric, cut) for part, cut in PARTS.items()}
+    cases = {f"photometric, {part}": (photometric, cut, (0, 1)) for part, cut in PARTS.items()}
+    cases["photometric, fx alone"] = (photometric, None, (0,))
+    cases["photometric, fy alone"] = (photometric, None, (1,))
     if config.loss.use_icp:
-        cases["3D loss"] = (three_d, None)
+        cases["3D loss"] = (three_d, None, (0, 1))
     pulls = {}
-    for name, (cfg, cut) in cases.items():
+    for name, (cfg, cut, axes) in cases.items():
         total = 0.0
-        for images, disps, motion, K in outputs:
+        for images, disps, predicted, K in outputs:
             log_scale = torch.zeros((), requires_grad=True)
             factor = torch.exp(log_scale)
-            motion = motion.clone()
+            motion = predicted.clone()
             if cut is not None:
                 motion[..., cut] = 0.0
+            icp_motion = None
             if relative:
-                # tx, ty, rx, ry times f0 / f: at fixed network output they scale with 1 / f.
-                inverse = 1.0 / factor
+                # tx, ry times f0 / fx and ty, rx times f0 / fy: at fixed network output they scale
+                # with 1 / f; the 3D loss gets them without that gradient, as in training.
+                x = 1.0 / factor if 0 in axes else torch.ones(())
+                y = 1.0 / factor if 1 in axes else torch.ones(())
                 one = torch.ones(())
-                motion = motion * torch.stack([inverse, inverse, one, inverse, inverse, one])
-            loss, _, _ = compute_losses(list(images.unbind(1)), disps, motion, scaled_focal(K, at * factor), cfg)
+                icp_motion = motion.clone()
+                motion = motion * torch.stack([x, y, one, y, x, one])
+            loss, _, _ = compute_losses(list(images.unbind(1)), disps, motion, scaled_focal(K, at * factor, axes), cfg,
+                                        icp_motion)
             if loss.requires_grad:
                 loss.backward()
                 total += float(log_scale.grad)

@@ -64,6 +64,10 @@ class ModelConfig:
     start), so that they move the image by the same pixels whatever the focal length, and the focal
     length is learned from what only it explains (the rotation's flow growing towards the edges),
     not as the cheapest knob that shrinks every flow. Off: the motions are metric whatever K."""
+    intrinsics_head: str = "features"
+    """With `learn_intrinsics`: "features", the camera predicted from the ego-motion tower's
+    bottleneck (Gordon et al.), or "global", one learned camera for all the training data, which
+    the bottleneck's changing features do not move (`vid2depth.models.pose_net.IntrinsicsHead`)."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -75,6 +79,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_norm must be one of {POSE_NORMS}, got {self.pose_norm!r}")
         if self.pose_input not in POSE_INPUTS:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
+        if self.intrinsics_head not in ("features", "global"):
+            raise ValueError(f"model.intrinsics_head must be 'features' or 'global', got {self.intrinsics_head!r}")
         if self.focal_relative_motion and not self.learn_intrinsics:
             raise ValueError("model.focal_relative_motion reads the motions relative to the learned focal length; "
                              "it needs model.learn_intrinsics")

@@ -113,6 +113,23 @@ def test_focal_relative_motion_moves_the_image_alike_whatever_the_focal_length()
     assert float(K2[0, 0, 0] * got[0, 0, 0] / depth) == pytest.approx(float(f0 * motion[0, 0, 0] / depth))
 
 
+def test_a_global_camera_is_one_learned_camera_for_every_example(corridor_root: Path) -> None:
+    # model.intrinsics_head="global": no weights on the features, so every example gets the same
+    # camera, the 60 degree start when fresh; the loss's gradient reaches the camera's vector.
+    config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true",
+                         "model.intrinsics_head=global")
+    depth_net, pose_net = build_models(config.model)
+    assert pose_net.intrinsics.linear is None
+    images, K = _batch()
+    _, predicted = pose_net(images.reshape(2, 9, HEIGHT, WIDTH), with_intrinsics=True)
+    torch.testing.assert_close(predicted, intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG).expand(2, 3, 3))
+    loss, _, _, _ = forward_losses(depth_net, pose_net, images, K, config, "fp32", K_reference=K[0])
+    loss.backward()
+    assert float(pose_net.intrinsics.camera.grad[:2].abs().sum()) > 0
+    with pytest.raises(ValueError, match="intrinsics_head"):
+        tiny_config(corridor_root, "model.learn_intrinsics=true", "model.intrinsics_head=table")
+
+
 def test_focal_relative_motion_needs_learned_intrinsics(corridor_root: Path) -> None:
     with pytest.raises(ValueError, match="focal_relative_motion.*needs model.learn_intrinsics"):
         tiny_config(corridor_root, "model.focal_relative_motion=true")

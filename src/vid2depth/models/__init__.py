@@ -20,6 +20,7 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             norm=cfg.pose_norm,
             learn_intrinsics=cfg.learn_intrinsics,
             focal_relative_motion=cfg.focal_relative_motion,
+            intrinsics_head=cfg.intrinsics_head,
             motion_features=cfg.pose_input,
         ),
     )

@@ -67,6 +67,11 @@ a few dozen Adam steps of 1e-3 from zero (measured: with the flows scaled as the
 the convs' prediction under `OUTPUT_SCALE`, the weight had to grow to ~3 and the network
 measured half a rotation after 400 steps)."""
 
+GLOBAL_INTRINSICS_SCALE = 1.0
+"""The global camera's vector is scaled by this: Adam moves it by about the learning rate per
+step, so at 1e-3 the focal length moves by at most ~0.07 % a step (~40 % in 600 steps), where the
+feature head's many weights move its output by the sum of their steps."""
+
 PRINCIPAL_POINT_RANGE = 0.1
 """The learned principal point stays within this fraction of the image size of the centre
 (real lenses are within a few per cent; KITTI's cy is 3.8 % off)."""
@@ -76,6 +81,11 @@ INTRINSICS_OUTPUT_SCALE = 0.01
 `OUTPUT_SCALE`: Adam moves each of the bottleneck's weights by about the learning rate per
 step, which unscaled moved the focal length by 5 % per step, while depth and motion are still
 random and the loss prefers a shorter focal (smaller flow); measured on the park world."""
+
+
+INTRINSICS_HEADS = ("features", "global")
+"""`model.intrinsics_head`: the camera predicted from the bottleneck (Gordon et al.) or one learned
+camera for the whole training data."""
 
 
 class IntrinsicsHead(nn.Module):
@@ -91,13 +101,20 @@ class IntrinsicsHead(nn.Module):
     weights and biases) starts at that field of view with square pixels and the centred
     principal point, for any frame size. Both focal lengths scale with the width: Gordon et al.
     multiply fy by the height, which starts square pixels only for one aspect ratio.
+
+    With `from_features=False` (`model.intrinsics_head="global"`) the four numbers are one learned
+    vector times `GLOBAL_INTRINSICS_SCALE`, the same for every example: the camera of the whole
+    training video, which no change of the bottleneck's features moves.
     """
 
-    def __init__(self, in_channels: int) -> None:
+    def __init__(self, in_channels: int, from_features: bool = True) -> None:
         super().__init__()
-        self.linear = nn.Linear(in_channels, 4)
-        nn.init.zeros_(self.linear.weight)
-        nn.init.zeros_(self.linear.bias)
+        self.linear = nn.Linear(in_channels, 4) if from_features else None
+        self.camera = None if from_features else nn.Parameter(torch.zeros(4))
+        if self.linear is not None:
+            nn.init.zeros_(self.linear.weight)
+            nn.init.zeros_(self.linear.bias)
+        self.in_channels = in_channels
 
     # A bfloat16 focal length would be quantised to 0.4 %; the head is 4 outputs, so it runs in float32.
     @float32_island
@@ -109,11 +126,14 @@ class IntrinsicsHead(nn.Module):
         Returns:
             `(B, 3, 3)`.
         """
-        check_shape(features, ("B", self.linear.in_features, "h", "w"), "features")
+        check_shape(features, ("B", self.in_channels, "h", "w"), "features")
         # The weights too (bfloat16 in a bf16 `InferenceNet`, which runs the head with
         # `model.focal_relative_motion`); a no-op in training, where they are float32.
-        weight, bias = self.linear.weight.float(), self.linear.bias.float()
-        z = INTRINSICS_OUTPUT_SCALE * F.linear(features.mean(dim=(2, 3)), weight, bias)  # (B, 4)
+        if self.camera is not None:
+            z = (GLOBAL_INTRINSICS_SCALE * self.camera.float()).expand(features.shape[0], 4)
+        else:
+            weight, bias = self.linear.weight.float(), self.linear.bias.float()
+            z = INTRINSICS_OUTPUT_SCALE * F.linear(features.mean(dim=(2, 3)), weight, bias)  # (B, 4)
         focal = start_focal(width) * F.softplus(z[:, :2]) / math.log(2.0)  # (B, 2): fx, fy; softplus(0) = log 2
         size = z.new_tensor([width, height])
         centre = (size - 1) / 2 + PRINCIPAL_POINT_RANGE * size * torch.tanh(z[:, 2:])  # (B, 2): cx, cy
@@ -282,6 +302,8 @@ class PoseNet(nn.Module):
         learn_intrinsics: also build an `IntrinsicsHead` on the bottleneck.
         focal_relative_motion: with `learn_intrinsics`, return the motions in units of the learned
             focal length (`focal_relative`).
+        intrinsics_head: with `learn_intrinsics`, one of `INTRINSICS_HEADS` (`IntrinsicsHead`'s
+            `from_features`).
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
     """
 
@@ -293,6 +315,7 @@ class PoseNet(nn.Module):
         learn_intrinsics: bool = False,
         motion_features: str = "stack",
         focal_relative_motion: bool = False,
+        intrinsics_head: str = "features",
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -303,6 +326,8 @@ class PoseNet(nn.Module):
             raise ValueError(f"PoseNet motion_features must be one of {MOTION_FEATURES}, got {motion_features!r}")
         if focal_relative_motion and not learn_intrinsics:
             raise ValueError("PoseNet focal_relative_motion needs learn_intrinsics")
+        if intrinsics_head not in INTRINSICS_HEADS:
+            raise ValueError(f"PoseNet intrinsics_head must be one of {INTRINSICS_HEADS}, got {intrinsics_head!r}")
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -338,7 +363,7 @@ class PoseNet(nn.Module):
             nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
         # random numbers as without it).
-        self.intrinsics = IntrinsicsHead(in_ch) if learn_intrinsics else None
+        self.intrinsics = IntrinsicsHead(in_ch, intrinsics_head == "features") if learn_intrinsics else None
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
