@@ -68,6 +68,9 @@ class ModelConfig:
     """With `learn_intrinsics`: "features", the camera predicted from the ego-motion tower's
     bottleneck (Gordon et al.), or "global", one learned camera for all the training data, which
     the bottleneck's changing features do not move (`vid2depth.models.pose_net.IntrinsicsHead`)."""
+    square_pixels: bool = False
+    """With `learn_intrinsics`: learn one focal length for fx and fy (square pixels, as nearly every
+    camera has). Off: two, as Gordon et al."""
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -81,6 +84,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
         if self.intrinsics_head not in ("features", "global"):
             raise ValueError(f"model.intrinsics_head must be 'features' or 'global', got {self.intrinsics_head!r}")
+        if self.square_pixels and not self.learn_intrinsics:
+            raise ValueError("model.square_pixels ties the learned focal lengths; it needs model.learn_intrinsics")
         if self.focal_relative_motion and not self.learn_intrinsics:
             raise ValueError("model.focal_relative_motion reads the motions relative to the learned focal length; "
                              "it needs model.learn_intrinsics")

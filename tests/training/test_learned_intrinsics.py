@@ -130,6 +130,23 @@ def test_a_global_camera_is_one_learned_camera_for_every_example(corridor_root: 
         tiny_config(corridor_root, "model.learn_intrinsics=true", "model.intrinsics_head=table")
 
 
+@pytest.mark.parametrize("head", ["features", "global"])
+def test_square_pixels_learn_one_focal_length(corridor_root: Path, head: str) -> None:
+    config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true",
+                         f"model.intrinsics_head={head}", "model.square_pixels=true")
+    torch.manual_seed(0)
+    _, pose_net = build_models(config.model)
+    for parameter in pose_net.intrinsics.parameters():
+        torch.nn.init.normal_(parameter, std=1.0)  # off the start, fx != fy were they free
+    images, _ = _batch()
+    with torch.no_grad():
+        _, K = pose_net(images.reshape(2, 9, HEIGHT, WIDTH), with_intrinsics=True)
+    torch.testing.assert_close(K[:, 1, 1], K[:, 0, 0])
+    assert float((K[:, 0, 0] - start_focal(WIDTH)).abs().min()) > 1e-3
+    with pytest.raises(ValueError, match="square_pixels.*needs model.learn_intrinsics"):
+        tiny_config(corridor_root, "model.square_pixels=true")
+
+
 def test_focal_relative_motion_needs_learned_intrinsics(corridor_root: Path) -> None:
     with pytest.raises(ValueError, match="focal_relative_motion.*needs model.learn_intrinsics"):
         tiny_config(corridor_root, "model.focal_relative_motion=true")

@@ -21,6 +21,7 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             learn_intrinsics=cfg.learn_intrinsics,
             focal_relative_motion=cfg.focal_relative_motion,
             intrinsics_head=cfg.intrinsics_head,
+            square_pixels=cfg.square_pixels,
             motion_features=cfg.pose_input,
         ),
     )

@@ -104,11 +104,15 @@ class IntrinsicsHead(nn.Module):
 
     With `from_features=False` (`model.intrinsics_head="global"`) the four numbers are one learned
     vector times `GLOBAL_INTRINSICS_SCALE`, the same for every example: the camera of the whole
-    training video, which no change of the bottleneck's features moves.
+    training video, which no change of the bottleneck's features moves. With `square_pixels`
+    (`model.square_pixels`) fy is fx: the frames' few rows hardly determine a focal length of
+    their own (the rotation's flow grows as `(v - cy)^2 / f`, and `v - cy` is at most half the
+    height).
     """
 
-    def __init__(self, in_channels: int, from_features: bool = True) -> None:
+    def __init__(self, in_channels: int, from_features: bool = True, square_pixels: bool = False) -> None:
         super().__init__()
+        self.square_pixels = square_pixels
         self.linear = nn.Linear(in_channels, 4) if from_features else None
         self.camera = None if from_features else nn.Parameter(torch.zeros(4))
         if self.linear is not None:
@@ -135,6 +139,8 @@ class IntrinsicsHead(nn.Module):
             weight, bias = self.linear.weight.float(), self.linear.bias.float()
             z = INTRINSICS_OUTPUT_SCALE * F.linear(features.mean(dim=(2, 3)), weight, bias)  # (B, 4)
         focal = start_focal(width) * F.softplus(z[:, :2]) / math.log(2.0)  # (B, 2): fx, fy; softplus(0) = log 2
+        if self.square_pixels:
+            focal = focal[:, :1].expand(-1, 2)  # fy = fx (z1 unused)
         size = z.new_tensor([width, height])
         centre = (size - 1) / 2 + PRINCIPAL_POINT_RANGE * size * torch.tanh(z[:, 2:])  # (B, 2): cx, cy
         K = torch.zeros(z.shape[0], 3, 3, dtype=z.dtype, device=z.device)
@@ -304,6 +310,7 @@ class PoseNet(nn.Module):
             focal length (`focal_relative`).
         intrinsics_head: with `learn_intrinsics`, one of `INTRINSICS_HEADS` (`IntrinsicsHead`'s
             `from_features`).
+        square_pixels: with `learn_intrinsics`, learn one focal length for fx and fy.
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
     """
 
@@ -316,6 +323,7 @@ class PoseNet(nn.Module):
         motion_features: str = "stack",
         focal_relative_motion: bool = False,
         intrinsics_head: str = "features",
+        square_pixels: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -363,7 +371,9 @@ class PoseNet(nn.Module):
             nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
         # random numbers as without it).
-        self.intrinsics = IntrinsicsHead(in_ch, intrinsics_head == "features") if learn_intrinsics else None
+        self.intrinsics = (
+            IntrinsicsHead(in_ch, intrinsics_head == "features", square_pixels) if learn_intrinsics else None
+        )
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
