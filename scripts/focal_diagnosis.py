@@ -21,7 +21,8 @@ exact), in batches of 8.
    fx alone and fy alone scaled. Positive: a descent step shortens the focal length. With
    `model.focal_relative_motion` in the checkpoint the motions' sideways parts scale with `1 / f`
    as `vid2depth.models.pose_net.focal_relative` makes them, so the derivative is the one
-   training follows.
+   training follows. Also the network's rotation gain per axis: the least-squares slope of its
+   angles on the true ones (1 = it measures the whole rotation).
 """
 
 from __future__ import annotations
@@ -115,9 +116,10 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
     relative = config.model.focal_relative_motion
     photometric = dataclasses.replace(config.loss, smoothness_weight=0.0, icp_weight=0.0)
     three_d = dataclasses.replace(config.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0)
-    outputs = []
+    outputs, truth = [], []
     with torch.no_grad():
-        for images, _, _, K in batches(items):
+        for images, _, true_motion, K in batches(items):
+            truth.append(true_motion)
             b, n, _, h, w = images.shape
             flat = depth_net(images.reshape(b * n, 3, h, w))
             disps = [[d.float().reshape(b, n, 1, *d.shape[-2:])[:, i] for d in flat] for i in range(n)]
@@ -152,6 +154,12 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
                 loss.backward()
                 total += float(log_scale.grad)
         pulls[name] = total
+    # How much of the true rotation the network measures: the least-squares slope of its (metric)
+    # angles on the true ones, per axis (translations are only known up to the depth's scale).
+    predicted, true = torch.cat([o[2] for o in outputs]), torch.cat(truth)
+    for axis, name in ((3, "rx"), (4, "ry"), (5, "rz")):
+        p, t = predicted[..., axis].flatten(), true[..., axis].flatten()
+        pulls[f"rotation gain {name}"] = float((p * t).sum() / (t * t).sum())
     return pulls
 
 
@@ -178,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results["checkpoints"][str(checkpoint)] = {"at": args.at, **pulls}
         print(f"\n{checkpoint}, K = data's x {args.at:g}: d loss / d log f (positive: descent shortens f)")
         for name, value in pulls.items():
-            print(f"  {name:45s} {value:+.4f}")
+            print(f"  {name:45s} {value:.2f}" if name.startswith("rotation gain") else f"  {name:45s} {value:+.4f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return results
