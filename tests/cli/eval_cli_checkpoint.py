@@ -15,17 +15,22 @@ HEIGHT, WIDTH = 32, 64
 
 
 def write_tiny_checkpoint(
-    path: Path, num_frames: int = 3, seed: int = 0, train_intrinsics=None, pose_input: str = "stack"
+    path: Path, num_frames: int = 3, seed: int = 0, train_intrinsics=None, pose_input: str = "stack",
+    model: dict | None = None,
 ) -> Path:
-    """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored."""
+    """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored.
+    `model`: more fields of the model config; a learned camera's head is set off its start."""
     torch.manual_seed(seed)
     config = Config.from_dict(
         {
             "data": {"height": HEIGHT, "width": WIDTH, "num_frames": num_frames},
-            "model": {"num_frames": num_frames, "width": 0.25, "pose_input": pose_input},
+            "model": {"num_frames": num_frames, "width": 0.25, "pose_input": pose_input, **(model or {})},
         }
     )
     depth_net, pose_net = build_models(config.model)
+    if pose_net.intrinsics is not None:
+        for parameter in pose_net.intrinsics.parameters():
+            torch.nn.init.normal_(parameter, std=1.0)
     state = {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
     if train_intrinsics is not None:
         state["train_intrinsics"] = [[float(x) for x in row] for row in train_intrinsics]

@@ -12,9 +12,16 @@ from vid2depth.training.checkpoint import load_models
 ort = pytest.importorskip("onnxruntime")
 
 
-@pytest.mark.parametrize("pose_input", ["stack", "normal_flow", "correlation", "affine_flow"])
-def test_export_matches_pytorch(tmp_path, pose_input):
-    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt", pose_input=pose_input)
+RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True}
+
+
+@pytest.mark.parametrize("pose_input, model", [
+    ("stack", None), ("normal_flow", None), ("correlation", None), ("affine_flow", None),
+    # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
+    ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
+])
+def test_export_matches_pytorch(tmp_path, pose_input, model):
+    ckpt = write_tiny_checkpoint(tmp_path / "tiny.pt", pose_input=pose_input, model=model)
     assert main(["export", "--checkpoint", str(ckpt), "--onnx", str(tmp_path / "onnx")]) == 0
     meta = json.loads((tmp_path / "onnx" / "onnx_models.json").read_text())
     assert (meta["height"], meta["width"], meta["num_frames"]) == (HEIGHT, WIDTH, 3)
