@@ -148,10 +148,10 @@ class TestRun:
         seen = []
         original = trainer_module.compute_losses
 
-        def recording(images, disps, egomotion, K, cfg):
+        def recording(images, disps, egomotion, K, cfg, *more):
             if torch.is_grad_enabled():
                 seen.append((cfg.automask, cfg.icp_mask_moving, cfg.automask_margin, cfg.automask_stationary))
-            return original(images, disps, egomotion, K, cfg)
+            return original(images, disps, egomotion, K, cfg, *more)
 
         monkeypatch.setattr(trainer_module, "compute_losses", recording)
         config = tiny_config(corridor_root, "train.max_steps=5", "train.epochs=3", "loss.automask=true",
@@ -339,9 +339,9 @@ def _nan_losses(monkeypatch: pytest.MonkeyPatch, bad_calls: set[int] | None, kin
     original = trainer_module.compute_losses
     calls = {"n": 0}
 
-    def patched(images, disps, egomotion, K, cfg):
+    def patched(images, disps, egomotion, K, cfg, *more):
         calls["n"] += 1
-        loss, terms, visuals = original(images, disps, egomotion, K, cfg)
+        loss, terms, visuals = original(images, disps, egomotion, K, cfg, *more)
         if bad_calls is None or calls["n"] in bad_calls:
             if kind == "loss":
                 loss = loss * float("nan")
