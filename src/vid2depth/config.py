@@ -21,6 +21,7 @@ ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
 POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow")
+INTRINSICS_HEADS = ("features", "global")
 """`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
 keeps equal: the config does not import the models)."""
 CROPS = ("random", "principal_point")
@@ -82,8 +83,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_norm must be one of {POSE_NORMS}, got {self.pose_norm!r}")
         if self.pose_input not in POSE_INPUTS:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
-        if self.intrinsics_head not in ("features", "global"):
-            raise ValueError(f"model.intrinsics_head must be 'features' or 'global', got {self.intrinsics_head!r}")
+        if self.intrinsics_head not in INTRINSICS_HEADS:
+            raise ValueError(f"model.intrinsics_head must be one of {INTRINSICS_HEADS}, got {self.intrinsics_head!r}")
         if self.square_pixels and not self.learn_intrinsics:
             raise ValueError("model.square_pixels ties the learned focal lengths; it needs model.learn_intrinsics")
         if self.focal_relative_motion and not self.learn_intrinsics:
