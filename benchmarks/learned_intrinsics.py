@@ -1,12 +1,14 @@
 """Learned intrinsics (`model.learn_intrinsics`) on the synthetic world, whose intrinsics are exact.
 
-Not part of `make bench` (it trains four models). At the demo's size and settings (`vid2depth
+Not part of `make bench` (it trains five models). At the demo's size and settings (`vid2depth
 demo`'s config: 64x208, depth width 0.25, lr 1e-3, normalised smoothness, 10 training scenes of
 60 frames, seed 0), for the same number of steps each:
 
 - park/hand-held (a shaking camera: it rotates) with the true K;
 - the same with `--learn-intrinsics`, which starts from `UNKNOWN_CAMERA_HFOV_DEG` (60 degrees;
   the truth is 50.9, so the start is 17.5 % short in focal length);
+- the same learned as Gordon et al. published (`GORDON_INTRINSICS`: the camera from the
+  ego-motion bottleneck, fx and fy apart, metric motions), the way this option began;
 - the same with a K 20 % wrong (fx, fy x 0.8 in every `_cam.txt`), not learned: what a wrong
   guess costs;
 - street/drive (little rotation: mostly forward motion) with `--learn-intrinsics`, to show how
@@ -18,7 +20,7 @@ the average over the validation split) are compared with the truth. Writes OUT/l
 and OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
-        [--runs learned,true,wrong,street] [--hold-steps 300] [--set model.pose_input=affine_flow ...]
+        [--runs learned,gordon,true,wrong,street] [--hold-steps 300] [--set model.pose_input=affine_flow ...]
         [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
 
 The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the smoke test
@@ -37,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vid2depth.config import GORDON_INTRINSICS
 from vid2depth.data.format import format_intrinsics, read_intrinsics, read_split
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, Experiment
@@ -53,16 +56,22 @@ RUNS: dict[str, tuple[str, str, str]] = {
     # name: (scene kind, motion, intrinsics: "true", "learned" or "wrong")
     "true": ("park", "handheld", "true"),
     "learned": ("park", "handheld", "learned"),
+    "gordon": ("park", "handheld", "learned"),
     "wrong": ("park", "handheld", "wrong"),
     "street": ("street", "drive", "learned"),
     "street_true": ("street", "drive", "true"),
+    "street_gordon": ("street", "drive", "learned"),
 }
+RUN_OVERRIDES = {"gordon": GORDON_INTRINSICS, "street_gordon": GORDON_INTRINSICS}
+"""Settings of a run before `--set`'s."""
 LABELS = {
     "true": "park/hand-held, true K",
     "learned": "park/hand-held, --learn-intrinsics (from 60 degrees)",
+    "gordon": "park/hand-held, --learn-intrinsics as Gordon et al. (from 60 degrees)",
     "wrong": "park/hand-held, K 20 % short, not learned",
     "street": "street/drive, --learn-intrinsics (from 60 degrees)",
     "street_true": "street/drive, true K",
+    "street_gordon": "street/drive, --learn-intrinsics as Gordon et al. (from 60 degrees)",
 }
 
 
@@ -71,8 +80,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("runs/learned_intrinsics"),
                         help="folder for the data, the runs and the results (default runs/learned_intrinsics)")
     parser.add_argument("--steps", type=int, default=600, help="training steps per model (default 600)")
-    parser.add_argument("--runs", default="learned,true,wrong,street",
-                        help=f"comma-separated runs out of {','.join(RUNS)} (default learned,true,wrong,street); "
+    parser.add_argument("--runs", default="learned,gordon,true,wrong,street",
+                        help=f"comma-separated runs out of {','.join(RUNS)} (default learned,gordon,true,wrong,street); "
                         "empty: only the baselines of the worlds already run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the worlds, weights and data order (default 0)")
     parser.add_argument("--hold-steps", type=int, default=0,
@@ -125,7 +134,7 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overri
         model=dataclasses.replace(config.model, learn_intrinsics=intrinsics == "learned"),
         train=dataclasses.replace(config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps,
                                   image_log_every=10**6, intrinsics_hold_steps=hold),
-    ).with_overrides(list(overrides))
+    ).with_overrides([*RUN_OVERRIDES.get(name, ()), *overrides])
     run_dir = settings.out / "runs" / run_key(name, steps, hold)
     started = time.monotonic()
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())

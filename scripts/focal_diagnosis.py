@@ -113,7 +113,7 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
     depth_net, pose_net, config = load_models(checkpoint, "cpu")
     depth_net.train()
     pose_net.train()
-    relative = config.model.focal_relative_motion
+    relative = config.model.motion_is_focal_relative
     photometric = dataclasses.replace(config.loss, smoothness_weight=0.0, icp_weight=0.0)
     three_d = dataclasses.replace(config.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0)
     outputs, truth = [], []

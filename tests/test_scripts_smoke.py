@@ -31,6 +31,7 @@ import torch
 from PIL import Image
 
 from vid2depth.demo import pipeline
+from vid2depth.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_WORLD = ["--height", "32", "--width", "96", "--width-mult", "0.125", "--scenes", "1", "--frames", "8"]
@@ -186,15 +187,19 @@ def learned_intrinsics_rows(world: Path) -> dict:
     torch.set_num_threads(1)  # module fixtures start before `one_thread`
     try:
         return load("benchmarks/learned_intrinsics.py").main(
-            ["--out", str(world), "--steps", "1", "--runs", "learned,wrong", "--hold-steps", "1", *TINY_WORLD])
+            ["--out", str(world), "--steps", "1", "--runs", "learned,gordon,wrong", "--hold-steps", "1", *TINY_WORLD])
     finally:
         torch.set_num_threads(threads)
 
 
 def test_learned_intrinsics(world: Path, learned_intrinsics_rows: dict):
     rows = learned_intrinsics_rows
-    assert set(rows) == {"learned-hold1_1", "wrong_1", "baseline_park"}
+    assert set(rows) == {"learned-hold1_1", "gordon-hold1_1", "wrong_1", "baseline_park"}
     assert "K held 1 steps" in rows["learned-hold1_1"]["label"]
+    assert "Gordon et al." in rows["gordon-hold1_1"]["label"]
+    for name, head in (("learned-hold1_1", "global"), ("gordon-hold1_1", "features")):
+        model = load_checkpoint(world / "runs" / name / "checkpoints" / "last.pt")["config"]["model"]
+        assert (model["intrinsics_head"], model["focal_relative_motion"]) == (head, head == "global")
     assert rows["learned-hold1_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
     assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
 

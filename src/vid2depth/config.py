@@ -21,9 +21,20 @@ ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
 POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow")
-INTRINSICS_HEADS = ("features", "global")
 """`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
 keeps equal: the config does not import the models)."""
+INTRINSICS_HEADS = ("features", "global")
+"""`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
+GORDON_INTRINSICS = (
+    "model.learn_intrinsics=true",
+    "model.intrinsics_head=features",
+    "model.focal_relative_motion=false",
+    "model.square_pixels=false",
+)
+"""Overrides that learn the intrinsics as Gordon et al. ("Depth from Videos in the Wild", ICCV
+2019) published: the camera from the ego-motion bottleneck, fx and fy apart, metric motions."""
+LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
+"""Fields of the model group that act only with `model.learn_intrinsics`."""
 CROPS = ("random", "principal_point")
 UNKNOWN_CAMERA_HFOV_DEG = 60.0
 """The horizontal field of view assumed for a camera nobody knows: the nominal intrinsics of
@@ -59,19 +70,29 @@ class ModelConfig:
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
     their batch average replaces the data's intrinsics in the warp and the 3D loss. Off is the
     paper's: the data's intrinsics. Needed for data prepared with `--unknown-intrinsics`."""
-    focal_relative_motion: bool = False
-    """With `learn_intrinsics`: the ego-motion network's sideways translations and pitch/yaw are
-    read in units of the learned focal length (times `f0 / fx` or `f0 / fy`, `f0` the head's
-    start), so that they move the image by the same pixels whatever the focal length, and the focal
-    length is learned from what only it explains (the rotation's flow growing towards the edges),
-    not as the cheapest knob that shrinks every flow. Off: the motions are metric whatever K."""
-    intrinsics_head: str = "features"
-    """With `learn_intrinsics`: "features", the camera predicted from the ego-motion tower's
-    bottleneck (Gordon et al.), or "global", one learned camera for all the training data, which
-    the bottleneck's changing features do not move (`vid2depth.models.pose_net.IntrinsicsHead`)."""
-    square_pixels: bool = False
-    """With `learn_intrinsics`: learn one focal length for fx and fy (square pixels, as nearly every
-    camera has). Off: two, as Gordon et al."""
+    focal_relative_motion: bool = True
+    """With `learn_intrinsics` (ignored without): the ego-motion network's sideways translations and
+    pitch/yaw are read in units of the learned focal length (times `f0 / fx` or `f0 / fy`, `f0` the
+    head's start), so that they move the image by the same pixels whatever the focal length, and the
+    focal length is learned from what only it explains (the rotation's flow growing towards the
+    edges), not as the cheapest knob that shrinks every flow. False: the motions are metric whatever
+    K, as Gordon et al."""
+    intrinsics_head: str = "global"
+    """With `learn_intrinsics` (ignored without): "global", one learned camera for all the training
+    data, which the bottleneck's changing features do not move, or "features", the camera predicted
+    from the ego-motion tower's bottleneck, as Gordon et al. (`vid2depth.models.pose_net.IntrinsicsHead`)."""
+    square_pixels: bool = True
+    """With `learn_intrinsics` (ignored without): learn one focal length for fx and fy (square
+    pixels, as nearly every camera has). False: two, as Gordon et al.
+
+    These three defaults are this project's way of learning the camera, measured better than Gordon
+    et al.'s as published (README, "Learned intrinsics"); `GORDON_INTRINSICS` sets theirs."""
+
+    @property
+    def motion_is_focal_relative(self) -> bool:
+        """Whether the ego-motion network's motions are focal-relative (`focal_relative_motion`
+        with learned intrinsics)."""
+        return self.learn_intrinsics and self.focal_relative_motion
 
     def __post_init__(self) -> None:
         if self.num_frames < 2:
@@ -85,11 +106,6 @@ class ModelConfig:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
         if self.intrinsics_head not in INTRINSICS_HEADS:
             raise ValueError(f"model.intrinsics_head must be one of {INTRINSICS_HEADS}, got {self.intrinsics_head!r}")
-        if self.square_pixels and not self.learn_intrinsics:
-            raise ValueError("model.square_pixels ties the learned focal lengths; it needs model.learn_intrinsics")
-        if self.focal_relative_motion and not self.learn_intrinsics:
-            raise ValueError("model.focal_relative_motion reads the motions relative to the learned focal length; "
-                             "it needs model.learn_intrinsics")
 
 
 @dataclass(frozen=True)
@@ -473,7 +489,7 @@ class Config:
             raise ValueError("train.intrinsics_hold_steps holds the learned intrinsics; it needs model.learn_intrinsics")
         consistency = self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0
         if self.model.learn_intrinsics and consistency and (
-            not self.model.focal_relative_motion or self.train.rotation_pretrain_steps > 0
+            not self.model.motion_is_focal_relative or self.train.rotation_pretrain_steps > 0
         ):
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
             # with metric motions a turn of the data's camera is not one of the learned camera.
@@ -488,6 +504,15 @@ class Config:
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict of builtin types (tuples become lists), safe for YAML and checkpoints."""
         return {name: _group_to_dict(getattr(self, name)) for name in GROUPS}
+
+    def in_effect(self) -> dict[str, dict[str, Any]]:
+        """`to_dict` without the fields that change nothing here (`LEARNED_CAMERA_FIELDS` when the
+        intrinsics are not learned), for comparing two runs' configs."""
+        tree = self.to_dict()
+        if not self.model.learn_intrinsics:
+            for name in LEARNED_CAMERA_FIELDS:
+                del tree["model"][name]
+        return tree
 
     @classmethod
     def from_dict(cls, tree: Mapping[str, Any]) -> Config:

@@ -189,3 +189,20 @@ def test_older_checkpoints_build_the_pose_net_they_were_trained_with(tmp_path):
     _, loaded_pose, config = load_models(path, device="cpu")
     assert (config.model.pose_width, config.model.pose_norm) == (0.25, "none")
     assert loaded_pose.convs[0][0].out_channels == 4
+
+
+def test_older_checkpoints_that_learned_the_camera_build_gordons_head(tmp_path):
+    # Before model.intrinsics_head, model.focal_relative_motion and model.square_pixels (2026-12-20)
+    # the learned camera was Gordon et al.'s; today's defaults differ.
+    old = ModelConfig(learn_intrinsics=True, intrinsics_head="features", focal_relative_motion=False,
+                      square_pixels=False)
+    depth_net, pose_net = build_models(old)
+    tree = Config(model=old).to_dict()
+    del tree["model"]["intrinsics_head"], tree["model"]["focal_relative_motion"], tree["model"]["square_pixels"]
+    path = save_checkpoint(tmp_path / "old.pt", {"config": tree, "depth_net": depth_net.state_dict(),
+                                                  "pose_net": pose_net.state_dict()})
+    _, loaded_pose, config = load_models(path, device="cpu")
+    assert (config.model.intrinsics_head, config.model.focal_relative_motion, config.model.square_pixels) == (
+        "features", False, False)
+    assert loaded_pose.intrinsics.linear is not None and not loaded_pose.focal_relative_motion
+    assert ModelConfig(learn_intrinsics=True).intrinsics_head == "global"  # what filling guards against

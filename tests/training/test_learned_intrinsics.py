@@ -14,7 +14,7 @@ from PIL import Image
 
 import vid2depth.cli.infer as infer_cli
 from vid2depth.cli import main
-from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG, LossConfig
+from vid2depth.config import GORDON_INTRINSICS, UNKNOWN_CAMERA_HFOV_DEG, LossConfig
 from vid2depth.data.synthetic.render import Renderer
 from vid2depth.data.synthetic.scene import make_scene
 from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
@@ -94,7 +94,7 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     )
     torch.testing.assert_close(loss_other, loss, rtol=1e-5, atol=1e-6)
     loss.backward()
-    assert float(pose_net.intrinsics.linear.bias.grad.abs()[:2].sum()) > 0  # the focal lengths learn
+    assert float(pose_net.intrinsics.camera.grad[0].abs()) > 0  # the (square) focal length learns
 
 
 def test_focal_relative_motion_moves_the_image_alike_whatever_the_focal_length() -> None:
@@ -143,20 +143,36 @@ def test_square_pixels_learn_one_focal_length(corridor_root: Path, head: str) ->
         _, K = pose_net(images.reshape(2, 9, HEIGHT, WIDTH), with_intrinsics=True)
     torch.testing.assert_close(K[:, 1, 1], K[:, 0, 0])
     assert float((K[:, 0, 0] - start_focal(WIDTH)).abs().min()) > 1e-3
-    with pytest.raises(ValueError, match="square_pixels.*needs model.learn_intrinsics"):
-        tiny_config(corridor_root, "model.square_pixels=true")
 
 
-def test_focal_relative_motion_needs_learned_intrinsics(corridor_root: Path) -> None:
-    with pytest.raises(ValueError, match="focal_relative_motion.*needs model.learn_intrinsics"):
-        tiny_config(corridor_root, "model.focal_relative_motion=true")
+def test_learned_intrinsics_default_to_one_square_camera_and_focal_relative_motions(corridor_root: Path) -> None:
+    learning = tiny_config(corridor_root, "model.learn_intrinsics=true")
+    assert learning.model.motion_is_focal_relative
+    _, pose_net = build_models(learning.model)
+    assert pose_net.focal_relative_motion
+    assert pose_net.intrinsics.linear is None and pose_net.intrinsics.square_pixels
+    # Gordon et al.'s way, one set of overrides away: the camera from the bottleneck, fx and fy
+    # apart, metric motions.
+    gordon = tiny_config(corridor_root, *GORDON_INTRINSICS)
+    assert not gordon.model.motion_is_focal_relative
+    _, pose_net = build_models(gordon.model)
+    assert not pose_net.focal_relative_motion
+    assert pose_net.intrinsics.linear is not None and not pose_net.intrinsics.square_pixels
+
+
+def test_the_camera_options_do_nothing_without_learned_intrinsics(corridor_root: Path) -> None:
+    for settings in ((), ("model.focal_relative_motion=true", "model.square_pixels=true")):
+        config = tiny_config(corridor_root, *settings)
+        assert not config.model.motion_is_focal_relative
+        _, pose_net = build_models(config.model)
+        assert pose_net.intrinsics is None and not pose_net.focal_relative_motion
 
 
 def test_focal_relative_motion_reaches_the_focal_length_but_not_through_the_3d_loss(corridor_root: Path) -> None:
     # The pose network's motions carry the learned focal length: the photometric terms' gradient
     # reaches the head through the warp's K and the motions' scale; the 3D loss's through neither.
     config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true",
-                         "model.focal_relative_motion=true")
+                         "model.focal_relative_motion=true", "model.intrinsics_head=features")
     images, K = _batch()
     icp_only = dataclasses.replace(config.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0,
                                    icp_weight=0.1)
@@ -181,7 +197,8 @@ def test_rotation_consistency_with_focal_relative_motion_reads_the_turns_with_th
     # network built alike has the same weights) through focal_relative with the data's K.
     settings = ["train.precision=fp32", "loss.rotation_consistency_weight=1.0", "loss.rotation_consistency_angle=0.02"]
     metric = tiny_config(corridor_root, *settings)
-    learning = tiny_config(corridor_root, *settings, "model.learn_intrinsics=true", "model.focal_relative_motion=true")
+    learning = tiny_config(corridor_root, *settings, "model.learn_intrinsics=true", "model.focal_relative_motion=true",
+                           "model.intrinsics_head=features")
     only = dataclasses.replace(learning.loss, reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0,
                                icp_weight=0.0)
     images, _ = _batch()

@@ -313,6 +313,19 @@ class TestRunFolder:
         with pytest.raises(ValueError, match="different model.width, train.lr"):
             train(tiny_config(corridor_root, "train.lr=1e-3", "model.width=0.25"), tmp_path / "run", resume=True)
 
+    def test_resume_ignores_the_camera_options_of_a_run_that_did_not_learn_it(
+        self, corridor_root: Path, tmp_path: Path
+    ) -> None:
+        # A run written when these options had other defaults (2026-12-20) resumes under today's;
+        # they change nothing without model.learn_intrinsics. With it they are the architecture.
+        then = ("model.intrinsics_head=features", "model.focal_relative_motion=false", "model.square_pixels=false")
+        train(tiny_config(corridor_root, "train.max_steps=1", *then), tmp_path / "run")
+        assert train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run", resume=True).step == 2
+        train(tiny_config(corridor_root, "train.max_steps=1", "model.learn_intrinsics=true", *then), tmp_path / "learn")
+        with pytest.raises(ValueError, match="different model.focal_relative_motion, model.intrinsics_head, model.square"):
+            train(tiny_config(corridor_root, "train.max_steps=2", "model.learn_intrinsics=true"), tmp_path / "learn",
+                  resume=True)
+
     def test_resume_may_run_longer(self, corridor_root: Path, tmp_path: Path) -> None:
         train(tiny_config(corridor_root, "train.max_steps=2"), tmp_path / "run")
         result = train(tiny_config(corridor_root, "train.epochs=2"), tmp_path / "run", resume=True)

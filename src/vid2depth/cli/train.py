@@ -116,8 +116,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--learn-intrinsics",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="learn the camera's focal lengths and principal point with the networks (needs rotation in the "
-        "video; required for data prepared with --unknown-intrinsics)",
+        help="learn the camera's focal length and principal point with the networks (needs rotation in the "
+        "video; required for data prepared with --unknown-intrinsics). One camera for the training video, "
+        "square pixels, motions relative to the focal length; Gordon et al.'s way: also --set "
+        "model.intrinsics_head=features --set model.focal_relative_motion=false --set model.square_pixels=false",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)

@@ -19,7 +19,7 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             width=cfg.pose_width,
             norm=cfg.pose_norm,
             learn_intrinsics=cfg.learn_intrinsics,
-            focal_relative_motion=cfg.focal_relative_motion,
+            focal_relative_motion=cfg.motion_is_focal_relative,
             intrinsics_head=cfg.intrinsics_head,
             square_pixels=cfg.square_pixels,
             motion_features=cfg.pose_input,

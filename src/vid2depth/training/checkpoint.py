@@ -107,12 +107,18 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device | None = 
 
 
 def _fill_older_model_fields(config: dict[str, Any]) -> None:
-    """Checkpoints written before the pose network had its own width and normalisation built it
-    with the depth network's: say so explicitly, since the new defaults differ."""
+    """Fields of the model group that older checkpoints lack, filled with the values those
+    checkpoints were built with, where today's defaults differ (the pose network's width and
+    normalisation once followed the depth network's)."""
     model = config.setdefault("model", {})
     model.setdefault("pose_width", model.get("width", 1.0))
     model.setdefault("pose_norm", "batch" if model.get("batch_norm", True) else "none")
     model.setdefault("pose_input", "stack")
+    # Written before the learned camera had these options (2026-12-20): it was Gordon et al.'s,
+    # not today's defaults.
+    model.setdefault("intrinsics_head", "features")
+    model.setdefault("focal_relative_motion", False)
+    model.setdefault("square_pixels", False)
 
 
 def load_models(
@@ -161,10 +167,10 @@ def init_weights_from(path: str | Path, config: Config, depth_net: nn.Module, po
     """
     state = load_checkpoint(path, map_location="cpu")
     try:
-        source = Config.from_dict(state["config"]).to_dict()["model"]
+        source = Config.from_dict(state["config"]).in_effect()["model"]
     except ValueError as error:
         raise ValueError(f"{path}: the stored config is invalid: {error}") from None
-    wanted = config.to_dict()["model"]
+    wanted = config.in_effect()["model"]
     differences = [
         f"model.{name} is {source.get(name)!r} there but {wanted.get(name)!r} in this run"
         for name in sorted(set(source) | set(wanted))

@@ -237,7 +237,7 @@ def forward_losses(
         K_camera = K_predicted.float().mean(dim=0)  # (3, 3)
         K = transfer_intrinsics(K_camera, K_reference, K)  # (B, 3, 3)
     icp_egomotion = None
-    if config.model.focal_relative_motion:
+    if config.model.motion_is_focal_relative:
         # The motions came through `focal_relative`, so they carry a gradient to the learned K; the
         # 3D loss's must not reach it (its approximate gradient is for depth and motion): the same
         # motions with that scale's gradient cancelled (value unchanged: unit / unit = 1).
@@ -250,7 +250,7 @@ def forward_losses(
     )
     if consistency:
         original_motion, turned_predicted = extra_motion.float().chunk(2)
-        if config.model.focal_relative_motion:
+        if config.model.motion_is_focal_relative:
             # The extra stacks' motions come raw, in units of image motion: read them as motions
             # of the camera the turns were rendered with (the data's K, `K_turns`), whose
             # rotations the angles are. To first order a turn that moves the image by s pixels
@@ -544,12 +544,12 @@ def lr_factor(done: float, decay_fraction: float) -> float:
 
 
 def _config_differences(a: Config, b: Config) -> list[str]:
-    tree_a, tree_b = a.to_dict(), b.to_dict()
+    tree_a, tree_b = a.in_effect(), b.in_effect()
     return [
         f"{group}.{name}"
         for group in tree_a
-        for name in tree_a[group]
-        if tree_a[group][name] != tree_b[group][name]
+        for name in sorted(tree_a[group].keys() | tree_b[group].keys())
+        if tree_a[group].get(name) != tree_b[group].get(name)
     ]
 
 
