@@ -20,7 +20,7 @@ import yaml
 ICP_METRICS = ("point_to_plane", "point_to_point")
 ICP_CORRESPONDENCES = ("projective", "nearest")
 POSE_NORMS = ("batch", "group", "none")
-POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow")
+POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow", "refined_affine_flow")
 """`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
 keeps equal: the config does not import the models)."""
 INTRINSICS_HEADS = ("features", "global")
@@ -64,7 +64,9 @@ class ModelConfig:
     normal flow of its grey images at three blurs; "correlation", the stack and a local
     correlation volume of learned features after the first conv; "affine_flow", "normal_flow"'s
     input and each pair's least-squares affine image motion, mapped to the rotation by a linear
-    layer of its own."""
+    layer of its own; "refined_affine_flow", "affine_flow" with one more level, the affine motion
+    fitted coarse to fine (`vid2depth.models.pose_net.refined_affine_flow`), which measures motions
+    of many pixels (a hand-held ride's turns)."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
     Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and

@@ -12,11 +12,12 @@ from vid2depth.training.checkpoint import load_models
 ort = pytest.importorskip("onnxruntime")
 
 
-RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True}
+RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics_head": "features", "square_pixels": False}
 
 
 @pytest.mark.parametrize("pose_input, model", [
     ("stack", None), ("normal_flow", None), ("correlation", None), ("affine_flow", None),
+    ("refined_affine_flow", None),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])

@@ -285,6 +285,45 @@ def test_affine_flow_of_a_zoom_is_its_divergence():
     assert max(abs(a0), abs(a2), abs(b0), abs(b1)) < 0.02
 
 
+@pytest.mark.parametrize("shift", [(6.5, -3.2), (-11.0, 1.5)])
+def test_refined_affine_flow_measures_a_shift_of_many_pixels(shift):
+    """A hand-held turn moves the image by many pixels: one linearised fit at full resolution
+    misses it, the coarse-to-fine fit measures it to a fraction of a pixel. The pattern is
+    coarse, as the world's textures are at 64x208 (a fine one aliases at the coarse steps)."""
+    from vid2depth.models.pose_net import affine_flow, refined_affine_flow
+
+    ys, xs = torch.meshgrid(torch.arange(64, dtype=torch.float64), torch.arange(208, dtype=torch.float64), indexing="ij")
+    first, second = _texture(xs / 2, ys / 2), _texture((xs - shift[0]) / 2, (ys - shift[1]) / 2)
+    a0, a1, a2, b0, b1, b2 = refined_affine_flow(first, second)[0].tolist()
+    assert (a0, b0) == pytest.approx(shift, abs=0.02)
+    assert max(abs(a1), abs(a2), abs(b1), abs(b2)) < 0.02
+    for pool, blur in ((1, 1), (4, 3)):  # one linearised fit: 0.8 to 4 pixels off
+        one = affine_flow(first, second, blur, pool)[0]
+        assert abs(float(one[0]) - shift[0]) > 0.5
+
+
+def test_warp_affine_by_the_identity_returns_the_image_and_composition_matches_two_warps():
+    from vid2depth.models.pose_net import compose_affine, warp_affine
+
+    ys, xs = torch.meshgrid(torch.arange(24, dtype=torch.float64), torch.arange(72, dtype=torch.float64), indexing="ij")
+    image = _texture(xs / 2, ys / 2)
+    same, valid = warp_affine(image, torch.zeros(1, 6, dtype=torch.float64))
+    torch.testing.assert_close(same, image)
+    assert bool(valid.all())
+    # An integer shift samples exactly the neighbouring pixels; those beyond the image are invalid.
+    shifted, valid = warp_affine(image, torch.tensor([[2.0, 0, 0, -1.0, 0, 0]], dtype=torch.float64))
+    torch.testing.assert_close(shifted[..., 1:-1, 4:-4], image[..., :-2, 6:-2])
+    assert valid[0, 0, 0].sum() == 0 and valid[0, 0, 1:, :-2].all() and valid[0, 0, :, -2:].sum() == 0
+    # Warping by u, then the result by d, samples the image where the composed flow says.
+    u = torch.tensor([[1.5, 0.8, -0.3, -0.7, 0.2, 0.5]], dtype=torch.float64)
+    d = torch.tensor([[-0.4, 0.3, 0.6, 0.9, -0.5, 0.1]], dtype=torch.float64)
+    composed = compose_affine(u, d, 72)
+    torch.testing.assert_close(compose_affine(u, torch.zeros_like(u), 72), u)
+    torch.testing.assert_close(compose_affine(torch.zeros_like(d), d, 72), d)
+    twice = warp_affine(warp_affine(image, u)[0], d)[0]
+    torch.testing.assert_close(twice[..., 4:-4, 8:-8], warp_affine(image, composed)[0][..., 4:-4, 8:-8], atol=2e-3, rtol=0)
+
+
 def test_affine_flow_of_still_or_flat_frames_is_zero():
     from vid2depth.models.pose_net import affine_flow
 

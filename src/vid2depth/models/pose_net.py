@@ -42,7 +42,7 @@ AFFINE_RIDGE = 1e-3
 """Ridge of the affine flow fit, relative to the mean diagonal of its normal equations: an image
 without texture along some direction gives that direction's parameters ~0, not noise."""
 
-MOTION_FEATURES = ("stack", "correlation", "normal_flow", "affine_flow")
+MOTION_FEATURES = ("stack", "correlation", "normal_flow", "affine_flow", "refined_affine_flow")
 """What the ego-motion network's strided convs see: "stack", the frames concatenated on channels
 (the paper's and SfMLearner's); "correlation", the same after its first conv with, for each
 neighbouring pair, a local correlation volume of learned per-frame features added (as optical-
@@ -50,7 +50,13 @@ flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the st
 each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
 (`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
 and level of `AFFINE_LEVELS`, the whole image's least-squares affine flow (`affine_flow`), which
-a linear layer of its own (`AFFINE_OUTPUT_SCALE`) adds to the convs' predicted rotations."""
+a linear layer of its own (`AFFINE_OUTPUT_SCALE`) adds to the convs' predicted rotations;
+"refined_affine_flow", "affine_flow" with one more level, the coarse-to-fine fit
+`refined_affine_flow`, which measures image motions of many pixels."""
+AFFINE_INPUTS = ("affine_flow", "refined_affine_flow")
+"""The `MOTION_FEATURES` with the affine-flow layer."""
+FLOW_INPUTS = ("normal_flow", *AFFINE_INPUTS)
+"""The `MOTION_FEATURES` whose convs see the normal flows."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -58,6 +64,15 @@ over `pool` x `pool` pixels, then box-blurred by `blur`. The linearised fit meas
 a pixel or two of the image it sees, so the 4x-pooled levels reach the 2-3 degrees between frames
 of a hand-held ride at a stride of 3 (about 9 pixels at 208 across), and the full-resolution ones
 measure a car's turns to a fraction of a pixel."""
+
+REFINE_LEVELS = ((8, 3), (4, 3), (2, 1), (1, 1))
+"""The `(pool, blur)` steps of `refined_affine_flow`, coarse to fine: each fits what is left after
+warping by the motion measured so far. The 8x-pooled first step takes motions of up to about ten
+pixels (a hand-held ride's turn at a stride of 3 and more); the last refines at full resolution."""
+
+REFINED_LIMIT = 32.0
+"""`refined_affine_flow`'s parameters are clipped to this many pixels (a fit on a nearly
+textureless image could otherwise return anything)."""
 
 AFFINE_OUTPUT_SCALE = 0.1
 """The "affine_flow" input's linear layer maps pixels to the rotation through this factor, and
@@ -263,7 +278,9 @@ def _solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return M[..., n]
 
 
-def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int = 1) -> torch.Tensor:
+def affine_flow(
+    first: torch.Tensor, second: torch.Tensor, blur: int, pool: int = 1, valid: torch.Tensor | None = None
+) -> torch.Tensor:
     """The affine image motion from `first` to `second` that best explains their difference.
 
     Brightness constancy `Ix u + Iy v + It = 0` at every pixel, with the motion affine in the
@@ -277,7 +294,9 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int 
     Args:
         first, second: `(B, 3, H, W)` RGB in `[0, 1]`; blur: box-blur size (odd) applied after
         averaging over `pool` x `pool` pixels (for larger motions: the linearisation holds for
-        shifts of a pixel or two of the image fitted).
+        shifts of a pixel or two of the image fitted); valid: `(B, 1, H, W)`, 1 where `second`
+        holds image content (`warp_affine`'s), or None for everywhere: the fit uses only the
+        pixels whose pool, blur and derivative see valid pixels alone.
     Returns:
         `(B, 6)`: `(a0, a1, a2, b0, b1, b2)`, the shift in pixels of the input images and its
         change per half image width (x, y are the pixel's offset from the centre divided by half
@@ -285,6 +304,13 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int 
     """
     ix, iy, it = _brightness_derivatives(first, second, blur, pool)
     height, width = it.shape[2:]
+    if valid is not None:
+        if pool > 1:
+            valid = F.avg_pool2d(valid, pool, ceil_mode=True)
+        # Eroded by the blur and the central difference: 1 only where every pixel used was valid.
+        reach = blur + 2
+        keep = -F.max_pool2d(-(valid > 0.999).to(it.dtype), reach, stride=1, padding=reach // 2)
+        ix, iy, it = ix * keep, iy * keep, it * keep
     ix, iy, it = ix.flatten(1), iy.flatten(1), it.flatten(1)
     half = width / 2
     x = ((torch.arange(width, dtype=it.dtype, device=it.device) - (width - 1) / 2) / half).expand(height, width)
@@ -295,6 +321,61 @@ def affine_flow(first: torch.Tensor, second: torch.Tensor, blur: int, pool: int 
     ridge = AFFINE_RIDGE * A.diagonal(dim1=1, dim2=2).mean(dim=1) + 1e-12  # (B,)
     A = A + ridge[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device)
     return pool * _solve_spd(A, -(J * it.unsqueeze(-1)).sum(dim=1))
+
+
+def warp_affine(image: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`image` sampled at `p + u(p)` for the affine flow `flow` (`affine_flow`'s parameters, in
+    pixels of `image`, x and y per half the width from the centre): the second frame warped back
+    onto the first when `flow` is their motion. Bilinear, the border's value outside (pixel
+    centres at integers, as `grid_sample(align_corners=True)`).
+
+    Returns:
+        `(warped, valid)`: `(B, C, H, W)` and `(B, 1, H, W)`, 1 where the sample lies inside.
+    """
+    batch, _, height, width = image.shape
+    half = width / 2
+    xs = torch.arange(width, dtype=image.dtype, device=image.device) - (width - 1) / 2
+    ys = torch.arange(height, dtype=image.dtype, device=image.device) - (height - 1) / 2
+    x, y = (xs / half).expand(height, width), (ys / half)[:, None].expand(height, width)
+    a = flow[:, :, None, None]  # (B, 6, 1, 1)
+    u = a[:, 0] + a[:, 1] * x + a[:, 2] * y  # (B, H, W)
+    v = a[:, 3] + a[:, 4] * x + a[:, 5] * y
+    grid = torch.stack([(xs + u) / ((width - 1) / 2), (ys[:, None] + v) / ((height - 1) / 2)], dim=-1)
+    valid = (grid.abs() <= 1).all(dim=-1, keepdim=True).permute(0, 3, 1, 2).to(image.dtype)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True), valid
+
+
+def compose_affine(first: torch.Tensor, then: torch.Tensor, width: int) -> torch.Tensor:
+    """The affine flow of `u` followed by `d`: with `W(p) = I(p + u(p))` and `d` the flow from the
+    target to `W`, the target's pixel `p` comes from `I` at `p + d(p) + u(p + d(p))`, which is
+    affine again: `t = t_u + (1 + M_u / half) t_d`, `M = M_u + (1 + M_u / half) M_d` (translation `t`
+    and linear part `M` per half width; `(B, 6)` parameters as `affine_flow`'s)."""
+    half = width / 2
+    t_u, M_u = first[:, [0, 3]], first[:, [1, 2, 4, 5]].view(-1, 2, 2)
+    t_d, M_d = then[:, [0, 3]], then[:, [1, 2, 4, 5]].view(-1, 2, 2)
+    lift = torch.eye(2, dtype=first.dtype, device=first.device) + M_u / half  # (B, 2, 2)
+    t = t_u + (lift @ t_d.unsqueeze(-1)).squeeze(-1)
+    M = M_u + lift @ M_d
+    return torch.stack([t[:, 0], M[:, 0, 0], M[:, 0, 1], t[:, 1], M[:, 1, 0], M[:, 1, 1]], dim=1)
+
+
+def refined_affine_flow(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """`affine_flow` coarse to fine (the classical pyramid of the direct method): at each step of
+    `REFINE_LEVELS` the second frame is warped back by the motion measured so far
+    (`warp_affine`) and the fit measures what is left, which is composed in (`compose_affine`).
+    One linearised fit measures a pixel or two of the image it sees; this measures the whole
+    motion of a hand-held turn, many pixels, to a fraction of a pixel.
+
+    Returns:
+        `(B, 6)` as `affine_flow`'s, clipped to +-`REFINED_LIMIT`.
+    """
+    width = first.shape[-1]
+    flow = first.new_zeros(first.shape[0], 6)
+    for pool, blur in REFINE_LEVELS:
+        warped, valid = warp_affine(second, flow)
+        step = affine_flow(first, warped, blur, pool, valid)
+        flow = compose_affine(flow, step, width).clamp(-REFINED_LIMIT, REFINED_LIMIT)
+    return flow
 
 
 class PoseNet(nn.Module):
@@ -341,7 +422,7 @@ class PoseNet(nn.Module):
         self.motion_features = motion_features
         layers = []
         in_ch = 3 * num_frames
-        if motion_features in ("normal_flow", "affine_flow"):
+        if motion_features in FLOW_INPUTS:
             in_ch += 2 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)
         for i, (channels, kernel) in enumerate(zip(CHANNELS, KERNELS)):
             out_ch = scaled_channels(channels, width)
@@ -362,11 +443,12 @@ class PoseNet(nn.Module):
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)
         init_weights(self)
         self.affine_pred = None
-        if motion_features == "affine_flow":
+        if motion_features in AFFINE_INPUTS:
             # Rotation only: a small rotation moves the whole image by the same affine flow at any
             # depth, while a translation's image motion scales with inverse depth, which one
             # global fit cannot know (it would read a turn as a sideways step as readily).
-            self.affine_pred = nn.Linear(6 * len(AFFINE_LEVELS) * (num_frames - 1), 3 * (num_frames - 1))
+            self.affine_levels = len(AFFINE_LEVELS) + (motion_features == "refined_affine_flow")
+            self.affine_pred = nn.Linear(6 * self.affine_levels * (num_frames - 1), 3 * (num_frames - 1))
             nn.init.zeros_(self.affine_pred.weight)
             nn.init.zeros_(self.affine_pred.bias)
         # Built after the initialisation, which it leaves alone (and which then draws the same
@@ -412,7 +494,7 @@ class PoseNet(nn.Module):
 
     def _features(self, stack: torch.Tensor) -> torch.Tensor:
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
-        if self.motion_features in ("normal_flow", "affine_flow"):
+        if self.motion_features in FLOW_INPUTS:
             images = normalize_image(stack)
             # The float32 island returns float32; the convs take the stack's dtype (bfloat16
             # weights in bf16 inference).
@@ -432,9 +514,9 @@ class PoseNet(nn.Module):
 
     @float32_island
     def _affine_flows(self, stack: torch.Tensor) -> torch.Tensor:
-        """`(B, 6 len(AFFINE_LEVELS) (N - 1))`: every neighbour pair's affine flows
-        (`affine_flow`, pixels) at each level, clipped to +-`NORMAL_FLOW_LIMIT` pixels of the
-        level's pooled image."""
+        """`(B, 6 L (N - 1))`: every neighbour pair's affine flows (`affine_flow`, pixels) at each
+        of the `L` levels, clipped to +-`NORMAL_FLOW_LIMIT` pixels of the level's pooled image:
+        `AFFINE_LEVELS`, and with "refined_affine_flow" last `refined_affine_flow`'s."""
         frames = stack.float().split(3, dim=1)
         # Every neighbour pair at once, along the batch: (N - 1) B pairs, pair-major.
         firsts, seconds = torch.cat(frames[:-1], dim=0), torch.cat(frames[1:], dim=0)
@@ -442,8 +524,10 @@ class PoseNet(nn.Module):
             affine_flow(firsts, seconds, blur, pool).clamp(-NORMAL_FLOW_LIMIT * pool, NORMAL_FLOW_LIMIT * pool)
             for pool, blur in AFFINE_LEVELS
         ]
-        flows = torch.stack(levels, dim=1).view(self.num_frames - 1, -1, len(AFFINE_LEVELS) * 6)  # (N - 1, B, 6 L)
-        return flows.transpose(0, 1).reshape(-1, (self.num_frames - 1) * len(AFFINE_LEVELS) * 6)
+        if self.motion_features == "refined_affine_flow":
+            levels.append(refined_affine_flow(firsts, seconds))
+        flows = torch.stack(levels, dim=1).view(self.num_frames - 1, -1, self.affine_levels * 6)  # (N - 1, B, 6 L)
+        return flows.transpose(0, 1).reshape(-1, (self.num_frames - 1) * self.affine_levels * 6)
 
     def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
         pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
