@@ -64,9 +64,11 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     corridor_root: Path, zoom: float
 ) -> None:
     # A fresh head predicts the nominal camera. Learning with reference intrinsics K_ref and an
-    # example zoomed by `zoom` must give the losses of the nominal camera zoomed likewise.
+    # example zoomed by `zoom` must give the losses of the nominal camera zoomed likewise (with
+    # metric motions: focal-relative ones are read with each example's camera, the next test).
     config = tiny_config(corridor_root, "train.precision=fp32", "loss.icp_weight=0.1")
-    learning = dataclasses.replace(config, model=dataclasses.replace(config.model, learn_intrinsics=True))
+    learning = dataclasses.replace(
+        config, model=dataclasses.replace(config.model, learn_intrinsics=True, focal_relative_motion=False))
     images, K_ref = _batch()
     K_example = K_ref.clone()
     K_example[1] = scale_intrinsics(K_ref[1], zoom, zoom)
@@ -95,6 +97,36 @@ def test_the_learned_camera_replaces_the_datas_through_each_examples_augmentatio
     torch.testing.assert_close(loss_other, loss, rtol=1e-5, atol=1e-6)
     loss.backward()
     assert float(pose_net.intrinsics.camera.grad[0].abs()) > 0  # the (square) focal length learns
+
+
+def test_focal_relative_motions_are_read_with_each_examples_zoomed_camera(corridor_root: Path, monkeypatch) -> None:
+    # The network saw example 1 zoomed by 1.12: its raw output stands for pixels of that zoomed
+    # image, so the losses get it read with that example's camera (sideways parts / 1.12 for a
+    # fresh camera, whose raw and metric outputs agree), example 0 as it is.
+    import vid2depth.training.trainer as trainer
+
+    config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true")
+    images, K_ref = _batch()
+    K_example = K_ref.clone()
+    K_example[1] = scale_intrinsics(K_ref[1], 1.12, 1.12)
+    passed = {}
+
+    def capture(images, disps, egomotion, K, loss_config, icp_egomotion=None):
+        passed.update(egomotion=egomotion, icp_egomotion=icp_egomotion, K=K)
+        return compute_losses(images, disps, egomotion, K, loss_config, icp_egomotion)
+
+    monkeypatch.setattr(trainer, "compute_losses", capture)
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    forward_losses(depth_net, pose_net, images, K_example, config, "fp32", K_reference=K_ref[0])
+    with torch.no_grad():
+        raw = pose_net(images.reshape(2, 9, HEIGHT, WIDTH))  # a fresh camera: the raw output
+    expected = focal_relative(raw, passed["K"], start_focal(WIDTH))
+    torch.testing.assert_close(passed["egomotion"].detach(), expected)
+    torch.testing.assert_close(expected[0], raw[0])
+    torch.testing.assert_close(expected[1, :, [0, 4]], raw[1, :, [0, 4]] / 1.12)
+    torch.testing.assert_close(expected[1, :, [2, 5]], raw[1, :, [2, 5]])
+    torch.testing.assert_close(passed["icp_egomotion"].detach(), expected)
 
 
 def test_focal_relative_motion_moves_the_image_alike_whatever_the_focal_length() -> None:

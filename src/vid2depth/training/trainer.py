@@ -238,10 +238,18 @@ def forward_losses(
         K = transfer_intrinsics(K_camera, K_reference, K)  # (B, 3, 3)
     icp_egomotion = None
     if config.model.motion_is_focal_relative:
-        # The motions came through `focal_relative`, so they carry a gradient to the learned K; the
-        # 3D loss's must not reach it (its approximate gradient is for depth and motion): the same
-        # motions with that scale's gradient cancelled (value unchanged: unit / unit = 1).
-        unit = focal_relative(torch.ones_like(egomotion), K_predicted.float(), start_focal(width))
+        # The pose network read its output with the learned camera, but it saw each example
+        # through that example's zoom and crop (K): read it with K instead, so that its output
+        # stands for the pixels it saw. With the learned camera a zoomed example's raw output had
+        # to mean the un-zoomed image's pixels, which no network can tell from the frames (a
+        # fixed map from measured pixel shifts, "affine_flow", then overshoots by the zoom).
+        # Without augmentation K is the learned camera and this changes nothing.
+        f0 = start_focal(width)
+        unit = focal_relative(torch.ones_like(egomotion), K, f0)
+        egomotion = egomotion * (unit / focal_relative(torch.ones_like(egomotion), K_predicted.float(), f0))
+        # The motions carry a gradient to the learned K through these scales; the 3D loss's must
+        # not reach it (its approximate gradient is for depth and motion): the same motions with
+        # the scale's gradient cancelled (value unchanged: unit / unit = 1).
         icp_egomotion = egomotion * (unit.detach() / unit)
     per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
     disps = [[d[:, i] for d in per_scale] for i in range(frames)]
