@@ -332,7 +332,7 @@ def warp_affine(image: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, 
     Returns:
         `(warped, valid)`: `(B, C, H, W)` and `(B, 1, H, W)`, 1 where the sample lies inside.
     """
-    batch, _, height, width = image.shape
+    height, width = image.shape[-2:]
     half = width / 2
     xs = torch.arange(width, dtype=image.dtype, device=image.device) - (width - 1) / 2
     ys = torch.arange(height, dtype=image.dtype, device=image.device) - (height - 1) / 2
