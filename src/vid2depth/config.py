@@ -68,10 +68,11 @@ class ModelConfig:
     fitted coarse to fine (`vid2depth.models.pose_net.refined_affine_flow`), which measures motions
     of many pixels (a hand-held ride's turns)."""
     learn_intrinsics: bool = False
-    """Learn the camera's intrinsics with the networks (Gordon et al., "Depth from Videos in the
-    Wild", ICCV 2019): a head on the ego-motion tower's bottleneck predicts fx, fy, cx, cy, and
-    their batch average replaces the data's intrinsics in the warp and the 3D loss. Off is the
-    paper's: the data's intrinsics. Needed for data prepared with `--unknown-intrinsics`."""
+    """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
+    the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
+    `intrinsics_head`, `square_pixels` and `focal_relative_motion` below say), and their batch
+    average replaces the data's intrinsics in the warp and the 3D loss. Off is the paper's: the
+    data's intrinsics. Needed for data prepared with `--unknown-intrinsics`."""
     focal_relative_motion: bool = True
     """With `learn_intrinsics` (ignored without): the ego-motion network's sideways translations and
     pitch/yaw are read in units of the learned focal length (times `f0 / fx` or `f0 / fy`, `f0` the
