@@ -19,9 +19,12 @@ exact), in batches of 8.
    sideways translation (tx, ty); and of the 3D loss at its weight (through the backprojection
    of P, the only way its approximate gradient can reach K); and of the photometric terms with
    fx alone and fy alone scaled. Positive: a descent step shortens the focal length. With
-   `model.focal_relative_motion` in the checkpoint the motions' sideways parts scale with `1 / f`
-   as `vid2depth.models.pose_net.focal_relative` makes them, so the derivative is the one
-   training follows. Also the network's rotation gain per axis: the least-squares slope of its
+   `model.focal_relative_motion` in the checkpoint the network's output is read as training
+   reads it (`vid2depth.models.pose_net.focal_relative`), at the K the derivative is taken at,
+   and its sideways parts scale with `1 / f`, so the derivative is the one training follows.
+   (Before 2026-12-21 the output was read as metric motions, i.e. at the start focal length
+   `f0`, which overstated the turns and sideways steps by `f / f0` at a checkpoint whose camera
+   had moved.) Also the network's rotation gain per axis: the least-squares slope of its
    angles on the true ones (1 = it measures the whole rotation).
 """
 
@@ -42,6 +45,7 @@ from vid2depth.data.synthetic import load_sequence
 from vid2depth.eval.evaluate import synthetic_sequence_dirs
 from vid2depth.geometry.pose import mat_to_pose_vec
 from vid2depth.losses.total import compute_losses
+from vid2depth.models.pose_net import focal_relative, start_focal
 from vid2depth.training.checkpoint import load_models
 
 SKY_DEPTH = 1000.0
@@ -123,8 +127,12 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
             b, n, _, h, w = images.shape
             flat = depth_net(images.reshape(b * n, 3, h, w))
             disps = [[d.float().reshape(b, n, 1, *d.shape[-2:])[:, i] for d in flat] for i in range(n)]
-            motion = pose_net(images.reshape(b, n * 3, h, w))
-            outputs.append((images, disps, motion.float(), K))
+            motion = pose_net(images.reshape(b, n * 3, h, w)).float()
+            if relative:
+                # The network's output stands for image motion: read it at the focal length the
+                # derivative is taken at, as training reads it at the learned one.
+                motion = focal_relative(motion, scaled_focal(K, at), start_focal(w))
+            outputs.append((images, disps, motion, K))
     cases = {f"photometric, {part}": (photometric, cut, (0, 1)) for part, cut in PARTS.items()}
     cases["photometric, fx alone"] = (photometric, None, (0,))
     cases["photometric, fy alone"] = (photometric, None, (1,))

@@ -217,6 +217,14 @@ def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: P
     assert {"photometric, as predicted", "photometric, rotations only"} <= pulls.keys()
     assert pulls.get("3D loss", 0.0) == 0.0  # its approximate gradient never reaches K
     assert json.loads(out.read_text()) == results
+    # The focal-relative output is read at the K the derivative is taken at, as training reads it
+    # at the learned one: at twice the focal length the turns about x and y are half as large,
+    # the roll (free of the focal length) the same.
+    diagnosis = load("scripts/focal_diagnosis.py")
+    items = diagnosis.snippets(world / "data" / "park_handheld_32x96", 2)
+    once, twice = (diagnosis.focal_pull(items, checkpoint, at) for at in (1.0, 2.0))
+    for axis, ratio in (("rx", 0.5), ("ry", 0.5), ("rz", 1.0)):
+        assert twice[f"rotation gain {axis}"] == pytest.approx(ratio * once[f"rotation gain {axis}"], rel=1e-4)
 
 
 def test_precision_parity(world: Path):
