@@ -156,7 +156,7 @@ def focal_pull(items: list, checkpoint: Path, at: float) -> dict[str, float]:
                 one = torch.ones(())
                 icp_motion = motion.clone()
                 motion = motion * torch.stack([x, y, one, y, x, one])
-            loss, _, _ = compute_losses(list(images.unbind(1)), disps, motion, scaled_focal(K, at * factor, axes), cfg,
+            loss, _, _ = compute_losses(list(images.unbind(1)), disps, motion, scaled_focal(scaled_focal(K, at), factor, axes), cfg,
                                         icp_motion)
             if loss.requires_grad:
                 loss.backward()

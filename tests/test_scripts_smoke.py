@@ -225,6 +225,9 @@ def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: P
     once, twice = (diagnosis.focal_pull(items, checkpoint, at) for at in (1.0, 2.0))
     for axis, ratio in (("rx", 0.5), ("ry", 0.5), ("rz", 1.0)):
         assert twice[f"rotation gain {axis}"] == pytest.approx(ratio * once[f"rotation gain {axis}"], rel=1e-4)
+    # Away from the data's K too, the pulls through fx and fy add up to the pull through both.
+    both = twice["photometric, as predicted"]
+    assert twice["photometric, fx alone"] + twice["photometric, fy alone"] == pytest.approx(both, rel=1e-3, abs=1e-6)
 
 
 def test_precision_parity(world: Path):
