@@ -30,7 +30,10 @@ import pytest
 import torch
 from PIL import Image
 
+from vid2depth.data.synthetic import load_sequence
 from vid2depth.demo import pipeline
+from vid2depth.eval.evaluate import synthetic_sequence_dirs
+from vid2depth.geometry.pose import mat_to_pose_vec
 from vid2depth.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -317,3 +320,24 @@ def test_gpu_check_parses_and_passes_options_the_benchmarks_take():
     for path, options in calls:
         # CUDA is not needed to parse them: a renamed or removed option fails here.
         load(path)._parse(shlex.split(options))
+
+
+def test_pose_floor(street_data: Path, ego_motion_run: dict, world: Path, tmp_path: Path):
+    module = load("scripts/pose_floor.py")
+    # The alignment finds a known motion from a wrong start, with the exact depth.
+    sequence = load_sequence(synthetic_sequence_dirs(street_data, "test")[0])
+    images = torch.from_numpy(np.stack(sequence.frames[:2])).permute(0, 3, 1, 2).float() / 255
+    depth = torch.from_numpy(np.where(sequence.depths[1] > 0, sequence.depths[1], module.SKY_DEPTH)).float()
+    true = mat_to_pose_vec(torch.from_numpy(np.linalg.inv(sequence.poses[0]) @ sequence.poses[1])[None].float())
+    start = true + torch.tensor([[0.02, 0.0, 0.1, 0.0, 0.01, 0.0]])
+    found = module.align(images[:1], images[1:], depth[None, None], start, torch.from_numpy(sequence.K).float(), 10)
+    error, wrong = (found - true).abs()[0], (start - true).abs()[0]
+    # The turn is found to a few per cent of the start's error; the forward step to within a
+    # fifth (the photometric optimum itself lies about 2 % of a step from the truth here).
+    assert error[3:].sum() < 0.1 * wrong[3:].sum() and error[:3].sum() < 0.5 * wrong[:3].sum()
+    out = tmp_path / "floor.json"
+    results = module.main(["--data", str(street_data), "--checkpoint", str(world / "run/checkpoints/last.pt"),
+                           "--iterations", "2", "--json", str(out)])
+    assert set(results["ate"]) >= {"mean training motion (the demo's baseline)", "pose network",
+                                   "exact depth, aligned from the exact motions"}
+    assert json.loads(out.read_text()) == results
