@@ -6,12 +6,10 @@ DATA_ROOT is a synthetic world's prepared folder (the demo's street data, e.g.
 demo_out/data/street_drive_64x208): its test scene has exact depth and poses. Each 3-frame
 snippet's two motions (frame 0 and frame 2 seen from the middle frame, as the training warp sees
 them) are estimated by direct photometric alignment, the classical method the networks stand in
-for: Gauss-Newton on the 6-vector of `T_src_tgt` (`vid2depth.geometry.pose` convention) that
-minimises the Huber (`HUBER` in intensity) of `inverse_warp(source, depth of the middle frame) -
-middle frame` inside the principled mask, coarse to fine over `LEVELS` (pooled, box-blurred
-copies of the frames), `--iterations` steps per level, with a central-difference Jacobian and a
-little Levenberg damping. Each result is scored by the demo's ATE (SfMLearner, 3-frame snippets,
-scale aligned per snippet) on the test scene, beside the demo's mean-training-motion baseline:
+for (`vid2depth.geometry.align`: Gauss-Newton on the 6-vector that minimises the Huber of the
+warp's residual in the principled mask, coarse to fine), `--iterations` steps per level. Each
+result is scored by the demo's ATE (SfMLearner, 3-frame snippets, scale aligned per snippet) on
+the test scene, beside the demo's mean-training-motion baseline:
 
 - exact depth, started at the exact motions: how far the photometric optimum at this resolution
   lies from the truth (rendering, occlusions, the 64x208 sampling), i.e. about the best any
@@ -29,68 +27,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from vid2depth.data.synthetic import load_sequence
 from vid2depth.demo.pipeline import mean_motion_snippets
 from vid2depth.eval.evaluate import synthetic_sequence_dirs
 from vid2depth.eval.infer import images_to_tensor, predict_snippet_motions, snippet_poses
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
-from vid2depth.geometry.camera import scale_intrinsics
+from vid2depth.geometry.align import align
 from vid2depth.geometry.pose import invert_pose, mat_to_pose_vec, pose_vec_to_mat
-from vid2depth.geometry.warp import inverse_warp
 from vid2depth.models.depth_net import disp_to_depth
 from vid2depth.training.checkpoint import load_models
 
 SKY_DEPTH = 1000.0
 """The depth given to the sky (0 in the ground truth): far enough not to move."""
-LEVELS = ((4, 3), (2, 1), (1, 1))
-"""(pool, blur) per level, coarse to fine: the frames averaged over pool x pool pixels, then over a
-blur x blur box."""
-HUBER = 0.05
-"""Residuals (intensity in [0, 1]) above this count linearly."""
-STEPS = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)
-"""Central-difference steps of (tx, ty, tz) in the depth's units and (rx, ry, rz) in radians."""
-DAMPING = 1e-3
 BATCH = 16
-
-
-def _level(image: torch.Tensor, pool: int, blur: int) -> torch.Tensor:
-    if pool > 1:
-        image = F.avg_pool2d(image, pool)
-    if blur > 1:
-        image = F.avg_pool2d(F.pad(image, (blur // 2,) * 4, mode="replicate"), blur, stride=1)
-    return image
-
-
-def align(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, vec: torch.Tensor, K: torch.Tensor,
-          iterations: int) -> torch.Tensor:
-    """The motion `T_src_tgt` (B, 6) that best warps `source` onto `target` (B, 3, H, W) through
-    `depth` (B, 1, H, W) of the target, started at `vec`; K (3, 3) of the H x W frames."""
-    height, width = target.shape[-2:]
-    vec = vec.clone()
-    for pool, blur in LEVELS:
-        src, tgt = _level(source, pool, blur), _level(target, pool, blur)
-        dep = F.avg_pool2d(depth, pool) if pool > 1 else depth
-        K_level = scale_intrinsics(K[None].expand(len(vec), 3, 3), src.shape[-2] / height, src.shape[-1] / width)
-
-        def residual(v: torch.Tensor) -> torch.Tensor:
-            warped, mask = inverse_warp(src, dep, pose_vec_to_mat(v), K_level)
-            return ((warped - tgt) * mask).flatten(1)  # (B, 3 h w)
-
-        for _ in range(iterations):
-            r = residual(vec)
-            columns = []
-            for axis, step in enumerate(STEPS):
-                delta = torch.zeros(6, dtype=vec.dtype)
-                delta[axis] = step
-                columns.append((residual(vec + delta) - residual(vec - delta)) / (2 * step))
-            J = torch.stack(columns, dim=-1)  # (B, 3 h w, 6)
-            weight = (HUBER / r.abs().clamp_min(HUBER)).clamp(max=1.0)  # IRLS weights of the Huber
-            JtJ = torch.einsum("bni,bn,bnj->bij", J, weight, J)
-            JtJ = JtJ + DAMPING * torch.diag_embed(torch.diagonal(JtJ, dim1=1, dim2=2)) + 1e-12 * torch.eye(6)
-            vec = vec + torch.linalg.solve(JtJ, -torch.einsum("bni,bn,bn->bi", J, weight, r))
-    return vec
 
 
 def refine_snippets(motions: np.ndarray, images: torch.Tensor, depths: torch.Tensor, starts: Sequence[int],
@@ -102,8 +52,9 @@ def refine_snippets(motions: np.ndarray, images: torch.Tensor, depths: torch.Ten
         chunk = slice(begin, begin + len(middle))
         T_0_1 = torch.from_numpy(motions[chunk, 0]).float()
         T_2_1 = invert_pose(torch.from_numpy(motions[chunk, 1]).float())
-        v01 = align(images[middle - 1], images[middle], depths[middle], mat_to_pose_vec(T_0_1), K, iterations)
-        v21 = align(images[middle + 1], images[middle], depths[middle], mat_to_pose_vec(T_2_1), K, iterations)
+        Ks = K[None].expand(len(middle), 3, 3)
+        v01 = align(images[middle - 1], images[middle], depths[middle], mat_to_pose_vec(T_0_1), Ks, iterations)
+        v21 = align(images[middle + 1], images[middle], depths[middle], mat_to_pose_vec(T_2_1), Ks, iterations)
         refined[chunk, 0] = pose_vec_to_mat(v01).double().numpy()
         refined[chunk, 1] = invert_pose(pose_vec_to_mat(v21)).double().numpy()
     return refined

@@ -330,7 +330,7 @@ def test_pose_floor(street_data: Path, ego_motion_run: dict, world: Path, tmp_pa
     depth = torch.from_numpy(np.where(sequence.depths[1] > 0, sequence.depths[1], module.SKY_DEPTH)).float()
     true = mat_to_pose_vec(torch.from_numpy(np.linalg.inv(sequence.poses[0]) @ sequence.poses[1])[None].float())
     start = true + torch.tensor([[0.02, 0.0, 0.1, 0.0, 0.01, 0.0]])
-    found = module.align(images[:1], images[1:], depth[None, None], start, torch.from_numpy(sequence.K).float(), 10)
+    found = module.align(images[:1], images[1:], depth[None, None], start, torch.from_numpy(sequence.K).float()[None], 10)
     error, wrong = (found - true).abs()[0], (start - true).abs()[0]
     # The turn is found to a few per cent of the start's error; the forward step to within a
     # fifth (the photometric optimum itself lies about 2 % of a step from the truth here).
