@@ -157,6 +157,18 @@ class LossConfig:
     """Largest angle, radians, about each axis of each frame's random turn for the
     rotation-consistency loss (0.01 rad moves a 416-pixel-wide frame's centre by ~3 pixels at a
     60-degree field of view)."""
+    refine_motion: int = 0
+    """Gauss-Newton steps per level of direct photometric alignment (`vid2depth.geometry.align`, at
+    its two coarse levels, `REFINE_LEVELS`) that refine each predicted motion `T_k_{k+1}` through
+    the current depth of frame k+1 before the losses see it (not in the paper). The losses then
+    warp with the refined motion, so depth learns with it; the ego-motion network gets their
+    gradient at it (straight through) and is pulled towards it by `refine_motion_weight`. A turn
+    moves the image whatever the depth, so the alignment measures it even through a poor depth map
+    (on the synthetic bike ride 0.21 against the network's 0.60 degrees of error a frame,
+    docs/handheld.md §8). 0 (the paper's) leaves it out."""
+    refine_motion_weight: float = 1.0
+    """With `refine_motion`: weight of the mean L1 distance between the network's motions and the
+    refined ones, in units of the network's output scale (as the rotation-consistency loss)."""
     icp_mask_moving: bool = False
     """Leave out of ICP's correspondences the target-frame points that the auto-mask drops (a
     rigid alignment cannot explain what moves; the mask is computed for this even where
@@ -195,7 +207,10 @@ class LossConfig:
             raise ValueError(f"loss.num_scales must be in [1, 6], got {self.num_scales}")
         if not 0 < self.rotation_consistency_angle <= 0.1:
             raise ValueError(f"loss.rotation_consistency_angle must be in (0, 0.1] radians, got {self.rotation_consistency_angle}")
-        for name in ("reconstruction_weight", "ssim_weight", "smoothness_weight", "icp_weight", "rotation_consistency_weight"):
+        if self.refine_motion < 0:
+            raise ValueError(f"loss.refine_motion must be >= 0 (Gauss-Newton steps per level), got {self.refine_motion}")
+        for name in ("reconstruction_weight", "ssim_weight", "smoothness_weight", "icp_weight", "rotation_consistency_weight",
+                     "refine_motion_weight"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {value}")

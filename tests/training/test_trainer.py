@@ -678,3 +678,58 @@ def test_cuda_deterministic_is_refused(corridor_root: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="CPU guarantee"):
         train(tiny_config(corridor_root, "train.device=cuda", "train.deterministic=true"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_refined_motions_pair_each_frame_with_the_next():
+    """Frame k+1 is frame k warped by a known motion through frame k+1's depth: the refinement,
+    started at zero, finds `T_k_{k+1}` for each k."""
+    from vid2depth.geometry.camera import make_intrinsics
+    from vid2depth.geometry.pose import pose_vec_to_mat
+    from vid2depth.geometry.warp import inverse_warp
+
+    height, width = 32, 96
+    generator = torch.Generator().manual_seed(0)
+    first = torch.nn.functional.interpolate(torch.rand(2, 3, 8, 24, generator=generator), size=(height, width),
+                                            mode="bicubic", align_corners=False).clamp(0, 1)
+    depth = (8.0 - 4.0 * torch.linspace(0, 1, height)[:, None].expand(height, width)).expand(2, 1, height, width)
+    K = make_intrinsics(83.0, 83.0, (width - 1) / 2, (height - 1) / 2).expand(2, 3, 3)
+    true = torch.tensor([[[0.0, 0.0, 0.1, 0.0, 0.02, 0.0], [0.02, 0.0, 0.1, 0.01, -0.01, 0.0]]] * 2)
+    frames = [first]
+    for k in range(2):
+        frames.append(inverse_warp(frames[-1], depth, pose_vec_to_mat(true[:, k]), K)[0])
+    images = torch.stack(frames, dim=1)  # (B, 3, 3, H, W)
+    disps = (1.0 / depth)[:, None].expand(2, 3, 1, height, width)
+    refined = trainer_module.refined_motions(images, disps, torch.zeros(2, 2, 6), K, 10)
+    # The yaws to within 1 mrad of turns of 10-20 mrad; pitch and the vertical step trade off at
+    # the two coarse levels of so small a frame, so the rest only to a fraction.
+    assert (refined[..., 4] - true[..., 4]).abs().max() < 1e-3
+    assert (refined - true)[..., 3:].abs().sum() < 0.3 * true[..., 3:].abs().sum()
+
+
+def test_refine_motion_feeds_the_losses_and_pulls_the_network(corridor_root: Path, tmp_path: Path, monkeypatch):
+    seen = []
+    original = trainer_module.compute_losses
+
+    def recording(images, disps, egomotion, K, cfg, *more):
+        seen.append(egomotion)
+        return original(images, disps, egomotion, K, cfg, *more)
+
+    monkeypatch.setattr(trainer_module, "compute_losses", recording)
+    config = tiny_config(corridor_root, "train.max_steps=2", "loss.refine_motion=2")
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    images = torch.rand(2, 3, 3, HEIGHT, WIDTH)
+    K = torch.from_numpy(corridor_intrinsics(HEIGHT, WIDTH)).float()[None].expand(2, 3, 3)
+    loss, terms, _, disps = trainer_module.forward_losses(depth_net, pose_net, images, K, config, "fp32")
+    predicted = pose_net(images.reshape(2, 9, HEIGHT, WIDTH)).float()
+    expected = trainer_module.refined_motions(images, torch.stack([d[0] for d in disps], dim=1), predicted, K, 2)
+    assert torch.allclose(seen[0], expected, atol=1e-5) and not torch.allclose(seen[0], predicted, atol=1e-5)
+    assert terms["motion_refinement"] > 0
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pose_net.parameters())
+    # A run logs the term; 0 steps (the paper's) leaves it out.
+    train(config, tmp_path / "run")
+    logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert all(row["motion_refinement"] > 0 for row in logged if "loss" in row)
+    with pytest.raises(ValueError, match="refine_motion"):
+        tiny_config(corridor_root, "loss.refine_motion=-1")

@@ -56,6 +56,8 @@ from vid2depth.config import Config, LossConfig, TrainConfig, config_to_yaml
 from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
 from vid2depth.data.format import intrinsics_known
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics, depth_spread
+from vid2depth.geometry.align import LEVELS as ALIGN_LEVELS
+from vid2depth.geometry.align import align
 from vid2depth.geometry.camera import fields_of_view, transfer_intrinsics
 from vid2depth.losses.total import compute_losses
 from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
@@ -172,6 +174,10 @@ INTRINSICS_TERMS = {"intrinsics/fx": (0, 0), "intrinsics/fy": (1, 1), "intrinsic
 terms (logged as `train/intrinsics/fx`, ..., and averaged over the validation split), by their
 place in K."""
 
+REFINE_LEVELS = ALIGN_LEVELS[:2]
+"""`loss.refine_motion`'s levels: the alignment's two coarse ones (a quarter and half the frames'
+size), where a step costs 13 warps of a sixteenth and a quarter of the pixels."""
+
 
 def forward_losses(
     depth_net: nn.Module,
@@ -253,9 +259,21 @@ def forward_losses(
         icp_egomotion = egomotion * (unit.detach() / unit)
     per_scale = [d.reshape(batch, frames, 1, *d.shape[-2:]) for d in flat_disps]  # (B, N, 1, h, w)
     disps = [[d[:, i] for d in per_scale] for i in range(frames)]
+    cfg = loss_config or config.loss
+    refinement = None
+    if cfg.refine_motion > 0:
+        refined = refined_motions(images, per_scale[0], egomotion, K, cfg.refine_motion)
+        refinement = (egomotion - refined).abs().mean() / POSE_OUTPUT_SCALE
+        # Straight through: the losses see the refined motions, the network gets their gradient.
+        egomotion = egomotion + (refined - egomotion).detach()
+        if icp_egomotion is not None:
+            icp_egomotion = icp_egomotion + (refined - icp_egomotion).detach()
     loss, terms, visuals = compute_losses(
-        [images[:, i] for i in range(frames)], disps, egomotion, K, loss_config or config.loss, icp_egomotion
+        [images[:, i] for i in range(frames)], disps, egomotion, K, cfg, icp_egomotion
     )
+    if refinement is not None:
+        loss = loss + cfg.refine_motion_weight * refinement
+        terms = {**terms, "motion_refinement": refinement.detach()}
     if consistency:
         original_motion, turned_predicted = extra_motion.float().chunk(2)
         if config.model.motion_is_focal_relative:
@@ -273,6 +291,27 @@ def forward_losses(
     if learn:
         terms = {**terms, **{name: K_camera[index].detach() for name, index in INTRINSICS_TERMS.items()}}
     return loss, terms, visuals, disps
+
+
+def refined_motions(
+    images: torch.Tensor, disps: torch.Tensor, egomotion: torch.Tensor, K: torch.Tensor, iterations: int
+) -> torch.Tensor:
+    """`loss.refine_motion`: each motion `T_k_{k+1}` aligned (`vid2depth.geometry.align`) by warping
+    frame k onto frame k+1 through frame k+1's depth, all pairs at once.
+
+    Args:
+        images: `(B, N, 3, H, W)`; disps: `(B, N, 1, H, W)` full-resolution disparities;
+        egomotion: `(B, N - 1, 6)` float32; K: `(B, 3, 3)`.
+    Returns:
+        `(B, N - 1, 6)`, no gradient.
+    """
+    batch, pairs = egomotion.shape[:2]
+    sources = images[:, :-1].flatten(0, 1)  # (B (N - 1), 3, H, W), pair-major within each example
+    targets = images[:, 1:].flatten(0, 1)
+    depths = disp_to_depth(disps[:, 1:].detach().float()).flatten(0, 1)
+    K_pairs = K[:, None].expand(batch, pairs, 3, 3).flatten(0, 1)
+    refined = align(sources, targets, depths, egomotion.detach().flatten(0, 1), K_pairs, iterations, REFINE_LEVELS)
+    return refined.reshape(batch, pairs, 6)
 
 
 def rotation_consistency_only(
