@@ -16,6 +16,9 @@ the test scene, beside the demo's mean-training-motion baseline:
   method that reads the motion from the images of one snippet can do;
 - with `--checkpoint` also: its pose network as it is; that motion refined with the exact depth;
   and refined with the checkpoint's own depth (what test-time refinement would buy).
+
+Each row also gives the mean rotation error (the angle of `R_pred^T R_true`) and the angle
+between the predicted and the true translation, per frame pair, as `scripts/handheld.py` does.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from vid2depth.training.checkpoint import load_models
 SKY_DEPTH = 1000.0
 """The depth given to the sky (0 in the ground truth): far enough not to move."""
 BATCH = 16
+BASELINE = "mean training motion (the demo's baseline)"
 
 
 def refine_snippets(motions: np.ndarray, images: torch.Tensor, depths: torch.Tensor, starts: Sequence[int],
@@ -73,17 +77,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
     starts = list(snippet_starts(len(frames), 3))
     K = torch.from_numpy(sequence.K).float()
     images = images_to_tensor(frames, height, width)
-    exact_depth = torch.from_numpy(np.where(np.asarray(sequence.depths) > 0, np.asarray(sequence.depths), SKY_DEPTH)).float()[:, None]
+    depths = np.asarray(sequence.depths)
+    exact_depth = torch.from_numpy(np.where(depths > 0, depths, SKY_DEPTH)).float()[:, None]
     exact = np.stack([[invert_rigid(poses[s]) @ poses[s + 1], invert_rigid(poses[s + 1]) @ poses[s + 2]]
                       for s in starts])
 
-    def ate(motions: np.ndarray) -> float:
-        return ate_over_snippets(poses, snippet_poses(motions))["ate_sfmlearner"]["mean"]
+    def score(motions: np.ndarray) -> dict[str, float]:
+        """ATE, and the mean rotation error and translation-direction error per frame pair (degrees)."""
+        relative = np.einsum("skji,skjl->skil", motions[..., :3, :3], exact[..., :3, :3])  # R_pred^T R_true
+        cosine = (np.trace(relative, axis1=-2, axis2=-1) - 1) / 2
+        t_pred, t_true = motions[..., :3, 3], exact[..., :3, 3]
+        direction = (t_pred * t_true).sum(-1) / np.maximum(
+            np.linalg.norm(t_pred, axis=-1) * np.linalg.norm(t_true, axis=-1), 1e-12)
+        return {"ate": ate_over_snippets(poses, snippet_poses(motions))["ate_sfmlearner"]["mean"],
+                "rotation_error_deg": float(np.degrees(np.arccos(np.clip(cosine, -1, 1))).mean()),
+                "translation_angle_deg": float(np.degrees(np.arccos(np.clip(direction, -1, 1))).mean())}
 
-    rows = {"mean training motion (the demo's baseline)":
-            ate_over_snippets(poses, mean_motion_snippets(args.data, len(poses), 3))["ate_sfmlearner"]["mean"]}
+    mean_poses = mean_motion_snippets(args.data, len(poses), 3)  # (S, 3, 4, 4)
+    mean_motions = np.einsum("skij,skjl->skil", np.linalg.inv(mean_poses[:, :-1]), mean_poses[:, 1:])
+    rows = {BASELINE: score(mean_motions)}
     with torch.no_grad():
-        rows["exact depth, aligned from the exact motions"] = ate(
+        rows["exact depth, aligned from the exact motions"] = score(
             refine_snippets(exact, images, exact_depth, starts, K, args.iterations))
         if args.checkpoint:
             depth_net, pose_net, config = load_models(args.checkpoint, "cpu")
@@ -94,17 +108,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
             predicted = predict_snippet_motions(pose_net, frames, starts, 3, height, width, "cpu")
             learned_depth = torch.cat([disp_to_depth(depth_net(images[i : i + BATCH])[0].float())
                                        for i in range(0, len(images), BATCH)])
-            rows["pose network"] = ate(predicted)
-            rows["pose network, aligned with the exact depth"] = ate(
+            rows["pose network"] = score(predicted)
+            rows["pose network, aligned with the exact depth"] = score(
                 refine_snippets(predicted, images, exact_depth, starts, K, args.iterations))
-            rows["pose network, aligned with its own depth"] = ate(
+            rows["pose network, aligned with its own depth"] = score(
                 refine_snippets(predicted, images, learned_depth, starts, K, args.iterations))
-    baseline = rows["mean training motion (the demo's baseline)"]
-    print(f"{len(starts)} snippets of {args.data} (test scene)")
-    print("| motion | ATE (SfMLearner) | × baseline |\n|---|---|---|")
-    for name, value in rows.items():
-        print(f"| {name} | {value:.4f} | {value / baseline:.2f} |")
-    results = {"snippets": len(starts), "ate": rows}
+    baseline = rows[BASELINE]["ate"]
+    true_turn = float(np.degrees(np.arccos(np.clip((np.trace(exact[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1))).mean())
+    print(f"{len(starts)} snippets of {args.data} (test scene); true rotation {true_turn:.2f}° a frame pair")
+    print("| motion | ATE (SfMLearner) | × baseline | rotation error ° | translation angle ° |\n|---|---|---|---|---|")
+    for name, row in rows.items():
+        print(f"| {name} | {row['ate']:.4f} | {row['ate'] / baseline:.2f} | {row['rotation_error_deg']:.2f} | "
+              f"{row['translation_angle_deg']:.1f} |")
+    results = {"snippets": len(starts), "true_rotation_deg": true_turn, "rows": rows}
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return results

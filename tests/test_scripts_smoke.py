@@ -338,6 +338,8 @@ def test_pose_floor(street_data: Path, ego_motion_run: dict, world: Path, tmp_pa
     out = tmp_path / "floor.json"
     results = module.main(["--data", str(street_data), "--checkpoint", str(world / "run/checkpoints/last.pt"),
                            "--iterations", "2", "--json", str(out)])
-    assert set(results["ate"]) >= {"mean training motion (the demo's baseline)", "pose network",
-                                   "exact depth, aligned from the exact motions"}
+    rows = results["rows"]
+    assert set(rows) >= {module.BASELINE, "pose network", "exact depth, aligned from the exact motions"}
+    # The mean motion does not turn: its rotation error is the true rotation.
+    assert rows[module.BASELINE]["rotation_error_deg"] == pytest.approx(results["true_rotation_deg"], rel=1e-6)
     assert json.loads(out.read_text()) == results
