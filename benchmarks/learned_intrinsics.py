@@ -16,8 +16,10 @@ demo`'s config: 64x208, depth width 0.25, lr 1e-3, normalised smoothness, 10 tra
 
 Each model is evaluated as the demo does: depth Abs Rel on the held-out test scene (median-scaled,
 80 m cap) and ego-motion ATE (SfMLearner, 3-frame snippets). The learned fx, fy (the checkpoint's,
-the average over the validation split) are compared with the truth. Writes OUT/learned_intrinsics.json
-and OUT/learned_intrinsics.md.
+the average over the validation split) are compared with the truth. The model is the demo's
+choice, `best.pt`; where that is not `last.pt`, `last.pt` gets a row of its own too (a `best.pt`
+chosen early carries an early camera). Writes OUT/learned_intrinsics.json and
+OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
         [--runs learned,gordon,true,wrong,street] [--hold-steps 300] [--set model.pose_input=affine_flow ...]
@@ -148,6 +150,15 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overri
         "ate": result["pose"]["ate_sfmlearner"]["mean"],
         "true_fx": float(truth[0, 0]), "true_fy": float(truth[1, 1]),
     }
+    last = run_dir / "checkpoints" / "last.pt"
+    if pipeline.chosen_checkpoint(run_dir) != last:
+        # best.pt may be an early checkpoint, with an early camera: last.pt too.
+        at_last = pipeline._evaluate(run_dir, root, "cpu", settings.precision, last)
+        row["last"] = {"abs_rel": at_last["depth"]["caps"]["80"]["abs_rel"], "a1": at_last["depth"]["caps"]["80"]["a1"],
+                       "ate": at_last["pose"]["ate_sfmlearner"]["mean"]}
+        if intrinsics == "learned":
+            camera = load_checkpoint(last)["learned_intrinsics"]
+            row["last"].update(fx=camera[0][0], fy=camera[1][1])
     if intrinsics == "learned":
         learned = load_checkpoint(pipeline.chosen_checkpoint(run_dir))["learned_intrinsics"]
         row.update(fx=learned[0][0], fy=learned[1][1], cx=learned[0][2], cy=learned[1][2])
@@ -184,12 +195,16 @@ def table(rows: dict[str, dict]) -> str:
         if "fx" not in row:  # a baseline
             lines.append(f"| {row['label']} | – | – | – | – | {row['abs_rel']:.3f} | {row['a1']:.3f} | {row['ate']:.4f} |")
             continue
-        error = max(abs(row["fx"] / row["true_fx"] - 1), abs(row["fy"] / row["true_fy"] - 1))
-        lines.append(
-            f"| {row['label']} | {row['steps']} | {row['fx']:.1f} ({row['true_fx']:.1f}) | "
-            f"{row['fy']:.1f} ({row['true_fy']:.1f}) | {100 * error:.1f} % | {row['abs_rel']:.3f} | "
-            f"{row['a1']:.3f} | {row['ate']:.4f} |"
-        )
+        versions = [(row["label"], row)]
+        if "last" in row:  # best.pt (the row) was not last.pt
+            versions.append((row["label"] + ", last.pt", {**row, **row["last"]}))
+        for label, version in versions:
+            error = max(abs(version["fx"] / row["true_fx"] - 1), abs(version["fy"] / row["true_fy"] - 1))
+            lines.append(
+                f"| {label} | {row['steps']} | {version['fx']:.1f} ({row['true_fx']:.1f}) | "
+                f"{version['fy']:.1f} ({row['true_fy']:.1f}) | {100 * error:.1f} % | {version['abs_rel']:.3f} | "
+                f"{version['a1']:.3f} | {version['ate']:.4f} |"
+            )
     return "\n".join(lines)
 
 

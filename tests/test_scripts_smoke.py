@@ -205,6 +205,10 @@ def test_learned_intrinsics(world: Path, learned_intrinsics_rows: dict):
         assert (model["intrinsics_head"], model["focal_relative_motion"]) == (head, head == "global")
     assert rows["learned-hold1_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
     assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
+    # best.pt is a file of its own (the step's validation chose it): last.pt is scored too.
+    last = rows["learned-hold1_1"]["last"]
+    assert last["fx"] > 0 and last["abs_rel"] > 0
+    assert "(from 60 degrees), K held 1 steps, last.pt |" in (world / "learned_intrinsics.md").read_text()
 
 
 def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: Path):

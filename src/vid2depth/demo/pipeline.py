@@ -284,8 +284,10 @@ def chosen_checkpoint(run_dir: Path) -> Path:
     return best if best.is_file() else run_dir / "checkpoints" / "last.pt"
 
 
-def _evaluate(run_dir: Path, data_root_test: Path, device: str, precision: str) -> dict:
-    checkpoint = chosen_checkpoint(run_dir)
+def _evaluate(run_dir: Path, data_root_test: Path, device: str, precision: str, checkpoint: Path | None = None) -> dict:
+    """Depth and ego-motion on the test scene of `data_root_test`, of `checkpoint` (default: the
+    run's `chosen_checkpoint`)."""
+    checkpoint = checkpoint or chosen_checkpoint(run_dir)
     where = None if device == "auto" else device
     depth_net, pose_net, config = load_models(checkpoint, where)
     depth_net, pose_net, _ = for_inference(depth_net, pose_net, precision, model_device(depth_net, where))
