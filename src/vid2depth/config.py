@@ -159,13 +159,16 @@ class LossConfig:
     60-degree field of view)."""
     refine_motion: int = 0
     """Gauss-Newton steps per level of direct photometric alignment (`vid2depth.geometry.align`, at
-    its two coarse levels, `REFINE_LEVELS`) that refine each predicted motion `T_k_{k+1}` through
-    the current depth of frame k+1 before the losses see it (not in the paper). The losses then
-    warp with the refined motion, so depth learns with it; the ego-motion network gets their
-    gradient at it (straight through) and is pulled towards it by `refine_motion_weight`. A turn
-    moves the image whatever the depth, so the alignment measures it even through a poor depth map
-    (on the synthetic bike ride 0.21 against the network's 0.60 degrees of error a frame,
-    docs/handheld.md §8). 0 (the paper's) leaves it out."""
+    its two coarse levels, `REFINE_LEVELS`) that refine the rotation of each predicted motion
+    `T_k_{k+1}`, its translation held, through the current depth of frame k+1 before the losses see
+    it (not in the paper). The losses then warp with the refined turn, so depth learns with it; the
+    ego-motion network gets their gradient at it (straight through) and is pulled towards it by
+    `refine_motion_weight`. A turn moves the image whatever the depth, so the alignment measures
+    it even through a poor depth map (on the synthetic bike ride 0.21 against the network's 0.60
+    degrees of error a frame, `scripts/pose_floor.py`). The translation is held because a motion
+    refined in all six components explains the frames through any depth, and depth then learns
+    nothing (measured: the ride's depth went flat, docs/handheld.md §8). 0 (the paper's) leaves it
+    out."""
     refine_motion_weight: float = 1.0
     """With `refine_motion`: weight of the mean L1 distance between the network's motions and the
     refined ones, in units of the network's output scale (as the rotation-consistency loss)."""

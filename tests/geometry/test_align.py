@@ -69,3 +69,15 @@ def test_bad_shapes():
         align(source, source, depth[:, :, :-1], torch.zeros(2, 6), K, 1)
     with pytest.raises(ValueError, match="vec"):
         align(source, source, depth, torch.zeros(2, 3), K, 1)
+
+
+def test_free_components_alone_move():
+    true = torch.tensor([[0.05, -0.02, 0.2, 0.01, -0.02, 0.005]] * 2)
+    source, target, depth, K = _rendered(true)
+    start = true.clone()
+    start[:, 3:] = 0.0
+    found = align(source, target, depth, start, K, 10, free=(3, 4, 5))
+    assert torch.equal(found[:, :3], start[:, :3])
+    assert (found[:, 3:] - true[:, 3:]).abs().max() < 1e-3
+    with pytest.raises(ValueError, match="free"):
+        align(source, target, depth, start, K, 1, free=(6,))

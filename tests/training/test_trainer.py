@@ -682,7 +682,7 @@ def test_cuda_deterministic_is_refused(corridor_root: Path, tmp_path: Path) -> N
 
 def test_refined_motions_pair_each_frame_with_the_next():
     """Frame k+1 is frame k warped by a known motion through frame k+1's depth: the refinement,
-    started at zero, finds `T_k_{k+1}` for each k."""
+    started at the right translations and no turn, finds the turn of `T_k_{k+1}` for each k."""
     from vid2depth.geometry.camera import make_intrinsics
     from vid2depth.geometry.pose import pose_vec_to_mat
     from vid2depth.geometry.warp import inverse_warp
@@ -699,11 +699,11 @@ def test_refined_motions_pair_each_frame_with_the_next():
         frames.append(inverse_warp(frames[-1], depth, pose_vec_to_mat(true[:, k]), K)[0])
     images = torch.stack(frames, dim=1)  # (B, 3, 3, H, W)
     disps = (1.0 / depth)[:, None].expand(2, 3, 1, height, width)
-    refined = trainer_module.refined_motions(images, disps, torch.zeros(2, 2, 6), K, 10)
-    # The yaws to within 1 mrad of turns of 10-20 mrad; pitch and the vertical step trade off at
-    # the two coarse levels of so small a frame, so the rest only to a fraction.
-    assert (refined[..., 4] - true[..., 4]).abs().max() < 1e-3
-    assert (refined - true)[..., 3:].abs().sum() < 0.3 * true[..., 3:].abs().sum()
+    start = true.clone()
+    start[..., 3:] = 0.0  # the translations right, no turn
+    refined = trainer_module.refined_motions(images, disps, start, K, 10)
+    assert torch.equal(refined[..., :3], start[..., :3])  # the translation is held
+    assert (refined[..., 3:] - true[..., 3:]).abs().max() < 1e-3  # turns of 10-20 mrad
 
 
 def test_refine_motion_feeds_the_losses_and_pulls_the_network(corridor_root: Path, tmp_path: Path, monkeypatch):

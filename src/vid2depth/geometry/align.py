@@ -55,6 +55,7 @@ def align(
     K: torch.Tensor,
     iterations: int,
     levels: tuple[tuple[int, int], ...] = LEVELS,
+    free: tuple[int, ...] = (0, 1, 2, 3, 4, 5),
 ) -> torch.Tensor:
     """The motion that best warps `source` onto `target`, started at `vec`.
 
@@ -66,6 +67,8 @@ def align(
         K: `(B, 3, 3)` intrinsics of the `H x W` frames.
         iterations: Gauss-Newton steps per level.
         levels: `(pool, blur)` per level, coarse to fine; `pool` must divide H and W.
+        free: the components of `vec` that move (e.g. `(3, 4, 5)`: the rotation alone); the rest
+            stay as given.
     Returns:
         `(B, 6)` the aligned pose vector (no gradient).
     """
@@ -76,28 +79,35 @@ def align(
     check_shape(K, ("B", 3, 3), "K", dims)
     height, width = dims["H"], dims["W"]
     start, vec = vec, vec.clone()
-    eye = torch.eye(6, dtype=vec.dtype, device=vec.device)
-    steps = torch.tensor(STEPS, dtype=vec.dtype, device=vec.device)
-    # The start and its 12 central-difference neighbours go through one warp: (13 B) pairs.
-    offsets = torch.cat([torch.zeros_like(steps)[None], torch.diag(steps), -torch.diag(steps)])  # (13, 6)
+    if not free or any(axis not in range(6) for axis in free):
+        raise ValueError(f"free must name components 0-5 of the pose vector, got {free}")
+    free = tuple(sorted(set(free)))
+    steps = torch.tensor(STEPS, dtype=vec.dtype, device=vec.device)[list(free)]  # (F,)
+    n = len(free)
+    # The start and its 2 F central-difference neighbours go through one warp: (2 F + 1) B pairs.
+    moves = torch.zeros(n, 6, dtype=vec.dtype, device=vec.device)
+    moves[torch.arange(n), list(free)] = steps
+    offsets = torch.cat([torch.zeros_like(moves[:1]), moves, -moves])  # (2 F + 1, 6)
+    eye = torch.eye(n, dtype=vec.dtype, device=vec.device)
     for pool, blur in levels:
         src, tgt = _level(source, pool, blur), _level(target, pool, blur)
         dep = F.avg_pool2d(depth, pool) if pool > 1 else depth
         K_level = scale_intrinsics(K, src.shape[-2] / height, src.shape[-1] / width)
 
-        src_13, dep_13, K_13 = (x.repeat(13, *([1] * (x.dim() - 1))) for x in (src, dep, K_level))
-        tgt_13 = tgt.repeat(13, 1, 1, 1)
+        copies = len(offsets)
+        src_n, dep_n, K_n, tgt_n = (x.repeat(copies, *([1] * (x.dim() - 1))) for x in (src, dep, K_level, tgt))
 
         for _ in range(iterations):
-            candidates = (vec[None] + offsets[:, None]).flatten(0, 1)  # (13 B, 6), offset-major
-            warped, mask = inverse_warp(src_13, dep_13, pose_vec_to_mat(candidates), K_13)
-            residuals = ((warped - tgt_13) * mask).flatten(1).unflatten(0, (13, -1))  # (13, B, C h w)
+            candidates = (vec[None] + offsets[:, None]).flatten(0, 1)  # (copies B, 6), offset-major
+            warped, mask = inverse_warp(src_n, dep_n, pose_vec_to_mat(candidates), K_n)
+            residuals = ((warped - tgt_n) * mask).flatten(1).unflatten(0, (copies, -1))  # (copies, B, C h w)
             r = residuals[0]
-            J = ((residuals[1:7] - residuals[7:]) / (2 * steps[:, None, None])).permute(1, 2, 0)  # (B, C h w, 6)
+            J = ((residuals[1 : n + 1] - residuals[n + 1 :]) / (2 * steps[:, None, None])).permute(1, 2, 0)  # (B, C h w, F)
             weight = (HUBER / r.abs().clamp_min(HUBER)).clamp(max=1.0)  # the Huber's IRLS weights
             JtJ = torch.einsum("bni,bn,bnj->bij", J, weight, J)
             JtJ = JtJ + DAMPING * torch.diag_embed(torch.diagonal(JtJ, dim1=1, dim2=2)) + 1e-12 * eye
-            vec = vec + torch.linalg.solve(JtJ, -torch.einsum("bni,bn,bn->bi", J, weight, r))
+            delta = torch.linalg.solve(JtJ, -torch.einsum("bni,bn,bn->bi", J, weight, r))  # (B, F)
+            vec = vec.index_add(1, torch.tensor(free, device=vec.device), delta)
     # Never worse than the start: where the finest level's Huber cost rose (or the solve broke
     # down), the start is kept.
     better = huber_cost(source, target, depth, vec, K) <= huber_cost(source, target, depth, start, K)

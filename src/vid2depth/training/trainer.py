@@ -296,8 +296,9 @@ def forward_losses(
 def refined_motions(
     images: torch.Tensor, disps: torch.Tensor, egomotion: torch.Tensor, K: torch.Tensor, iterations: int
 ) -> torch.Tensor:
-    """`loss.refine_motion`: each motion `T_k_{k+1}` aligned (`vid2depth.geometry.align`) by warping
-    frame k onto frame k+1 through frame k+1's depth, all pairs at once.
+    """`loss.refine_motion`: the rotation of each motion `T_k_{k+1}` aligned
+    (`vid2depth.geometry.align`, the translation held) by warping frame k onto frame k+1 through
+    frame k+1's depth, all pairs at once.
 
     Args:
         images: `(B, N, 3, H, W)`; disps: `(B, N, 1, H, W)` full-resolution disparities;
@@ -310,7 +311,8 @@ def refined_motions(
     targets = images[:, 1:].flatten(0, 1)
     depths = disp_to_depth(disps[:, 1:].detach().float()).flatten(0, 1)
     K_pairs = K[:, None].expand(batch, pairs, 3, 3).flatten(0, 1)
-    refined = align(sources, targets, depths, egomotion.detach().flatten(0, 1), K_pairs, iterations, REFINE_LEVELS)
+    refined = align(sources, targets, depths, egomotion.detach().flatten(0, 1), K_pairs, iterations, REFINE_LEVELS,
+                    free=(3, 4, 5))
     return refined.reshape(batch, pairs, 6)
 
 
