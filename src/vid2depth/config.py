@@ -164,8 +164,8 @@ class LossConfig:
     it (not in the paper). The losses then warp with the refined turn, so depth learns with it; the
     ego-motion network gets their gradient at it (straight through) and is pulled towards it by
     `refine_motion_weight`. A turn moves the image whatever the depth, so the alignment measures
-    it even through a poor depth map (on the synthetic bike ride 0.21 against the network's 0.60
-    degrees of error a frame, `scripts/pose_floor.py`). The translation is held because a motion
+    it even through a poor depth map (on the synthetic bike ride 0.34 degrees of error a frame
+    pair against the network's 0.60, `scripts/pose_floor.py`, docs/handheld.md §8). The translation is held because a motion
     refined in all six components explains the frames through any depth, and depth then learns
     nothing (measured: the ride's depth went flat, docs/handheld.md §8). 0 (the paper's) leaves it
     out."""
