@@ -165,10 +165,10 @@ class LossConfig:
     ego-motion network gets their gradient at it (straight through) and is pulled towards it by
     `refine_motion_weight`. A turn moves the image whatever the depth, so the alignment measures
     it even through a poor depth map (on the synthetic bike ride 0.34 degrees of error a frame
-    pair against the network's 0.60, `scripts/pose_floor.py`, docs/handheld.md §8). The translation is held because a motion
-    refined in all six components explains the frames through any depth, and depth then learns
-    nothing (measured: the ride's depth went flat, docs/handheld.md §8). 0 (the paper's) leaves it
-    out."""
+    pair against the network's 0.60, `scripts/pose_floor.py`). The translation is held because a
+    motion refined in all six components explains the frames through any depth, and depth then
+    learns nothing (the ride's depth went flat; docs/handheld.md §8 has both). 0 (the paper's)
+    leaves it out."""
     refine_motion_weight: float = 1.0
     """With `refine_motion`: weight of the mean L1 distance between the network's motions and the
     refined ones, in units of the network's output scale (as the rotation-consistency loss)."""
@@ -506,6 +506,10 @@ class Config:
         problem = frame_size_problem(self.data.height, self.data.width, self.loss.num_scales)
         if problem:
             raise ValueError(problem)
+        if self.loss.refine_motion > 0 and (self.data.height % 4 or self.data.width % 4):
+            # Its coarsest level (the trainer's REFINE_LEVELS) averages the frames over 4 x 4 pixels.
+            raise ValueError(f"loss.refine_motion aligns at a quarter of the frame size: data.height x data.width "
+                             f"({self.data.height}x{self.data.width}) must be divisible by 4")
         if self.train.intrinsics_hold_steps > 0 and not self.model.learn_intrinsics:
             raise ValueError("train.intrinsics_hold_steps holds the learned intrinsics; it needs model.learn_intrinsics")
         consistency = self.loss.rotation_consistency_weight > 0 or self.train.rotation_pretrain_steps > 0

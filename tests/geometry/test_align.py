@@ -69,6 +69,8 @@ def test_bad_shapes():
         align(source, source, depth[:, :, :-1], torch.zeros(2, 6), K, 1)
     with pytest.raises(ValueError, match="vec"):
         align(source, source, depth, torch.zeros(2, 3), K, 1)
+    with pytest.raises(ValueError, match="divisible by 4, got 30x96"):
+        align(source[..., :30, :], source[..., :30, :], depth[..., :30, :], torch.zeros(2, 6), K, 1)
 
 
 def test_free_components_alone_move():

@@ -733,3 +733,5 @@ def test_refine_motion_feeds_the_losses_and_pulls_the_network(corridor_root: Pat
     assert all(row["motion_refinement"] > 0 for row in logged if "loss" in row)
     with pytest.raises(ValueError, match="refine_motion"):
         tiny_config(corridor_root, "loss.refine_motion=-1")
+    with pytest.raises(ValueError, match="refine_motion aligns at a quarter"):
+        Config().with_overrides(["loss.refine_motion=1", "loss.num_scales=1", "data.height=30"])

@@ -5,7 +5,8 @@ and the target's depth, `align` finds the 6-vector `T_src_tgt` (`vid2depth.geome
 convention) that minimises the Huber of `inverse_warp(source, depth, T_src_tgt) - target` inside
 the principled mask, by Gauss-Newton (iteratively reweighted least squares for the Huber, a little
 Levenberg damping) coarse to fine over pooled, blurred copies of the frames, with a
-central-difference Jacobian: 12 extra warps a step, at a level's small size.
+central-difference Jacobian: two extra warps a step per free component (12 for all six), batched
+into one call, at a level's small size.
 
 A camera rotation moves the image whatever the depth, so the alignment measures a turn well even
 through a poor depth map (on the synthetic bike ride, `docs/handheld.md` §8: rotation error 0.60°
@@ -79,6 +80,9 @@ def align(
     check_shape(K, ("B", 3, 3), "K", dims)
     height, width = dims["H"], dims["W"]
     start, vec = vec, vec.clone()
+    for pool, _ in levels:
+        if height % pool or width % pool:
+            raise ValueError(f"align: a level pooled {pool}x{pool} needs frames divisible by {pool}, got {height}x{width}")
     if not free or any(axis not in range(6) for axis in free):
         raise ValueError(f"free must name components 0-5 of the pose vector, got {free}")
     free = tuple(sorted(set(free)))
