@@ -176,7 +176,8 @@ place in K."""
 
 REFINE_LEVELS = ALIGN_LEVELS[:2]
 """`loss.refine_motion`'s levels: the alignment's two coarse ones (a quarter and half the frames'
-size), where a step costs 13 warps of a sixteenth and a quarter of the pixels."""
+size), where a step is one warp of 7 copies (the start and the rotation's central differences) of
+a sixteenth and a quarter of the pixels."""
 
 
 def forward_losses(
