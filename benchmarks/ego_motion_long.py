@@ -42,7 +42,7 @@ from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.data.augment import rotate_cameras  # noqa: E402
 from vid2depth.geometry.camera import scale_intrinsics  # noqa: E402
 from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions, snippet_poses  # noqa: E402
-from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts  # noqa: E402
+from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts, translation_angle_deg  # noqa: E402
 from vid2depth.models import build_models  # noqa: E402
 from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
@@ -89,11 +89,10 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
     true = np.stack([invert_rigid(poses[s]) @ poses[s + 1] for s in starts])
     unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
     d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
-    cos = np.clip((d_pred * d_true).sum(-1), -1.0, 1.0)
     yaw_pred, yaw_true = predicted[:, 0, 2], true[:, 0, 2]  # R[0, 2] = sin(yaw) for small pitch and roll
     yaw_true_c = yaw_true - yaw_true.mean()
     gain = float(((yaw_pred - yaw_pred.mean()) * yaw_true_c).sum() / max((yaw_true_c**2).sum(), 1e-12))
-    return {"direction_deg": float(np.degrees(np.arccos(cos)).mean()),
+    return {"direction_deg": float(translation_angle_deg(predicted[:, :3, 3], true[:, :3, 3]).mean()),
             "lateral_bias": float((d_pred[:, 0] - d_true[:, 0]).mean()),
             "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean())}
 

@@ -52,7 +52,7 @@ from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.fileio import atomic_write  # noqa: E402
 from vid2depth.eval.infer import predict_depth, predict_snippet_motions  # noqa: E402
 from vid2depth.eval.metrics import depth_spread, valid_mask  # noqa: E402
-from vid2depth.eval.pose import invert_rigid, snippet_starts  # noqa: E402
+from vid2depth.eval.pose import invert_rigid, rotation_angle_deg, snippet_starts, translation_angle_deg  # noqa: E402
 from vid2depth.training.checkpoint import load_models  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
 
@@ -102,12 +102,6 @@ def _data(settings: pipeline.DemoSettings, motion: str, every: int) -> Path:
     return root
 
 
-def _rotation_deg(R: np.ndarray) -> np.ndarray:
-    """Angle of each rotation (..., 3, 3), degrees."""
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
 def _depth_scores(depth_net, frames: np.ndarray, gts: np.ndarray, height: int, width: int) -> dict:
     preds = predict_depth(depth_net, frames, height, width, progress=False)
     depth = evaluate_depth_arrays(list(gts), list(preds), (pipeline.MAX_DEPTH,), crop=None)["caps"][f"{pipeline.MAX_DEPTH:g}"]
@@ -127,15 +121,13 @@ def evaluate_checkpoint(path: Path, own_root: Path, street_root: Path) -> dict:
     poses = sequence.poses
     truth = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(config.model.num_frames - 1)]
                       for s in starts])  # (S, L-1, 4, 4), T_k_{k+1} like the predictions
-    t_pred, t_true = motions[..., :3, 3], truth[..., :3, 3]
-    cos = (t_pred * t_true).sum(-1) / np.maximum(np.linalg.norm(t_pred, axis=-1) * np.linalg.norm(t_true, axis=-1), 1e-12)
     own = _depth_scores(depth_net, frames, gts, height, width)
     street_frames, street_gts, _ = pipeline._test_frames(street_root)
     return {
-        "rotation_error_deg": float(_rotation_deg(np.swapaxes(motions[..., :3, :3], -1, -2) @ truth[..., :3, :3]).mean()),
-        "rotation_pred_deg": float(_rotation_deg(motions[..., :3, :3]).mean()),
-        "rotation_true_deg": float(_rotation_deg(truth[..., :3, :3]).mean()),
-        "translation_angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()),
+        "rotation_error_deg": float(rotation_angle_deg(np.swapaxes(motions[..., :3, :3], -1, -2) @ truth[..., :3, :3]).mean()),
+        "rotation_pred_deg": float(rotation_angle_deg(motions[..., :3, :3]).mean()),
+        "rotation_true_deg": float(rotation_angle_deg(truth[..., :3, :3]).mean()),
+        "translation_angle_deg": float(translation_angle_deg(motions[..., :3, 3], truth[..., :3, 3]).mean()),
         "own": own,
         "street": _depth_scores(depth_net, street_frames, street_gts, height, width),
     }

@@ -18,7 +18,8 @@ the test scene, beside the demo's mean-training-motion baseline:
   and refined with the checkpoint's own depth (what test-time refinement would buy).
 
 Each row also gives the mean rotation error (the angle of `R_pred^T R_true`) and the angle
-between the predicted and the true translation, per frame pair, as `scripts/handheld.py` does.
+between the predicted and the true translation, per frame pair (`vid2depth.eval.pose`'s, as
+`scripts/handheld.py` reports them).
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ from vid2depth.data.synthetic import load_sequence
 from vid2depth.demo.pipeline import mean_motion_snippets
 from vid2depth.eval.evaluate import synthetic_sequence_dirs
 from vid2depth.eval.infer import images_to_tensor, predict_snippet_motions, snippet_poses
-from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
+from vid2depth.eval.pose import (
+    ate_over_snippets, invert_rigid, rotation_angle_deg, snippet_starts, translation_angle_deg,
+)
 from vid2depth.geometry.align import align
 from vid2depth.geometry.pose import invert_pose, mat_to_pose_vec, pose_vec_to_mat
 from vid2depth.models.depth_net import disp_to_depth
@@ -84,14 +87,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     def score(motions: np.ndarray) -> dict[str, float]:
         """ATE, and the mean rotation error and translation-direction error per frame pair (degrees)."""
-        relative = np.einsum("skji,skjl->skil", motions[..., :3, :3], exact[..., :3, :3])  # R_pred^T R_true
-        cosine = (np.trace(relative, axis1=-2, axis2=-1) - 1) / 2
-        t_pred, t_true = motions[..., :3, 3], exact[..., :3, 3]
-        direction = (t_pred * t_true).sum(-1) / np.maximum(
-            np.linalg.norm(t_pred, axis=-1) * np.linalg.norm(t_true, axis=-1), 1e-12)
         return {"ate": ate_over_snippets(poses, snippet_poses(motions))["ate_sfmlearner"]["mean"],
-                "rotation_error_deg": float(np.degrees(np.arccos(np.clip(cosine, -1, 1))).mean()),
-                "translation_angle_deg": float(np.degrees(np.arccos(np.clip(direction, -1, 1))).mean())}
+                "rotation_error_deg": float(rotation_angle_deg(
+                    np.swapaxes(motions[..., :3, :3], -1, -2) @ exact[..., :3, :3]).mean()),
+                "translation_angle_deg": float(translation_angle_deg(motions[..., :3, 3], exact[..., :3, 3]).mean())}
 
     mean_poses = mean_motion_snippets(args.data, len(poses), 3)  # (S, 3, 4, 4)
     mean_motions = np.einsum("skij,skjl->skil", np.linalg.inv(mean_poses[:, :-1]), mean_poses[:, 1:])
@@ -114,7 +113,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             rows["pose network, aligned with its own depth"] = score(
                 refine_snippets(predicted, images, learned_depth, starts, K, args.iterations))
     baseline = rows[BASELINE]["ate"]
-    true_turn = float(np.degrees(np.arccos(np.clip((np.trace(exact[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1))).mean())
+    true_turn = float(rotation_angle_deg(exact[..., :3, :3]).mean())
     print(f"{len(starts)} snippets of {args.data} (test scene); true rotation {true_turn:.2f}° a frame pair")
     print("| motion | ATE (SfMLearner) | × baseline | rotation error ° | translation angle ° |\n|---|---|---|---|---|")
     for name, row in rows.items():

@@ -13,8 +13,10 @@ from vid2depth.eval.pose import (
     pose_vectors_to_matrices,
     read_tum_trajectory,
     relative_to_first,
+    rotation_angle_deg,
     snippet_ate,
     snippet_starts,
+    translation_angle_deg,
     write_tum_trajectory,
 )
 from vid2depth.geometry.pose import pose_vec_to_mat
@@ -145,3 +147,15 @@ class TestTrajectoryFiles:
             read_tum_trajectory(tmp_path / "bad.txt")
         with pytest.raises(ValueError, match="2 timestamps for 4 poses"):
             write_tum_trajectory(tmp_path / "t.tum", random_trajectory(4), [0.0, 1.0])
+
+
+def test_rotation_and_translation_angles_by_hand():
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    about_z = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R = np.stack([np.eye(3), about_z, about_z.T @ about_z])
+    np.testing.assert_allclose(rotation_angle_deg(R), [0.0, 30.0, 0.0], atol=1e-6)
+    # The error of a prediction turned 30 degrees too far, as R_pred^T R_true.
+    np.testing.assert_allclose(rotation_angle_deg(about_z.T @ np.eye(3)), 30.0, atol=1e-6)
+    t_pred = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, 0.0]])
+    t_true = np.array([[2.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(translation_angle_deg(t_pred, t_true), [0.0, 45.0, 180.0, 90.0], atol=1e-6)

@@ -46,6 +46,21 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """The angle of each rotation `(..., 3, 3)`, degrees: of `R_pred^T R_true`, the rotation error."""
+    cos = (np.trace(np.asarray(R, dtype=np.float64), axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def translation_angle_deg(t_pred: np.ndarray, t_true: np.ndarray) -> np.ndarray:
+    """The angle between predicted and true translations `(..., 3)`, degrees: what a monocular
+    motion, known up to scale, gets right of its direction (a zero vector counts as 90)."""
+    t_pred, t_true = np.asarray(t_pred, dtype=np.float64), np.asarray(t_true, dtype=np.float64)
+    norms = np.linalg.norm(t_pred, axis=-1) * np.linalg.norm(t_true, axis=-1)
+    cos = (t_pred * t_true).sum(-1) / np.maximum(norms, 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def pose_vectors_to_matrices(vectors: np.ndarray) -> np.ndarray:
     """`(M, 6)` pose vectors (tx, ty, tz, rx, ry, rz), ``R = Rx Ry Rz``, to `(M, 4, 4)`."""
     vectors = np.asarray(vectors, dtype=np.float64)
