@@ -93,6 +93,7 @@ def align(
     moves[torch.arange(n), list(free)] = steps
     offsets = torch.cat([torch.zeros_like(moves[:1]), moves, -moves])  # (2 F + 1, 6)
     eye = torch.eye(n, dtype=vec.dtype, device=vec.device)
+    index = torch.tensor(free, device=vec.device)
     for pool, blur in levels:
         src, tgt = _level(source, pool, blur), _level(target, pool, blur)
         dep = F.avg_pool2d(depth, pool) if pool > 1 else depth
@@ -111,7 +112,7 @@ def align(
             JtJ = torch.einsum("bni,bn,bnj->bij", J, weight, J)
             JtJ = JtJ + DAMPING * torch.diag_embed(torch.diagonal(JtJ, dim1=1, dim2=2)) + 1e-12 * eye
             delta = torch.linalg.solve(JtJ, -torch.einsum("bni,bn,bn->bi", J, weight, r))  # (B, F)
-            vec = vec.index_add(1, torch.tensor(free, device=vec.device), delta)
+            vec = vec.index_add(1, index, delta)
     # Never worse than the start: where the finest level's Huber cost rose (or the solve broke
     # down), the start is kept.
     better = huber_cost(source, target, depth, vec, K) <= huber_cost(source, target, depth, start, K)

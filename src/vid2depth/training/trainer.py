@@ -56,8 +56,7 @@ from vid2depth.config import Config, LossConfig, TrainConfig, config_to_yaml
 from vid2depth.data.dataset import EpochBatchSampler, ExampleDataset, MixedDataset, make_loader, raise_batch_errors
 from vid2depth.data.format import intrinsics_known
 from vid2depth.eval.metrics import average_metrics, compute_depth_metrics, depth_spread
-from vid2depth.geometry.align import LEVELS as ALIGN_LEVELS
-from vid2depth.geometry.align import align
+from vid2depth.geometry.align import LEVELS as ALIGN_LEVELS, align
 from vid2depth.geometry.camera import fields_of_view, transfer_intrinsics
 from vid2depth.losses.total import compute_losses
 from vid2depth.losses.rotation import rotation_consistency_loss, turned_snippets
