@@ -402,3 +402,35 @@ def test_the_photometric_loss_recovers_a_known_focal_length_from_rotation() -> N
         optimizer.step()
     assert float(K[0, 0]) == pytest.approx(truth, rel=0.05)
     assert float(K[1, 1]) == pytest.approx(truth, rel=0.05)
+
+
+def test_with_refined_motions_the_camera_learns_from_the_refined_motions_alone(corridor_root: Path, monkeypatch) -> None:
+    # With `loss.refine_motion` the losses warp with the refined motions. The learned camera's
+    # gradient must then be the loss's at those motions, whatever the network predicted, and the
+    # distance that pulls the network towards them must not reach the camera (through the
+    # focal-relative scale a longer focal length would shrink every turn the network got wrong).
+    # The refinement is replaced by fixed motions; two ego-motion networks that share the camera
+    # but predict different motions give the camera the same gradient.
+    config = tiny_config(corridor_root, "train.precision=fp32", "model.learn_intrinsics=true", "loss.refine_motion=2")
+    assert config.model.motion_is_focal_relative and config.model.intrinsics_head == "global"
+    images, K = _batch()
+    fixed = torch.tensor([[0.01, -0.02, 0.3, 0.004, -0.008, 0.002], [0.0, 0.01, 0.25, -0.003, 0.006, 0.0]])
+    monkeypatch.setattr("vid2depth.training.trainer.refined_motions", lambda *args: fixed.expand(2, 2, 6).clone())
+    gradients = {}
+    for weight in (0.0, 1.0):
+        for seed in (0, 1):
+            torch.manual_seed(0)
+            depth_net, pose_net = build_models(config.model)
+            with torch.no_grad():
+                pose_net.intrinsics.camera.copy_(torch.tensor([0.2, 0.0, 0.05, -0.03]))  # off the start
+            torch.manual_seed(seed)
+            torch.nn.init.normal_(pose_net.pred.weight, std=0.05)  # another prediction
+            loss_config = dataclasses.replace(config.loss, refine_motion_weight=weight, icp_weight=0.0)
+            loss, terms, _, _ = forward_losses(depth_net, pose_net, images, K, config, "fp32", loss_config, K_reference=K[0])
+            loss.backward()
+            assert float(terms["motion_refinement"]) > 0.01
+            assert float(pose_net.pred.weight.grad.abs().sum()) > 0  # the network learns from both
+            gradients[weight, seed] = pose_net.intrinsics.camera.grad.clone()
+    assert float(gradients[0.0, 0][0].abs()) > 1e-5  # the photometric terms reach the focal length
+    for key, gradient in gradients.items():
+        torch.testing.assert_close(gradient, gradients[0.0, 0], rtol=1e-4, atol=1e-7, msg=str(key))

@@ -242,7 +242,7 @@ def forward_losses(
         # need a learned value per training sequence, which a new video could not use.
         K_camera = K_predicted.float().mean(dim=0)  # (3, 3)
         K = transfer_intrinsics(K_camera, K_reference, K)  # (B, 3, 3)
-    icp_egomotion = None
+    icp_egomotion, unit = None, None
     if config.model.motion_is_focal_relative:
         # The pose network read its output with the learned camera, but it saw each example
         # through that example's zoom and crop (K): read it with K instead, so that its output
@@ -263,9 +263,23 @@ def forward_losses(
     refinement = None
     if cfg.refine_motion > 0:
         refined = refined_motions(images, per_scale[0], egomotion, K, cfg.refine_motion)
-        refinement = (egomotion - refined).abs().mean() / POSE_OUTPUT_SCALE
+        # The distance pulls the network, not the learned camera: through the focal-relative
+        # scale a longer focal length would shrink every turn the network got wrong.
+        distilled = egomotion if icp_egomotion is None else icp_egomotion
+        refinement = (distilled - refined).abs().mean() / POSE_OUTPUT_SCALE
         # Straight through: the losses see the refined motions, the network gets their gradient.
-        egomotion = egomotion + (refined - egomotion).detach()
+        if unit is None:
+            egomotion = egomotion + (refined - egomotion).detach()
+        else:
+            # In the network's own units (motion = output * unit, unit = f0 / f): the network's
+            # gradient is the same, and the learned camera's is the loss's with the refined
+            # motions' image motion held, the `(u - cx)^2 / f` growth of the refined turn. Through
+            # the metric motions it would also get (refined - predicted) times the loss's slope at
+            # the refined turn, which is not zero (the alignment fits other levels and another
+            # error) and lengthened the focal length whatever it was (README, "Learned
+            # intrinsics").
+            output = egomotion / unit  # the gradient of unit cancels: the network's output
+            egomotion = unit * (output + (refined / unit - output).detach())
         if icp_egomotion is not None:
             icp_egomotion = icp_egomotion + (refined - icp_egomotion).detach()
     loss, terms, visuals = compute_losses(
