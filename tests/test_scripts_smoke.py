@@ -237,6 +237,23 @@ def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: P
     assert twice["photometric, fx alone"] + twice["photometric, fy alone"] == pytest.approx(both, rel=1e-3, abs=1e-6)
 
 
+def test_camera_gradient(world: Path, learned_intrinsics_rows: dict, tmp_path: Path):
+    checkpoint = world / "runs" / "learned-hold1_1" / "checkpoints" / "last.pt"
+    out = tmp_path / "camera.json"
+    results = load("scripts/camera_gradient.py").main(
+        ["--checkpoint", str(checkpoint), "--batches", "2", "--set", "loss.refine_motion=1", "--json", str(out)])
+    terms = results["terms"]
+    assert set(terms) == {"total", "without the 3D loss", "without smoothness", "without the refinement distance",
+                          "refinement off"}
+    assert results["focal"] > 0 and terms["total"]["std"] >= 0
+    assert terms["total"]["mean"] != 0  # the photometric terms reach the camera
+    # Neither the 3D loss's approximate gradient nor the distance to the refined motions reaches
+    # it, and smoothness does not depend on it.
+    for name in ("without the 3D loss", "without smoothness", "without the refinement distance"):
+        assert terms[name]["share_mean"] == pytest.approx(0.0, abs=1e-7), name
+    assert json.loads(out.read_text()) == results
+
+
 def test_precision_parity(world: Path):
     results = load("benchmarks/precision_parity.py").main(["--out", str(world), "--steps", "1", *TINY_WORLD])
     assert set(results["train"]) == {"fp32", "bf16"}
