@@ -9,7 +9,7 @@ batches of the checkpoint's own training split (augmented as in training; a fixe
 runs the networks and the loss exactly as a training step does (`forward_losses`, train mode, the
 batch-norm statistics put back after each pass, float32), and takes the derivative of the loss
 with respect to `log f` of the global camera (`model.intrinsics_head=global`, the default of
-`--learn-intrinsics`). Per batch, of the whole loss and with each weighted term taken out (the 3D
+`--learn-intrinsics`; f is fx, which with `model.square_pixels`, the default, is fy too). Per batch, of the whole loss and with each weighted term taken out (the 3D
 loss, the smoothness, the refinement distance of `loss.refine_motion`), and with the refinement
 off; reported as mean, standard deviation and standard error over the batches, and each term's
 share (the whole minus the loss without it). Positive: a descent step shortens the focal length.
