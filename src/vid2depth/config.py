@@ -33,6 +33,16 @@ GORDON_INTRINSICS = (
 )
 """Overrides that learn the intrinsics as Gordon et al. ("Depth from Videos in the Wild", ICCV
 2019) published: the camera from the ego-motion bottleneck, fx and fy apart, metric motions."""
+HAND_HELD = (
+    "model.pose_input=refined_affine_flow",
+    "loss.rotation_consistency_weight=1.0",
+    "loss.refine_motion=3",
+)
+"""Overrides for a hand-held video, whose camera turns more between frames than its parallax moves
+the image (`vid2depth train --hand-held`; docs/handheld.md §7-9): an ego-motion network that reads
+the image's affine motion coarse to fine, the rotation-consistency loss that teaches it to measure
+turns, and the turn of every predicted motion refined by photometric alignment before the losses
+see it. None of the three is in the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 CROPS = ("random", "principal_point")

@@ -66,6 +66,25 @@ def test_flags_config_file_and_set(tmp_path: Path) -> None:
     assert bf16.train.precision == "bf16"
 
 
+
+def test_hand_held_sets_its_recipe_under_the_other_flags(tmp_path: Path) -> None:
+    def config(*argv: str):
+        return build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", *argv]))
+
+    plain, held = config(), config("--hand-held")
+    assert (plain.model.pose_input, plain.loss.rotation_consistency_weight, plain.loss.refine_motion) == ("stack", 0.0, 0)
+    assert (held.model.pose_input, held.loss.rotation_consistency_weight, held.loss.refine_motion) == (
+        "refined_affine_flow", 1.0, 3)
+    # Nothing else changes, and --set and a config file's fields give way to the recipe only
+    # where the file comes first: the file, then the recipe, then --set.
+    for group in ("data", "train"):
+        assert getattr(held, group) == getattr(plain, group)
+    path = tmp_path / "c.yaml"
+    path.write_text("loss:\n  refine_motion: 5\n  ssim_weight: 0.5\n")
+    mixed = config("--config", str(path), "--hand-held", "--set", "loss.rotation_consistency_weight=0.5")
+    assert mixed.loss.refine_motion == 3 and mixed.loss.ssim_weight == 0.5
+    assert mixed.loss.rotation_consistency_weight == 0.5
+
 @pytest.mark.parametrize(
     "argv, message",
     [

@@ -2,9 +2,10 @@
 
 The config is built once, in this order: defaults (or, with `--resume`, the run's own
 config.yaml), then the frame size and count of the data's manifest.json (where neither a flag,
-`--config` nor `--set` gives them), then `--config FILE.yaml`, then the convenience flags, then
-`--set a.b=c` items. `--print-config` prints the result and exits. `--init-from CHECKPOINT`
-(fine-tuning) takes only the weights from the checkpoint, never its config, and excludes `--resume`.
+`--config` nor `--set` gives them), then `--config FILE.yaml`, then `--hand-held`'s recipe
+(`vid2depth.config.HAND_HELD`), then the convenience flags, then `--set a.b=c` items.
+`--print-config` prints the result and exits. `--init-from CHECKPOINT` (fine-tuning) takes only
+the weights from the checkpoint, never its config, and excludes `--resume`.
 
 Exit codes: 0 when training finished, reached its step or time budget, or stopped on SIGTERM
 after writing a checkpoint (resume it with `--resume`); 2 for bad input (config, data, run
@@ -22,7 +23,7 @@ from pathlib import Path
 import yaml
 
 from vid2depth.cli import add_precision_flag
-from vid2depth.config import ICP_CORRESPONDENCES, ICP_METRICS, Config, config_to_yaml, load_config
+from vid2depth.config import HAND_HELD, ICP_CORRESPONDENCES, ICP_METRICS, Config, config_to_yaml, load_config
 
 EXIT_DIVERGED = 3
 
@@ -121,6 +122,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "square pixels, motions relative to the focal length; Gordon et al.'s way: also --set "
         "model.intrinsics_head=features --set model.focal_relative_motion=false --set model.square_pixels=false",
     )
+    parser.add_argument(
+        "--hand-held",
+        action="store_true",
+        help="the recipe for a hand-held (shaky, rotation-dominated) video, applied before the other flags and "
+        f"--set: {' '.join('--set ' + item for item in HAND_HELD)} (docs/handheld.md; not in the paper)",
+    )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)
 
@@ -216,6 +223,8 @@ def build_config(args: argparse.Namespace) -> Config:
             names = _fields(flag)
             if not given.intersection(names):
                 overrides += [f"{name}={shape[flag]}" for name in names]
+    if getattr(args, "hand_held", False):
+        overrides += list(HAND_HELD)
     for flag in FLAG_FIELDS:
         value = getattr(args, flag)
         if value is not None:
