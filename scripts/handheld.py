@@ -1,7 +1,7 @@
 """Learning from a hand-held ride: the diagnosis and the cross-domain figures of docs/handheld.md.
 
     python scripts/handheld.py --out handheld_out --steps 300 --runs bike-every1,bike-every3
-        [--set loss.automask=true --tag automask] [--every 50] [--figure docs/images/handheld.png]
+        [--hand-held] [--set loss.automask=true] [--tag automask] [--every 50] [--figure docs/images/handheld.png]
         [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
     python scripts/handheld.py --parallax [--parallax-frames 100]
 
@@ -10,7 +10,7 @@ on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-f
 ride and the car, and the stride it chooses for each (`--parallax-frames` renders fewer frames).
 
 Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
-1, 3 and 6) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
+1, 3, 6, 9 and 12) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
 width multiplier 0.25, lr 1e-3, mean-normalised smoothness: `vid2depth.demo.pipeline._config`) on
 each chosen run for exactly `--steps` steps, keeping a checkpoint every `--every` steps, and
 evaluates every checkpoint:
@@ -44,6 +44,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from vid2depth.config import HAND_HELD  # noqa: E402
 from vid2depth.data.parallax import ANALYSED_FRAMES, MAX_EVERY, choose_every, measure_parallax  # noqa: E402
 from vid2depth.data.synthetic import SynthSettings, generate_dataset  # noqa: E402
 from vid2depth.data.synthetic.dataset import render_sequence  # noqa: E402
@@ -60,6 +61,8 @@ RUNS: dict[str, tuple[str, int]] = {
     "bike-every1": ("bike", 1),
     "bike-every3": ("bike", 3),
     "bike-every6": ("bike", 6),
+    "bike-every9": ("bike", 9),
+    "bike-every12": ("bike", 12),
     "street-drive": ("drive", 1),
 }
 """The runs: name -> (motion, frame stride) of their street-world training data."""
@@ -73,7 +76,9 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--runs", default="bike-every1,bike-every3", help=f"comma-separated, of {', '.join(RUNS)}")
     parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                         help="override a field of the demo's config in these runs (repeatable; name them with --tag)")
-    parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set")
+    parser.add_argument("--hand-held", action="store_true",
+                        help="train with `vid2depth train --hand-held`'s recipe (vid2depth.config.HAND_HELD), before --set")
+    parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set or --hand-held")
     parser.add_argument("--figure", type=Path, default=None, help="draw the curves of every run in the results")
     parser.add_argument("--parallax", action="store_true", help="only print the parallax of each motion and stride")
     parser.add_argument("--parallax-frames", type=int, default=ANALYSED_FRAMES,
@@ -85,8 +90,9 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     unknown = [name for name in args.runs if name not in RUNS]
     if unknown:
         parser.error(f"--runs: unknown {', '.join(unknown)}; choose from {', '.join(RUNS)}")
-    if args.set and not args.tag:
-        parser.error("--set needs a --tag naming the changed runs")
+    if (args.set or args.hand_held) and not args.tag:
+        parser.error("--set and --hand-held need a --tag naming the changed runs")
+    args.set = [*(HAND_HELD if args.hand_held else ()), *args.set]
     return args
 
 

@@ -149,6 +149,21 @@ def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
     assert figure.stat().st_size > 0
 
 
+def test_bike_to_street(world: Path, capsys):
+    """Two runs (the car and the bike with --hand-held) in two processes, 2 steps each."""
+    summary = load("benchmarks/bike_to_street.py").main(
+        ["--out", str(world), "--steps", "2", "--every", "1", "--seeds", "0", *TINY_WORLD])
+    (row,) = summary["rows"]
+    results = json.loads((world / "handheld_2.json").read_text())
+    street, bike = results["street-drive-s0"], results["bike-every6-hand-held-s0"]
+    assert street["steps"] == bike["steps"] == 2 and street["overrides"] == ["train.seed=0"]
+    assert {"model.pose_input=refined_affine_flow", "loss.refine_motion=3"} <= set(bike["overrides"])
+    assert row["ratio"] == pytest.approx(bike["chosen"]["street"]["abs_rel"] / street["chosen"]["street"]["abs_rel"])
+    assert row["ratio_met"] == (row["ratio"] <= 1.3)
+    assert json.loads((world / "bike_to_street_2.json").read_text())["rows"] == [row]
+    assert "| 0 |" in capsys.readouterr().out
+
+
 def test_handheld_parallax(capsys):
     assert load("scripts/handheld.py").main(["--parallax", "--parallax-frames", "3"]) == {}
     table = capsys.readouterr().out
