@@ -30,6 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--width", type=int, default=416, help="frame width (default: 416)")
     parser.add_argument("--hfov", type=float, default=None,
                         help="horizontal field of view in degrees (default: 81 for drive, 50.9 for handheld and bike)")
+    parser.add_argument("--camera-height", type=float, default=None, metavar="METRES",
+                        help="mean camera height above the ground (default: the motion's: 1.65 drive, 1.4 handheld, 1.3 bike)")
+    parser.add_argument("--camera-pitch", type=float, default=None, metavar="DEGREES",
+                        help="mean camera pitch, negative looks down (default: the motion's: 0 drive, -3 handheld and bike)")
     parser.add_argument("--exposure-jitter", type=float, default=0.0,
                         help="std of the per-frame log exposure gain (default: 0, off)")
     parser.add_argument("--moving-objects", type=int, default=0, metavar="N",
@@ -54,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_writable(args.out, "--out")
     settings = SynthSettings(kind=args.kind, motion=args.motion, height=args.height, width=args.width,
-                             hfov_deg=args.hfov, exposure_jitter=args.exposure_jitter,
+                             hfov_deg=args.hfov, camera_height=args.camera_height,
+                             camera_pitch_deg=args.camera_pitch, exposure_jitter=args.exposure_jitter,
                              moving_objects=args.moving_objects, every=args.every)
     warn_frame_size(args.height, args.width)
     manifest = generate_dataset(

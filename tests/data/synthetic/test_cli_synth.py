@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from vid2depth.cli import main
@@ -31,11 +33,21 @@ def test_synth_moving_objects(tmp_path):
     assert load_sequence(out / "sequences" / "train_000").moving.any()
 
 
+def test_synth_another_camera(tmp_path):
+    out = tmp_path / "drive_with_the_bikes_camera"
+    assert main(["synth", "--out", str(out), "--scenes", "1", "--frames", "3", "--test-scenes", "0", "--height", "16",
+                 "--width", "48", "--hfov", "50.9", "--camera-height", "1.3", "--camera-pitch", "-3"]) == 0
+    written = json.loads((out / "manifest.json").read_text())["synthetic"]
+    assert (written["motion"], written["hfov_deg"], written["camera_height"], written["camera_pitch_deg"]) == (
+        "drive", 50.9, 1.3, -3.0)
+
+
 def test_synth_errors_are_one_line(tmp_path, capsys):
     for extra, message in ((["--frames", "0"], "frames per scene"), (["--hfov", "-5"], "field of view"),
                            (["--frames", "2"], "frames per scene"), (["--width", "0"], "size"),
                            (["--moving-objects", "-1"], "moving objects"), (["--every", "0"], "frame stride"),
-                           (["--kind", "park", "--moving-objects", "2"], "street")):
+                           (["--kind", "park", "--moving-objects", "2"], "street"),
+                           (["--camera-height", "-1"], "camera height")):
         code = main(["synth", "--out", str(tmp_path / "x"), "--scenes", "1", "--height", "16", "--width", "32",
                      *extra])
         err = capsys.readouterr().err

@@ -132,6 +132,32 @@ class TestDeterminism:
                                     frames_per_scene=3, num_test_scenes=0, progress=False)
         assert manifest["synthetic"]["every"] == 2
 
+    @pytest.mark.parametrize("overrides, height, pitch", [
+        ({}, 1.65, 0.0), ({"camera_height": 1.3}, 1.3, 0.0), ({"camera_pitch_deg": -3.0}, 1.65, -3.0),
+        ({"camera_height": 1.3, "camera_pitch_deg": -3.0}, 1.3, -3.0),
+    ])
+    def test_camera_height_and_pitch_are_the_ground_planes(self, overrides, height, pitch):
+        """The road below the image centre, back-projected with its depth, is a plane `height`
+        below the camera, tilted by the pitch (the drive's own shake is 0.2 degrees, its bob 1 cm)."""
+        settings = SynthSettings(kind="street", motion="drive", height=48, width=128, **overrides)
+        depth = render_sequence(settings, 1, seed=1).depths[0]
+        v, u = np.mgrid[38:48, 45:83]
+        z = depth[v, u]
+        assert (z > 0).all()
+        points = ((np.linalg.inv(settings.intrinsics()) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])) * z.ravel()).T
+        centre = points.mean(axis=0)
+        normal = np.linalg.svd(points - centre)[2][2]
+        normal = normal if normal[1] > 0 else -normal  # pointing down, the camera's +y
+        assert abs(centre @ normal) == pytest.approx(height, abs=0.03)
+        # Looking down tilts the ground's normal, seen from the camera, towards its +z.
+        assert -np.degrees(np.arcsin(normal[2])) == pytest.approx(pitch, abs=0.5)
+
+    def test_camera_is_in_the_manifest_only_when_set(self, tmp_path, tiny_dataset):
+        assert not {"camera_height", "camera_pitch_deg"} & tiny_dataset[1]["synthetic"].keys()
+        manifest = generate_dataset(tmp_path / "camera", dataclasses.replace(TINY, camera_height=1.3), num_scenes=1,
+                                    frames_per_scene=3, num_test_scenes=0, progress=False)
+        assert manifest["synthetic"]["camera_height"] == 1.3 and "camera_pitch_deg" not in manifest["synthetic"]
+
     def test_exposure_jitter_changes_brightness_not_geometry(self):
         plain = render_sequence(TINY, 4, seed=2)
         jittered = render_sequence(SynthSettings(kind="street", height=24, width=64, exposure_jitter=0.2), 4, seed=2)
@@ -277,6 +303,8 @@ class TestBadArguments:
         ({"moving_objects": -1}, "moving objects"),
         ({"kind": "park", "moving_objects": 1}, "street"),
         ({"every": 0}, "frame stride"),
+        ({"camera_height": 0.0}, "camera height"),
+        ({"camera_pitch_deg": 60.0}, "camera pitch"),
     ])
     def test_settings(self, kwargs, match):
         with pytest.raises(ValueError, match=match):

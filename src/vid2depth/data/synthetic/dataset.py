@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +60,7 @@ from vid2depth.data.synthetic.render import Renderer
 from vid2depth.data.synthetic.scene import SCENE_KINDS, TRAVEL_LATERAL, VEHICLE_KINDS, make_scene, make_traffic
 from vid2depth.data.synthetic.trajectory import (
     MOTION_KINDS,
+    MotionProfile,
     camera_poses,
     motion_profile,
     smooth_noise,
@@ -86,6 +87,12 @@ class SynthSettings:
     """Frame width, pixels."""
     hfov_deg: float | None = None
     """Horizontal field of view, degrees; None takes the motion's (81 for drive, 50.9 handheld and bike)."""
+    camera_height: float | None = None
+    """Mean camera height above the ground, metres; None takes the motion's (1.65 for drive, 1.4
+    handheld, 1.3 bike). With `camera_pitch_deg` and `hfov_deg`, one motion seen by another's camera."""
+    camera_pitch_deg: float | None = None
+    """Mean camera pitch, degrees (negative looks down); None takes the motion's (0 for drive, -3
+    handheld and bike)."""
     exposure_jitter: float = 0.0
     """Standard deviation of the log exposure gain, varying smoothly from frame to frame; 0 is off."""
     moving_objects: int = 0
@@ -103,6 +110,10 @@ class SynthSettings:
             raise ValueError(f"frame size must be positive, got {self.height}x{self.width}")
         if self.hfov_deg is not None and not 0 < self.hfov_deg < 180:
             raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {self.hfov_deg}")
+        if self.camera_height is not None and not 0 < self.camera_height < 100:
+            raise ValueError(f"camera height must be in (0, 100) metres, got {self.camera_height}")
+        if self.camera_pitch_deg is not None and not -45 < self.camera_pitch_deg < 45:
+            raise ValueError(f"camera pitch must be in (-45, 45) degrees, got {self.camera_pitch_deg}")
         if not self.exposure_jitter >= 0:
             raise ValueError(f"exposure jitter must be >= 0, got {self.exposure_jitter}")
         if not isinstance(self.moving_objects, (int, np.integer)) or self.moving_objects < 0:
@@ -115,6 +126,15 @@ class SynthSettings:
     @property
     def field_of_view(self) -> float:
         return motion_profile(self.motion).hfov_deg if self.hfov_deg is None else float(self.hfov_deg)
+
+    def profile(self) -> MotionProfile:
+        """The motion's profile with this camera's height and pitch where they are set."""
+        profile = motion_profile(self.motion)
+        if self.camera_height is not None:
+            profile = replace(profile, height=float(self.camera_height))
+        if self.camera_pitch_deg is not None:
+            profile = replace(profile, pitch_deg=float(self.camera_pitch_deg))
+        return profile
 
     def intrinsics(self) -> np.ndarray:
         """K (3, 3): fx = fy = (W / 2) / tan(hfov / 2), principal point at the image centre."""
@@ -162,7 +182,7 @@ def render_sequence(
     scene_rng, motion_rng, exposure_rng, traffic_rng = (
         np.random.default_rng(np.random.SeedSequence(root.entropy, spawn_key=(*root.spawn_key, j))) for j in range(4)
     )
-    motion = motion_profile(settings.motion)
+    motion = settings.profile()
     # The motion at its own frame rate, then every `every`-th frame of it.
     distances = travel_distances(motion, (num_frames - 1) * settings.every + 1, motion_rng)
     scene = make_scene(settings.kind, scene_rng, float(distances[-1]))
@@ -349,6 +369,9 @@ def generate_dataset(
         del settings_record["moving_objects"]
     if settings.every == 1:
         del settings_record["every"]
+    for name in ("camera_height", "camera_pitch_deg"):
+        if settings_record[name] is None:
+            del settings_record[name]
     config = {
         "format_version": FORMAT_VERSION,
         **settings_record,
