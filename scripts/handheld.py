@@ -4,10 +4,16 @@
         [--hand-held] [--set loss.automask=true] [--tag automask] [--every 50] [--figure docs/images/handheld.png]
         [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
     python scripts/handheld.py --parallax [--parallax-frames 100]
+    python scripts/handheld.py --out handheld_out --steps 2000 --cameras street-drive-s0,bike-every6-hand-held-s0
 
 `--parallax` only prints the parallax that `prepare video --every auto` measures at each stride
 on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps hand-held
 ride and the car, and the stride it chooses for each (`--parallax-frames` renders fewer frames).
+
+`--cameras` only scores the `best.pt` of finished runs (the `--steps` ones in OUT, by their names
+in OUT/handheld_<steps>.json) on the street/drive world's held-out test scene seen by other
+cameras (`CAMERAS`: the car's own, and the car's motion seen with the bike's field of view,
+height or pitch, or all three), to tell how much of the bike -> street gap is the camera's.
 
 Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
 1, 3, 6, 9 and 12) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
@@ -68,6 +74,16 @@ RUNS: dict[str, tuple[str, int]] = {
 """The runs: name -> (motion, frame stride) of their street-world training data."""
 
 
+CAMERAS: dict[str, dict] = {
+    "car (the test scene)": {},
+    "car, the bike's 50.9° field of view": {"hfov_deg": 50.9},
+    "car, the bike's height 1.3 m": {"camera_height": 1.3},
+    "car, the bike's pitch -3°": {"camera_pitch_deg": -3.0},
+    "car, the bike's camera (all three)": {"hfov_deg": 50.9, "camera_height": 1.3, "camera_pitch_deg": -3.0},
+}
+"""`--cameras`: the street/drive test scene's motion and world, seen by these cameras (`SynthSettings` fields)."""
+
+
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("handheld_out"))
@@ -80,6 +96,8 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
                         help="train with `vid2depth train --hand-held`'s recipe (vid2depth.config.HAND_HELD), before --set")
     parser.add_argument("--tag", default="", help="suffix of the run names, for runs with --set or --hand-held")
     parser.add_argument("--figure", type=Path, default=None, help="draw the curves of every run in the results")
+    parser.add_argument("--cameras", default=None, metavar="RUN,RUN",
+                        help="only score these finished runs' best.pt on the street test scene seen by other cameras")
     parser.add_argument("--parallax", action="store_true", help="only print the parallax of each motion and stride")
     parser.add_argument("--parallax-frames", type=int, default=ANALYSED_FRAMES,
                         help=f"frames rendered and measured per motion with --parallax (default: {ANALYSED_FRAMES}, "
@@ -198,6 +216,39 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) -> dict:
+    """Abs Rel and spread of each run's `best.pt` on the street test scene seen by each of `CAMERAS`."""
+    runs = {name: settings.out / "runs" / f"{name}_{steps}" for name in names}
+    missing = [str(path) for path in runs.values() if not (path / "checkpoints" / "best.pt").is_file()]
+    if missing:
+        raise SystemExit(f"--cameras: no finished run (checkpoints/best.pt) in {', '.join(missing)}")
+    scores: dict[str, dict[str, dict]] = {name: {} for name in names}
+    for camera, fields in CAMERAS.items():
+        # The street data's test scene (its seed key does not depend on the number of scenes),
+        # rendered again by this camera; the car's own camera is the street data itself.
+        root = pipeline._dataset(settings, "street", "drive")
+        if fields:
+            tag = "_".join(f"{key}{value:g}" for key, value in fields.items())
+            root = settings.out / "data" / f"street_drive_{settings.height}x{settings.width}_{tag}"
+            generate_dataset(root, SynthSettings(kind="street", motion="drive", height=settings.height,
+                                                 width=settings.width, **fields),
+                             num_scenes=1, frames_per_scene=settings.frames_per_scene, seed=settings.seed,
+                             num_val_scenes=1, num_test_scenes=1, workers=settings.workers, progress=False)
+        frames, gts, _ = pipeline._test_frames(root)
+        for name, run_dir in runs.items():
+            depth_net, _, config = load_models(run_dir / "checkpoints" / "best.pt", "cpu")
+            scores[name][camera] = _depth_scores(depth_net, frames, gts, config.data.height, config.data.width)
+    lines = ["| street test scene seen by | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for camera in CAMERAS:
+        cells = [f"{scores[n][camera]['abs_rel']:.3f} ({scores[n][camera]['spread']:.2f} of "
+                 f"{scores[n][camera]['gt_spread']:.2f})" for n in names]
+        lines.append(f"| {camera} | " + " | ".join(cells) + " |")
+    print("Abs Rel of best.pt (predicted spread of the truth's)\n" + "\n".join(lines))
+    text = json.dumps(scores, indent=1)
+    atomic_write(settings.out / f"handheld_cameras_{steps}.json", lambda handle: handle.write(text.encode()))
+    return scores
+
+
 def parallax_table(num_frames: int = ANALYSED_FRAMES) -> str:
     lines = ["| Motion | " + " | ".join(f"every {k}" for k in range(1, MAX_EVERY + 1)) + " | --every auto |",
              "|---|" + "---|" * (MAX_EVERY + 1)]
@@ -216,6 +267,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         print(parallax_table(args.parallax_frames))
         return {}
     settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1, **pipeline.world_settings(args)).resolved()
+    if args.cameras is not None:
+        return camera_table(settings, args.steps, [name for name in args.cameras.split(",") if name])
     results_path = args.out / f"handheld_{args.steps}.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for name in args.runs:

@@ -71,9 +71,13 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def street_data_of(world: Path) -> Path:
+    return world / "data" / "street_drive_32x96"
+
+
 @pytest.fixture(scope="module")
 def street_data(world: Path) -> Path:
-    return world / "data" / "street_drive_32x96"
+    return street_data_of(world)
 
 
 @pytest.fixture(scope="module")
@@ -147,6 +151,22 @@ def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
     assert {"rotation_error_deg", "own", "street"} <= run["chosen"].keys()
     assert json.loads((world / "handheld_1.json").read_text()) == json.loads(json.dumps(results))
     assert figure.stat().st_size > 0
+
+    module = load("scripts/handheld.py")
+    scores = module.main(["--out", str(world), "--steps", "1", "--cameras", "bike-every3", *TINY_WORLD])["bike-every3"]
+    assert list(scores) == list(module.CAMERAS)
+    assert scores["car (the test scene)"] == pytest.approx(run["chosen"]["street"])
+    # The other cameras see the same scene: rendered with another number of training scenes (the
+    # script renders one) and the car's camera, the test scene is the street data's.
+    test_dirs = lambda root: synthetic_sequence_dirs(root, "test")  # noqa: E731
+    again = module.generate_dataset(tmp_path / "again", module.SynthSettings(kind="street", motion="drive", height=32,
+                                    width=96), num_scenes=2, frames_per_scene=8, seed=0, num_val_scenes=1,
+                                    num_test_scenes=1, progress=False)
+    assert again["counts"]["test"] > 0
+    np.testing.assert_array_equal(load_sequence(test_dirs(tmp_path / "again")[0]).depths,
+                                  load_sequence(test_dirs(street_data_of(world))[0]).depths)
+    bike_camera = scores["car, the bike's camera (all three)"]
+    assert bike_camera["gt_spread"] != scores["car (the test scene)"]["gt_spread"]
 
 
 def test_bike_to_street(world: Path, capsys):
