@@ -44,7 +44,9 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/bike_to_street"))
     parser.add_argument("--steps", type=int, default=2000, help="training steps of every run (default 2000)")
-    parser.add_argument("--every", type=int, default=200, help="steps between evaluated checkpoints (default 200)")
+    parser.add_argument("--every", type=int, default=1000,
+                        help="steps between kept and evaluated step checkpoints (default 1000; the validation that "
+                        "picks best.pt runs every epoch whatever this is)")
     parser.add_argument("--seeds", default="0", help="comma-separated train.seed values (default 0)")
     parser.add_argument("--stride", type=int, default=6, choices=(1, 3, 6, 9, 12),
                         help="frame stride of the bike ride (default 6, the paper's sampling of its bike videos)")
