@@ -10,8 +10,8 @@
 on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps hand-held
 ride and the car, and the stride it chooses for each (`--parallax-frames` renders fewer frames).
 
-`--cameras` only scores the `best.pt` of finished runs (the `--steps` ones in OUT, by their names
-in OUT/handheld_<steps>.json) on the street/drive world's held-out test scene seen by other
+`--cameras` only scores the `best.pt` of finished runs (OUT/runs/<RUN>_<steps>, RUN as in
+OUT/handheld_<steps>.json) on the street/drive world's held-out test scene seen by other
 cameras (`CAMERAS`: the car's own, and the car's motion seen with the bike's field of view,
 height or pitch, or all three), to tell how much of the bike -> street gap is the camera's.
 
