@@ -6,9 +6,9 @@
     python scripts/handheld.py --parallax [--parallax-frames 100]
     python scripts/handheld.py --out handheld_out --steps 2000 --cameras street-drive-s0,bike-every6-hand-held-s0
 
-`--parallax` only prints the parallax that `prepare video --every auto` measures at each stride
-on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps hand-held
-ride and the car, and the stride it chooses for each (`--parallax-frames` renders fewer frames).
+`--parallax` only prints the parallax and the turn that `prepare video --every auto` measures at
+each stride on the first 100 frames of a street scene at 128x416 seen from the bike, the 5-fps
+hand-held ride and the car, the stride it chooses for each and whether it calls it hand-held (`--parallax-frames` renders fewer frames).
 
 `--cameras` only scores the `best.pt` of finished runs (OUT/runs/<RUN>_<steps>, RUN as in
 OUT/handheld_<steps>.json) on the street/drive world's held-out test scene seen by other
@@ -51,7 +51,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vid2depth.config import HAND_HELD  # noqa: E402
-from vid2depth.data.parallax import ANALYSED_FRAMES, MAX_EVERY, choose_every, measure_parallax  # noqa: E402
+from vid2depth.data.parallax import ANALYSED_FRAMES, MAX_EVERY, choose_every, looks_hand_held, measure_motion  # noqa: E402
 from vid2depth.data.synthetic import SynthSettings, generate_dataset  # noqa: E402
 from vid2depth.data.synthetic.dataset import render_sequence  # noqa: E402
 from vid2depth.demo import pipeline  # noqa: E402
@@ -250,14 +250,18 @@ def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) 
 
 
 def parallax_table(num_frames: int = ANALYSED_FRAMES) -> str:
-    lines = ["| Motion | " + " | ".join(f"every {k}" for k in range(1, MAX_EVERY + 1)) + " | --every auto |",
-             "|---|" + "---|" * (MAX_EVERY + 1)]
+    lines = ["Parallax / turn, pixels at 416 across, per stride",
+             "| Motion | " + " | ".join(f"every {k}" for k in range(1, MAX_EVERY + 1)) + " | --every auto | "
+             "hand-held there (turn ≥ half the parallax) |",
+             "|---|" + "---|" * (MAX_EVERY + 2)]
     for motion in ("bike", "handheld", "drive"):
         settings = SynthSettings(kind="street", motion=motion, height=128, width=416)
         frames = render_sequence(settings, num_frames, seed=0).frames
-        parallax, width = measure_parallax(frames, settings.intrinsics())
-        cells = [f"{parallax[k]:.1f}" if k in parallax else "–" for k in range(1, MAX_EVERY + 1)]
-        lines.append(f"| {motion} | " + " | ".join(cells) + f" | {choose_every(parallax, width)} |")
+        parallax, turn, width = measure_motion(frames, settings.intrinsics())
+        cells = [f"{parallax[k]:.1f} / {turn[k]:.1f}" if k in parallax else "–" for k in range(1, MAX_EVERY + 1)]
+        every = choose_every(parallax, width)
+        held = "yes" if looks_hand_held(parallax, turn, every) else "no"
+        lines.append(f"| {motion} | " + " | ".join(cells) + f" | {every} | {held} |")
     return "\n".join(lines) + "\n"
 
 

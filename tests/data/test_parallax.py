@@ -11,7 +11,9 @@ from PIL import Image
 
 from vid2depth.cli import main
 from vid2depth.data.format import read_split
-from vid2depth.data.parallax import TARGET_PARALLAX, choose_every, measure_parallax, rotation_residuals
+from vid2depth.data.parallax import (
+    TARGET_PARALLAX, choose_every, looks_hand_held, measure_motion, measure_parallax, rotation_fit, rotation_residuals,
+)
 from vid2depth.data.synthetic import SynthSettings
 from vid2depth.data.synthetic.dataset import render_sequence
 from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
@@ -52,6 +54,16 @@ class TestRotationResiduals:
         assert 0.5 < one < 5.0
         assert two == pytest.approx(2 * one, rel=0.15)
 
+    def test_the_turn_is_the_rotations_image_motion(self):
+        points = _scene()
+        a = _project(points, np.eye(4))
+        still = rotation_fit(a, _project(points, _motion(0.0, 0.0)), K)[1]
+        # _motion's fixed 0.5 degree pitch and -0.3 roll, and a 2 degree yaw: about f * 2 degrees at the centre.
+        yawed = rotation_fit(a, _project(points, _motion(2.0, 0.5)), K)[1]
+        f = K[0, 0]
+        assert f * np.deg2rad(0.5) * 0.8 < np.median(still) < f * np.deg2rad(0.7) * 1.2
+        assert np.median(yawed) == pytest.approx(f * np.deg2rad(np.hypot(2.0, 0.5)), rel=0.15)
+
     def test_false_matches_do_not_bend_the_rotation(self):
         points = _scene()
         a, b = _project(points, np.eye(4)), _project(points, _motion(2.0, 0.0))
@@ -90,6 +102,15 @@ def test_the_bike_needs_a_longer_stride_than_the_car(rides):
     assert choose_every(drive, width) == 1 and choose_every(bike, width) >= 3
 
 
+def test_the_bike_looks_hand_held_and_the_car_does_not(rides):
+    bike, bike_turn, width = measure_motion(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)
+    drive, drive_turn, _ = measure_motion(rides["drive"], SynthSettings("street", "drive", 128, 416).intrinsics(), pairs=4)
+    assert bike == measure_parallax(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)[0]
+    assert looks_hand_held(bike, bike_turn, choose_every(bike, width))
+    assert not looks_hand_held(drive, drive_turn, choose_every(drive, width))
+    assert drive_turn[1] < 0.3 * drive[1] and bike_turn[3] > bike[3]
+
+
 def test_prepare_video_every_auto_reports_the_stride_it_chose(rides, tmp_path: Path, capsys):
     folder = tmp_path / "ride"
     folder.mkdir()
@@ -103,6 +124,11 @@ def test_prepare_video_every_auto_reports_the_stride_it_chose(rides, tmp_path: P
     every = report["every"]
     assert every >= 3 and report["parallax_px"]["1"] < report["target_px"] <= report["parallax_px"][str(every)]
     assert manifest["settings"]["every"] == "auto"
+    # The ride turns more than its parallax moves the image: the manifest and the output say so.
+    assert report["hand_held"] and report["turn_px"][str(every)] >= 0.5 * report["parallax_px"][str(every)]
+    (note,) = [n for n in manifest["notes"] if "hand-held video" in n]
+    assert "--hand-held" in note and f"--every {every}" in note
+    assert f"note: {note}" in capsys.readouterr().out
     frame_ids = sorted(int(ref.frame_id) for ref in read_split(out, "train") + read_split(out, "val"))
     assert set(np.diff(frame_ids)) == {every}  # middle frames of consecutive examples, `every` source frames apart
 

@@ -22,6 +22,9 @@ stride whose parallax reaches `TARGET_PARALLAX` of the width: on the synthetic s
 for the car (81 degrees, 1 m a frame), 2 for the 5-fps hand-held ride and 3 for the bike ride at
 30 fps (0.3 m and 0.9 degrees a frame; `python scripts/handheld.py --parallax`). A stride gives
 depth its parallax; it does not make the pose network learn the rotation (docs/handheld.md).
+The same fit also gives the turn, how far the rotation alone moves the matched points (their
+median); where it is at least half the parallax at the chosen stride (`looks_hand_held`), the
+video is taken for hand-held and `prepare video` says to train it with `--hand-held`.
 """
 
 from __future__ import annotations
@@ -48,6 +51,9 @@ ANALYSED_FRAMES = 100
 """Frames from the start of each stream that `--every auto` measures."""
 PAIRS_PER_STRIDE = 8
 """Frame pairs measured for each stride, spread over the analysed frames; their median counts."""
+HAND_HELD_TURN = 0.5
+"""`looks_hand_held`: the turn's share of the parallax from which a video is taken for hand-held,
+between the synthetic car's 0.12 and the hand-held rides' 1.04-1.5."""
 MIN_MATCHES = 12
 """A pair with fewer matched features has no parallax measurement."""
 
@@ -94,6 +100,16 @@ def rotation_residuals(xy_a: np.ndarray, xy_b: np.ndarray, K: np.ndarray) -> np.
         xy_a, xy_b: `(M, 2)` matched pixel coordinates in frames a and b, M >= 2.
         K: `(3, 3)` intrinsics of both frames.
     """
+    return rotation_fit(xy_a, xy_b, K)[0]
+
+
+def rotation_fit(xy_a: np.ndarray, xy_b: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`rotation_residuals`, and how far the best pure rotation alone moves each point of frame a.
+
+    Returns:
+        `(residuals, turn)`, both `(M,)` pixels: the residuals of `rotation_residuals`, and the
+        distance between each `xy_a` and its point moved by the rotation, `K R K^-1 x`.
+    """
     K_inv = np.linalg.inv(K)
 
     def rays(xy: np.ndarray) -> np.ndarray:
@@ -108,15 +124,24 @@ def rotation_residuals(xy_a: np.ndarray, xy_b: np.ndarray, K: np.ndarray) -> np.
         residuals = np.linalg.norm(moved[:, :2] / moved[:, 2:] - xy_b, axis=1)
         # Refit on the matches the rotation explains best (a pixel at least, so that an exact fit keeps all).
         keep = residuals <= max(3.0 * float(np.median(residuals)), 1.0)
-    return residuals
+    return residuals, np.linalg.norm(moved[:, :2] / moved[:, 2:] - xy_a, axis=1)
 
 
 def pair_parallax(a: Features, b: Features, K: np.ndarray) -> float | None:
     """Parallax of two frames in pixels (see the module doc), None with too few matches."""
+    motion = pair_motion(a, b, K)
+    return None if motion is None else motion[0]
+
+
+def pair_motion(a: Features, b: Features, K: np.ndarray) -> tuple[float, float] | None:
+    """`(parallax, turn)` of two frames in pixels: the parallax of `pair_parallax`, and the median
+    distance the best pure rotation moves the matched points (the image motion of the camera's
+    turn); None with too few matches."""
     matches = match_descriptors(a.descriptors, b.descriptors, cross_check=True, max_ratio=0.8)
     if len(matches) < MIN_MATCHES:
         return None
-    return float(np.percentile(rotation_residuals(a.xy[matches[:, 0]], b.xy[matches[:, 1]], K), 90))
+    residuals, turn = rotation_fit(a.xy[matches[:, 0]], b.xy[matches[:, 1]], K)
+    return float(np.percentile(residuals, 90)), float(np.median(turn))
 
 
 def measure_parallax(images: Iterable[np.ndarray], K: np.ndarray, max_every: int = MAX_EVERY,
@@ -129,6 +154,17 @@ def measure_parallax(images: Iterable[np.ndarray], K: np.ndarray, max_every: int
     Returns:
         `({stride: parallax in pixels at the analysis width}, analysis width)`; a stride
         none of whose pairs matched is left out.
+    """
+    parallax, _, width = measure_motion(images, K, max_every, pairs)
+    return parallax, width
+
+
+def measure_motion(images: Iterable[np.ndarray], K: np.ndarray, max_every: int = MAX_EVERY,
+                   pairs: int = PAIRS_PER_STRIDE) -> tuple[dict[int, float], dict[int, float], int]:
+    """`measure_parallax`, with the turn of each stride too (`pair_motion`'s, the median over the same pairs).
+
+    Returns:
+        `(parallax, turn, analysis width)`: `{stride: pixels}` each, over the same strides.
     """
     greys = []
     for image in images:
@@ -143,16 +179,27 @@ def measure_parallax(images: Iterable[np.ndarray], K: np.ndarray, max_every: int
             found[index] = features(greys[index])
         return found[index]
 
-    parallax = {}
+    parallax, turn = {}, {}
     for every in range(1, min(max_every, len(greys) - 1) + 1):
         starts = np.unique(np.linspace(0, len(greys) - 1 - every, pairs).round().astype(int))
-        values = [pair_parallax(at(s), at(s + every), K_analysis) for s in starts
+        values = [pair_motion(at(s), at(s + every), K_analysis) for s in starts
                   if at(s) is not None and at(s + every) is not None]
         values = [v for v in values if v is not None]
         if values:
-            parallax[every] = float(np.median(values))
+            parallax[every] = float(np.median([v[0] for v in values]))
+            turn[every] = float(np.median([v[1] for v in values]))
     width = greys[0].shape[1] if greys else 0
-    return parallax, width
+    return parallax, turn, width
+
+
+def looks_hand_held(parallax: dict[int, float], turn: dict[int, float], every: int) -> bool:
+    """Whether the camera's turn moves the image by at least `HAND_HELD_TURN` of the parallax at
+    stride `every`: a hand-held video, which `vid2depth train --hand-held` is for
+    (docs/handheld.md). On the synthetic street at the stride `--every auto` picks, the bike
+    ride's turn is 1.5x its parallax (11.1 against 7.4 pixels at 416 across, stride 3), the 5-fps
+    hand-held ride's 1.04x (stride 2), the car's 0.12x (stride 1; `python scripts/handheld.py
+    --parallax`)."""
+    return turn.get(every, 0.0) >= HAND_HELD_TURN * parallax.get(every, float("inf"))
 
 
 def choose_every(parallax: dict[int, float], width: int, target: float = TARGET_PARALLAX) -> int:

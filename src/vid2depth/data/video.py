@@ -207,13 +207,14 @@ def auto_every(stream: Stream) -> tuple[Stream, dict]:
     """`stream` sampled at the stride its measured parallax asks for (`vid2depth.data.parallax`).
 
     `stream` must take every frame. Returns the strided stream and what was measured: the chosen
-    `every`, the median parallax of each stride in pixels at the analysis width, that width and
-    the target.
+    `every`, the median parallax and turn of each stride in pixels at the analysis width, that
+    width, the target, and whether the video looks hand-held at the chosen stride
+    (`looks_hand_held`; `prepare_video` then adds `hand_held_note` to the manifest's notes).
 
     Raises:
         ValueError: naming the input, when no pair of its first frames could be matched.
     """
-    from vid2depth.data.parallax import ANALYSED_FRAMES, TARGET_PARALLAX, choose_every, measure_parallax
+    from vid2depth.data.parallax import ANALYSED_FRAMES, TARGET_PARALLAX, choose_every, looks_hand_held, measure_motion
 
     images = []
     for item in stream.frames.iterate():
@@ -225,7 +226,7 @@ def auto_every(stream: Stream) -> tuple[Stream, dict]:
         raise ValueError(f"{stream.input}: --every auto needs at least 2 readable frames, found {len(images)}")
     height, width = images[0].shape[:2]
     first = str(stream.frames.paths[0]) if isinstance(stream.frames, FileFrames) else stream.input  # EXIF's source
-    parallax, analysis_width = measure_parallax(images, stream.camera.resolve(height, width, first))
+    parallax, turn, analysis_width = measure_motion(images, stream.camera.resolve(height, width, first))
     try:
         every = choose_every(parallax, analysis_width)
     except ValueError as error:
@@ -236,8 +237,17 @@ def auto_every(stream: Stream) -> tuple[Stream, dict]:
     else:
         frames = FileFrames(subsample(frames.paths, every), subsample(frames.frame_ids, every))
     report = {"every": every, "parallax_px": {str(k): round(v, 3) for k, v in parallax.items()},
-              "analysis_width": analysis_width, "target_px": round(TARGET_PARALLAX * analysis_width, 3)}
+              "turn_px": {str(k): round(v, 3) for k, v in turn.items()},
+              "analysis_width": analysis_width, "target_px": round(TARGET_PARALLAX * analysis_width, 3),
+              "hand_held": looks_hand_held(parallax, turn, every)}
     return dataclasses.replace(stream, frames=frames), report
+
+
+def hand_held_note(name: str, every: int, turn_px: float, parallax_px: float) -> str:
+    """The manifest's note (and `prepare video`'s line) for a stream that `looks_hand_held`."""
+    return (f"{name}: at --every {every} the camera's turn moves the image {turn_px:.1f} px between frames, against "
+            f"{parallax_px:.1f} px of parallax: a hand-held video. Train with --hand-held "
+            f"(docs/handheld.md); on the synthetic bike ride a longer stride (--every 6) learned better than --every auto's")
 
 
 def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: CameraSpec, every: int | str = 1,
@@ -259,6 +269,10 @@ def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: Came
         s.input: video_rotation(Path(s.input)) for s in streams if isinstance(s.frames, VideoFrames)
     }
     notes = [f"{name}: rotation metadata of {deg} degrees not applied" for name, deg in rotated.items() if deg]
+    for stream, report in measured if every == "auto" else ():
+        if report["hand_held"]:
+            k = str(report["every"])
+            notes.append(hand_held_note(stream.input, report["every"], report["turn_px"][k], report["parallax_px"][k]))
     return prepare_streams(
         streams, out, settings, "video", path,
         source_settings={"every": every, "fps": fps, "crops": crops, "static_threshold": static_threshold,
