@@ -161,8 +161,9 @@ def test_sigterm_stops_the_workers_and_a_rerun_completes_the_same_dataset(tmp_pa
     assert not any(_alive(pid) for pid in workers), "worker processes outlived prepare"
     written = _tree(out)
     assert len(written) < len(_tree(reference)), "the signal came after the work was done"
-    # What a worker killed in the middle of a write leaves behind.
-    stale = out / "v0" / ".0000000001.jpg.k1ll3d.tmp"
+    # What a worker killed in the middle of a write leaves behind, in a stream folder that exists
+    # (the two workers start two streams, and under load either may be the first to write).
+    stale = next(out.glob("*/*.jpg")).parent / ".0000000001.jpg.k1ll3d.tmp"
     stale.write_bytes(b"partial")
 
     subprocess.run(command(out), env=env, check=True, capture_output=True, timeout=120)
