@@ -1,6 +1,8 @@
 """The paper's Bike -> KITTI experiment in the synthetic world, at equal steps (issue #18).
 
-Not part of `make bench` (one seed trains for about 25 CPU minutes). For each seed it trains,
+Not part of `make bench`: one seed took 36 minutes on the 2-core AMD EPYC (2026-12-21, two runs
+at a time: 1214 s of training for the street, 2114 s for the bike, about 55 CPU minutes in all;
+the issue asked for 30). For each seed it trains,
 with `scripts/handheld.py`, the demo's CPU recipe on the street world seen from a car
 (`street-drive`) and, with `vid2depth train --hand-held`'s recipe, on the same world seen from a
 hand-held phone on a bike (`bike-every<stride>`, `synth --motion bike` at a frame stride), both
