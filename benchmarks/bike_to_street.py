@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vid2depth.demo.pipeline import add_world_arguments
+
 ROOT = Path(__file__).resolve().parents[1]
 HANDHELD = ROOT / "scripts" / "handheld.py"
 TARGET_RATIO = 1.3
@@ -53,8 +55,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--stride", type=int, default=6, choices=(1, 3, 6, 9, 12),
                         help="frame stride of the bike ride (default 6, the paper's sampling of its bike videos)")
     parser.add_argument("--jobs", type=int, default=2, help="runs trained at once, one thread each (default 2)")
-    for flag in ("--height", "--width", "--width-mult", "--scenes", "--frames"):
-        parser.add_argument(flag, help="as vid2depth demo's (default: the demo's CPU world)")
+    add_world_arguments(parser)
     args = parser.parse_args(argv)
     try:
         args.seeds = [int(seed) for seed in args.seeds.split(",") if seed]
@@ -75,18 +76,19 @@ def _load_handheld():
 
 
 def _world(args: argparse.Namespace) -> list[str]:
+    """`add_world_arguments`' options as given, for scripts/handheld.py (which takes the same)."""
     names = {"height": "--height", "width": "--width", "width_mult": "--width-mult", "scenes": "--scenes", "frames": "--frames"}
-    return [item for key, flag in names.items() if getattr(args, key) is not None for item in (flag, getattr(args, key))]
+    return [item for key, flag in names.items() if getattr(args, key) is not None for item in (flag, str(getattr(args, key)))]
 
 
-def _runs(args: argparse.Namespace) -> list[tuple[str, str, list[str]]]:
-    """(result key, log name, handheld.py arguments) of every run: per seed, the car and the bike."""
+def _runs(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
+    """(name, handheld.py arguments) of every run: per seed, the car and the bike; the name is the
+    run's key in handheld.py's results."""
     runs = []
     for seed in args.seeds:
-        runs.append((f"street-drive-s{seed}", f"street-drive-s{seed}",
-                     ["--runs", "street-drive", "--set", f"train.seed={seed}", "--tag", f"s{seed}"]))
+        runs.append((f"street-drive-s{seed}", ["--runs", "street-drive", "--set", f"train.seed={seed}", "--tag", f"s{seed}"]))
         bike = f"bike-every{args.stride}"
-        runs.append((f"{bike}-hand-held-s{seed}", f"{bike}-hand-held-s{seed}",
+        runs.append((f"{bike}-hand-held-s{seed}",
                      ["--runs", bike, "--hand-held", "--set", f"train.seed={seed}", "--tag", f"hand-held-s{seed}"]))
     return runs
 
@@ -128,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     handheld._data(settings, "drive", 1)
     handheld._data(settings, "bike", args.stride)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        list(pool.map(lambda run: _train(args, run[1], run[2]), runs))
+        list(pool.map(lambda run: _train(args, *run), runs))
     results = json.loads((args.out / f"handheld_{args.steps}.json").read_text())
     rows = []
     for seed in args.seeds:

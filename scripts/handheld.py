@@ -222,11 +222,13 @@ def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) 
     missing = [str(path) for path in runs.values() if not (path / "checkpoints" / "best.pt").is_file()]
     if missing:
         raise SystemExit(f"--cameras: no finished run (checkpoints/best.pt) in {', '.join(missing)}")
+    networks = {name: load_models(run_dir / "checkpoints" / "best.pt", "cpu") for name, run_dir in runs.items()}
+    street_root = pipeline._dataset(settings, "street", "drive")
     scores: dict[str, dict[str, dict]] = {name: {} for name in names}
     for camera, fields in CAMERAS.items():
         # The street data's test scene (its seed key does not depend on the number of scenes),
         # rendered again by this camera; the car's own camera is the street data itself.
-        root = pipeline._dataset(settings, "street", "drive")
+        root = street_root
         if fields:
             tag = "_".join(f"{key}{value:g}" for key, value in fields.items())
             root = settings.out / "data" / f"street_drive_{settings.height}x{settings.width}_{tag}"
@@ -235,8 +237,7 @@ def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) 
                              num_scenes=1, frames_per_scene=settings.frames_per_scene, seed=settings.seed,
                              num_val_scenes=1, num_test_scenes=1, workers=settings.workers, progress=False)
         frames, gts, _ = pipeline._test_frames(root)
-        for name, run_dir in runs.items():
-            depth_net, _, config = load_models(run_dir / "checkpoints" / "best.pt", "cpu")
+        for name, (depth_net, _, config) in networks.items():
             scores[name][camera] = _depth_scores(depth_net, frames, gts, config.data.height, config.data.width)
     lines = ["| street test scene seen by | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for camera in CAMERAS:

@@ -71,13 +71,9 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def street_data_of(world: Path) -> Path:
-    return world / "data" / "street_drive_32x96"
-
-
 @pytest.fixture(scope="module")
 def street_data(world: Path) -> Path:
-    return street_data_of(world)
+    return world / "data" / "street_drive_32x96"
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +137,7 @@ def test_automask_diagnosis(tmp_path: Path):
     assert profile["at_depth_cap"] == pytest.approx((gts == 0).mean())
 
 
-def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
+def test_handheld_runs_and_figure(world: Path, street_data: Path, tmp_path: Path):
     figure = tmp_path / "handheld.png"
     results = load("scripts/handheld.py").main(
         ["--out", str(world), "--steps", "1", "--every", "1", "--runs", "bike-every3", *TINY_WORLD,
@@ -164,7 +160,7 @@ def test_handheld_runs_and_figure(world: Path, tmp_path: Path):
                                     num_test_scenes=1, progress=False)
     assert again["counts"]["test"] > 0
     np.testing.assert_array_equal(load_sequence(test_dirs(tmp_path / "again")[0]).depths,
-                                  load_sequence(test_dirs(street_data_of(world))[0]).depths)
+                                  load_sequence(test_dirs(street_data)[0]).depths)
     bike_camera = scores["car, the bike's camera (all three)"]
     assert bike_camera["gt_spread"] != scores["car (the test scene)"]["gt_spread"]
 

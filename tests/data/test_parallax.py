@@ -12,7 +12,7 @@ from PIL import Image
 from vid2depth.cli import main
 from vid2depth.data.format import read_split
 from vid2depth.data.parallax import (
-    TARGET_PARALLAX, choose_every, looks_hand_held, measure_motion, measure_parallax, rotation_fit, rotation_residuals,
+    TARGET_PARALLAX, choose_every, looks_hand_held, measure_motion, rotation_fit, rotation_residuals,
 )
 from vid2depth.data.synthetic import SynthSettings
 from vid2depth.data.synthetic.dataset import render_sequence
@@ -93,8 +93,8 @@ def rides() -> dict[str, np.ndarray]:
 
 
 def test_the_bike_needs_a_longer_stride_than_the_car(rides):
-    bike, width = measure_parallax(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)
-    drive, _ = measure_parallax(rides["drive"], SynthSettings("street", "drive", 128, 416).intrinsics(), pairs=4)
+    bike, _, width = measure_motion(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)
+    drive, _, _ = measure_motion(rides["drive"], SynthSettings("street", "drive", 128, 416).intrinsics(), pairs=4)
     assert width == 416
     # The bike's image moves several pixels a frame, but hardly any of it is parallax.
     assert bike[1] < TARGET_PARALLAX * width <= drive[1]
@@ -105,7 +105,6 @@ def test_the_bike_needs_a_longer_stride_than_the_car(rides):
 def test_the_bike_looks_hand_held_and_the_car_does_not(rides):
     bike, bike_turn, width = measure_motion(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)
     drive, drive_turn, _ = measure_motion(rides["drive"], SynthSettings("street", "drive", 128, 416).intrinsics(), pairs=4)
-    assert bike == measure_parallax(rides["bike"], SynthSettings("street", "bike", 128, 416).intrinsics(), pairs=3)[0]
     assert looks_hand_held(bike, bike_turn, choose_every(bike, width))
     assert not looks_hand_held(drive, drive_turn, choose_every(drive, width))
     assert drive_turn[1] < 0.3 * drive[1] and bike_turn[3] > bike[3]

@@ -135,6 +135,5 @@ def run(args: argparse.Namespace) -> int:
         f"{counts['skipped_inputs']} input(s) skipped, see manifest.json"
     )
     for note in result.manifest.get("notes", []):
-        if "a hand-held video" in note:  # `vid2depth.data.video.hand_held_note`'s
-            print(f"note: {note}")
+        print(f"note: {note}")
     return 0

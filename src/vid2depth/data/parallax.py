@@ -127,14 +127,8 @@ def rotation_fit(xy_a: np.ndarray, xy_b: np.ndarray, K: np.ndarray) -> tuple[np.
     return residuals, np.linalg.norm(moved[:, :2] / moved[:, 2:] - xy_a, axis=1)
 
 
-def pair_parallax(a: Features, b: Features, K: np.ndarray) -> float | None:
-    """Parallax of two frames in pixels (see the module doc), None with too few matches."""
-    motion = pair_motion(a, b, K)
-    return None if motion is None else motion[0]
-
-
 def pair_motion(a: Features, b: Features, K: np.ndarray) -> tuple[float, float] | None:
-    """`(parallax, turn)` of two frames in pixels: the parallax of `pair_parallax`, and the median
+    """`(parallax, turn)` of two frames in pixels: the parallax (see the module doc), and the median
     distance the best pure rotation moves the matched points (the image motion of the camera's
     turn); None with too few matches."""
     matches = match_descriptors(a.descriptors, b.descriptors, cross_check=True, max_ratio=0.8)
@@ -144,27 +138,17 @@ def pair_motion(a: Features, b: Features, K: np.ndarray) -> tuple[float, float] 
     return float(np.percentile(residuals, 90)), float(np.median(turn))
 
 
-def measure_parallax(images: Iterable[np.ndarray], K: np.ndarray, max_every: int = MAX_EVERY,
-                     pairs: int = PAIRS_PER_STRIDE) -> tuple[dict[int, float], int]:
-    """Parallax of each stride 1..max_every (the median over `pairs` pairs) from the start of a stream.
+def measure_motion(images: Iterable[np.ndarray], K: np.ndarray, max_every: int = MAX_EVERY,
+                   pairs: int = PAIRS_PER_STRIDE) -> tuple[dict[int, float], dict[int, float], int]:
+    """Parallax and turn of each stride 1..max_every (`pair_motion`'s, each the median over `pairs`
+    pairs) from the start of a stream.
 
     Args:
         images: `(H, W, 3)` uint8 RGB frames in order (the first `ANALYSED_FRAMES` are used).
         K: intrinsics of those frames.
     Returns:
-        `({stride: parallax in pixels at the analysis width}, analysis width)`; a stride
-        none of whose pairs matched is left out.
-    """
-    parallax, _, width = measure_motion(images, K, max_every, pairs)
-    return parallax, width
-
-
-def measure_motion(images: Iterable[np.ndarray], K: np.ndarray, max_every: int = MAX_EVERY,
-                   pairs: int = PAIRS_PER_STRIDE) -> tuple[dict[int, float], dict[int, float], int]:
-    """`measure_parallax`, with the turn of each stride too (`pair_motion`'s, the median over the same pairs).
-
-    Returns:
-        `(parallax, turn, analysis width)`: `{stride: pixels}` each, over the same strides.
+        `(parallax, turn, analysis width)`: `{stride: pixels at the analysis width}` each, over
+        the same strides; a stride none of whose pairs matched is left out.
     """
     greys = []
     for image in images:
