@@ -59,6 +59,7 @@ class TestValidation:
             (lambda: DataConfig(scale_range=(0.9, 1.1)), "data.scale_range"),
             (lambda: DataConfig(rotation_deg=-1.0), "data.rotation_deg"),
             (lambda: DataConfig(crop="centre"), "data.crop"),
+            (lambda: ModelConfig(motion_model="car"), "model.motion_model"),
             (lambda: DataConfig(rotation_deg=15.0), "data.rotation_deg"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),

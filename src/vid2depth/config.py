@@ -23,6 +23,8 @@ POSE_NORMS = ("batch", "group", "none")
 POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow", "refined_affine_flow")
 """`model.pose_input` choices (the same as `vid2depth.models.pose_net.MOTION_FEATURES`, which a test
 keeps equal: the config does not import the models)."""
+MOTION_MODELS = ("free", "vehicle")
+"""`model.motion_model` choices (the same as `vid2depth.models.pose_net.MOTION_MODELS`)."""
 INTRINSICS_HEADS = ("features", "global")
 """`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
 GORDON_INTRINSICS = (
@@ -77,6 +79,12 @@ class ModelConfig:
     layer of its own; "refined_affine_flow", "affine_flow" with one more level, the affine motion
     fitted coarse to fine (`vid2depth.models.pose_net.refined_affine_flow`), which measures motions
     of many pixels (a hand-held ride's turns)."""
+    motion_model: str = "free"
+    """How the ego-motion network's outputs become a motion (`vid2depth.models.pose_net.MOTION_MODELS`):
+    "free", six independent components (the paper's); "vehicle", for a camera on a car or any
+    wheeled vehicle: the translation moves along the arc its rotation implies (it cannot slide
+    sideways; `vid2depth.models.pose_net.vehicle_motion`), with the camera's mounting direction and
+    offset from the centre of rotation learned. Not for hand-held or flying cameras."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
@@ -119,6 +127,8 @@ class ModelConfig:
             raise ValueError(f"model.pose_input must be one of {POSE_INPUTS}, got {self.pose_input!r}")
         if self.intrinsics_head not in INTRINSICS_HEADS:
             raise ValueError(f"model.intrinsics_head must be one of {INTRINSICS_HEADS}, got {self.intrinsics_head!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"model.motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,22 @@ def test_loss_is_zero_when_consistent_and_grows_with_a_missed_turn():
     assert math.isclose(float(blind), float((motion - consistent).abs().mean() / 0.01), rel_tol=1e-5)
 
 
+def test_rotation_only_ignores_the_translation():
+    """`model.motion_model=vehicle`'s form: a translation the turned camera's mount cannot give
+    costs nothing; a missed turn costs its mean over the rotation components."""
+    g = torch.Generator().manual_seed(7)
+    motion = _random_motion(2, 2, g).float()
+    angles = (torch.rand(2, 3, 3, generator=g) * 2 - 1) * 0.01
+    consistent = turned_motion(motion, angles)
+    moved = consistent.clone()
+    moved[..., :3] += 0.5
+    assert rotation_consistency_loss(motion, moved, angles, 0.01, rotation_only=True) < 1e-4
+    assert rotation_consistency_loss(motion, moved, angles, 0.01) > 10
+    blind = rotation_consistency_loss(motion, motion, angles, 0.01, rotation_only=True)
+    want = (motion - consistent)[..., 3:].abs().mean() / 0.01
+    assert math.isclose(float(blind), float(want), rel_tol=1e-5)
+
+
 def test_loss_gradient_reaches_both_predictions():
     g = torch.Generator().manual_seed(6)
     original = _random_motion(1, 2, g).requires_grad_()

@@ -178,6 +178,19 @@ class TestRun:
         metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
         assert not any("rotation_consistency" in key for row in metrics for key in row.get("val", {}))
 
+    def test_vehicle_motion_model_trains_with_the_hand_held_recipe(self, corridor_root: Path, tmp_path: Path) -> None:
+        """`model.motion_model=vehicle` beside the three options that touch the motions (the
+        consistency term compares rotations only, the refinement turns the vehicle's motions)."""
+        config = tiny_config(corridor_root, "train.max_steps=3", "model.motion_model=vehicle",
+                             "model.pose_input=refined_affine_flow", "loss.rotation_consistency_weight=1.0",
+                             "loss.refine_motion=1")
+        train(config, tmp_path / "run")
+        state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+        # The mount is learned: Adam moved both from zero in three steps.
+        assert state["pose_net"]["mounting"].abs().min() > 0 and state["pose_net"]["lever"].abs().min() > 0
+        logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+        assert all(math.isfinite(row["loss"]) and row["rotation_consistency"] > 0 for row in logged if "loss" in row)
+
     def test_rotation_pretraining_trains_only_the_pose_network_on_the_turns(self, corridor_root: Path, tmp_path: Path) -> None:
         config = tiny_config(corridor_root, "train.epochs=2", "train.rotation_pretrain_steps=3", "train.image_log_every=1")
         torch.manual_seed(config.train.seed)

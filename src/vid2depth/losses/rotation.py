@@ -123,7 +123,11 @@ def turned_snippets(
 
 
 def rotation_consistency_loss(
-    original_motion: torch.Tensor, turned_motion_predicted: torch.Tensor, angles: torch.Tensor, scale: float
+    original_motion: torch.Tensor,
+    turned_motion_predicted: torch.Tensor,
+    angles: torch.Tensor,
+    scale: float,
+    rotation_only: bool = False,
 ) -> torch.Tensor:
     """Mean L1 distance between the prediction on the turned snippets and the original's
     prediction turned, per pose-vector component, in units of `scale` (the network's output
@@ -132,6 +136,10 @@ def rotation_consistency_loss(
     Args:
         original_motion, turned_motion_predicted: `(B, N - 1, 6)` in float32 or float64 (not
             bfloat16: the target is a product of rotations); angles: `(B, N, 3)`.
+        rotation_only: compare the three rotation components only (`model.motion_model=vehicle`,
+            whose translation follows from the rotation and a mounting that the turned camera
+            does not share: the turned snippet's exact translation is not one it can predict).
     """
     target = turned_motion(original_motion, angles)
-    return (turned_motion_predicted - target).abs().mean() / scale
+    error = turned_motion_predicted - target
+    return (error[..., 3:] if rotation_only else error).abs().mean() / scale

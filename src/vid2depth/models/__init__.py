@@ -23,5 +23,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             intrinsics_head=cfg.intrinsics_head,
             square_pixels=cfg.square_pixels,
             motion_features=cfg.pose_input,
+            motion_model=cfg.motion_model,
         ),
     )

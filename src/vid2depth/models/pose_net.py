@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
+from vid2depth.geometry.pose import euler_to_rotation
 from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 from vid2depth.models.blocks import NORMS, conv_bn_relu, init_weights, normalize_image, scaled_channels
@@ -57,6 +58,11 @@ AFFINE_INPUTS = ("affine_flow", "refined_affine_flow")
 """The `MOTION_FEATURES` with the affine-flow layer."""
 FLOW_INPUTS = ("normal_flow", *AFFINE_INPUTS)
 """The `MOTION_FEATURES` whose convs see the normal flows."""
+
+MOTION_MODELS = ("free", "vehicle")
+"""How the network's six outputs become a motion: "free", each component on its own (the paper's);
+"vehicle", the translation's direction follows from the rotation as for a camera on a car
+(`vehicle_motion`)."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -378,6 +384,40 @@ def refined_affine_flow(first: torch.Tensor, second: torch.Tensor) -> torch.Tens
     return flow
 
 
+@float32_island
+def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, lever: torch.Tensor) -> torch.Tensor:
+    """Motions of a camera rigidly mounted on a vehicle that drives along circular arcs.
+
+    A wheeled vehicle moves along the direction it faces (it cannot slide sideways; the
+    non-holonomic constraint of Scaramuzza, Fraundorfer and Siegwart, "Real-time monocular visual
+    odometry for on-road vehicles with 1-point RANSAC", ICRA 2009). Over one frame its path is
+    close to a circular arc, and the chord of an arc bisects the headings at its two ends: a point
+    on the vehicle's centre of rotation that faces `d` (a unit vector in camera coordinates) before
+    the motion and `R d` after it moves by `rho (d + R d) / |d + R d|`. A camera `l` away from that
+    point (camera coordinates) moves by that plus `(R - I) l`. So of the network's six outputs
+    `(tx, ty, tz, rx, ry, rz)` the rotation is kept, `tz` becomes the distance `rho` along the
+    chord, and `tx`, `ty` are not used: the translation's direction comes from the rotation, whose
+    image motion is measured far more sharply than a sideways step's (docs/ego_motion.md §13).
+
+    Args:
+        motion: `(..., 6)` the network's motions `T_k_{k+1}` (docs/conventions.md).
+        mounting: `(2,)` the vehicle's forward direction in camera coordinates as
+            `d = (m0, m1, 1) / |(m0, m1, 1)|` (zero: the camera looks where the vehicle goes).
+        lever: `(3,)` the camera's position relative to the vehicle's centre of rotation (the
+            rear axle's middle for a car), camera coordinates, in the motions' units.
+    Returns:
+        `(..., 6)`, the same rotations with the vehicle's translations.
+    """
+    shape = motion.shape
+    vec = motion.reshape(-1, 6)
+    R = euler_to_rotation(vec[:, 3:].clamp(-math.pi, math.pi))  # (M, 3, 3), as pose_vec_to_mat
+    d = F.normalize(torch.cat([mounting, mounting.new_ones(1)]), dim=0)
+    chord = F.normalize(d + R @ d, dim=-1)  # (M, 3)
+    swing = R @ lever - lever  # (M, 3)
+    translation = vec[:, 2:3] * chord + swing
+    return torch.cat([translation, vec[:, 3:]], dim=-1).reshape(shape)
+
+
 class PoseNet(nn.Module):
     """Ego-motion network.
 
@@ -393,6 +433,8 @@ class PoseNet(nn.Module):
             `from_features`).
         square_pixels: with `learn_intrinsics`, learn one focal length for fx and fy.
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
+        motion_model: one of `MOTION_MODELS` ("free" is the paper's); "vehicle" learns the
+            `mounting` and `lever` of `vehicle_motion`, both started at zero.
     """
 
     def __init__(
@@ -405,6 +447,7 @@ class PoseNet(nn.Module):
         focal_relative_motion: bool = False,
         intrinsics_head: str = "features",
         square_pixels: bool = False,
+        motion_model: str = "free",
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -417,6 +460,9 @@ class PoseNet(nn.Module):
             raise ValueError("PoseNet focal_relative_motion needs learn_intrinsics")
         if intrinsics_head not in INTRINSICS_HEADS:
             raise ValueError(f"PoseNet intrinsics_head must be one of {INTRINSICS_HEADS}, got {intrinsics_head!r}")
+        if motion_model not in MOTION_MODELS:
+            raise ValueError(f"PoseNet motion_model must be one of {MOTION_MODELS}, got {motion_model!r}")
+        self.motion_model = motion_model
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -456,6 +502,9 @@ class PoseNet(nn.Module):
         self.intrinsics = (
             IntrinsicsHead(in_ch, intrinsics_head == "features", square_pixels) if learn_intrinsics else None
         )
+        if motion_model == "vehicle":
+            self.mounting = nn.Parameter(torch.zeros(2))
+            self.lever = nn.Parameter(torch.zeros(3))
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
@@ -531,10 +580,12 @@ class PoseNet(nn.Module):
 
     def _motion(self, features: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
         pred = OUTPUT_SCALE * self.pred(features).mean(dim=(2, 3)).view(-1, self.num_frames - 1, POSE_VEC_SIZE)
-        if self.affine_pred is None:
-            return pred
-        rotation = AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
-        return torch.cat([pred[..., :3], pred[..., 3:] + rotation.view(-1, self.num_frames - 1, 3)], dim=-1)
+        if self.affine_pred is not None:
+            rotation = AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
+            pred = torch.cat([pred[..., :3], pred[..., 3:] + rotation.view(-1, self.num_frames - 1, 3)], dim=-1)
+        if self.motion_model == "vehicle":
+            return vehicle_motion(pred, self.mounting, self.lever)
+        return pred
 
     def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
         """The bottleneck with the correlation volumes of neighbouring frames joined after the

@@ -299,7 +299,8 @@ def forward_losses(
             f0 = start_focal(width)
             original_motion = focal_relative(original_motion, K_turns, f0)
             turned_predicted = focal_relative(turned_predicted, K_turns, f0)
-        term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+        term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE,
+                                     rotation_only=config.model.motion_model == "vehicle")
         loss = loss + (loss_config or config.loss).rotation_consistency_weight * term
         terms = {**terms, "rotation_consistency": term.detach()}
     if learn:
@@ -345,7 +346,8 @@ def rotation_consistency_only(
     with autocast(precision, images.device):
         motion = pose_net(torch.cat([original, turned]))  # one forward, as DistributedDataParallel needs
     original_motion, turned_predicted = motion.float().chunk(2)
-    term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE)
+    term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE,
+                                     rotation_only=config.model.motion_model == "vehicle")
     return term, {"rotation_consistency": term.detach()}
 
 
