@@ -83,8 +83,8 @@ class ModelConfig:
     """How the ego-motion network's outputs become a motion (`vid2depth.models.pose_net.MOTION_MODELS`):
     "free", six independent components (the paper's); "vehicle", for a camera on a car or any
     wheeled vehicle: the translation moves along the arc its rotation implies (it cannot slide
-    sideways; `vid2depth.models.pose_net.vehicle_motion`), with the camera's mounting direction and
-    offset from the centre of rotation learned. Not for hand-held or flying cameras."""
+    sideways; `vid2depth.models.pose_net.vehicle_motion`), with the camera's mounting direction
+    learned. Not for hand-held or flying cameras."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as

@@ -36,7 +36,6 @@ def write_tiny_checkpoint(
         # Off their zero start, so that the mount's arithmetic is in what is compared.
         with torch.no_grad():
             pose_net.mounting.normal_(std=0.1)
-            pose_net.lever.normal_(std=0.5)
     state = {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
     if train_intrinsics is not None:
         state["train_intrinsics"] = [[float(x) for x in row] for row in train_intrinsics]

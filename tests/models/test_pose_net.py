@@ -401,43 +401,56 @@ def _vehicle_on_a_circle(heading: float, radius: float) -> torch.Tensor:
     return T
 
 
-@pytest.mark.parametrize("mount_angles, offset", [
-    ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),  # the camera at the centre of rotation, looking ahead
-    ((0.0, 0.0, 0.0), (0.0, -1.2, 1.6)),  # a car's camera: above and ahead of the rear axle
-    ((0.03, 0.05, 0.01), (0.4, -0.8, 0.5)),  # tilted, turned and rolled on its mount, off centre
+@pytest.mark.parametrize("mount_angles", [
+    (0.0, 0.0, 0.0),  # looking where the vehicle goes
+    (0.03, 0.05, 0.01),  # tilted, turned and rolled on its mount
 ])
 @pytest.mark.parametrize("radius, turn", [(30.0, 0.04), (-12.0, -0.09), (1e6, 1e-6)])
-def test_vehicle_motion_is_the_exact_motion_of_a_camera_on_a_vehicle_driving_an_arc(mount_angles, offset, radius, turn):
-    """A camera rigidly mounted on a vehicle that drives along a circle: its motion `T_0_1` between
-    two poses, from the rotation alone plus the chord length and the mount (no sideways output)."""
+def test_vehicle_motion_is_the_exact_motion_of_a_camera_on_a_vehicle_driving_an_arc(mount_angles, radius, turn):
+    """A camera at a vehicle's centre of rotation that drives along a circle: its motion `T_0_1`
+    between two poses, from the rotation alone plus the chord length and the mount (the
+    sideways outputs are not used)."""
     from vid2depth.geometry.pose import euler_to_rotation, mat_to_pose_vec
     from vid2depth.models.pose_net import vehicle_motion
 
     mount = torch.eye(4, dtype=torch.float64)  # camera-to-body
     mount[:3, :3] = euler_to_rotation(torch.tensor([mount_angles], dtype=torch.float64))[0]
-    mount[:3, 3] = torch.tensor(offset, dtype=torch.float64)
     start, end = _vehicle_on_a_circle(0.0, radius), _vehicle_on_a_circle(turn, radius)
     T_0_1 = torch.linalg.inv(start @ mount) @ (end @ mount)
     want = mat_to_pose_vec(T_0_1[None])[0]
     forward = mount[:3, :3].T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # in camera axes
-    mounting = forward[:2] / forward[2]
-    lever = mount[:3, :3].T @ mount[:3, 3]  # the camera relative to the centre, camera axes
     chord = (end[:3, 3] - start[:3, 3]).norm()
     raw = want.clone()
-    raw[0], raw[1], raw[2] = 5.0, -3.0, chord  # the sideways outputs are not used
-    got = vehicle_motion(raw[None, None], mounting, lever)[0, 0]
+    raw[0], raw[1], raw[2] = 5.0, -3.0, chord
+    got = vehicle_motion(raw[None, None], forward[:2] / forward[2])[0, 0]
     torch.testing.assert_close(got, want, atol=1e-7, rtol=0)  # asin in mat_to_pose_vec: ~1e-9
+
+
+def test_vehicle_motion_of_a_camera_ahead_of_the_centre_misses_the_lever_arm():
+    """What the model leaves out, pinned: a camera 1.6 m ahead of the rear axle also swings
+    sideways by 1.6 m times the turn, which the chord alone does not give."""
+    from vid2depth.geometry.pose import mat_to_pose_vec
+    from vid2depth.models.pose_net import vehicle_motion
+
+    mount = torch.eye(4, dtype=torch.float64)
+    mount[2, 3] = 1.6
+    turn = 0.04
+    start, end = _vehicle_on_a_circle(0.0, 30.0), _vehicle_on_a_circle(turn, 30.0)
+    want = mat_to_pose_vec((torch.linalg.inv(start @ mount) @ (end @ mount))[None])[0]
+    raw = want.clone()
+    raw[2] = (end[:3, 3] - start[:3, 3]).norm()
+    got = vehicle_motion(raw[None], torch.zeros(2, dtype=torch.float64))[0]
+    assert float(want[0] - got[0]) == pytest.approx(1.6 * math.sin(turn), rel=1e-3)
 
 
 def test_vehicle_pose_net_starts_straight_ahead_and_learns_its_mount():
     torch.manual_seed(0)
     net = PoseNet(3, WIDTH, motion_model="vehicle")
-    assert net.mounting.shape == (2,) and net.lever.shape == (3,)
-    assert float(net.mounting.abs().sum() + net.lever.abs().sum()) == 0.0
+    assert net.mounting.shape == (2,) and float(net.mounting.abs().sum()) == 0.0
     stack = torch.rand(2, 9, 32, 96)
     motion = net(stack)
     free = PoseNet(3, WIDTH)
-    free.load_state_dict({k: v for k, v in net.state_dict().items() if k not in ("mounting", "lever")})
+    free.load_state_dict({k: v for k, v in net.state_dict().items() if k != "mounting"})
     raw = free(stack)
     # The rotation is the network's; without a turn the camera moves along its axis by tz.
     torch.testing.assert_close(motion[..., 3:], raw[..., 3:])
@@ -445,12 +458,11 @@ def test_vehicle_pose_net_starts_straight_ahead_and_learns_its_mount():
     straight[..., 3:] = 0.0
     from vid2depth.models.pose_net import vehicle_motion
 
-    moved = vehicle_motion(straight, net.mounting, net.lever)
+    moved = vehicle_motion(straight, net.mounting)
     torch.testing.assert_close(moved[..., :2], torch.zeros_like(moved[..., :2]))
     torch.testing.assert_close(moved[..., 2], raw[..., 2])
     motion[..., :3].sum().backward()
-    assert net.mounting.grad is not None and net.lever.grad is not None
-    assert float(net.mounting.grad.abs().sum()) > 0 and float(net.lever.grad.abs().sum()) > 0
+    assert net.mounting.grad is not None and float(net.mounting.grad.abs().sum()) > 0
     with pytest.raises(ValueError, match="motion_model"):
         PoseNet(3, WIDTH, motion_model="car")
 
@@ -460,7 +472,7 @@ def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
 
     motion = torch.tensor([[0.001, 0.002, 0.9, 0.001, -0.011, 0.0005]]).to(torch.bfloat16)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        got = vehicle_motion(motion, torch.zeros(2), torch.zeros(3))
+        got = vehicle_motion(motion, torch.zeros(2))
     assert got.dtype == torch.float32
     # The chord of a -0.011 rad turn leaves at half that angle.
     assert got[0, 0].item() == pytest.approx(0.9 * math.tan(-0.011 / 2), rel=1e-2)

@@ -186,8 +186,8 @@ class TestRun:
                              "loss.refine_motion=1")
         train(config, tmp_path / "run")
         state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-        # The mount is learned: Adam moved both from zero in three steps.
-        assert state["pose_net"]["mounting"].abs().min() > 0 and state["pose_net"]["lever"].abs().min() > 0
+        # The mount is learned: Adam moved it from zero in three steps.
+        assert state["pose_net"]["mounting"].abs().min() > 0
         logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
         assert all(math.isfinite(row["loss"]) and row["rotation_consistency"] > 0 for row in logged if "loss" in row)
 

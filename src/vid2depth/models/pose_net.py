@@ -385,26 +385,30 @@ def refined_affine_flow(first: torch.Tensor, second: torch.Tensor) -> torch.Tens
 
 
 @float32_island
-def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, lever: torch.Tensor) -> torch.Tensor:
-    """Motions of a camera rigidly mounted on a vehicle that drives along circular arcs.
+def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor) -> torch.Tensor:
+    """Motions of a camera on a vehicle that drives along circular arcs.
 
     A wheeled vehicle moves along the direction it faces (it cannot slide sideways; the
     non-holonomic constraint of Scaramuzza, Fraundorfer and Siegwart, "Real-time monocular visual
     odometry for on-road vehicles with 1-point RANSAC", ICRA 2009). Over one frame its path is
-    close to a circular arc, and the chord of an arc bisects the headings at its two ends: a point
-    on the vehicle's centre of rotation that faces `d` (a unit vector in camera coordinates) before
-    the motion and `R d` after it moves by `rho (d + R d) / |d + R d|`. A camera `l` away from that
-    point (camera coordinates) moves by that plus `(R - I) l`. So of the network's six outputs
-    `(tx, ty, tz, rx, ry, rz)` the rotation is kept, `tz` becomes the distance `rho` along the
-    chord, and `tx`, `ty` are not used: the translation's direction comes from the rotation, whose
-    image motion is measured far more sharply than a sideways step's (docs/ego_motion.md §13).
+    close to a circular arc, and the chord of an arc bisects the headings at its two ends: a camera
+    at the vehicle's centre of rotation whose vehicle faces `d` (a unit vector in camera
+    coordinates) before the motion, and so `R d` after it, moves by `rho (d + R d) / |d + R d|`.
+    So of the network's six outputs `(tx, ty, tz, rx, ry, rz)` the rotation is kept, `tz` becomes
+    the distance `rho` along the chord, and `tx`, `ty` are not used: the translation's direction
+    comes from the rotation, whose image motion is measured far more sharply than a sideways
+    step's (docs/ego_motion.md §13).
+
+    The camera is taken to sit at the centre of rotation (for a car, above the rear axle), as
+    Scaramuzza et al.'s model. One `l` ahead of it moves by `(R - I) l` more, sideways `l` times
+    the turn; that offset is not learned: it is not identified by the photometric loss (learned
+    on the demo's drive, whose truth is zero, it grew to several frames' travel behind the
+    camera in 500 steps and took the turn's sideways motion back out, docs/ego_motion.md §13).
 
     Args:
         motion: `(..., 6)` the network's motions `T_k_{k+1}` (docs/conventions.md).
         mounting: `(2,)` the vehicle's forward direction in camera coordinates as
             `d = (m0, m1, 1) / |(m0, m1, 1)|` (zero: the camera looks where the vehicle goes).
-        lever: `(3,)` the camera's position relative to the vehicle's centre of rotation (the
-            rear axle's middle for a car), camera coordinates, in the motions' units.
     Returns:
         `(..., 6)`, the same rotations with the vehicle's translations.
     """
@@ -413,9 +417,7 @@ def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, lever: torch.Te
     R = euler_to_rotation(vec[:, 3:].clamp(-math.pi, math.pi))  # (M, 3, 3), as pose_vec_to_mat
     d = F.normalize(torch.cat([mounting, mounting.new_ones(1)]), dim=0)
     chord = F.normalize(d + R @ d, dim=-1)  # (M, 3)
-    swing = R @ lever - lever  # (M, 3)
-    translation = vec[:, 2:3] * chord + swing
-    return torch.cat([translation, vec[:, 3:]], dim=-1).reshape(shape)
+    return torch.cat([vec[:, 2:3] * chord, vec[:, 3:]], dim=-1).reshape(shape)
 
 
 class PoseNet(nn.Module):
@@ -434,7 +436,7 @@ class PoseNet(nn.Module):
         square_pixels: with `learn_intrinsics`, learn one focal length for fx and fy.
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
         motion_model: one of `MOTION_MODELS` ("free" is the paper's); "vehicle" learns the
-            `mounting` and `lever` of `vehicle_motion`, both started at zero.
+            `mounting` of `vehicle_motion`, started at zero.
     """
 
     def __init__(
@@ -504,7 +506,6 @@ class PoseNet(nn.Module):
         )
         if motion_model == "vehicle":
             self.mounting = nn.Parameter(torch.zeros(2))
-            self.lever = nn.Parameter(torch.zeros(3))
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
@@ -584,7 +585,7 @@ class PoseNet(nn.Module):
             rotation = AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
             pred = torch.cat([pred[..., :3], pred[..., 3:] + rotation.view(-1, self.num_frames - 1, 3)], dim=-1)
         if self.motion_model == "vehicle":
-            return vehicle_motion(pred, self.mounting, self.lever)
+            return vehicle_motion(pred, self.mounting)
         return pred
 
     def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
