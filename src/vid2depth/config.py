@@ -83,8 +83,14 @@ class ModelConfig:
     """How the ego-motion network's outputs become a motion (`vid2depth.models.pose_net.MOTION_MODELS`):
     "free", six independent components (the paper's); "vehicle", for a camera on a car or any
     wheeled vehicle: the translation moves along the arc its rotation implies (it cannot slide
-    sideways; `vid2depth.models.pose_net.vehicle_motion`), with the camera's mounting direction
-    learned. Not for hand-held or flying cameras."""
+    sideways; `vid2depth.models.pose_net.vehicle_motion`), the camera looking where the vehicle
+    drives (`learn_mounting`). Not for hand-held or flying cameras."""
+    learn_mounting: bool = False
+    """With `motion_model=vehicle`: learn the direction the vehicle drives in camera coordinates
+    (two angles, started straight ahead) instead of taking it along the optical axis. On the demo's
+    drive, whose camera looks exactly ahead, the learned direction settled 0.9 degrees to the left
+    and the ATE followed it (docs/ego_motion.md §13): turn it on only for a camera mounted visibly
+    askew."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
@@ -129,6 +135,8 @@ class ModelConfig:
             raise ValueError(f"model.intrinsics_head must be one of {INTRINSICS_HEADS}, got {self.intrinsics_head!r}")
         if self.motion_model not in MOTION_MODELS:
             raise ValueError(f"model.motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
+        if self.learn_mounting and self.motion_model != "vehicle":
+            raise ValueError("model.learn_mounting needs model.motion_model=vehicle")
 
 
 @dataclass(frozen=True)

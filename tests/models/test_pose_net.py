@@ -443,9 +443,17 @@ def test_vehicle_motion_of_a_camera_ahead_of_the_centre_misses_the_lever_arm():
     assert float(want[0] - got[0]) == pytest.approx(1.6 * math.sin(turn), rel=1e-3)
 
 
+def test_vehicle_pose_net_keeps_its_mount_fixed_unless_asked():
+    net = PoseNet(3, WIDTH, motion_model="vehicle")
+    assert "mounting" in net.state_dict() and not any(name == "mounting" for name, _ in net.named_parameters())
+    assert float(net.mounting.abs().sum()) == 0.0
+    learned = PoseNet(3, WIDTH, motion_model="vehicle", learn_mounting=True)
+    learned.load_state_dict(net.state_dict())  # the same keys either way
+
+
 def test_vehicle_pose_net_starts_straight_ahead_and_learns_its_mount():
     torch.manual_seed(0)
-    net = PoseNet(3, WIDTH, motion_model="vehicle")
+    net = PoseNet(3, WIDTH, motion_model="vehicle", learn_mounting=True)
     assert net.mounting.shape == (2,) and float(net.mounting.abs().sum()) == 0.0
     stack = torch.rand(2, 9, 32, 96)
     motion = net(stack)

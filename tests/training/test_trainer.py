@@ -181,7 +181,7 @@ class TestRun:
     def test_vehicle_motion_model_trains_with_the_hand_held_recipe(self, corridor_root: Path, tmp_path: Path) -> None:
         """`model.motion_model=vehicle` beside the three options that touch the motions (the
         consistency term compares rotations only, the refinement turns the vehicle's motions)."""
-        config = tiny_config(corridor_root, "train.max_steps=3", "model.motion_model=vehicle",
+        config = tiny_config(corridor_root, "train.max_steps=3", "model.motion_model=vehicle", "model.learn_mounting=true",
                              "model.pose_input=refined_affine_flow", "loss.rotation_consistency_weight=1.0",
                              "loss.refine_motion=1")
         train(config, tmp_path / "run")

@@ -435,8 +435,9 @@ class PoseNet(nn.Module):
             `from_features`).
         square_pixels: with `learn_intrinsics`, learn one focal length for fx and fy.
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
-        motion_model: one of `MOTION_MODELS` ("free" is the paper's); "vehicle" learns the
-            `mounting` of `vehicle_motion`, started at zero.
+        motion_model: one of `MOTION_MODELS` ("free" is the paper's).
+        learn_mounting: with "vehicle", learn the `mounting` of `vehicle_motion` (started at zero);
+            otherwise it stays zero: the camera looks where the vehicle drives.
     """
 
     def __init__(
@@ -450,6 +451,7 @@ class PoseNet(nn.Module):
         intrinsics_head: str = "features",
         square_pixels: bool = False,
         motion_model: str = "free",
+        learn_mounting: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -505,7 +507,11 @@ class PoseNet(nn.Module):
             IntrinsicsHead(in_ch, intrinsics_head == "features", square_pixels) if learn_intrinsics else None
         )
         if motion_model == "vehicle":
-            self.mounting = nn.Parameter(torch.zeros(2))
+            # A buffer when fixed: the state dict has "mounting" either way.
+            if learn_mounting:
+                self.mounting = nn.Parameter(torch.zeros(2))
+            else:
+                self.register_buffer("mounting", torch.zeros(2))
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
