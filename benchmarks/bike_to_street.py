@@ -125,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # processes must not render the same folder at once.
     handheld = _load_handheld()
     settings = handheld.pipeline.DemoSettings(
-        out=args.out, device="cpu", workers=1,
+        out=args.out, device="cpu", workers=1, motion_model="free",
         **handheld.pipeline.world_settings(handheld._parse(["--runs", "", *_world(args)]))).resolved()
     handheld._data(settings, "drive", 1)
     handheld._data(settings, "bike", args.stride)

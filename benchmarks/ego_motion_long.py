@@ -58,6 +58,9 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                         help="override a field of the demo's config (repeatable)")
     parser.add_argument("--evaluate-only", action="store_true", help="evaluate the checkpoints of an existing run")
+    parser.add_argument("--motion-model", choices=("vehicle", "free"), default="vehicle",
+                        help="the demo's ego-motion recipe (default: vehicle, the demo's; free: the paper's, "
+                        "as every run of docs/ego_motion.md before §13)")
     add_world_arguments(parser)
     return parser.parse_args(argv)
 
@@ -174,7 +177,7 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
-    settings = DemoSettings(out=args.out, **world_settings(args)).resolved()
+    settings = DemoSettings(out=args.out, motion_model=args.motion_model, **world_settings(args)).resolved()
     data_root = _dataset(settings, "street", "drive")
     run_dir = args.out / "run"
     if not args.evaluate_only:

@@ -214,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     unknown = [n for n in names if n not in RUNS]
     if unknown:
         raise SystemExit(f"--runs: unknown run(s) {unknown}; choose from {list(RUNS)}")
-    settings = DemoSettings(out=args.out, device="cpu", workers=1, seed=args.seed,
+    settings = DemoSettings(out=args.out, device="cpu", workers=1, seed=args.seed, motion_model="free",
                             **pipeline.world_settings(args)).resolved()
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "learned_intrinsics.json"

@@ -66,7 +66,7 @@ def _int8_abs_rel(checkpoint: str, data_root: Path, out: Path) -> float:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(args.threads)
-    settings = DemoSettings(out=args.out, device="cpu", **world_settings(args)).resolved()
+    settings = DemoSettings(out=args.out, device="cpu", motion_model="free", **world_settings(args)).resolved()
     root = _dataset(settings, "street", "drive")
     cap = f"{MAX_DEPTH:g}"
     results: dict = {"steps": args.steps, "train": {}, "infer": {}}

@@ -271,7 +271,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if args.parallax:
         print(parallax_table(args.parallax_frames))
         return {}
-    settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1, **pipeline.world_settings(args)).resolved()
+    settings = pipeline.DemoSettings(out=args.out, device="cpu", workers=1, motion_model="free",
+                                     **pipeline.world_settings(args)).resolved()
     if args.cameras is not None:
         return camera_table(settings, args.steps, [name for name in args.cameras.split(",") if name])
     results_path = args.out / f"handheld_{args.steps}.json"

@@ -50,7 +50,7 @@ FIX_ROW = "+ both, margin 0.1"
 
 
 def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
-    return DemoSettings(out=args.out, moving_objects=moving, device="cpu", workers=1, seed=args.seed,
+    return DemoSettings(out=args.out, moving_objects=moving, device="cpu", workers=1, seed=args.seed, motion_model="free",
                         **world_settings(args)).resolved()
 
 

@@ -45,6 +45,15 @@ the image (`vid2depth train --hand-held`; docs/handheld.md §7-9): an ego-motion
 the image's affine motion coarse to fine, the rotation-consistency loss that teaches it to measure
 turns, and the turn of every predicted motion refined by photometric alignment before the losses
 see it. None of the three is in the paper."""
+VEHICLE = (
+    "model.motion_model=vehicle",
+    "model.pose_input=affine_flow",
+    "loss.rotation_consistency_weight=1.0",
+)
+"""Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default; docs/ego_motion.md
+§13): the translation moves along the arc the rotation implies (a car cannot slide sideways), and
+the rotation is measured from the image's affine motion, which the rotation-consistency loss teaches
+the network to read. None of the three is in the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 CROPS = ("random", "principal_point")

@@ -85,6 +85,22 @@ def test_hand_held_sets_its_recipe_under_the_other_flags(tmp_path: Path) -> None
     assert mixed.loss.refine_motion == 3 and mixed.loss.ssim_weight == 0.5
     assert mixed.loss.rotation_consistency_weight == 0.5
 
+def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
+    def config(*argv: str):
+        return build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", *argv]))
+
+    plain, car = config(), config("--vehicle")
+    assert (car.model.motion_model, car.model.pose_input, car.loss.rotation_consistency_weight) == (
+        "vehicle", "affine_flow", 1.0)
+    assert plain.model.motion_model == "free" and not car.model.learn_mounting
+    for group in ("data", "train"):
+        assert getattr(car, group) == getattr(plain, group)
+    assert config("--vehicle", "--set", "model.learn_mounting=true").model.learn_mounting
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--data", "d", "--out", "r", "--vehicle", "--hand-held"])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

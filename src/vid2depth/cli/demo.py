@@ -38,6 +38,10 @@ def register(subparsers) -> None:
     parser.add_argument("--learn-intrinsics", action="store_true",
                         help="learn the camera's intrinsics with the networks instead of using the world's exact "
                         "ones (default: off, the paper's)")
+    parser.add_argument("--motion-model", choices=("vehicle", "free"), default=defaults.motion_model,
+                        help="ego-motion recipe of the street-trained models: vehicle, motions along a car's arcs "
+                        "with the rotation read from the image's affine motion (docs/ego_motion.md §13), or free, "
+                        "the paper's network and losses (default: vehicle; --cross-domain and --finetune use free)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--ablation", action="store_true",
                       help="also train the paper's ablations (no ICP, no SSIM, no masks): four models")
@@ -70,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         moving_objects=args.moving_objects,
         learn_intrinsics=args.learn_intrinsics,
+        motion_model=args.motion_model,
     )
     run_demo(settings)
     return 0

@@ -2,8 +2,9 @@
 
 The config is built once, in this order: defaults (or, with `--resume`, the run's own
 config.yaml), then the frame size and count of the data's manifest.json (where neither a flag,
-`--config` nor `--set` gives them), then `--config FILE.yaml`, then `--hand-held`'s recipe
-(`vid2depth.config.HAND_HELD`), then the convenience flags, then `--set a.b=c` items.
+`--config` nor `--set` gives them), then `--config FILE.yaml`, then `--hand-held`'s or
+`--vehicle`'s recipe (`vid2depth.config.HAND_HELD`, `VEHICLE`), then the convenience flags, then
+`--set a.b=c` items.
 `--print-config` prints the result and exits. `--init-from CHECKPOINT` (fine-tuning) takes only
 the weights from the checkpoint, never its config, and excludes `--resume`.
 
@@ -23,7 +24,7 @@ from pathlib import Path
 import yaml
 
 from vid2depth.cli import add_precision_flag
-from vid2depth.config import HAND_HELD, ICP_CORRESPONDENCES, ICP_METRICS, Config, config_to_yaml, load_config
+from vid2depth.config import HAND_HELD, ICP_CORRESPONDENCES, ICP_METRICS, VEHICLE, Config, config_to_yaml, load_config
 
 EXIT_DIVERGED = 3
 
@@ -122,11 +123,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "square pixels, motions relative to the focal length; Gordon et al.'s way: also --set "
         "model.intrinsics_head=features --set model.focal_relative_motion=false --set model.square_pixels=false",
     )
-    parser.add_argument(
+    recipe = parser.add_mutually_exclusive_group()
+    recipe.add_argument(
         "--hand-held",
         action="store_true",
         help="the recipe for a hand-held (shaky, rotation-dominated) video, applied before the other flags and "
         f"--set: {' '.join('--set ' + item for item in HAND_HELD)} (docs/handheld.md; not in the paper)",
+    )
+    recipe.add_argument(
+        "--vehicle",
+        action="store_true",
+        help="the recipe for a camera on a car (it drives along arcs and cannot slide sideways), applied before "
+        f"the other flags and --set: {' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13; "
+        "not in the paper)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)
@@ -225,6 +234,8 @@ def build_config(args: argparse.Namespace) -> Config:
                 overrides += [f"{name}={shape[flag]}" for name in names]
     if getattr(args, "hand_held", False):
         overrides += list(HAND_HELD)
+    if getattr(args, "vehicle", False):
+        overrides += list(VEHICLE)
     for flag in FLAG_FIELDS:
         value = getattr(args, flag)
         if value is not None:

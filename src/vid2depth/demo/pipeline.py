@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vid2depth.config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from vid2depth.config import MOTION_MODELS, VEHICLE, Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
 from vid2depth.demo import report
 from vid2depth.eval.depth import evaluate_depth_arrays, format_region_table
@@ -104,6 +104,12 @@ class DemoSettings:
     learn_intrinsics: bool = False
     """Train every model with `model.learn_intrinsics` (the world's exact intrinsics then go unused;
     `vid2depth intrinsics --checkpoint` on a run's checkpoint prints what it learned)."""
+    motion_model: str = "vehicle"
+    """The ego-motion recipe of the models trained on the street (a car's camera): "vehicle",
+    `vid2depth.config.VEHICLE` (motions along the arcs a car drives, the rotation measured from the
+    image's affine motion; docs/ego_motion.md §13), or "free", the paper's network and losses.
+    `--cross-domain` and `--finetune` train on the hand-held park world too, and keep the paper's
+    for every model, so that their models compare and fine-tune alike."""
 
     def expected_minutes(self) -> float:
         """Wall-clock minutes of the whole demo on 2 CPU cores: every model's budget plus the rest."""
@@ -124,6 +130,8 @@ class DemoSettings:
             raise ValueError("choose one of --ablation, --cross-domain and --finetune")
         if self.moving_objects < 0:
             raise ValueError(f"--moving-objects must be >= 0, got {self.moving_objects}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"--motion-model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
 
     def resolved(self) -> "DemoSettings":
         """Fill the device-dependent defaults."""
@@ -217,6 +225,13 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
 
 
 def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
+    config = _paper_pose_config(settings, experiment, init_from)
+    if settings.motion_model == "vehicle" and not (settings.cross_domain or settings.finetune):
+        return config.with_overrides(list(VEHICLE))
+    return config
+
+
+def _paper_pose_config(settings: DemoSettings, experiment: Experiment, init_from: Path | None) -> Config:
     return Config(
         data=DataConfig(roots=(str(experiment.train_root),), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult, learn_intrinsics=settings.learn_intrinsics),
