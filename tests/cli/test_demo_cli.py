@@ -255,3 +255,23 @@ def test_report_page_in_headless_chromium(tmp_path):
     local = [href for href in refs.links if "://" not in href and not href.startswith(("#", "data:", "mailto:"))]
     broken = [href for href in local if not (report / href.split("#")[0]).is_file()]
     assert not broken and all(not href.startswith("http") for href in refs.links), (broken, refs.links)
+
+
+def test_street_models_get_the_vehicle_recipe_and_the_park_worlds_the_papers(tmp_path: Path) -> None:
+    """`--motion-model vehicle` (the default) is `VEHICLE` on every street-only model; `free`, and
+    `--cross-domain` / `--finetune` (a hand-held world, one architecture to fine-tune), the paper's."""
+    from vid2depth.config import VEHICLE
+
+    def models(**changes) -> set[tuple]:
+        settings = DemoSettings(out=tmp_path, **changes).resolved()
+        experiment = pipeline.Experiment(tmp_path / "data", "street")
+        config = pipeline._config(settings, experiment)
+        return {(config.model.motion_model, config.model.pose_input, config.loss.rotation_consistency_weight)}
+
+    car = Config().with_overrides(list(VEHICLE))
+    assert models() == models(ablation=True) == {(car.model.motion_model, car.model.pose_input, 1.0)}
+    assert car.model.motion_model == "vehicle"
+    paper = {("free", "stack", 0.0)}
+    assert models(motion_model="free") == models(cross_domain=True) == models(finetune=True) == paper
+    with pytest.raises(ValueError, match="--motion-model"):
+        DemoSettings(motion_model="car")
