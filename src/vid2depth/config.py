@@ -97,8 +97,8 @@ class ModelConfig:
     learn_mounting: bool = False
     """With `motion_model=vehicle`: learn the direction the vehicle drives in camera coordinates
     (two angles, started straight ahead) instead of taking it along the optical axis. On the demo's
-    drive, whose camera looks exactly ahead, the learned direction settled 0.9 degrees to the left
-    and the ATE followed it (docs/ego_motion.md §13): turn it on only for a camera mounted visibly
+    drive, whose camera looks exactly ahead, the learned direction settled 0.45-0.9 degrees to the
+    left and the ATE followed it (docs/ego_motion.md §13): turn it on only for a camera mounted visibly
     askew."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
