@@ -58,7 +58,9 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, roots=(str(args.data),)))
     else:
         height, width = frame_size(args.data)
-        settings = DemoSettings(out=args.data.parent.parent, device="cpu", height=height, width=width).resolved()
+        # The paper's networks, as the untrained rows of docs/ego_motion.md §3 were measured.
+        settings = DemoSettings(out=args.data.parent.parent, device="cpu", height=height, width=width,
+                                motion_model="free").resolved()
         config = _config(settings, Experiment(args.data, "street"))
         depth_net, pose_net = build_models(config.model)
     # Training mode as in a step (batch statistics), without updating anything.

@@ -32,7 +32,7 @@ def write_tiny_checkpoint(
     if pose_net.intrinsics is not None:
         for parameter in pose_net.intrinsics.parameters():
             torch.nn.init.normal_(parameter, std=1.0)
-    if getattr(pose_net, "motion_model", "free") == "vehicle":
+    if pose_net.motion_model == "vehicle":
         # Off their zero start, so that the mount's arithmetic is in what is compared.
         with torch.no_grad():
             pose_net.mounting.normal_(std=0.1)

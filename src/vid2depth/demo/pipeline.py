@@ -225,14 +225,7 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
 
 
 def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
-    config = _paper_pose_config(settings, experiment, init_from)
-    if settings.motion_model == "vehicle" and not (settings.cross_domain or settings.finetune):
-        return config.with_overrides(list(VEHICLE))
-    return config
-
-
-def _paper_pose_config(settings: DemoSettings, experiment: Experiment, init_from: Path | None) -> Config:
-    return Config(
+    config = Config(
         data=DataConfig(roots=(str(experiment.train_root),), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult, learn_intrinsics=settings.learn_intrinsics),
         # Mean-normalised smoothness: with the release's raw disparity, short runs lower the term
@@ -252,6 +245,9 @@ def _paper_pose_config(settings: DemoSettings, experiment: Experiment, init_from
             checkpoint_every=200,
         ),
     )
+    if settings.motion_model == "vehicle" and not (settings.cross_domain or settings.finetune):
+        return config.with_overrides(list(VEHICLE))
+    return config
 
 
 def _test_frames(data_root: Path) -> tuple[np.ndarray, np.ndarray, list]:

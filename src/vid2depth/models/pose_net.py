@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
-from vid2depth.geometry.pose import euler_to_rotation
+from vid2depth.geometry.pose import pose_vec_to_mat
 from vid2depth.geometry.precision import float32_island
 from vid2depth.geometry.shapes import check_shape
 from vid2depth.models.blocks import NORMS, conv_bn_relu, init_weights, normalize_image, scaled_channels
@@ -414,7 +414,7 @@ def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor) -> torch.Tensor
     """
     shape = motion.shape
     vec = motion.reshape(-1, 6)
-    R = euler_to_rotation(vec[:, 3:].clamp(-math.pi, math.pi))  # (M, 3, 3), as pose_vec_to_mat
+    R = pose_vec_to_mat(vec)[:, :3, :3]  # (M, 3, 3): the rotation every other user of the motions sees
     d = F.normalize(torch.cat([mounting, mounting.new_ones(1)]), dim=0)
     chord = F.normalize(d + R @ d, dim=-1)  # (M, 3)
     return torch.cat([vec[:, 2:3] * chord, vec[:, 3:]], dim=-1).reshape(shape)
