@@ -174,6 +174,10 @@ class LossConfig:
     """ICP iterations (it may stop early once converged). The release's PCL ICP ran up to 10; on
     the network's noisy clouds ICP never converges early, so its cost grows with every iteration,
     and 3 learned as well as 10 at equal steps on the demo (docs/ego_motion.md)."""
+    icp_first_scale: int = 0
+    """The 3D loss runs at scales `icp_first_scale .. num_scales - 1` only (0: at every scale, as
+    the paper). The finest scale holds four times the points of the next and takes about three
+    quarters of ICP's time in a step; 1 leaves it out (docs/ego_motion.md section 14)."""
     min_reprojection: bool = False
     """Per pixel, take the error of the target frame's best source frame, not the sum over its
     sources (monodepth2, Godard et al. ICCV 2019, "per-pixel minimum reprojection loss"): the
@@ -263,6 +267,11 @@ class LossConfig:
             )
         if self.icp_iterations < 1:
             raise ValueError(f"loss.icp_iterations must be >= 1, got {self.icp_iterations}")
+        if not 0 <= self.icp_first_scale < self.num_scales:
+            raise ValueError(
+                f"loss.icp_first_scale must be in [0, loss.num_scales - 1 = {self.num_scales - 1}], "
+                f"got {self.icp_first_scale}"
+            )
         if not 0 <= self.automask_stationary < 1:
             raise ValueError(f"loss.automask_stationary must be in [0, 1), got {self.automask_stationary}")
         if not 0 <= self.automask_margin < 1:

@@ -301,6 +301,26 @@ def test_with_the_real_icp_module(metric, correspondence):
     assert egomotion.grad.abs().sum() > 0
 
 
+def test_icp_first_scale_leaves_the_finer_scales_out_of_the_3d_loss():
+    """`icp_first_scale=k`: ICP runs at scales k.. only, and the 3D loss is the full loss's
+    per-scale terms from k on (the photometric terms do not change); the finer scales' depth
+    gets no 3D-loss gradient."""
+    pytest.importorskip("vid2depth.losses.icp")
+    images, disps, egomotion, K = _sliding_scene()
+    disps = [[(d * (1 + 0.3 * torch.rand_like(d, generator=torch.Generator().manual_seed(2)))).requires_grad_()
+              for d in frame] for frame in disps]
+    icp_only = LossConfig(reconstruction_weight=0.0, ssim_weight=0.0, smoothness_weight=0.0, icp_iterations=3)
+    _, every, _ = compute_losses(images, disps, egomotion * 1.1, K, icp_only)
+    loss, coarse, _ = compute_losses(images, disps, egomotion * 1.1, K, replace(icp_only, icp_first_scale=2))
+    torch.testing.assert_close(coarse["icp"], every["total/scale2"] / icp_only.icp_weight + every["total/scale3"] / icp_only.icp_weight)
+    assert coarse["total/scale0"] == 0 and coarse["total/scale1"] == 0 and coarse["total/scale2"] > 0
+    gradients = torch.autograd.grad(loss, [disps[2][0], disps[2][1], disps[2][2]], allow_unused=True)
+    assert all(g is None or not g.any() for g in gradients[:2])  # the 0-weighted 2D terms send zeros
+    assert gradients[2] is not None and gradients[2].abs().sum() > 0
+    with pytest.raises(ValueError, match="icp_first_scale"):
+        LossConfig(icp_first_scale=4)
+
+
 def test_the_3d_loss_sends_no_gradient_to_learned_intrinsics():
     """With `model.learn_intrinsics` K carries a gradient: the photometric terms send it one, the
     3D loss's approximate gradient (for depth and ego-motion) must not leak into it through the

@@ -293,7 +293,8 @@ def compute_losses(
                 smooth_x, smooth_y = smoothness_map(frame_disps[s], image, cfg.normalize_smoothness)
                 per_scale["smoothness"] = per_scale["smoothness"] + (smooth_x.mean() + smooth_y.mean()) / 2**s
 
-        if cfg.use_icp:
+        icp_here = cfg.use_icp and s >= cfg.icp_first_scale
+        if icp_here:
             # The 3D loss's approximate gradient is for the depth and the ego-motion, never the
             # camera (the paper's, `vid2depth.losses.icp`): with `model.learn_intrinsics` the
             # residuals' gradient on P would otherwise reach the learned K through this
@@ -320,7 +321,7 @@ def compute_losses(
         )
         if s == 0:
             finest_keep = keep
-        if cfg.use_icp:
+        if icp_here:
             # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
             # that the warp used, then aligned to Q = cloud of the source frame i.
             transform_loss, residual_loss = icp.icp_loss(
