@@ -61,6 +61,7 @@ class TestValidation:
             (lambda: DataConfig(crop="centre"), "data.crop"),
             (lambda: ModelConfig(motion_model="car"), "model.motion_model"),
             (lambda: ModelConfig(learn_mounting=True), "model.learn_mounting"),
+            (lambda: ModelConfig(constant_speed=True), "model.constant_speed"),
             (lambda: DataConfig(rotation_deg=15.0), "data.rotation_deg"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),

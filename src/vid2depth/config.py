@@ -100,6 +100,14 @@ class ModelConfig:
     drive, whose camera looks exactly ahead, the learned direction settled 0.45-0.9 degrees to the
     left and the ATE followed it (docs/ego_motion.md §13): turn it on only for a camera mounted visibly
     askew."""
+    constant_speed: bool = False
+    """With `motion_model=vehicle`: the vehicle keeps its speed within a snippet, so every
+    neighbour pair of a stack moves the same distance along its arc, the mean of the network's
+    per-pair distances (`vid2depth.models.pose_net.PoseNet`). The frames barely determine the
+    ratio of two successive steps (on the demo's drive 8 % of a step is 0.04 pixels), and the
+    network's per-pair outputs drift apart by several per cent between checkpoints, which the
+    ATE charges in full (docs/ego_motion.md §14). A car's speed changes by a per cent or two over
+    a 10 Hz snippet. Off: a distance per pair."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
@@ -146,6 +154,8 @@ class ModelConfig:
             raise ValueError(f"model.motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
         if self.learn_mounting and self.motion_model != "vehicle":
             raise ValueError("model.learn_mounting needs model.motion_model=vehicle")
+        if self.constant_speed and self.motion_model != "vehicle":
+            raise ValueError("model.constant_speed needs model.motion_model=vehicle")
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics
     ("refined_affine_flow", None),
     # The vehicle's motion model: its translation from the rotation and the learned mount.
     ("refined_affine_flow", {"motion_model": "vehicle", "learn_mounting": True}),
+    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])

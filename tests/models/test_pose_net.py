@@ -475,6 +475,29 @@ def test_vehicle_pose_net_starts_straight_ahead_and_learns_its_mount():
         PoseNet(3, WIDTH, motion_model="car")
 
 
+@pytest.mark.parametrize("num_frames", [3, 5])
+def test_constant_speed_moves_every_pair_of_a_stack_the_mean_distance(num_frames):
+    """`constant_speed`: each pair keeps its own rotation, and every pair's chord is the mean of
+    the network's per-pair distances; its gradient reaches every pair's distance output."""
+    torch.manual_seed(0)
+    per_pair = PoseNet(num_frames, WIDTH, motion_model="vehicle").eval()
+    shared = PoseNet(num_frames, WIDTH, motion_model="vehicle", constant_speed=True).eval()
+    shared.load_state_dict(per_pair.state_dict())  # the same weights and keys
+    with torch.no_grad():
+        per_pair.pred.bias[2::6] += torch.linspace(0.5, 2.0, num_frames - 1)  # distances that differ by pair
+        shared.pred.bias.copy_(per_pair.pred.bias)
+    stack = torch.rand(2, 3 * num_frames, 32, 96)
+    want, got = per_pair(stack), shared(stack)
+    torch.testing.assert_close(got[..., 3:], want[..., 3:])
+    distances, mean = want[..., :3].norm(dim=-1), got[..., :3].norm(dim=-1)
+    assert float((distances.max(dim=1).values - distances.min(dim=1).values).min()) > 0.005
+    torch.testing.assert_close(mean, distances.mean(dim=1, keepdim=True).expand_as(mean))
+    got[:, 0, :3].norm(dim=-1).sum().backward()  # the first pair's distance only
+    assert all(float(shared.pred.bias.grad[2 + 6 * k].abs()) > 0 for k in range(num_frames - 1))
+    with pytest.raises(ValueError, match="constant_speed"):
+        PoseNet(num_frames, WIDTH, constant_speed=True)
+
+
 def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
     from vid2depth.models.pose_net import vehicle_motion
 

@@ -25,5 +25,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             motion_features=cfg.pose_input,
             motion_model=cfg.motion_model,
             learn_mounting=cfg.learn_mounting,
+            constant_speed=cfg.constant_speed,
         ),
     )

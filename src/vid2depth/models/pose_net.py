@@ -438,6 +438,9 @@ class PoseNet(nn.Module):
         motion_model: one of `MOTION_MODELS` ("free" is the paper's).
         learn_mounting: with "vehicle", learn the `mounting` of `vehicle_motion` (started at zero);
             otherwise it stays zero: the camera looks where the vehicle drives.
+        constant_speed: with "vehicle", every neighbour pair of a stack moves the distance of
+            the mean of the network's per-pair distances `tz` (the vehicle keeps its speed within
+            the snippet); each pair keeps its own rotation.
     """
 
     def __init__(
@@ -452,6 +455,7 @@ class PoseNet(nn.Module):
         square_pixels: bool = False,
         motion_model: str = "free",
         learn_mounting: bool = False,
+        constant_speed: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -466,7 +470,10 @@ class PoseNet(nn.Module):
             raise ValueError(f"PoseNet intrinsics_head must be one of {INTRINSICS_HEADS}, got {intrinsics_head!r}")
         if motion_model not in MOTION_MODELS:
             raise ValueError(f"PoseNet motion_model must be one of {MOTION_MODELS}, got {motion_model!r}")
+        if constant_speed and motion_model != "vehicle":
+            raise ValueError("PoseNet constant_speed needs motion_model='vehicle'")
         self.motion_model = motion_model
+        self.constant_speed = constant_speed
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -591,6 +598,9 @@ class PoseNet(nn.Module):
             rotation = AFFINE_OUTPUT_SCALE * self.affine_pred(self._affine_flows(stack).to(pred.dtype))
             pred = torch.cat([pred[..., :3], pred[..., 3:] + rotation.view(-1, self.num_frames - 1, 3)], dim=-1)
         if self.motion_model == "vehicle":
+            if self.constant_speed:
+                speed = pred[..., 2:3].mean(dim=-2, keepdim=True).expand_as(pred[..., 2:3])
+                pred = torch.cat([pred[..., :2], speed, pred[..., 3:]], dim=-1)
             return vehicle_motion(pred, self.mounting)
         return pred
 
