@@ -48,12 +48,15 @@ see it. None of the three is in the paper."""
 VEHICLE = (
     "model.motion_model=vehicle",
     "model.pose_input=affine_flow",
+    "model.constant_speed=true",
     "loss.rotation_consistency_weight=1.0",
+    "train.ema_decay=0.99",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default; docs/ego_motion.md
-§13): the translation moves along the arc the rotation implies (a car cannot slide sideways), and
-the rotation is measured from the image's affine motion, which the rotation-consistency loss teaches
-the network to read. None of the three is in the paper."""
+§13-14): the translation moves along the arc the rotation implies (a car cannot slide sideways), at
+one speed through each snippet; the rotation is measured from the image's affine motion, which the
+rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
+average of the weights. None of them is in the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 CROPS = ("random", "principal_point")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -90,11 +91,11 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
         return build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", *argv]))
 
     plain, car = config(), config("--vehicle")
-    assert (car.model.motion_model, car.model.pose_input, car.loss.rotation_consistency_weight) == (
-        "vehicle", "affine_flow", 1.0)
-    assert plain.model.motion_model == "free" and not car.model.learn_mounting
-    for group in ("data", "train"):
-        assert getattr(car, group) == getattr(plain, group)
+    assert (car.model.motion_model, car.model.pose_input, car.model.constant_speed,
+            car.loss.rotation_consistency_weight, car.train.ema_decay) == ("vehicle", "affine_flow", True, 1.0, 0.99)
+    assert plain.model.motion_model == "free" and not car.model.learn_mounting and plain.train.ema_decay is None
+    assert car.data == plain.data
+    assert dataclasses.replace(car.train, ema_decay=None) == plain.train
     assert config("--vehicle", "--set", "model.learn_mounting=true").model.learn_mounting
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--data", "d", "--out", "r", "--vehicle", "--hand-held"])
