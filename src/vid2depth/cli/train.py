@@ -133,9 +133,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     recipe.add_argument(
         "--vehicle",
         action="store_true",
-        help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide sideways), applied before "
-        f"the other flags and --set: {' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13-14; "
-        "not in the paper)",
+        help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide "
+        "sideways), applied before the other flags and --set: "
+        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13-14; not in the paper)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)
