@@ -106,11 +106,12 @@ class ModelConfig:
     constant_speed: bool = False
     """With `motion_model=vehicle`: the vehicle keeps its speed within a snippet, so every
     neighbour pair of a stack moves the same distance along its arc, the mean of the network's
-    per-pair distances (`vid2depth.models.pose_net.PoseNet`). The frames barely determine the
-    ratio of two successive steps (on the demo's drive 8 % of a step is 0.04 pixels), and the
-    network's per-pair outputs drift apart by several per cent between checkpoints, which the
-    ATE charges in full (docs/ego_motion.md §14). A car's speed changes by a per cent or two over
-    a 10 Hz snippet. Off: a distance per pair."""
+    per-pair distances (`vid2depth.models.pose_net.PoseNet`). Through a depth map still 20 % off,
+    the frames barely determine the ratio of two successive steps (on the demo's drive 8 % of a
+    step moves the median pixel by a third of a pixel), and the network's per-pair distances drift
+    apart by 1-8 % from one checkpoint to the next, which the ATE charges in full
+    (docs/ego_motion.md §14). A car's speed changes by a per cent or two over a 10 Hz snippet.
+    Off: a distance per pair."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
