@@ -85,19 +85,27 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
       (the ATE aligns the scale of each snippet, so only directions and ratios are left);
     - ``lateral_bias``: mean predicted minus true sideways component of the unit direction;
     - ``yaw_gain``: least-squares slope of the predicted yaw on the true yaw (1: turns learned
-      at full size, 0: not at all).
+      at full size, 0: not at all);
+    - ``step_ratio_bias``, ``step_ratio_rms``: mean and RMS over the snippets of
+      `log(|t_2| / |t_1|)` predicted minus true, the ratio of a snippet's second step length to
+      its first, the other thing the scale-aligned ATE charges (0: the steps in the true ratio).
     """
     starts = snippet_starts(len(poses), SEQ_LENGTH)
     predicted = motions[:, 0]
     true = np.stack([invert_rigid(poses[s]) @ poses[s + 1] for s in starts])
     unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
     d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
+    true_second = np.stack([invert_rigid(poses[s + 1]) @ poses[s + 2] for s in starts])
+    log_ratio = lambda first, second: np.log(  # noqa: E731
+        np.linalg.norm(second[:, :3, 3], axis=-1) / np.linalg.norm(first[:, :3, 3], axis=-1))
+    ratio_error = log_ratio(motions[:, 0], motions[:, 1]) - log_ratio(true, true_second)
     yaw_pred, yaw_true = predicted[:, 0, 2], true[:, 0, 2]  # R[0, 2] = sin(yaw) for small pitch and roll
     yaw_true_c = yaw_true - yaw_true.mean()
     gain = float(((yaw_pred - yaw_pred.mean()) * yaw_true_c).sum() / max((yaw_true_c**2).sum(), 1e-12))
     return {"direction_deg": float(translation_angle_deg(predicted[:, :3, 3], true[:, :3, 3]).mean()),
             "lateral_bias": float((d_pred[:, 0] - d_true[:, 0]).mean()),
-            "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean())}
+            "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean()),
+            "step_ratio_bias": float(ratio_error.mean()), "step_ratio_rms": float(np.sqrt((ratio_error**2).mean()))}
 
 
 YAW_PROBE = 0.01

@@ -17,6 +17,7 @@ from __future__ import annotations
 import importlib.util
 import inspect
 import json
+import math
 import re
 import shlex
 import subprocess
@@ -213,6 +214,25 @@ def test_ego_motion_long(ego_motion_run: dict, world: Path):
     assert {("step_0000001.pt", "raw"), ("step_0000002.pt", "eval"), ("last.pt", "eval"), ("best.pt", "raw")} <= names
     assert ego_motion_run["baseline_ate"] > 0
     assert (world / "ego_motion_long.png").stat().st_size > 0
+
+
+def test_ego_motion_long_motion_errors_of_exact_and_scaled_steps():
+    """`motion_errors` of a circular drive: the true motions score 0; a second step 10 % longer
+    than the first is a step-ratio error of log(1.1) in every snippet, and moves no direction."""
+    from vid2depth.geometry.pose import pose_vec_to_mat
+
+    module = load("benchmarks/ego_motion_long.py")
+    step = pose_vec_to_mat(torch.tensor([[0.01, 0.0, 1.0, 0.0, -0.011, 0.0]], dtype=torch.float64))[0].numpy()
+    poses = np.stack([np.linalg.matrix_power(step, k) for k in range(7)])
+    starts = module.snippet_starts(len(poses), module.SEQ_LENGTH)
+    exact = np.stack([[np.linalg.inv(poses[s + k]) @ poses[s + k + 1] for k in range(2)] for s in starts])
+    errors = module.motion_errors(exact, poses)
+    assert errors["step_ratio_bias"] == pytest.approx(0, abs=1e-9) and errors["direction_deg"] == pytest.approx(0, abs=1e-5)
+    longer = exact.copy()
+    longer[:, 1, :3, 3] *= 1.1
+    errors = module.motion_errors(longer, poses)
+    assert errors["step_ratio_bias"] == pytest.approx(math.log(1.1)) and errors["step_ratio_rms"] == pytest.approx(math.log(1.1))
+    assert errors["direction_deg"] == pytest.approx(0, abs=1e-5)
 
 
 @pytest.fixture(scope="module")
