@@ -6,7 +6,10 @@ any field) for a wall-clock budget, keeps a checkpoint every `--every` steps, an
 each one on the demo's held-out test scene: ego-motion ATE (SfMLearner, 3-frame snippets) against
 the mean-training-motion baseline, and depth Abs Rel (median-scaled, 80 m cap). Where the run
 keeps an exponential moving average (`train.ema_decay`), the raw weights of each checkpoint are
-evaluated too. It writes OUT/ego_motion_long.json and OUT/ego_motion_long.png.
+evaluated too. Beside the ATE, what it is made of (`motion_errors`: the translation's direction,
+the yaw's gain, the ratio of each snippet's two step lengths) and the ATE with the true step
+ratio put back (`with_true_step_ratio`). It writes OUT/ego_motion_long.json and
+OUT/ego_motion_long.png.
 
     .venv/bin/python benchmarks/ego_motion_long.py [--out runs/ego_motion_long] [--budget 1800]
         [--every 100] [--set train.ema_decay=null ...] [--evaluate-only]
@@ -108,6 +111,18 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
             "step_ratio_bias": float(ratio_error.mean()), "step_ratio_rms": float(np.sqrt((ratio_error**2).mean()))}
 
 
+def with_true_step_ratio(motions: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """`motions` `(S, 2, 4, 4)` with each snippet's second translation rescaled so that the ratio
+    of its length to the first's is the ground truth's (directions and rotations unchanged)."""
+    starts = snippet_starts(len(poses), SEQ_LENGTH)
+    true = [np.stack([invert_rigid(poses[s + k]) @ poses[s + k + 1] for s in starts]) for k in range(2)]
+    length = lambda m: np.linalg.norm(m[:, :3, 3], axis=-1)  # noqa: E731
+    factor = (length(true[1]) / length(true[0])) / (length(motions[:, 1]) / length(motions[:, 0]))
+    out = motions.copy()
+    out[:, 1, :3, 3] *= factor[:, None]
+    return out
+
+
 YAW_PROBE = 0.01
 """Radians of yaw that `yaw_response` adds between neighbouring frames (1.2 px at the demo's size)."""
 
@@ -152,9 +167,12 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
             starts = list(snippet_starts(len(sequence.frames), SEQ_LENGTH))
             motions = predict_snippet_motions(pose_net, sequence.frames, starts, SEQ_LENGTH, height, width)
             pose = ate_over_snippets(sequence.poses, snippet_poses(motions))
+            # The same motions with each snippet's second step rescaled to the true ratio of its
+            # step lengths: what the ATE would be if only the directions were left wrong.
+            true_ratio = ate_over_snippets(sequence.poses, snippet_poses(with_true_step_ratio(motions, sequence.poses)))
             rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
                          "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
-                         "ate_std": pose["ate_sfmlearner"]["std"],
+                         "ate_std": pose["ate_sfmlearner"]["std"], "ate_true_step_ratio": true_ratio["ate_sfmlearner"]["mean"],
                          **motion_errors(motions, sequence.poses),
                          "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)

@@ -233,6 +233,7 @@ def test_ego_motion_long_motion_errors_of_exact_and_scaled_steps():
     errors = module.motion_errors(longer, poses)
     assert errors["step_ratio_bias"] == pytest.approx(math.log(1.1)) and errors["step_ratio_rms"] == pytest.approx(math.log(1.1))
     assert errors["direction_deg"] == pytest.approx(0, abs=1e-5)
+    np.testing.assert_allclose(module.with_true_step_ratio(longer, poses), exact, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
