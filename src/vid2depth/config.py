@@ -190,8 +190,9 @@ class LossConfig:
     and 3 learned as well as 10 at equal steps on the demo (docs/ego_motion.md)."""
     icp_first_scale: int = 0
     """The 3D loss runs at scales `icp_first_scale .. num_scales - 1` only (0: at every scale, as
-    the paper). The finest scale holds four times the points of the next and takes about three
-    quarters of ICP's time in a step; 1 leaves it out (docs/ego_motion.md section 14)."""
+    the paper). The finest scale holds four times the points of the next and most of ICP's time:
+    on the demo 1 made the 3D loss cost 7 % more time per step instead of 27 % (docs/ego_motion.md
+    section 14)."""
     min_reprojection: bool = False
     """Per pixel, take the error of the target frame's best source frame, not the sum over its
     sources (monodepth2, Godard et al. ICCV 2019, "per-pixel minimum reprojection loss"): the
