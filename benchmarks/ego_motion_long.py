@@ -86,7 +86,10 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
 
     - ``direction_deg``: mean angle between the predicted and the true translation direction
       (the ATE aligns the scale of each snippet, so only directions and ratios are left);
-    - ``lateral_bias``: mean predicted minus true sideways component of the unit direction;
+    - ``lateral_bias``, ``vertical_bias``: mean predicted minus true sideways and downward
+      component of the unit direction;
+    - ``pitch_bias``: mean predicted minus true pitch (radians, small-angle), which tilts both the
+      chord of `motion_model=vehicle` and the next step (docs/ego_motion.md §15);
     - ``yaw_gain``: least-squares slope of the predicted yaw on the true yaw (1: turns learned
       at full size, 0: not at all);
     - ``step_ratio_bias``, ``step_ratio_rms``: mean and RMS over the snippets of
@@ -103,10 +106,13 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
         np.linalg.norm(second[:, :3, 3], axis=-1) / np.linalg.norm(first[:, :3, 3], axis=-1))
     ratio_error = log_ratio(motions[:, 0], motions[:, 1]) - log_ratio(true, true_second)
     yaw_pred, yaw_true = predicted[:, 0, 2], true[:, 0, 2]  # R[0, 2] = sin(yaw) for small pitch and roll
+    pitch = lambda m: (m[:, 2, 1] - m[:, 1, 2]) / 2  # noqa: E731  (the rotation vector's x, small angles)
     yaw_true_c = yaw_true - yaw_true.mean()
     gain = float(((yaw_pred - yaw_pred.mean()) * yaw_true_c).sum() / max((yaw_true_c**2).sum(), 1e-12))
     return {"direction_deg": float(translation_angle_deg(predicted[:, :3, 3], true[:, :3, 3]).mean()),
             "lateral_bias": float((d_pred[:, 0] - d_true[:, 0]).mean()),
+            "vertical_bias": float((d_pred[:, 1] - d_true[:, 1]).mean()),
+            "pitch_bias": float((pitch(predicted) - pitch(true)).mean()),
             "yaw_gain": gain, "yaw_mean_pred": float(yaw_pred.mean()), "yaw_mean_true": float(yaw_true.mean()),
             "step_ratio_bias": float(ratio_error.mean()), "step_ratio_rms": float(np.sqrt((ratio_error**2).mean()))}
 
@@ -121,6 +127,31 @@ def with_true_step_ratio(motions: np.ndarray, poses: np.ndarray) -> np.ndarray:
     out = motions.copy()
     out[:, 1, :3, 3] *= factor[:, None]
     return out
+
+
+def vehicle_floors(poses: np.ndarray) -> dict:
+    """What `motion_model=vehicle` could score on a sequence with its rotations exact: the ATE
+    (SfMLearner, the mean over the 3-frame snippets) of the true rotations, the translation along
+    their chord at the snippet's mean true step length (`constant_speed`), and the chord offset
+    by the snippet's mean true offset as `travel_offset` allows: "none", "vertical", "both"
+    (docs/ego_motion.md §15). What is left is what the model cannot express: the offset's
+    change within a snippet, and with "none" the offset itself."""
+    starts = snippet_starts(len(poses), SEQ_LENGTH)
+    true = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)] for s in starts])
+    steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
+    forward = np.array([0.0, 0.0, 1.0])
+    chord = forward + true[..., :3, :3] @ forward
+    chord /= np.linalg.norm(chord, axis=-1, keepdims=True)
+    offset = (true[..., :3, 3] / steps - chord).mean(axis=1, keepdims=True)  # (S, 1, 3)
+    floors = {}
+    for name, axes in (("none", []), ("vertical", [1]), ("both", [0, 1])):
+        direction = chord.copy()
+        direction[..., axes] += offset[..., axes]
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+        motions = true.copy()
+        motions[..., :3, 3] = steps.mean(axis=1, keepdims=True) * direction
+        floors[name] = ate_over_snippets(poses, snippet_poses(motions))["ate_sfmlearner"]["mean"]
+    return floors
 
 
 YAW_PROBE = 0.01
@@ -177,7 +208,7 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
                          "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)
     return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],
-            "rows": rows}
+            "vehicle_floors": vehicle_floors(sequence.poses), "rows": rows}
 
 
 def plot(result: dict, path: Path) -> None:

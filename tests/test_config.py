@@ -62,6 +62,8 @@ class TestValidation:
             (lambda: ModelConfig(motion_model="car"), "model.motion_model"),
             (lambda: ModelConfig(learn_mounting=True), "model.learn_mounting"),
             (lambda: ModelConfig(constant_speed=True), "model.constant_speed"),
+            (lambda: ModelConfig(travel_offset="vertical"), "model.travel_offset"),
+            (lambda: ModelConfig(motion_model="vehicle", travel_offset="up"), "model.travel_offset"),
             (lambda: DataConfig(rotation_deg=15.0), "data.rotation_deg"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),

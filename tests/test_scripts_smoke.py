@@ -234,6 +234,38 @@ def test_ego_motion_long_motion_errors_of_exact_and_scaled_steps():
     assert errors["step_ratio_bias"] == pytest.approx(math.log(1.1)) and errors["step_ratio_rms"] == pytest.approx(math.log(1.1))
     assert errors["direction_deg"] == pytest.approx(0, abs=1e-5)
     np.testing.assert_allclose(module.with_true_step_ratio(longer, poses), exact, atol=1e-12)
+    # Pitched up by 0.002 rad more at every step (about x): the pitch bias; the direction kept.
+    pitched = exact.copy()
+    pitched[:, :, :3, :3] = pitched[:, :, :3, :3] @ pose_vec_to_mat(
+        torch.tensor([[0.0, 0.0, 0.0, 0.002, 0.0, 0.0]], dtype=torch.float64))[0, :3, :3].numpy()
+    errors = module.motion_errors(pitched, poses)
+    assert errors["pitch_bias"] == pytest.approx(0.002, rel=1e-3) and errors["vertical_bias"] == pytest.approx(0, abs=1e-12)
+    # The direction tilted down by 0.003 rad: the vertical bias, and no pitch.
+    tilted = exact.copy()
+    tz = tilted[:, :, 2, 3].copy()
+    tilted[:, :, 1, 3] += 0.003 * tz
+    errors = module.motion_errors(tilted, poses)
+    assert errors["vertical_bias"] == pytest.approx(0.003, rel=1e-3) and errors["pitch_bias"] == pytest.approx(0, abs=1e-12)
+
+
+def test_ego_motion_long_vehicle_floors():
+    """`vehicle_floors`: a drive along a circle is the vehicle model's exactly (every floor 0); a
+    camera that also travels 0.01 to the side and 0.005 below its chord is charged for it until
+    the offset is modelled: "vertical" takes the vertical part away, "both" all of it."""
+    from vid2depth.geometry.pose import pose_vec_to_mat
+
+    module = load("benchmarks/ego_motion_long.py")
+    turn = -0.011
+    for offset, want in (((0.0, 0.0), ("zero", "zero", "zero")), ((0.01, 0.005), ("some", "some", "zero"))):
+        direction = np.array([math.tan(turn / 2) + offset[0], offset[1], 1.0])
+        t = 0.9 * direction / np.linalg.norm(direction)
+        step = pose_vec_to_mat(torch.tensor([[*t, 0.0, turn, 0.0]], dtype=torch.float64))[0].numpy()
+        poses = np.stack([np.linalg.matrix_power(step, k) for k in range(8)])
+        floors = module.vehicle_floors(poses)
+        for name, kind in zip(("none", "vertical", "both"), want):
+            assert (floors[name] < 1e-6) == (kind == "zero"), (offset, name, floors)  # 0.9 m steps
+        if offset[0]:
+            assert floors["none"] > floors["vertical"] > 1e-3  # the sideways part is still charged
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,8 @@ POSE_INPUTS = ("stack", "correlation", "normal_flow", "affine_flow", "refined_af
 keeps equal: the config does not import the models)."""
 MOTION_MODELS = ("free", "vehicle")
 """`model.motion_model` choices (the same as `vid2depth.models.pose_net.MOTION_MODELS`)."""
+TRAVEL_OFFSETS = ("none", "vertical", "both")
+"""`model.travel_offset` choices (the same as `vid2depth.models.pose_net.TRAVEL_OFFSETS`)."""
 INTRINSICS_HEADS = ("features", "global")
 """`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
 GORDON_INTRINSICS = (
@@ -49,12 +51,13 @@ VEHICLE = (
     "model.motion_model=vehicle",
     "model.pose_input=affine_flow",
     "model.constant_speed=true",
+    "model.travel_offset=vertical",
     "loss.rotation_consistency_weight=1.0",
     "train.ema_decay=0.99",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default; docs/ego_motion.md
-§13-14): the translation moves along the arc the rotation implies (a car cannot slide sideways), at
-one speed through each snippet; the rotation is measured from the image's affine motion, which the
+§13-15): the translation moves along the arc the rotation implies (a car cannot slide sideways),
+tilted up or down by the body's pitch on its suspension, at one speed through each snippet; the rotation is measured from the image's affine motion, which the
 rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
 average of the weights. None of them is in the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
@@ -112,6 +115,13 @@ class ModelConfig:
     apart by 1-8 % from one checkpoint to the next, which the ATE charges in full
     (docs/ego_motion.md §14). A car's speed changes by a per cent or two over a 10 Hz snippet.
     Off: a distance per pair."""
+    travel_offset: str = "none"
+    """With `motion_model=vehicle`: "vertical", the direction of travel may point a little above or
+    below the chord its rotation implies, by the network's `ty` averaged over the snippet (a car's
+    body pitches on its suspension by tenths of a degree for seconds at a time; on the demo's test
+    drive the camera travels 0.33 degrees off the chord, which cost more than the rest of the
+    model's error, docs/ego_motion.md §15); "both", sideways too (`tx`, a slip); "none", the chord
+    (`vid2depth.models.pose_net.vehicle_motion`)."""
     learn_intrinsics: bool = False
     """Learn the camera's intrinsics with the networks (after Gordon et al., "Depth from Videos in
     the Wild", ICCV 2019): the ego-motion network's `IntrinsicsHead` gives fx, fy, cx, cy (as
@@ -160,6 +170,10 @@ class ModelConfig:
             raise ValueError("model.learn_mounting needs model.motion_model=vehicle")
         if self.constant_speed and self.motion_model != "vehicle":
             raise ValueError("model.constant_speed needs model.motion_model=vehicle")
+        if self.travel_offset not in TRAVEL_OFFSETS:
+            raise ValueError(f"model.travel_offset must be one of {TRAVEL_OFFSETS}, got {self.travel_offset!r}")
+        if self.travel_offset != "none" and self.motion_model != "vehicle":
+            raise ValueError("model.travel_offset needs model.motion_model=vehicle")
 
 
 @dataclass(frozen=True)

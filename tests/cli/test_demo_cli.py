@@ -267,12 +267,12 @@ def test_street_models_get_the_vehicle_recipe_and_the_park_worlds_the_papers(tmp
         experiment = pipeline.Experiment(tmp_path / "data", "street")
         config = pipeline._config(settings, experiment)
         return {(config.model.motion_model, config.model.pose_input, config.model.constant_speed,
-                 config.loss.rotation_consistency_weight, config.train.ema_decay)}
+                 config.model.travel_offset, config.loss.rotation_consistency_weight, config.train.ema_decay)}
 
     car = Config().with_overrides(list(VEHICLE))
-    assert models() == models(ablation=True) == {(car.model.motion_model, car.model.pose_input, True, 1.0, 0.99)}
+    assert models() == models(ablation=True) == {(car.model.motion_model, car.model.pose_input, True, "vertical", 1.0, 0.99)}
     assert car.model.motion_model == "vehicle"
-    paper = {("free", "stack", False, 0.0, None)}
+    paper = {("free", "stack", False, "none", 0.0, None)}
     assert models(motion_model="free") == models(cross_domain=True) == models(finetune=True) == paper
     with pytest.raises(ValueError, match="--motion-model"):
         DemoSettings(motion_model="car")

@@ -21,6 +21,7 @@ RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics
     # The vehicle's motion model: its translation from the rotation and the learned mount.
     ("refined_affine_flow", {"motion_model": "vehicle", "learn_mounting": True}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
+    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "both"}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])

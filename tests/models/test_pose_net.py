@@ -498,6 +498,90 @@ def test_constant_speed_moves_every_pair_of_a_stack_the_mean_distance(num_frames
         PoseNet(num_frames, WIDTH, constant_speed=True)
 
 
+def test_travel_offsets_of_the_config_are_the_networks():
+    from vid2depth.config import TRAVEL_OFFSETS as CONFIG_OFFSETS
+    from vid2depth.models.pose_net import TRAVEL_OFFSETS
+
+    assert CONFIG_OFFSETS == TRAVEL_OFFSETS
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.006), (-0.004, 0.003)])
+def test_vehicle_motion_offset_points_a_straight_drive_like_a_mount(offset):
+    """Driving straight, an offset `(o_x, o_y)` from the chord is exactly a camera whose vehicle
+    drives towards `(o_x, o_y, 1)`: the mount of the same numbers; the rotation is untouched."""
+    from vid2depth.models.pose_net import vehicle_motion
+
+    raw = torch.tensor([[5.0, -3.0, 0.8, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    o = torch.tensor([offset], dtype=torch.float64)
+    got = vehicle_motion(raw, torch.zeros(2, dtype=torch.float64), o)
+    want = vehicle_motion(raw, o[0])
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    direction = torch.tensor([*offset, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(got[0, :3], 0.8 * direction / direction.norm(), atol=1e-12, rtol=0)
+    # No offset is the chord's.
+    torch.testing.assert_close(vehicle_motion(raw, torch.zeros(2, dtype=torch.float64), torch.zeros_like(o)),
+                               vehicle_motion(raw, torch.zeros(2, dtype=torch.float64)))
+
+
+def test_vehicle_motion_offset_in_a_turn_is_a_small_angle_from_the_chord():
+    """In a turn the offset tilts the chord by about its size (small angles): a 0.005 rad pitch
+    of the body over a 0.04 rad turn, against the exact motion of a camera pitched by as much on
+    its mount, to second order in the angles; the turn's own sideways lean is kept."""
+    from vid2depth.geometry.pose import euler_to_rotation, mat_to_pose_vec
+    from vid2depth.models.pose_net import vehicle_motion
+
+    pitch = 0.005
+    mount = torch.eye(4, dtype=torch.float64)
+    mount[:3, :3] = euler_to_rotation(torch.tensor([[pitch, 0.0, 0.0]], dtype=torch.float64))[0]
+    start, end = _vehicle_on_a_circle(0.0, 30.0), _vehicle_on_a_circle(0.04, 30.0)
+    want = mat_to_pose_vec((torch.linalg.inv(start @ mount) @ (end @ mount))[None])[0]
+    forward = mount[:3, :3].T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    raw = want.clone()
+    raw[2] = (end[:3, 3] - start[:3, 3]).norm()
+    offset = (forward[:2] / forward[2])[None]
+    got = vehicle_motion(raw[None], torch.zeros(2, dtype=torch.float64), offset)[0]
+    assert abs(float(got[1] - want[1])) / float(raw[2]) < 1e-4  # the pitch: 5e-3 rad through to 1e-4
+    assert abs(float(got[0] - want[0])) / float(raw[2]) < 1e-4
+    assert float(got[1]) / float(raw[2]) == pytest.approx(float(forward[1] / forward.norm()), abs=1e-4)
+
+
+@pytest.mark.parametrize("travel_offset", ["vertical", "both"])
+def test_travel_offset_is_the_stacks_mean_sideways_output(travel_offset):
+    """`travel_offset`: every pair's direction is the chord plus the mean over the stack's pairs of
+    the network's `ty` (and with "both" `tx`); gradients reach every pair's outputs it uses and no
+    other."""
+    from vid2depth.models.pose_net import vehicle_motion
+
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset=travel_offset).eval()
+    with torch.no_grad():
+        net.pred.bias[0::6] += torch.tensor([0.3, 0.5])  # tx of the two pairs (x OUTPUT_SCALE)
+        net.pred.bias[1::6] += torch.tensor([-0.2, 0.6])  # ty
+        net.pred.bias[2::6] += 100.0  # about a metre per pair
+    plain = PoseNet(3, WIDTH, motion_model="vehicle").eval()
+    plain.load_state_dict(net.state_dict())  # the same keys
+    stack = torch.rand(2, 9, 32, 96)
+    got = net(stack)
+    free = PoseNet(3, WIDTH).eval()
+    free.load_state_dict({k: v for k, v in net.state_dict().items() if k != "mounting"})
+    raw = free(stack)
+    offset = raw[..., :2].mean(dim=1, keepdim=True).expand_as(raw[..., :2]).clone()
+    if travel_offset == "vertical":
+        offset[..., 0] = 0.0
+    torch.testing.assert_close(got, vehicle_motion(raw, net.mounting, offset))
+    torch.testing.assert_close(got[..., 3:], plain(stack)[..., 3:])
+    # It moved the direction, by about the mean `ty` of 0.002 rad.
+    assert float((got[..., 1] - plain(stack)[..., 1]).abs().min()) > 1e-3
+    got[:, 0, 1].sum().backward()  # the first pair's vertical translation
+    assert all(float(net.pred.bias.grad[1 + 6 * k].abs()) > 0 for k in range(2))
+    if travel_offset == "vertical":
+        assert all(float(net.pred.bias.grad[6 * k]) == 0 for k in range(2))
+    with pytest.raises(ValueError, match="travel_offset"):
+        PoseNet(3, WIDTH, travel_offset="vertical")
+    with pytest.raises(ValueError, match="travel_offset"):
+        PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="sideways")
+
+
 def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
     from vid2depth.models.pose_net import vehicle_motion
 

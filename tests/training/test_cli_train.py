@@ -91,8 +91,8 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
         return build_config(build_parser().parse_args(["train", "--data", "d", "--out", "r", *argv]))
 
     plain, car = config(), config("--vehicle")
-    assert (car.model.motion_model, car.model.pose_input, car.model.constant_speed,
-            car.loss.rotation_consistency_weight, car.train.ema_decay) == ("vehicle", "affine_flow", True, 1.0, 0.99)
+    assert (car.model.motion_model, car.model.pose_input, car.model.constant_speed, car.model.travel_offset,
+            car.loss.rotation_consistency_weight, car.train.ema_decay) == ("vehicle", "affine_flow", True, "vertical", 1.0, 0.99)
     assert plain.model.motion_model == "free" and not car.model.learn_mounting and plain.train.ema_decay is None
     assert car.data == plain.data
     assert dataclasses.replace(car.train, ema_decay=None) == plain.train

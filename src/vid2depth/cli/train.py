@@ -134,8 +134,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--vehicle",
         action="store_true",
         help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide "
-        "sideways), applied before the other flags and --set: "
-        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13-14; not in the paper)",
+        "sideways; its body may pitch a little on its suspension), applied before the other flags and --set: "
+        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13-15; not in the paper)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)

@@ -26,5 +26,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             motion_model=cfg.motion_model,
             learn_mounting=cfg.learn_mounting,
             constant_speed=cfg.constant_speed,
+            travel_offset=cfg.travel_offset,
         ),
     )

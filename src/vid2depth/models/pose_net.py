@@ -60,6 +60,10 @@ FLOW_INPUTS = ("normal_flow", *AFFINE_INPUTS)
 """The `MOTION_FEATURES` whose convs see the normal flows."""
 
 MOTION_MODELS = ("free", "vehicle")
+TRAVEL_OFFSETS = ("none", "vertical", "both")
+"""`PoseNet` `travel_offset` choices: which of the network's sideways outputs turn the vehicle's
+direction of travel away from its chord ("vertical": `ty` only, the body's pitch on its
+suspension; "both": `tx` too, a sideways slip)."""
 """How the network's six outputs become a motion: "free", each component on its own (the paper's);
 "vehicle", the translation's direction follows from the rotation as for a camera on a car
 (`vehicle_motion`)."""
@@ -385,7 +389,7 @@ def refined_affine_flow(first: torch.Tensor, second: torch.Tensor) -> torch.Tens
 
 
 @float32_island
-def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor) -> torch.Tensor:
+def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, offset: torch.Tensor | None = None) -> torch.Tensor:
     """Motions of a camera on a vehicle that drives along circular arcs.
 
     A wheeled vehicle moves along the direction it faces (it cannot slide sideways; the
@@ -405,10 +409,18 @@ def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor) -> torch.Tensor
     on the demo's drive, whose truth is zero, it grew to several frames' travel behind the
     camera in 500 steps and took the turn's sideways motion back out, docs/ego_motion.md §13).
 
+    A car's body also pitches on its suspension (and, less, slips sideways) by a few tenths of a
+    degree that change over seconds, not frames: its camera then travels a little above or below
+    (beside) where the chord points. `offset` adds that: the direction is
+    `(chord + (o_x, o_y, 0)) / |...|`, so for the small angles it is meant for, `o_x` and `o_y`
+    turn it right and down by about that many radians (docs/ego_motion.md §15).
+
     Args:
         motion: `(..., 6)` the network's motions `T_k_{k+1}` (docs/conventions.md).
         mounting: `(2,)` the vehicle's forward direction in camera coordinates as
             `d = (m0, m1, 1) / |(m0, m1, 1)|` (zero: the camera looks where the vehicle goes).
+        offset: `(..., 2)` (the shape of `motion` but the last), the direction's offsets
+            `(o_x, o_y)` from the chord; None: none.
     Returns:
         `(..., 6)`, the same rotations with the vehicle's translations.
     """
@@ -417,6 +429,8 @@ def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor) -> torch.Tensor
     R = pose_vec_to_mat(vec)[:, :3, :3]  # (M, 3, 3): the rotation every other user of the motions sees
     d = F.normalize(torch.cat([mounting, mounting.new_ones(1)]), dim=0)
     chord = F.normalize(d + R @ d, dim=-1)  # (M, 3)
+    if offset is not None:
+        chord = F.normalize(chord + F.pad(offset.reshape(-1, 2), (0, 1)), dim=-1)
     return torch.cat([vec[:, 2:3] * chord, vec[:, 3:]], dim=-1).reshape(shape)
 
 
@@ -441,6 +455,9 @@ class PoseNet(nn.Module):
         constant_speed: with "vehicle", every neighbour pair of a stack moves the distance of
             the mean of the network's per-pair distances `tz` (the vehicle keeps its speed within
             the snippet); each pair keeps its own rotation.
+        travel_offset: with "vehicle", one of `TRAVEL_OFFSETS`: the network's `ty` (and with
+            "both" `tx`), averaged over the stack's pairs (the body's attitude changes slowly),
+            as `vehicle_motion`'s `offset` of every pair; "none": the chord.
     """
 
     def __init__(
@@ -456,6 +473,7 @@ class PoseNet(nn.Module):
         motion_model: str = "free",
         learn_mounting: bool = False,
         constant_speed: bool = False,
+        travel_offset: str = "none",
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -472,8 +490,13 @@ class PoseNet(nn.Module):
             raise ValueError(f"PoseNet motion_model must be one of {MOTION_MODELS}, got {motion_model!r}")
         if constant_speed and motion_model != "vehicle":
             raise ValueError("PoseNet constant_speed needs motion_model='vehicle'")
+        if travel_offset not in TRAVEL_OFFSETS:
+            raise ValueError(f"PoseNet travel_offset must be one of {TRAVEL_OFFSETS}, got {travel_offset!r}")
+        if travel_offset != "none" and motion_model != "vehicle":
+            raise ValueError("PoseNet travel_offset needs motion_model='vehicle'")
         self.motion_model = motion_model
         self.constant_speed = constant_speed
+        self.travel_offset = travel_offset
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -601,7 +624,12 @@ class PoseNet(nn.Module):
             if self.constant_speed:
                 speed = pred[..., 2:3].mean(dim=-2, keepdim=True).expand_as(pred[..., 2:3])
                 pred = torch.cat([pred[..., :2], speed, pred[..., 3:]], dim=-1)
-            return vehicle_motion(pred, self.mounting)
+            offset = None
+            if self.travel_offset != "none":
+                offset = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])
+                if self.travel_offset == "vertical":
+                    offset = torch.cat([torch.zeros_like(offset[..., :1]), offset[..., 1:]], dim=-1)
+            return vehicle_motion(pred, self.mounting, offset)
         return pred
 
     def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
