@@ -129,6 +129,36 @@ def with_true_step_ratio(motions: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return out
 
 
+ROTATION_AXES = {"pitch": 0, "yaw": 1, "roll": 2}
+"""The rotation components of a pose vector (`rx, ry, rz`, docs/conventions.md)."""
+
+
+def _chord(R: np.ndarray) -> np.ndarray:
+    """`(..., 3)` the unit chord of `vid2depth.models.pose_net.vehicle_motion` (camera looking ahead)."""
+    forward = np.array([0.0, 0.0, 1.0])
+    chord = forward + R @ forward
+    return chord / np.linalg.norm(chord, axis=-1, keepdims=True)
+
+
+def with_true_rotation(motions: np.ndarray, poses: np.ndarray, axis: str) -> np.ndarray:
+    """`motions` `(S, 2, 4, 4)` with one rotation component (`ROTATION_AXES`) of every motion
+    replaced by the ground truth's, and each translation turned with its chord: the same length,
+    the same offset from the chord (docs/ego_motion.md §15), so that a vehicle-model prediction
+    stays one. What the ATE would be if only that component were right."""
+    from vid2depth.geometry.pose import mat_to_pose_vec, pose_vec_to_mat
+
+    starts = snippet_starts(len(poses), SEQ_LENGTH)
+    true = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)] for s in starts])
+    vec = mat_to_pose_vec(torch.from_numpy(motions.reshape(-1, 4, 4))).numpy()
+    vec[:, 3 + ROTATION_AXES[axis]] = mat_to_pose_vec(torch.from_numpy(true.reshape(-1, 4, 4))).numpy()[:, 3 + ROTATION_AXES[axis]]
+    out = pose_vec_to_mat(torch.from_numpy(vec)).numpy().reshape(motions.shape)
+    t = motions[..., :3, 3]
+    length = np.linalg.norm(t, axis=-1, keepdims=True)
+    direction = _chord(out[..., :3, :3]) + (t / length - _chord(motions[..., :3, :3]))
+    out[..., :3, 3] = length * direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    return out
+
+
 def vehicle_floors(poses: np.ndarray) -> dict:
     """What `motion_model=vehicle` could score on a sequence with its rotations exact: the ATE
     (SfMLearner, the mean over the 3-frame snippets) of the true rotations, the translation along
@@ -139,9 +169,7 @@ def vehicle_floors(poses: np.ndarray) -> dict:
     starts = snippet_starts(len(poses), SEQ_LENGTH)
     true = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)] for s in starts])
     steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
-    forward = np.array([0.0, 0.0, 1.0])
-    chord = forward + true[..., :3, :3] @ forward
-    chord /= np.linalg.norm(chord, axis=-1, keepdims=True)
+    chord = _chord(true[..., :3, :3])
     offset = (true[..., :3, 3] / steps - chord).mean(axis=1, keepdims=True)  # (S, 1, 3)
     floors = {}
     for name, axes in (("none", []), ("vertical", [1]), ("both", [0, 1])):
@@ -201,9 +229,16 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
             # The same motions with each snippet's second step rescaled to the true ratio of its
             # step lengths: what the ATE would be if only the directions were left wrong.
             true_ratio = ate_over_snippets(sequence.poses, snippet_poses(with_true_step_ratio(motions, sequence.poses)))
+            # And with one rotation component right at a time.
+            true_rotation = {
+                f"ate_true_{axis}": ate_over_snippets(
+                    sequence.poses, snippet_poses(with_true_rotation(motions, sequence.poses, axis)))["ate_sfmlearner"]["mean"]
+                for axis in ROTATION_AXES
+            }
             rows.append({"checkpoint": path.name, "step": state["step"], "weights": weights,
                          "abs_rel": depth["abs_rel"], "ate": pose["ate_sfmlearner"]["mean"],
                          "ate_std": pose["ate_sfmlearner"]["std"], "ate_true_step_ratio": true_ratio["ate_sfmlearner"]["mean"],
+                         **true_rotation,
                          **motion_errors(motions, sequence.poses),
                          "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)

@@ -248,6 +248,29 @@ def test_ego_motion_long_motion_errors_of_exact_and_scaled_steps():
     assert errors["vertical_bias"] == pytest.approx(0.003, rel=1e-3) and errors["pitch_bias"] == pytest.approx(0, abs=1e-12)
 
 
+def test_ego_motion_long_with_true_rotation_puts_back_one_component():
+    """`with_true_rotation`: the true motions come back unchanged; a pitch error of a vehicle
+    motion is taken out by "pitch" (with the translation turned back onto the true chord) and
+    left by "yaw"."""
+    from vid2depth.geometry.pose import pose_vec_to_mat
+    from vid2depth.models.pose_net import vehicle_motion
+
+    module = load("benchmarks/ego_motion_long.py")
+    raw = torch.tensor([[0.0, 0.0, 0.9, 0.0, -0.011, 0.0]], dtype=torch.float64)
+    step = pose_vec_to_mat(vehicle_motion(raw, torch.zeros(2, dtype=torch.float64)))[0].numpy()
+    poses = np.stack([np.linalg.matrix_power(step, k) for k in range(7)])
+    starts = module.snippet_starts(len(poses), module.SEQ_LENGTH)
+    exact = np.stack([[np.linalg.inv(poses[s + k]) @ poses[s + k + 1] for k in range(2)] for s in starts])
+    for axis in module.ROTATION_AXES:
+        np.testing.assert_allclose(module.with_true_rotation(exact, poses, axis), exact, atol=1e-12)
+    pitched_raw = raw.clone()
+    pitched_raw[0, 3] = 0.003
+    pitched = np.broadcast_to(pose_vec_to_mat(vehicle_motion(pitched_raw, torch.zeros(2, dtype=torch.float64)))[0].numpy(),
+                              exact.shape).copy()
+    np.testing.assert_allclose(module.with_true_rotation(pitched, poses, "pitch"), exact, atol=1e-9)
+    assert np.abs(module.with_true_rotation(pitched, poses, "yaw") - exact).max() > 1e-3
+
+
 def test_ego_motion_long_vehicle_floors():
     """`vehicle_floors`: a drive along a circle is the vehicle model's exactly (every floor 0); a
     camera that also travels 0.01 to the side and 0.005 below its chord is charged for it until
