@@ -57,9 +57,10 @@ VEHICLE = (
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default; docs/ego_motion.md
 §13-15): the translation moves along the arc the rotation implies (a car cannot slide sideways),
-tilted up or down by the body's pitch on its suspension, at one speed through each snippet; the rotation is measured from the image's affine motion, which the
-rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
-average of the weights. None of them is in the paper."""
+tilted up or down by the body's pitch on its suspension, at one speed through each snippet; the
+rotation is measured from the image's affine motion, which the rotation-consistency loss teaches
+the network to read; and validation and checkpoints use a moving average of the weights. None of
+them is in the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 CROPS = ("random", "principal_point")

@@ -60,13 +60,13 @@ FLOW_INPUTS = ("normal_flow", *AFFINE_INPUTS)
 """The `MOTION_FEATURES` whose convs see the normal flows."""
 
 MOTION_MODELS = ("free", "vehicle")
+"""How the network's six outputs become a motion: "free", each component on its own (the paper's);
+"vehicle", the translation's direction follows from the rotation as for a camera on a car
+(`vehicle_motion`)."""
 TRAVEL_OFFSETS = ("none", "vertical", "both")
 """`PoseNet` `travel_offset` choices: which of the network's sideways outputs turn the vehicle's
 direction of travel away from its chord ("vertical": `ty` only, the body's pitch on its
 suspension; "both": `tx` too, a sideways slip)."""
-"""How the network's six outputs become a motion: "free", each component on its own (the paper's);
-"vehicle", the translation's direction follows from the rotation as for a camera on a car
-(`vehicle_motion`)."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
