@@ -6,10 +6,11 @@ any field) for a wall-clock budget, keeps a checkpoint every `--every` steps, an
 each one on the demo's held-out test scene: ego-motion ATE (SfMLearner, 3-frame snippets) against
 the mean-training-motion baseline, and depth Abs Rel (median-scaled, 80 m cap). Where the run
 keeps an exponential moving average (`train.ema_decay`), the raw weights of each checkpoint are
-evaluated too. Beside the ATE, what it is made of (`motion_errors`: the translation's direction,
-the yaw's gain, the ratio of each snippet's two step lengths) and the ATE with the true step
-ratio put back (`with_true_step_ratio`). It writes OUT/ego_motion_long.json and
-OUT/ego_motion_long.png.
+evaluated too. Beside the ATE, what it is made of (`motion_errors`: the translation's direction
+and its biases, the pitch's bias, the yaw's gain, the ratio of each snippet's two step lengths),
+the ATE with the true step ratio put back (`with_true_step_ratio`) or one true rotation component
+(`with_true_rotation`), and what the vehicle model could score with exact rotations
+(`vehicle_floors`). It writes OUT/ego_motion_long.json and OUT/ego_motion_long.png.
 
     .venv/bin/python benchmarks/ego_motion_long.py [--out runs/ego_motion_long] [--budget 1800]
         [--every 100] [--set train.ema_decay=null ...] [--evaluate-only]
@@ -44,6 +45,7 @@ from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
 from vid2depth.data.augment import rotate_cameras  # noqa: E402
 from vid2depth.geometry.camera import scale_intrinsics  # noqa: E402
+from vid2depth.geometry.pose import mat_to_pose_vec, pose_vec_to_mat  # noqa: E402
 from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions, snippet_poses  # noqa: E402
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts, translation_angle_deg  # noqa: E402
 from vid2depth.models import build_models  # noqa: E402
@@ -78,6 +80,13 @@ def _networks(state: dict, weights: str) -> tuple[torch.nn.Module, torch.nn.Modu
     return depth_net.eval(), pose_net.eval(), config
 
 
+def true_snippet_motions(poses: np.ndarray) -> np.ndarray:
+    """`(S, SEQ_LENGTH - 1, 4, 4)`: the true motions `T_k_{k+1}` of every snippet of a sequence
+    whose ground truth is `poses` `(N, 4, 4)`, in `predict_snippet_motions`'s layout."""
+    return np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)]
+                     for s in snippet_starts(len(poses), SEQ_LENGTH)])
+
+
 def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
     """What the ATE is made of, over the first motion of every 3-frame snippet of a sequence.
 
@@ -96,12 +105,10 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
       `log(|t_2| / |t_1|)` predicted minus true, the ratio of a snippet's second step length to
       its first, the other thing the scale-aligned ATE charges (0: the steps in the true ratio).
     """
-    starts = snippet_starts(len(poses), SEQ_LENGTH)
     predicted = motions[:, 0]
-    true = np.stack([invert_rigid(poses[s]) @ poses[s + 1] for s in starts])
+    true, true_second = true_snippet_motions(poses)[:, :2].transpose(1, 0, 2, 3)
     unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
     d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
-    true_second = np.stack([invert_rigid(poses[s + 1]) @ poses[s + 2] for s in starts])
     log_ratio = lambda first, second: np.log(  # noqa: E731
         np.linalg.norm(second[:, :3, 3], axis=-1) / np.linalg.norm(first[:, :3, 3], axis=-1))
     ratio_error = log_ratio(motions[:, 0], motions[:, 1]) - log_ratio(true, true_second)
@@ -120,10 +127,9 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
 def with_true_step_ratio(motions: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """`motions` `(S, 2, 4, 4)` with each snippet's second translation rescaled so that the ratio
     of its length to the first's is the ground truth's (directions and rotations unchanged)."""
-    starts = snippet_starts(len(poses), SEQ_LENGTH)
-    true = [np.stack([invert_rigid(poses[s + k]) @ poses[s + k + 1] for s in starts]) for k in range(2)]
-    length = lambda m: np.linalg.norm(m[:, :3, 3], axis=-1)  # noqa: E731
-    factor = (length(true[1]) / length(true[0])) / (length(motions[:, 1]) / length(motions[:, 0]))
+    length = np.linalg.norm(true_snippet_motions(poses)[..., :3, 3], axis=-1)
+    predicted = np.linalg.norm(motions[..., :3, 3], axis=-1)
+    factor = (length[:, 1] / length[:, 0]) / (predicted[:, 1] / predicted[:, 0])
     out = motions.copy()
     out[:, 1, :3, 3] *= factor[:, None]
     return out
@@ -145,10 +151,7 @@ def with_true_rotation(motions: np.ndarray, poses: np.ndarray, axis: str) -> np.
     replaced by the ground truth's, and each translation turned with its chord: the same length,
     the same offset from the chord (docs/ego_motion.md §15), so that a vehicle-model prediction
     stays one. What the ATE would be if only that component were right."""
-    from vid2depth.geometry.pose import mat_to_pose_vec, pose_vec_to_mat
-
-    starts = snippet_starts(len(poses), SEQ_LENGTH)
-    true = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)] for s in starts])
+    true = true_snippet_motions(poses)
     vec = mat_to_pose_vec(torch.from_numpy(motions.reshape(-1, 4, 4))).numpy()
     vec[:, 3 + ROTATION_AXES[axis]] = mat_to_pose_vec(torch.from_numpy(true.reshape(-1, 4, 4))).numpy()[:, 3 + ROTATION_AXES[axis]]
     out = pose_vec_to_mat(torch.from_numpy(vec)).numpy().reshape(motions.shape)
@@ -166,8 +169,7 @@ def vehicle_floors(poses: np.ndarray) -> dict:
     by the snippet's mean true offset as `travel_offset` allows: "none", "vertical", "both"
     (docs/ego_motion.md §15). What is left is what the model cannot express: the offset's
     change within a snippet, and with "none" the offset itself."""
-    starts = snippet_starts(len(poses), SEQ_LENGTH)
-    true = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)] for s in starts])
+    true = true_snippet_motions(poses)
     steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
     chord = _chord(true[..., :3, :3])
     offset = (true[..., :3, 3] / steps - chord).mean(axis=1, keepdims=True)  # (S, 1, 3)
