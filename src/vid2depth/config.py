@@ -206,8 +206,8 @@ class LossConfig:
     icp_first_scale: int = 0
     """The 3D loss runs at scales `icp_first_scale .. num_scales - 1` only (0: at every scale, as
     the paper). The finest scale holds four times the points of the next and most of ICP's time:
-    on the demo 1 made the 3D loss cost 7 % more time per step instead of 27 % (docs/ego_motion.md
-    section 14)."""
+    on the demo 1 made the 3D loss cost 7-12 % more time per step instead of 27-32 % (three runs
+    in two seeds and two recipes, docs/ego_motion.md sections 14-15)."""
     min_reprojection: bool = False
     """Per pixel, take the error of the target frame's best source frame, not the sum over its
     sources (monodepth2, Godard et al. ICCV 2019, "per-pixel minimum reprojection loss"): the
