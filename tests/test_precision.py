@@ -25,11 +25,33 @@ class TestCpuDetection:
         if text is not None:
             path.write_text(text)
         monkeypatch.setattr(precision, "CPUINFO", path)  # a missing file cannot tell: fp32
-        precision.cpu_has_fast_bf16.cache_clear()
+        monkeypatch.delenv(precision.CPU_BF16_ENV, raising=False)
+        precision._cpu_flags_have_bf16.cache_clear()
         try:
             assert precision.cpu_has_fast_bf16() is expected
         finally:
-            precision.cpu_has_fast_bf16.cache_clear()
+            precision._cpu_flags_have_bf16.cache_clear()
+
+    @pytest.mark.parametrize("text", [CPUINFO_AMX, CPUINFO_AVX2])
+    @pytest.mark.parametrize("value, expected", [("0", False), ("1", True), ("", None), (" 1 ", True)])
+    def test_the_environment_overrides_the_flags(self, tmp_path, monkeypatch, text, value, expected) -> None:
+        path = tmp_path / "cpuinfo"
+        path.write_text(text)
+        monkeypatch.setattr(precision, "CPUINFO", path)
+        monkeypatch.setenv(precision.CPU_BF16_ENV, value)
+        precision._cpu_flags_have_bf16.cache_clear()
+        try:
+            flags = text is CPUINFO_AMX
+            assert precision.cpu_has_fast_bf16() is (flags if expected is None else expected)
+            assert resolve_precision("auto", "cpu") == ("bf16" if precision.cpu_has_fast_bf16() else "fp32")
+        finally:
+            precision._cpu_flags_have_bf16.cache_clear()
+
+    def test_a_bad_override_names_the_variable_and_value(self, monkeypatch) -> None:
+        monkeypatch.setenv(precision.CPU_BF16_ENV, "yes")
+        with pytest.raises(ValueError, match="VID2DEPTH_CPU_BF16 .* got 'yes'"):
+            resolve_precision("auto", "cpu")
+        assert resolve_precision("fp32", "cpu") == "fp32"  # fp32 never asks
 
 
 class TestResolve:

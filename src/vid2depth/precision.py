@@ -9,12 +9,19 @@ picks bf16 where the hardware runs it natively and fp32 elsewhere:
   T4) only emulate bfloat16, slower than float32.
 - CPU: the AMX-BF16 or AVX512-BF16 instructions, read from the flags of /proc/cpuinfo; fp32
   wherever that cannot tell (other systems, other architectures).
+
+The environment variable `VID2DEPTH_CPU_BF16` overrides what the CPU's flags say: "0" makes a
+CPU with bfloat16 instructions behave, for precision, like one without (`auto` = fp32 there, and
+an explicit bf16 warns that it is emulated), so that a bf16 machine can run the fp32 path of every
+`auto` command and test; "1" treats any CPU as having them (`auto` = bf16 even where PyTorch only
+emulates it, slowly). Unset or empty: the flags decide. Any other value is an error.
 """
 
 from __future__ import annotations
 
 import copy
 import functools
+import os
 import warnings
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -27,6 +34,8 @@ from vid2depth.config import PRECISIONS
 RESOLVED: tuple[str, ...] = ("fp32", "bf16")
 CPU_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 CPUINFO = Path("/proc/cpuinfo")
+CPU_BF16_ENV = "VID2DEPTH_CPU_BF16"
+"""The environment variable that overrides the CPU's bfloat16 flags: "0" (none) or "1" (native)."""
 _warned: set[str] = set()
 
 
@@ -39,9 +48,29 @@ def cpu_flags(cpuinfo: str) -> frozenset[str]:
     return frozenset()
 
 
-@functools.cache
+def cpu_bf16_override() -> bool | None:
+    """What `VID2DEPTH_CPU_BF16` says of this CPU's bfloat16: True ("1"), False ("0") or None (unset).
+
+    Raises:
+        ValueError: for any other value, naming the variable and the value.
+    """
+    value = os.environ.get(CPU_BF16_ENV, "").strip()
+    if value == "":
+        return None
+    if value not in ("0", "1"):
+        raise ValueError(f"{CPU_BF16_ENV} must be 0 (no native bfloat16) or 1 (native), got {value!r}")
+    return value == "1"
+
+
 def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU has bfloat16 matrix instructions (AMX-BF16 or AVX512-BF16)."""
+    """Whether this CPU has bfloat16 matrix instructions (AMX-BF16 or AVX512-BF16), unless
+    `VID2DEPTH_CPU_BF16` says otherwise."""
+    override = cpu_bf16_override()
+    return _cpu_flags_have_bf16() if override is None else override
+
+
+@functools.cache
+def _cpu_flags_have_bf16() -> bool:
     try:
         text = CPUINFO.read_text()
     except OSError:

@@ -47,10 +47,19 @@ def _misaligned(Q, vec):
 
 
 def _errors(transform, T):
+    """Largest translation error and rotation angle between `transform` and `T`, in float64.
+
+    The angle is atan2(|sin|, cos) from the skew and the trace of the relative rotation: the
+    acos of the trace alone cannot resolve angles below ~5e-4 rad in float32 (cos = 1 - 1 ulp is
+    already 4.9e-4 rad), so a converged solve measured 0 or 4.9e-4 depending on the CPU's rounding.
+    """
+    transform, T = transform.double(), T.double()
     translation = (transform[:, :3, 3] - T[:, :3, 3]).norm(dim=-1).max().item()
     R_err = transform[:, :3, :3].transpose(1, 2) @ T[:, :3, :3]
-    cos = ((R_err.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
-    return translation, torch.acos(cos).max().item()
+    skew = R_err - R_err.transpose(1, 2)
+    sin = torch.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], dim=-1).norm(dim=-1) / 2
+    cos = (R_err.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+    return translation, torch.atan2(sin, cos).max().item()
 
 
 VEC = torch.tensor([[0.06, -0.04, 0.1, 0.02, -0.015, 0.01]])
