@@ -34,7 +34,9 @@ between frames k and k+1 is `inverse(P_k) @ P_{k+1}`.
 
 from __future__ import annotations
 
+import functools
 import json
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -310,12 +312,13 @@ def _scene_complete(out: Path, name: str, num_frames: int) -> bool:
     return all(example_is_complete(out, ref, with_depth=True) for ref in refs)
 
 
-def _write_scene(out: Path, settings: SynthSettings, split: str, index: int, seed: int, num_frames: int,
+def _write_scene(out: Path, render: Callable, info: dict, split: str, index: int, seed: int, num_frames: int,
                  image_format: str, write_videos: bool, progress: tqdm | None = None) -> None:
-    """Render scene `index` of `split` and write its examples and sequence (a worker's job)."""
+    """Render scene `index` of `split` with `render(num_frames, seed_sequence, progress)` and write
+    its examples and sequence, with `info` in its sequence.json (a worker's job)."""
     name = f"{split}_{index:03d}"
     seed_key = (SPLIT_CODES[split], index)
-    sequence = render_sequence(settings, num_frames, np.random.SeedSequence(seed, spawn_key=seed_key), progress)
+    sequence = render(num_frames, np.random.SeedSequence(seed, spawn_key=seed_key), progress)
     for k in range(1, num_frames - 1):
         window = slice(k - 1, k + 2)
         write_example(out, ExampleRef(name, f"{k:06d}"), list(sequence.frames[window]), sequence.K,
@@ -324,8 +327,7 @@ def _write_scene(out: Path, settings: SynthSettings, split: str, index: int, see
     if write_videos:
         directory.mkdir(parents=True, exist_ok=True)
         write_video(sequence.frames, directory / "video.mp4", sequence.fps)
-    write_sequence(directory, sequence, {"kind": settings.kind, "motion": settings.motion, "split": split,
-                                         "seed_key": [seed, *seed_key]})
+    write_sequence(directory, sequence, {**info, "split": split, "seed_key": [seed, *seed_key]})
 
 
 def generate_dataset(
@@ -351,18 +353,6 @@ def generate_dataset(
         ValueError: bad counts, or OUT is non-empty and not a dataset with these settings
             (unless `overwrite`, which writes over it without deleting anything else).
     """
-    if num_scenes < 1:
-        raise ValueError(f"need at least 1 training scene, got {num_scenes}")
-    if num_val_scenes < 1 or num_test_scenes < 0:
-        raise ValueError(f"need >= 1 validation and >= 0 test scenes, got {num_val_scenes} and {num_test_scenes}")
-    if frames_per_scene < FRAMES_PER_EXAMPLE:
-        raise ValueError(f"frames per scene must be >= {FRAMES_PER_EXAMPLE} (one example), got {frames_per_scene}")
-    _check_seed(seed)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    if write_videos and (settings.height % 2 or settings.width % 2):
-        raise ValueError(f"videos need an even frame size, got {settings.height}x{settings.width}")
-    out = Path(out)
     settings_record = asdict(settings)
     # Left out at their defaults, so that a dataset's manifest is what it was before they existed.
     if not settings.moving_objects:
@@ -372,10 +362,54 @@ def generate_dataset(
     for name in ("camera_height", "camera_pitch_deg"):
         if settings_record[name] is None:
             del settings_record[name]
+    return write_dataset(
+        out, {**settings_record, "hfov_deg": settings.field_of_view}, settings.intrinsics(),
+        functools.partial(render_sequence, settings), {"kind": settings.kind, "motion": settings.motion},
+        settings.height, settings.width, num_scenes=num_scenes, frames_per_scene=frames_per_scene, seed=seed,
+        num_val_scenes=num_val_scenes, num_test_scenes=num_test_scenes, write_videos=write_videos,
+        overwrite=overwrite, image_format=image_format, progress=progress, workers=workers,
+    )
+
+
+def write_dataset(
+    out: Path,
+    record: dict,
+    K: np.ndarray,
+    render: Callable,
+    info: dict,
+    height: int,
+    width: int,
+    num_scenes: int = 4,
+    frames_per_scene: int = 100,
+    seed: int = 0,
+    num_val_scenes: int = 1,
+    num_test_scenes: int = 1,
+    write_videos: bool = False,
+    overwrite: bool = False,
+    image_format: str = "jpg",
+    progress: bool = True,
+    workers: int = 1,
+) -> dict:
+    """The writer behind `generate_dataset` for any world: scenes rendered by `render(num_frames,
+    seed_sequence, progress) -> Sequence` (picklable, for the workers), described in the
+    manifest's "synthetic" entry by `record` (with the counts and seed added) and in every
+    sequence.json by `info`; `K` (3, 3) is every scene's intrinsics, `height` x `width` the frame size.
+    """
+    if num_scenes < 1:
+        raise ValueError(f"need at least 1 training scene, got {num_scenes}")
+    if num_val_scenes < 1 or num_test_scenes < 0:
+        raise ValueError(f"need >= 1 validation and >= 0 test scenes, got {num_val_scenes} and {num_test_scenes}")
+    if frames_per_scene < FRAMES_PER_EXAMPLE:
+        raise ValueError(f"frames per scene must be >= {FRAMES_PER_EXAMPLE} (one example), got {frames_per_scene}")
+    _check_seed(seed)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if write_videos and (height % 2 or width % 2):
+        raise ValueError(f"videos need an even frame size, got {height}x{width}")
+    out = Path(out)
     config = {
         "format_version": FORMAT_VERSION,
-        **settings_record,
-        "hfov_deg": settings.field_of_view,
+        **record,
         "frames_per_scene": frames_per_scene,
         "seed": seed,
         "image_format": image_format,
@@ -390,7 +424,7 @@ def generate_dataset(
     manifest = {
         "source": "synthetic",
         "synthetic": config,
-        "intrinsics": settings.intrinsics().tolist(),
+        "intrinsics": np.asarray(K).tolist(),
         "frames_per_example": FRAMES_PER_EXAMPLE,
         "depth": "z-depth in metres; 0 = invalid (sky)",
         "poses": "T_world_cam, KITTI odometry format, world = first camera of each sequence",
@@ -407,7 +441,7 @@ def generate_dataset(
         splits[split].extend(ExampleRef(name, f"{k:06d}") for k in range(1, frames_per_scene - 1))
         video_done = (out / "sequences" / name / "video.mp4").is_file() or not write_videos
         if not (resuming and video_done and _scene_complete(out, name, frames_per_scene)):
-            todo.append((out, settings, split, i, seed, frames_per_scene, image_format, write_videos))
+            todo.append((out, render, info, split, i, seed, frames_per_scene, image_format, write_videos))
     total = len(scenes) * frames_per_scene
     with tqdm(total=total, initial=total - len(todo) * frames_per_scene, desc="synth", unit="frame",
               disable=not progress) as bar:

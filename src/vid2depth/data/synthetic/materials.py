@@ -11,15 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vid2depth.data.synthetic.scene import (
-    CURB_EDGE,
-    LANE_EDGE,
-    PARK_PATH_HALF_WIDTH,
-    PARKING_EDGE,
-    SIDEWALK_EDGE,
-    Material,
-    Scene,
-)
+from vid2depth.data.synthetic.roads import RoadNetwork
+from vid2depth.data.synthetic.scene import PARK_PATH_HALF_WIDTH, Material, Scene
 from vid2depth.data.synthetic.textures import band, mix, pulse
 
 WINDOW_SILL = 0.9
@@ -86,22 +79,33 @@ def _regions(side: np.ndarray, edges: list[float], footprint: np.ndarray, painte
 
 def _street_ground(scene: Scene, x, z, footprint) -> np.ndarray:
     noise = scene.noise
+    layout = scene.layout
     lateral, s = scene.route.lateral_and_arclength(x, z)
     side = np.abs(lateral)
+    junctions = scene.route.junctions if isinstance(scene.route, RoadNetwork) else ()
 
     def road(i):
         fw = footprint[i]
         grain = noise.fbm(x[i], z[i], 6.0, 3, fw)
         patches = noise.fbm(x[i] + 100.0, z[i], 0.35, 2, fw)
-        parking = band(side[i], LANE_EDGE, np.inf, fw)
-        asphalt = _rgb(0.26, 0.26, 0.27) * ((0.7 + 0.35 * grain + 0.5 * (patches - 0.5)) * (1.0 + 0.1 * parking))[:, None]
+        parking = band(side[i], layout.lane_edge, np.inf, fw)
+        asphalt = _rgb(*layout.asphalt) * ((0.7 + 0.35 * grain + 0.5 * (patches - 0.5)) * (1.0 + 0.1 * parking))[:, None]
+        dashes = pulse(s[i], LANE_DASH_PERIOD, LANE_DASH_LENGTH / LANE_DASH_PERIOD, fw)
         centre = band(lateral[i], -LINE_HALF_WIDTH, LINE_HALF_WIDTH, fw)
-        centre = centre * pulse(s[i], LANE_DASH_PERIOD, LANE_DASH_LENGTH / LANE_DASH_PERIOD, fw)
-        edge = band(side[i], LANE_EDGE - LINE_HALF_WIDTH, LANE_EDGE + LINE_HALF_WIDTH, fw)
-        return mix(asphalt, _rgb(0.85, 0.85, 0.8), np.maximum(centre, edge))
+        centre = centre * dashes
+        edge = band(side[i], layout.lane_edge - LINE_HALF_WIDTH, layout.lane_edge + LINE_HALF_WIDTH, fw)
+        lines = np.maximum(centre, edge)
+        if layout.lane_width < layout.lane_edge:  # dashed lines between the lanes of one direction
+            offset = np.abs(np.mod(side[i] + 0.5 * layout.lane_width, layout.lane_width) - 0.5 * layout.lane_width)
+            between = band(offset, -LINE_HALF_WIDTH, LINE_HALF_WIDTH, fw) * band(side[i], 0.5, layout.lane_edge - 0.5, fw)
+            lines = np.maximum(lines, between * dashes)
+        for junction in junctions:  # no lines across a junction's square
+            distance = np.hypot(x[i] - junction.x, z[i] - junction.z)
+            lines = lines * band(distance, layout.parking_edge, np.inf, fw)
+        return mix(asphalt, _rgb(*layout.marking), lines)
 
     def curb(i):
-        return _rgb(0.7, 0.7, 0.68) * (0.85 + 0.3 * noise.fbm(x[i] - 50.0, z[i], 2.0, 3, footprint[i]))[:, None]
+        return _rgb(*layout.curb) * (0.85 + 0.3 * noise.fbm(x[i] - 50.0, z[i], 2.0, 3, footprint[i]))[:, None]
 
     def sidewalk(i):
         # Square paving slabs aligned with the street, 1 m, with dark joints and a shade each.
@@ -111,13 +115,13 @@ def _street_ground(scene: Scene, x, z, footprint) -> np.ndarray:
         fade = np.clip(2.0 - 4.0 * fw, 0.0, 1.0)
         concrete = noise.fbm(x[i] - 50.0, z[i], 2.0, 2, fw)
         shade = (1.0 + fade * 0.3 * (slab - 0.5)) * (0.8 + 0.35 * concrete) - 0.25 * joints
-        return _rgb(0.62, 0.6, 0.57) * shade[:, None]
+        return _rgb(*layout.sidewalk) * shade[:, None]
 
     def yard(i):
-        return _rgb(0.3, 0.38, 0.18) * (0.6 + 0.8 * noise.fbm(x[i], z[i] + 70.0, 1.5, 3, footprint[i]))[:, None]
+        return _rgb(*layout.yard) * (0.6 + 0.8 * noise.fbm(x[i], z[i] + 70.0, 1.5, 3, footprint[i]))[:, None]
 
     color = np.zeros((len(x), 3), dtype=np.float32)
-    _regions(side, [-np.inf, PARKING_EDGE, CURB_EDGE, SIDEWALK_EDGE, np.inf], footprint,
+    _regions(side, [-np.inf, layout.parking_edge, layout.curb_edge, layout.sidewalk_edge, np.inf], footprint,
              [road, curb, sidewalk, yard], color)
     return color
 

@@ -15,6 +15,11 @@ camera z: depth comes out of the intersection directly. Each primitive is tested
 rays inside the screen rectangle of its bounding box (clipped to the near plane): all
 (primitive, ray) pairs of a frame are built and intersected at once, one array operation per step,
 and the nearest hit per ray is kept.
+
+A scene with a `Lighting` (the evaluation worlds', `family.py`) has its own ambient light, haze
+(`_haze`) and, where asked, shadows: a ray from each shaded point towards the sun is tested against
+the objects whose bounding boxes cover the point seen from the sun (`_sunlit`). A scene without one
+is lit as it always was.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from vid2depth.data.synthetic.materials import SurfaceHits, ground_albedo, object_albedo, sky_color
-from vid2depth.data.synthetic.scene import UNKNOWN_KIND, Scene, ShapeType
+from vid2depth.data.synthetic.scene import UNKNOWN_KIND, Lighting, Scene, ShapeType
 
 NEAR = 0.05
 """Nearest hit distance (m); also the near plane used to clip bounding boxes before projecting."""
@@ -101,25 +106,10 @@ class Renderer:
             `UNKNOWN_KIND` for a moving object without one (so exactly where the depth is a
             moving object's, labels != -1).
         """
-        T = np.asarray(T_world_cam, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
         H, W = self.height, self.width
-        R, origin = T[:3, :3], T[:3, 3]
-        bounds = self._screen_bounds(scene, R, origin)
-
-        dirs = _directions(R, self._xn_flat, self._yn_flat)
-        t, ids = self._trace(scene, origin, dirs, bounds)
+        R, origin, dirs, t, ids = self._trace_centres(scene, T_world_cam)
         centre = self._shade(scene, origin, t, ids, dirs).reshape(H, W, 3)
-        depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(H, W)
-        hit = (ids >= 0) & (ids < scene.num_moving)
-        labels = np.full(ids.shape, -1, dtype=np.int8)
-        if hit.any():
-            if len(scene.moving_kinds) != scene.num_moving:
-                labels[hit] = UNKNOWN_KIND
-            else:
-                labels[hit] = np.asarray(scene.moving_kinds, dtype=np.int8)[ids[hit]]
-        labels = labels.reshape(H, W)
+        depth, labels = self._depth_and_labels(scene, t, ids)
 
         # Corners whose 4 surrounding centres (edge-replicated at the border) do not agree.
         around = np.pad(ids.reshape(H, W), 1, mode="edge")
@@ -145,6 +135,35 @@ class Renderer:
                 blend += 0.125 * np.where(needed[pi + di, pj + dj][:, None], corner[pi + di, pj + dj], own)
         image[pi, pj] = blend
         return np.clip(image * np.float32(exposure), 0.0, 1.0), depth, labels
+
+    def depth_with_labels(self, scene: Scene, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (H, W) and labels (H, W) of one frame, as `render_with_labels` returns them,
+        without shading it (the pixel-centre rays only)."""
+        _, _, _, t, ids = self._trace_centres(scene, T_world_cam)
+        return self._depth_and_labels(scene, t, ids)
+
+    def _trace_centres(self, scene: Scene, T_world_cam: np.ndarray):
+        """R, origin, and the pixel-centre rays' directions and nearest hits (see `_trace`)."""
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_world_cam must be a finite 4x4 matrix, got shape {T.shape}")
+        R, origin = T[:3, :3], T[:3, 3]
+        bounds = self._screen_bounds(scene, R, origin)
+        dirs = _directions(R, self._xn_flat, self._yn_flat)
+        t, ids = self._trace(scene, origin, dirs, bounds)
+        return R, origin, dirs, t, ids
+
+    def _depth_and_labels(self, scene: Scene, t: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pixel-centre rays' z-depth (H, W), 0 on the sky, and moving-object labels (H, W)."""
+        depth = np.where(ids == SKY, 0.0, t).astype(np.float32).reshape(self.height, self.width)
+        hit = (ids >= 0) & (ids < scene.num_moving)
+        labels = np.full(ids.shape, -1, dtype=np.int8)
+        if hit.any():
+            if len(scene.moving_kinds) != scene.num_moving:
+                labels[hit] = UNKNOWN_KIND
+            else:
+                labels[hit] = np.asarray(scene.moving_kinds, dtype=np.int8)[ids[hit]]
+        return depth, labels.reshape(self.height, self.width)
 
     def _screen_bounds(self, scene: Scene, R: np.ndarray, origin: np.ndarray):
         """Objects that may be visible (n,), their screen rectangles (u0, u1, v0, v1) and nearest z."""
@@ -213,6 +232,7 @@ class Renderer:
         color = np.empty((len(dirs), 3), dtype=np.float32)
         pixel_angle = np.float32(1.0 / self.K[0, 0])
 
+        lighting = scene.lighting
         sky = np.nonzero(ids == SKY)[0]
         if len(sky):
             color[sky] = sky_color(dirs[sky], scene)
@@ -224,12 +244,20 @@ class Renderer:
             z = origin[2] + tg.astype(np.float64) * dg[:, 2]
             cos_incidence = dg[:, 1] / np.sqrt(dg[:, 0] ** 2 + dg[:, 1] ** 2 + dg[:, 2] ** 2)
             footprint = tg * pixel_angle / np.maximum(cos_incidence, 0.3)
-            light = _lighting(np.array([[0.0, -1.0, 0.0]], dtype=np.float32), scene.sun)
+            up = np.array([[0.0, -1.0, 0.0]], dtype=np.float32)
+            if lighting is None:
+                light = _lighting(up, scene.sun)
+            else:
+                points = np.stack([x, np.zeros_like(x), z], axis=1)
+                sunlit = _sunlit(scene, points, np.full(len(ground), GROUND)) if lighting.shadows else None
+                light = _lighting(up, scene.sun, lighting.ambient, sunlit)
             color[ground] = ground_albedo(scene, x, z, footprint) * light
 
         hit = np.nonzero(ids >= 0)[0]
         if len(hit):
             color[hit] = self._shade_objects(scene, origin, t[hit], ids[hit], dirs[hit], pixel_angle)
+        if lighting is not None and lighting.haze > 0:
+            color[:] = _haze(color, t, ids, dirs, lighting)
         return color
 
     @staticmethod
@@ -277,7 +305,15 @@ class Renderer:
         cos_incidence /= np.linalg.norm(dirs, axis=1)
         footprint = t * pixel_angle / np.maximum(cos_incidence, 0.3)
         hits = SurfaceHits(point, axis, u, v, footprint, index)
-        return object_albedo(scene, hits) * _lighting(normal, scene.sun)
+        lighting = scene.lighting
+        if lighting is None:
+            return object_albedo(scene, hits) * _lighting(normal, scene.sun)
+        sunlit = None
+        if lighting.shadows:  # only faces towards the sun can be shaded from it
+            sunlit = np.zeros(len(index), dtype=np.float32)
+            facing = np.nonzero(normal @ scene.sun.astype(np.float32) > 0)[0]
+            sunlit[facing] = _sunlit(scene, point[facing], index[facing])
+        return object_albedo(scene, hits) * _lighting(normal, scene.sun, lighting.ambient, sunlit)
 
 
 def _ground_hits(origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -393,8 +429,98 @@ def _hit_spheres(d, centre, radius) -> np.ndarray:
     return np.where((disc >= 0) & (t > NEAR), t, np.float32(np.inf))
 
 
-def _lighting(normal: np.ndarray, sun: np.ndarray) -> np.ndarray:
-    """Lambertian light (M, 1): ambient (more for upward faces) plus the sun."""
+def _lighting(normal: np.ndarray, sun: np.ndarray, ambient: float = AMBIENT,
+              sunlit: np.ndarray | None = None) -> np.ndarray:
+    """Lambertian light (M, 1): ambient (more for upward faces) plus the sun, times `sunlit` (M,)
+    where given (0 in a shadow)."""
     up = np.clip(-normal[:, 1], 0.0, 1.0)
     diffuse = np.clip(normal @ sun.astype(np.float32), 0.0, 1.0)
-    return (AMBIENT + 0.15 * up + (1.0 - AMBIENT) * diffuse).astype(np.float32)[:, None]
+    if sunlit is not None:
+        diffuse = diffuse * sunlit
+    return (ambient + 0.15 * up + (1.0 - ambient) * diffuse).astype(np.float32)[:, None]
+
+
+HAZE_HEIGHT = 100.0
+"""Thickness (m) of the hazy air that a ray towards the sky crosses when it looks straight up;
+a ray at elevation e crosses HAZE_HEIGHT / sin(e) of it."""
+SHADOW_CELL = 2.0
+"""Cell size (m) of the grid, in the plane seen from the sun, that pairs points with the objects
+that may shade them."""
+
+
+def _haze(color: np.ndarray, t: np.ndarray, ids: np.ndarray, dirs: np.ndarray, lighting: Lighting) -> np.ndarray:
+    """`color` (M, 3) seen through `lighting.haze`: a hit at distance d keeps exp(-haze d) of its
+    colour; the sky takes the haze's colour near the horizon."""
+    norm = np.linalg.norm(dirs, axis=1)
+    elevation = np.clip(-dirs[:, 1] / norm, 1e-3, 1.0)
+    distance = np.where(ids == SKY, HAZE_HEIGHT / elevation, t * norm)
+    kept = np.exp(-np.float32(lighting.haze) * distance).astype(np.float32)[:, None]
+    return color * kept + np.asarray(lighting.haze_color, dtype=np.float32) * (1.0 - kept)
+
+
+def _sunlit(scene: Scene, points: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """1 where the ray from each point (M, 3) towards the sun meets no object but the point's own
+    (`own` (M,) its object index, or GROUND), else 0; (M,) float32.
+
+    Each object's bounding box, seen from the sun (projected on the plane perpendicular to it),
+    covers some cells of a `SHADOW_CELL` grid; a point is tested only against the objects that
+    cover its cell, with the camera rays' intersection tests (the ray starts at the point).
+    """
+    objects = scene.objects
+    lit = np.ones(len(points), dtype=np.float32)
+    if len(objects) == 0 or len(points) == 0:
+        return lit
+    sun = np.asarray(scene.sun, dtype=np.float64)
+    e1 = np.cross(sun, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(sun, e1)
+    basis = np.stack([e1, e2], axis=1)  # (3, 2)
+    corners = objects.corners @ basis  # (N, 8, 2): the boxes seen from the sun
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    seen = points.astype(np.float64) @ basis  # (M, 2)
+    origin = seen.min(axis=0)
+    cells = np.floor((seen.max(axis=0) - origin) / SHADOW_CELL).astype(np.int64) + 1
+    c0 = np.clip(np.floor((low - origin) / SHADOW_CELL).astype(np.int64), 0, cells)
+    c1 = np.clip(np.floor((high - origin) / SHADOW_CELL).astype(np.int64) + 1, 0, cells)
+    # Objects towards the sun from some point: the others cannot shade anything seen.
+    reach = (objects.corners @ sun).max(axis=1)
+    ahead = reach > (points @ sun).min()
+    candidates = np.nonzero(ahead & (c1[:, 0] > c0[:, 0]) & (c1[:, 1] > c0[:, 1]))[0]
+    slot, row, col = _rect_pairs(c0[candidates, 0], c1[candidates, 0], c0[candidates, 1], c1[candidates, 1])
+    cell_of_pair = row.astype(np.int64) * cells[1] + col
+    order = np.argsort(cell_of_pair, kind="stable")
+    cell_objects = candidates[slot[order]]
+    starts = np.searchsorted(cell_of_pair[order], np.arange(cells[0] * cells[1] + 1))
+    point_cell = np.minimum(np.floor((seen - origin) / SHADOW_CELL).astype(np.int64), cells - 1)
+    flat = point_cell[:, 0] * cells[1] + point_cell[:, 1]
+    first, count = starts[flat], starts[flat + 1] - starts[flat]
+    ray = np.repeat(np.arange(len(points)), count)
+    k = np.arange(len(ray)) - np.repeat(np.cumsum(count) - count, count)  # index within the cell's list
+    obj = cell_objects[np.repeat(first, count) + k]
+    # Not the point's own object (convex: it shades only the faces turned away from the sun), and
+    # only objects reaching further towards the sun than the point.
+    keep = (obj != own[ray]) & (reach[obj] > (points @ sun)[ray])
+    ray, obj = ray[keep], obj[keep]
+    order = np.argsort(objects.shape[obj], kind="stable")  # one run per shape
+    ray, obj = ray[order], obj[order]
+    shaded = np.zeros(len(points), dtype=bool)
+    for shape in ShapeType:
+        run = np.nonzero(objects.shape[obj] == shape)[0]
+        if len(run) == 0:
+            continue
+        r, o = ray[run], obj[run]
+        d = np.repeat(sun.astype(np.float32)[:, None], len(run), axis=1)  # (3, P)
+        centre = (objects.center[o] - points[r]).T.astype(np.float32)  # (3, P), relative to the ray's start
+        half = objects.half[o].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if shape == ShapeType.BOX:
+                cos, sin = (c[o] for c in objects.yaw_cos_sin)
+                start = -np.stack([cos * centre[0] - sin * centre[2], centre[1], sin * centre[0] + cos * centre[2]])
+                t = _hit_boxes(d, cos, sin, -half - start, half - start)
+            elif shape == ShapeType.CYLINDER:
+                t = _hit_cylinders(d, centre, half[0], half[1])
+            else:
+                t = _hit_spheres(d, centre, half[0])
+        shaded[r[np.isfinite(t)]] = True
+    lit[shaded] = 0.0
+    return lit

@@ -186,9 +186,57 @@ class Objects:
 
 
 @dataclass(frozen=True)
+class StreetLayout:
+    """A street's cross-section and ground colours; the defaults are the demo's street.
+
+    Offsets are metres from the centre line to where each band ends: the lanes of one direction
+    (`lane_edge`), the parking strip, the curb and the sidewalk; the yards lie beyond. Colours are
+    linear RGB albedos before the per-surface texture.
+    """
+
+    lane_edge: float = LANE_EDGE
+    parking_edge: float = PARKING_EDGE
+    curb_edge: float = CURB_EDGE
+    sidewalk_edge: float = SIDEWALK_EDGE
+    lane_width: float = LANE_EDGE
+    """Width of one lane; lanes of one direction are parted by dashed lines every `lane_width`."""
+    asphalt: tuple[float, float, float] = (0.26, 0.26, 0.27)
+    marking: tuple[float, float, float] = (0.85, 0.85, 0.8)
+    curb: tuple[float, float, float] = (0.7, 0.7, 0.68)
+    sidewalk: tuple[float, float, float] = (0.62, 0.6, 0.57)
+    yard: tuple[float, float, float] = (0.3, 0.38, 0.18)
+
+    def __post_init__(self) -> None:
+        edges = (0.0, self.lane_edge, self.parking_edge, self.curb_edge, self.sidewalk_edge)
+        if any(b < a for a, b in zip(edges[:-1], edges[1:])) or not 0 < self.lane_width <= self.lane_edge:
+            raise ValueError(f"street bands must widen outwards with 0 < lane_width <= lane_edge, got {self}")
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Light of an evaluation world (`family.py`); a scene without one has the demo's light
+    (`render.AMBIENT`, no haze, no shadows)."""
+
+    ambient: float
+    """Light on a vertical face in shadow; the sun adds up to 1 - ambient, the sky 0.15 more upwards."""
+    haze: float = 0.0
+    """Extinction coefficient of the air, 1/m: a surface d m away keeps exp(-haze d) of its colour
+    and takes the rest from `haze_color`."""
+    haze_color: tuple[float, float, float] = (0.8, 0.83, 0.87)
+    shadows: bool = False
+    """Whether objects shade the sun's light off the ground and off each other."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.ambient <= 1 or not self.haze >= 0:
+            raise ValueError(f"ambient must be in [0, 1] and haze >= 0, got {self.ambient} and {self.haze}")
+
+
+@dataclass(frozen=True)
 class Scene:
     kind: str
     route: Route
+    """The camera's route: a `Route`, or a `roads.RoadNetwork` (the evaluation worlds), which
+    answers the same queries (`frame_at`, `lateral_and_arclength`, `s_table`)."""
     objects: Objects
     noise: ValueNoise
     ground_tint: np.ndarray
@@ -200,6 +248,10 @@ class Scene:
     moving_kinds: tuple[int, ...] = ()
     """Per moving object, its vehicle's kind (an index into `VEHICLE_KINDS`); empty for a scene
     built without `Traffic`, whose moving objects have no kind."""
+    layout: StreetLayout = StreetLayout()
+    """The street's cross-section and ground colours (street scenes)."""
+    lighting: Lighting | None = None
+    """None is the demo's light."""
 
 
 class _ObjectList:
@@ -249,10 +301,11 @@ PLASTER_COLORS = np.array([
 ], dtype=np.float32)
 
 
-def _add_tree(objs: _ObjectList, rng, x, z, trunk_radius, trunk_height, crown_radius, crowns=1) -> None:
+def _add_tree(objs: _ObjectList, rng, x, z, trunk_radius, trunk_height, crown_radius, crowns=1,
+              foliage=(0.22, 0.4, 0.15)) -> None:
     objs.add(ShapeType.CYLINDER, x, -trunk_height / 2, z, (trunk_radius, trunk_height / 2, trunk_radius), 0.0,
              Material.BARK, (0.35, 0.25, 0.17) * rng.uniform(0.8, 1.2, 3), tag=rng.random())
-    green = np.array([0.22, 0.4, 0.15]) * rng.uniform(0.75, 1.25, 3)
+    green = np.array(foliage) * rng.uniform(0.75, 1.25, 3)
     for k in range(crowns):
         r = crown_radius * (1.0 if k == 0 else rng.uniform(0.6, 0.85))
         dx, dz = (0.0, 0.0) if k == 0 else rng.normal(0, 0.45 * crown_radius, 2)
@@ -421,14 +474,15 @@ class Traffic:
 
 
 def make_traffic(
-    rng: np.random.Generator, scene: Scene, distances: np.ndarray, lane: float, count: int
+    rng: np.random.Generator, scene: Scene, distances: np.ndarray, lane: float, count: int,
+    oncoming_lane: float = -TRAVEL_LATERAL["street"]["drive"],
 ) -> tuple[Scene, Traffic]:
     """`count` moving vehicles on a street, for a camera at route arclengths `distances` (F,).
 
     Vehicles take the kinds of `VEHICLE_KINDS` in turn. Lead cars drive in the camera's lane
     (lateral offset `lane`) 8-14 m ahead, each further one 10-16 m behind the previous, at the
     camera's speed plus a slow oscillation of at most `LEAD_SPEED_TOLERANCE` of its mean step (so
-    they stay ahead however long the sequence). Oncoming cars drive in the mirrored lane towards
+    they stay ahead however long the sequence). Oncoming cars drive in `oncoming_lane` (the demo street's other lane) towards
     the camera at 0.7-1.1 times its mean speed, starting 15-80 m ahead. The street kind has no
     junctions, so a crossing vehicle gets one: it crosses at 0.6-1.0 times the camera's mean
     speed at an arclength 15-45 m ahead of the camera at a random frame, and every static object
@@ -460,7 +514,7 @@ def make_traffic(
             lateral[i] = lane
         elif VEHICLE_KINDS[k] == "oncoming":
             arclength[i] = distances[0] + rng.uniform(15.0, 80.0) - rng.uniform(0.7, 1.1) * step * frames
-            lateral[i] = -TRAVEL_LATERAL["street"]["drive"]
+            lateral[i] = oncoming_lane
             turn[i] = np.pi
         else:
             meet = rng.integers(len(frames))
