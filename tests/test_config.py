@@ -7,14 +7,21 @@ import pytest
 import yaml
 
 from vid2depth.config import (
+    GROUPS,
+    REMOVED_FIELDS,
+    REMOVED_VALUES,
     Config,
     DataConfig,
     LossConfig,
     ModelConfig,
     TrainConfig,
     config_to_yaml,
+    field_docs,
     load_config,
+    options_markdown,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class TestDefaults:
@@ -57,14 +64,10 @@ class TestValidation:
             (lambda: DataConfig(gamma_range=(1.2, 0.8)), "data.gamma_range"),
             (lambda: DataConfig(brightness_range=(0.0, 1.0)), "data.brightness_range"),
             (lambda: DataConfig(scale_range=(0.9, 1.1)), "data.scale_range"),
-            (lambda: DataConfig(rotation_deg=-1.0), "data.rotation_deg"),
-            (lambda: DataConfig(crop="centre"), "data.crop"),
             (lambda: ModelConfig(motion_model="car"), "model.motion_model"),
-            (lambda: ModelConfig(learn_mounting=True), "model.learn_mounting"),
             (lambda: ModelConfig(constant_speed=True), "model.constant_speed"),
             (lambda: ModelConfig(travel_offset="vertical"), "model.travel_offset"),
             (lambda: ModelConfig(motion_model="vehicle", travel_offset="up"), "model.travel_offset"),
-            (lambda: DataConfig(rotation_deg=15.0), "data.rotation_deg"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),
             (lambda: Config(data=DataConfig(height=100)), "divisible"),
@@ -258,3 +261,73 @@ class TestPrecision:
     def test_legacy_bad_value(self) -> None:
         with pytest.raises(ValueError, match="train.mixed_precision"):
             Config.from_dict({"train": {"mixed_precision": "fp16"}})
+
+
+class TestRemovedOptions:
+    """Options that measured no better are gone; configs and checkpoints that stored them at their
+    old defaults (which changed nothing) still load, any other value is refused by name."""
+
+    @pytest.mark.parametrize("key", sorted(REMOVED_FIELDS))
+    def test_a_removed_field_at_its_old_default_loads(self, key: str, tmp_path: Path) -> None:
+        group, name = key.split(".")
+        tree = Config().to_dict()
+        tree[group][name] = REMOVED_FIELDS[key]
+        assert Config.from_dict(tree) == Config()
+        path = tmp_path / "old.yaml"
+        path.write_text(yaml.safe_dump({group: {name: REMOVED_FIELDS[key]}}))
+        assert load_config(path) == Config()
+        assert Config().with_overrides([f"{key}={REMOVED_FIELDS[key]}"]) == Config()
+        assert name not in {f.name for f in dataclasses.fields(GROUPS[group])}
+
+    @pytest.mark.parametrize("key, value", [
+        ("loss.automask_stationary", 0.2), ("loss.automask_full_resolution", True), ("train.automask_warmup_steps", 300),
+        ("train.lr_decay_fraction", 0.2), ("data.flip", True), ("data.rotation_deg", 0.5),
+        ("data.crop", "principal_point"), ("train.rotation_pretrain_steps", 500), ("train.pose_warmup_steps", 200),
+        ("train.intrinsics_hold_steps", 300), ("model.learn_mounting", True),
+    ])
+    def test_a_removed_field_set_otherwise_is_refused_in_one_line(self, key: str, value, tmp_path: Path) -> None:
+        group, name = key.split(".")
+        with pytest.raises(ValueError, match=rf"^{key} was removed") as error:
+            Config.from_dict({group: {name: value}})
+        assert "\n" not in str(error.value) and repr(value) in str(error.value)
+        text = value if isinstance(value, str) else yaml.safe_dump(value).split("\n")[0]
+        with pytest.raises(ValueError, match=rf"^{key} was removed"):
+            Config().with_overrides([f"{key}={text}"])
+        path = tmp_path / "old.yaml"
+        path.write_text(yaml.safe_dump({group: {name: value}}))
+        with pytest.raises(ValueError, match=rf"old.yaml: {key} was removed"):
+            load_config(path)
+
+    @pytest.mark.parametrize("key, value", [(key, value) for key, values in REMOVED_VALUES.items() for value in values])
+    def test_a_removed_value_is_refused_by_name(self, key: str, value: str) -> None:
+        group, name = key.split(".")
+        overrides = [f"{key}={value}"] + (["model.motion_model=vehicle"] if name == "travel_offset" else [])
+        with pytest.raises(ValueError, match=rf"^{key}={value} was removed"):
+            Config().with_overrides(overrides)
+        with pytest.raises(ValueError, match=rf"{key}={value} was removed"):
+            Config.from_dict({group: {name: value, **({"motion_model": "vehicle"} if name == "travel_offset" else {})}})
+
+    def test_the_field_count(self) -> None:
+        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 72
+
+
+class TestOptionsDoc:
+    def test_every_field_has_a_short_docstring(self) -> None:
+        for name, group in GROUPS.items():
+            docs = field_docs(group)
+            assert list(docs) == [f.name for f in dataclasses.fields(group)], name
+            long = [field for field, doc in docs.items() if len(doc) > 330]
+            assert not long, (name, long)
+
+    def test_docs_options_md_is_generated_from_the_config(self) -> None:
+        """docs/options.md is `options_markdown()`: run `python scripts/options_doc.py` after
+        changing a field."""
+        assert (ROOT / "docs" / "options.md").read_text() == options_markdown()
+
+    def test_it_lists_every_field_and_every_removed_option(self) -> None:
+        text = options_markdown()
+        for name, group in GROUPS.items():
+            for f in dataclasses.fields(group):
+                assert f"| `{name}.{f.name}` |" in text
+        for key in (*REMOVED_FIELDS, *REMOVED_VALUES):
+            assert f"- `{key}`" in text

@@ -125,7 +125,7 @@ class TestInferenceNet:
         assert all(p.dtype == torch.float32 for p in depth_net.parameters())
         assert next(depth_net.parameters()).is_contiguous()
 
-    @pytest.mark.parametrize("motion_features", ["normal_flow", "affine_flow", "refined_affine_flow", "correlation"])
+    @pytest.mark.parametrize("motion_features", ["affine_flow", "refined_affine_flow"])
     def test_pose_inputs_beyond_the_stack_run_in_bf16(self, motion_features) -> None:
         # The flows are computed in float32 (a float32 island) and must join the bfloat16 images
         # before the first conv, whose weights are bfloat16.

@@ -19,8 +19,7 @@ def write_tiny_checkpoint(
     model: dict | None = None,
 ) -> Path:
     """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored.
-    `model`: more fields of the model config; a learned camera's head and a vehicle's mount
-    (`model.motion_model=vehicle`) are set off their start."""
+    `model`: more fields of the model config; a learned camera's head is set off its start."""
     torch.manual_seed(seed)
     config = Config.from_dict(
         {
@@ -32,10 +31,6 @@ def write_tiny_checkpoint(
     if pose_net.intrinsics is not None:
         for parameter in pose_net.intrinsics.parameters():
             torch.nn.init.normal_(parameter, std=1.0)
-    if pose_net.motion_model == "vehicle":
-        # Off their zero start, so that the mount's arithmetic is in what is compared.
-        with torch.no_grad():
-            pose_net.mounting.normal_(std=0.1)
     state = {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
     if train_intrinsics is not None:
         state["train_intrinsics"] = [[float(x) for x in row] for row in train_intrinsics]

@@ -16,12 +16,12 @@ RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics
 
 
 @pytest.mark.parametrize("pose_input, model", [
-    ("stack", None), ("normal_flow", None), ("correlation", None), ("affine_flow", None),
+    ("stack", None), ("affine_flow", None),
     ("refined_affine_flow", None),
-    # The vehicle's motion model: its translation from the rotation and the learned mount.
-    ("refined_affine_flow", {"motion_model": "vehicle", "learn_mounting": True}),
+    # The vehicle's motion model: its translation from the rotation.
+    ("refined_affine_flow", {"motion_model": "vehicle"}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
-    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "both"}),
+    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical"}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])

@@ -11,7 +11,6 @@ from vid2depth.data.augment import (
     AugmentParams,
     augment_example,
     example_rng,
-    flip_horizontally,
     photometric_augment,
     rotate_cameras,
     sample_augment_params,
@@ -110,38 +109,6 @@ class TestZoomAndCrop:
             zoom_and_crop(torch.rand(2, 3, 16, 48), K, 16, 48, 0, 0, torch.rand(2, 1, 16, 40))
 
 
-class TestFlip:
-    def test_mirrors_image_depth_and_principal_point(self) -> None:
-        images = ramp_images(3, 16, 48)
-        depth = torch.rand(3, 1, 16, 48)
-        out, out_K, out_depth = flip_horizontally(images, K, depth)
-        torch.testing.assert_close(out[..., 5], images[..., 48 - 1 - 5])
-        torch.testing.assert_close(out_depth[..., 0], depth[..., -1])
-        torch.testing.assert_close(out_K[0, 2], torch.tensor(48 - 1 - 23.5))
-        torch.testing.assert_close(out_K[[0, 1, 1], [0, 1, 2]], K[[0, 1, 1], [0, 1, 2]])
-        twice = flip_horizontally(out, out_K, out_depth)
-        torch.testing.assert_close(twice[0], images)
-        torch.testing.assert_close(twice[1], K)
-
-    def test_mirrored_point_projects_onto_mirrored_pixel(self) -> None:
-        """The flipped image is the image of the mirrored world (x -> -x) with the new K."""
-        _, out_K, _ = flip_horizontally(torch.rand(1, 3, 16, 48), K.double())
-        points = torch.tensor([[0.3, -0.2, 2.0], [-1.0, 0.4, 5.0]], dtype=torch.float64)
-        mirrored = points * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
-        uv = (K.double() @ points.T).T
-        uv_flip = (out_K @ mirrored.T).T
-        torch.testing.assert_close(uv_flip[:, 0] / uv_flip[:, 2], 47 - uv[:, 0] / uv[:, 2])
-        torch.testing.assert_close(uv_flip[:, 1] / uv_flip[:, 2], uv[:, 1] / uv[:, 2])
-
-    def test_augment_example_flips_after_the_crop(self) -> None:
-        images = ramp_images(2, 16, 48).float().clamp(0, 1)
-        unflipped = augment_example(images, K, AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 20, 60, 2, 5))
-        flipped = augment_example(images, K, AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 20, 60, 2, 5, True))
-        expected = flip_horizontally(unflipped[0], unflipped[1])
-        torch.testing.assert_close(flipped[0], expected[0])
-        torch.testing.assert_close(flipped[1], expected[1])
-
-
 class TestRotateCameras:
     def test_no_rotation_returns_the_frames(self) -> None:
         images = torch.rand(3, 3, 16, 48, dtype=torch.float64)
@@ -168,21 +135,12 @@ class TestRotateCameras:
         torch.testing.assert_close(back[..., 3:-3, 4:-4], images[..., 3:-3, 4:-4], atol=2e-3, rtol=0)
         assert (there - images).abs().max() > 0.005
 
-    def test_augment_example_refuses_depth_it_cannot_turn(self) -> None:
-        params = AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 16, 48, 0, 0, False, ((0.0, 0.01, 0.0),) * 2)
-        out, out_K, _ = augment_example(torch.rand(2, 3, 16, 48), K, params)
-        torch.testing.assert_close(out_K, K)
-        with pytest.raises(ValueError, match="rotation_deg"):
-            augment_example(torch.rand(2, 3, 16, 48), K, params, torch.rand(2, 1, 16, 48))
-
-
 class TestSampling:
-    config = DataConfig(crop="random")  # the release's draws, which need no intrinsics
+    config = DataConfig()
 
     def test_within_ranges(self) -> None:
-        release = DataConfig(crop="random")
         for index in range(200):
-            p = sample_augment_params(example_rng(0, 0, index), release, 128, 416)
+            p = sample_augment_params(example_rng(0, 0, index), self.config, 128, 416)
             assert 0.8 <= p.gamma <= 1.2
             assert 0.5 <= p.brightness <= 2.0
             assert all(0.8 <= c <= 1.2 for c in p.color)
@@ -194,46 +152,8 @@ class TestSampling:
         assert draw(1, 2, 3) == draw(1, 2, 3)
         assert len({draw(1, 2, 3), draw(1, 2, 4), draw(1, 3, 3), draw(2, 2, 3)}) == 4
 
-    def test_flip_is_drawn_only_when_on(self) -> None:
-        """With data.flip off the draws are the release's (and never flip); on, half the examples flip."""
-        on = DataConfig(flip=True, crop="random")
-        off = [sample_augment_params(example_rng(0, 0, i), self.config, 128, 416) for i in range(400)]
-        both = [sample_augment_params(example_rng(0, 0, i), on, 128, 416) for i in range(400)]
-        assert not any(p.flip for p in off)
-        assert [p.__class__(**{**p.__dict__, "flip": False}) for p in both] == off
-        assert 150 < sum(p.flip for p in both) < 250
-
-    def test_rotations_are_drawn_per_frame_within_the_bound(self) -> None:
-        config = DataConfig(rotation_deg=0.5, num_frames=3, crop="random")
-        draws = [sample_augment_params(example_rng(0, 0, i), config, 128, 416) for i in range(100)]
-        angles = np.array([p.rotations for p in draws])  # (100, 3 frames, 3 angles)
-        assert angles.shape == (100, 3, 3)
-        assert np.abs(angles).max() <= np.radians(0.5) and np.abs(angles).max() > 0.9 * np.radians(0.5)
-        assert not np.allclose(angles[:, 0], angles[:, 1])  # each frame its own rotation
-        off = [sample_augment_params(example_rng(0, 0, i), self.config, 128, 416) for i in range(100)]
-        assert all(p.rotations == () for p in off)
-        assert [p.__class__(**{**p.__dict__, "rotations": ()}) for p in draws] == off
-
-    @pytest.mark.parametrize("cx, cy", [(207.5, 63.5), (190.25, 70.0)])
-    def test_principal_point_crop_keeps_the_principal_point(self, cx, cy) -> None:
-        config = DataConfig(crop="principal_point")
-        K_example = torch.tensor([[200.0, 0.0, cx], [0.0, 200.0, cy], [0.0, 0.0, 1.0]])
-        images = torch.rand(2, 3, 128, 416)
-        for index in range(20):
-            params = sample_augment_params(example_rng(0, 0, index), config, 128, 416, K_example)
-            _, out_K, _ = augment_example(images, K_example, params)
-            assert abs(float(out_K[0, 2]) - cx) <= 0.5 + 1e-4 and abs(float(out_K[1, 2]) - cy) <= 0.5 + 1e-4
-            assert out_K[0, 0] >= 200.0  # the zoom still changes the focal length
-        # The random crop of the release moves it by several pixels.
-        release = DataConfig(crop="random")
-        moved = [abs(float(augment_example(images, K_example, sample_augment_params(example_rng(0, 0, i), release, 128, 416))[1][0, 2]) - cx)
-                 for i in range(20)]
-        assert max(moved) > 5
-        with pytest.raises(ValueError, match="intrinsics"):
-            sample_augment_params(example_rng(0, 0, 0), config, 128, 416)
-
     def test_fixed_ranges_give_fixed_params(self) -> None:
-        config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0), crop="random")
+        config = DataConfig(gamma_range=(1.1, 1.1), brightness_range=(0.7, 0.7), color_range=(1.0, 1.0), scale_range=(1.0, 1.0))
         p = sample_augment_params(np.random.default_rng(0), config, 32, 96)
         assert p == AugmentParams(1.1, 0.7, (1.0, 1.0, 1.0), 32, 96, 0, 0)
 

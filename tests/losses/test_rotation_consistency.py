@@ -131,11 +131,7 @@ def test_config_refuses_it_with_learned_intrinsics():
         load_config(None, [*metric, "loss.rotation_consistency_weight=0.1"])
     with pytest.raises(ValueError, match="rotation_consistency_angle"):
         load_config(None, ["loss.rotation_consistency_weight=0.1", "loss.rotation_consistency_angle=0"])
-    with pytest.raises(ValueError, match="rotation-consistency loss"):
-        load_config(None, ["model.learn_intrinsics=true", "train.rotation_pretrain_steps=5"])
     # With focal-relative motions (the default with learned intrinsics) the weight is allowed
-    # (forward_losses reads the turns' motions with the data's K); the pretraining is not.
+    # (forward_losses reads the turns' motions with the data's K).
     relative = ["model.learn_intrinsics=true"]
     assert load_config(None, [*relative, "loss.rotation_consistency_weight=0.1"]).loss.rotation_consistency_weight == 0.1
-    with pytest.raises(ValueError, match="rotation_pretrain_steps cannot"):
-        load_config(None, [*relative, "loss.rotation_consistency_weight=0.1", "train.rotation_pretrain_steps=5"])

@@ -604,58 +604,6 @@ class TestAutomask:
         _, paper, _ = compute_losses(images, disps, egomotion, K, CFG_2D)
         assert terms["reconstruction"] < 0.05 * paper["reconstruction"]
 
-    @pytest.mark.parametrize("min_reprojection", [False, True])
-    def test_full_resolution_mask_weights_the_coarser_scales(self, monkeypatch, min_reprojection):
-        # Each coarser scale is weighted by the area average of the finest scale's mask, not by a
-        # mask of its own; the finest scale is as without the option.
-        images, disps, egomotion, K = _scene_with_a_passenger()
-        calls = []
-        original = total._photometric_terms
-
-        def recording(*args):
-            result = original(*args)
-            calls.append((args[-1], result[2]))
-            return result
-
-        monkeypatch.setattr(total, "_photometric_terms", recording)
-        cfg = replace(CFG_2D, automask=True, min_reprojection=min_reprojection, automask_full_resolution=True)
-        torch.manual_seed(0)
-        _, terms, _ = compute_losses(images, disps, egomotion, K, cfg)
-        assert calls[0][0] is None and len(calls) == cfg.num_scales
-        finest = calls[0][1]
-        for s, (given, used) in enumerate(calls[1:], start=1):
-            expected = F.interpolate(finest, size=disps[0][s].shape[-2:], mode="area")
-            torch.testing.assert_close(given, expected)
-            torch.testing.assert_close(used, expected)
-        assert (calls[1][0][..., 5:10, 20:32] == 0).all()  # the passenger, at half resolution
-        torch.manual_seed(0)
-        _, own, _ = compute_losses(images, disps, egomotion, K, replace(cfg, automask_full_resolution=False))
-        torch.testing.assert_close(terms["total/scale0"], own["total/scale0"])
-
-    @pytest.mark.parametrize("min_reprojection", [False, True])
-    def test_a_given_mask_of_ones_or_zeros(self, min_reprojection):
-        # A given mask of ones counts every pixel (the loss without the auto-mask); zeros, none.
-        images, disps, egomotion, K = _scene_with_a_passenger()
-        warped, sources, targets, mask, pairs = _stacked_pairs(images, disps, egomotion, K)
-        weights = {"reconstruction": CFG_2D.reconstruction_weight, "ssim": CFG_2D.ssim_weight}
-        args = (warped, sources, targets, mask, pairs, B)
-        cfg = replace(CFG_2D, min_reprojection=min_reprojection)
-        plain = total._photometric_terms(*args, cfg, weights, True)
-        masked = replace(cfg, automask=True)
-        ones = total._photometric_terms(*args, masked, weights, True, torch.ones_like(mask))
-        zeros = total._photometric_terms(*args, masked, weights, True, torch.zeros_like(mask))
-        torch.testing.assert_close(ones[:2], plain[:2])
-        assert zeros[0] == 0 and zeros[1] == 0 and plain[0] > 0
-
-    def test_stationary_hand_computed(self):
-        # Medians 0.2 and 0.0: at fraction 0.5 the first image keeps what exceeds 0.1, the second
-        # what exceeds 0 (an unchanged pixel never counts); fraction 0 keeps everything.
-        identity = torch.tensor([[0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5], [0.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3]])
-        identity = identity.reshape(2, 1, 1, 7)
-        expected = torch.tensor([[0, 0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1, 1]], dtype=torch.bool)
-        torch.testing.assert_close(total._moves(identity, 0.5), expected.reshape(2, 1, 1, 7))
-        assert total._moves(identity, 0.0).all()
-
     def test_margin_drops_ties(self):
         # A still camera and changing frames: warped and unwarped sources are the same image, so
         # monodepth2's rule keeps about half the pixels (the noise) and a margin keeps none.
@@ -679,13 +627,12 @@ class TestAutomask:
         torch.testing.assert_close(keep, (error < 0.7 * identity).float())  # no tie-break noise
         assert 0.5 < keep.mean() < 1
 
-    @pytest.mark.parametrize("option", [{"automask_stationary": 0.2}, {"automask_margin": 0.1}])
     @pytest.mark.parametrize("min_reprojection", [False, True])
-    def test_passenger_whose_depth_ran_to_infinity(self, min_reprojection, option):
+    def test_passenger_whose_depth_ran_to_infinity(self, min_reprojection):
         # A passenger predicted at (nearly) infinite depth warps like no motion: the auto-mask's
         # comparison is then a coin toss (the tie-break noise), and the pixels it keeps pull the
-        # depth further out. The stationary rule (identity error ~ 0) and the margin (error no
-        # better than no motion) drop every one of them, whatever the depth.
+        # depth further out. The margin (error no better than no motion) drops every one of
+        # them, whatever the depth.
         images, disps, egomotion, K = _scene_with_a_passenger()
         for frame in disps:
             frame[0][..., 10:20, 40:64] = 1e-6
@@ -694,7 +641,7 @@ class TestAutomask:
         torch.manual_seed(0)
         _, _, plain = compute_losses(images, disps, egomotion, K, cfg)
         torch.manual_seed(0)
-        _, _, variant = compute_losses(images, disps, egomotion, K, replace(cfg, **option))
+        _, _, variant = compute_losses(images, disps, egomotion, K, replace(cfg, automask_margin=0.1))
         kept = torch.stack([plain[f"automask/{key}"][..., 10:20, 40:64] for key in keys])
         assert 0.1 < kept.mean() < 0.8  # with min_reprojection, noise on the identity's side is a minimum of two
         for key in keys:
@@ -704,13 +651,12 @@ class TestAutomask:
             static[..., 2:28, 24:80] = False
             assert keep[static].mean() > 0.9  # the moving texture's identity errors are mostly large
 
-    @pytest.mark.parametrize("name", ["automask_stationary", "automask_margin"])
-    def test_variants_need_a_mask_and_a_fraction_below_one(self, name):
-        with pytest.raises(ValueError, match=f"{name} needs"):
-            LossConfig(**{name: 0.2})
-        with pytest.raises(ValueError, match=rf"{name} must be in \[0, 1\)"):
-            LossConfig(automask=True, **{name: 1.0})
-        LossConfig(icp_mask_moving=True, **{name: 0.2})
+    def test_margin_needs_a_mask_and_a_fraction_below_one(self):
+        with pytest.raises(ValueError, match="automask_margin needs"):
+            LossConfig(automask_margin=0.2)
+        with pytest.raises(ValueError, match=r"automask_margin must be in \[0, 1\)"):
+            LossConfig(automask=True, automask_margin=1.0)
+        LossConfig(icp_mask_moving=True, automask_margin=0.2)
 
     def test_off_computes_no_mask(self):
         images, disps, egomotion, K = _scene_with_a_passenger()

@@ -20,8 +20,8 @@ def test_model_config_sets_the_pose_width_and_norm_apart_from_the_depth_net():
     assert isinstance(pose.convs[0][1], torch.nn.BatchNorm2d) and isinstance(depth.encoder[0][0][1], torch.nn.BatchNorm2d)
     _, pose = build_models(ModelConfig(width=0.25, pose_width=0.5, pose_norm="none"))
     assert pose.convs[0][0].out_channels == 8 and isinstance(pose.convs[0][1], torch.nn.Identity)
-    depth, pose = build_models(ModelConfig(batch_norm=False, pose_norm="group"))
-    assert isinstance(pose.convs[0][1], torch.nn.GroupNorm) and isinstance(depth.encoder[0][0][1], torch.nn.Identity)
+    depth, pose = build_models(ModelConfig(batch_norm=False))
+    assert isinstance(pose.convs[0][1], torch.nn.BatchNorm2d) and isinstance(depth.encoder[0][0][1], torch.nn.Identity)
     with pytest.raises(ValueError, match="model.pose_norm must be one of"):
         ModelConfig(pose_norm="layer")
     with pytest.raises(ValueError, match="model.pose_width must be > 0"):

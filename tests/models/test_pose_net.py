@@ -87,7 +87,7 @@ def test_bad_inputs_raise():
         PoseNet(num_frames=1)
 
 
-@pytest.mark.parametrize("norm, layer", [("batch", torch.nn.BatchNorm2d), ("group", torch.nn.GroupNorm), ("none", torch.nn.Identity)])
+@pytest.mark.parametrize("norm, layer", [("batch", torch.nn.BatchNorm2d), ("none", torch.nn.Identity)])
 def test_norm_choices(norm, layer):
     net = PoseNet(3, WIDTH, norm=norm)
     blocks = list(net.convs)
@@ -95,14 +95,13 @@ def test_norm_choices(norm, layer):
     # A conv has a bias exactly when no normaliser follows it.
     assert all((block[0].bias is not None) == (norm == "none") for block in blocks)
     with pytest.raises(ValueError, match="norm must be one of"):
-        PoseNet(3, WIDTH, norm="layer")
+        PoseNet(3, WIDTH, norm="group")
 
 
-@pytest.mark.parametrize("norm", ["group", "none"])
-def test_without_batch_norm_training_and_eval_mode_agree(norm):
-    # Per-example normalisation: what a batch of 4 sees in training is what one stack sees at test time.
+def test_without_batch_norm_training_and_eval_mode_agree():
+    # No batch statistics: what a batch of 4 sees in training is what one stack sees at test time.
     torch.manual_seed(2)
-    net = PoseNet(3, WIDTH, norm=norm)
+    net = PoseNet(3, WIDTH, norm="none")
     stacks = torch.rand(4, 9, 32, 32)
     with torch.no_grad():
         trained = net.train()(stacks)
@@ -369,7 +368,7 @@ def test_affine_flows_are_every_pair_at_every_level_in_order():
     torch.testing.assert_close(net._affine_flows(stack), want)
 
 
-@pytest.mark.parametrize("pose_input", ["normal_flow", "correlation", "affine_flow"])
+@pytest.mark.parametrize("pose_input", ["affine_flow", "refined_affine_flow"])
 def test_motion_inputs_keep_the_output_and_train(pose_input):
     torch.manual_seed(0)
     net = PoseNet(3, WIDTH, motion_features=pose_input)
@@ -379,7 +378,7 @@ def test_motion_inputs_keep_the_output_and_train(pose_input):
     motion.sum().backward()
     assert all(p.grad is not None for p in net.parameters())
     with pytest.raises(ValueError, match="motion_features"):
-        PoseNet(3, WIDTH, motion_features="flow")
+        PoseNet(3, WIDTH, motion_features="normal_flow")
 
 
 def test_motion_models_of_the_config_are_the_networks():
@@ -401,28 +400,19 @@ def _vehicle_on_a_circle(heading: float, radius: float) -> torch.Tensor:
     return T
 
 
-@pytest.mark.parametrize("mount_angles", [
-    (0.0, 0.0, 0.0),  # looking where the vehicle goes
-    (0.03, 0.05, 0.01),  # tilted, turned and rolled on its mount
-])
 @pytest.mark.parametrize("radius, turn", [(30.0, 0.04), (-12.0, -0.09), (1e6, 1e-6)])
-def test_vehicle_motion_is_the_exact_motion_of_a_camera_on_a_vehicle_driving_an_arc(mount_angles, radius, turn):
-    """A camera at a vehicle's centre of rotation that drives along a circle: its motion `T_0_1`
-    between two poses, from the rotation alone plus the chord length and the mount (the
-    sideways outputs are not used)."""
-    from vid2depth.geometry.pose import euler_to_rotation, mat_to_pose_vec
+def test_vehicle_motion_is_the_exact_motion_of_a_camera_on_a_vehicle_driving_an_arc(radius, turn):
+    """A camera at a vehicle's centre of rotation, looking where it drives along a circle: its
+    motion `T_0_1` between two poses, from the rotation alone plus the chord length (the sideways
+    outputs are not used)."""
+    from vid2depth.geometry.pose import mat_to_pose_vec
     from vid2depth.models.pose_net import vehicle_motion
 
-    mount = torch.eye(4, dtype=torch.float64)  # camera-to-body
-    mount[:3, :3] = euler_to_rotation(torch.tensor([mount_angles], dtype=torch.float64))[0]
     start, end = _vehicle_on_a_circle(0.0, radius), _vehicle_on_a_circle(turn, radius)
-    T_0_1 = torch.linalg.inv(start @ mount) @ (end @ mount)
-    want = mat_to_pose_vec(T_0_1[None])[0]
-    forward = mount[:3, :3].T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # in camera axes
-    chord = (end[:3, 3] - start[:3, 3]).norm()
+    want = mat_to_pose_vec((torch.linalg.inv(start) @ end)[None])[0]
     raw = want.clone()
-    raw[0], raw[1], raw[2] = 5.0, -3.0, chord
-    got = vehicle_motion(raw[None, None], forward[:2] / forward[2])[0, 0]
+    raw[0], raw[1], raw[2] = 5.0, -3.0, (end[:3, 3] - start[:3, 3]).norm()
+    got = vehicle_motion(raw[None, None])[0, 0]
     torch.testing.assert_close(got, want, atol=1e-7, rtol=0)  # asin in mat_to_pose_vec: ~1e-9
 
 
@@ -439,38 +429,27 @@ def test_vehicle_motion_of_a_camera_ahead_of_the_centre_misses_the_lever_arm():
     want = mat_to_pose_vec((torch.linalg.inv(start @ mount) @ (end @ mount))[None])[0]
     raw = want.clone()
     raw[2] = (end[:3, 3] - start[:3, 3]).norm()
-    got = vehicle_motion(raw[None], torch.zeros(2, dtype=torch.float64))[0]
+    got = vehicle_motion(raw[None])[0]
     assert float(want[0] - got[0]) == pytest.approx(1.6 * math.sin(turn), rel=1e-3)
 
 
-def test_vehicle_pose_net_keeps_its_mount_fixed_unless_asked():
-    net = PoseNet(3, WIDTH, motion_model="vehicle")
-    assert "mounting" in net.state_dict() and not any(name == "mounting" for name, _ in net.named_parameters())
-    assert float(net.mounting.abs().sum()) == 0.0
-    learned = PoseNet(3, WIDTH, motion_model="vehicle", learn_mounting=True)
-    learned.load_state_dict(net.state_dict())  # the same keys either way
-
-
-def test_vehicle_pose_net_starts_straight_ahead_and_learns_its_mount():
-    torch.manual_seed(0)
-    net = PoseNet(3, WIDTH, motion_model="vehicle", learn_mounting=True)
-    assert net.mounting.shape == (2,) and float(net.mounting.abs().sum()) == 0.0
-    stack = torch.rand(2, 9, 32, 96)
-    motion = net(stack)
-    free = PoseNet(3, WIDTH)
-    free.load_state_dict({k: v for k, v in net.state_dict().items() if k != "mounting"})
-    raw = free(stack)
-    # The rotation is the network's; without a turn the camera moves along its axis by tz.
-    torch.testing.assert_close(motion[..., 3:], raw[..., 3:])
-    straight = raw.clone()
-    straight[..., 3:] = 0.0
+def test_vehicle_pose_net_keeps_the_networks_rotation_and_drives_along_its_axis():
     from vid2depth.models.pose_net import vehicle_motion
 
-    moved = vehicle_motion(straight, net.mounting)
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, motion_model="vehicle")
+    free = PoseNet(3, WIDTH)
+    free.load_state_dict(net.state_dict())  # the same weights and keys
+    stack = torch.rand(2, 9, 32, 96)
+    motion, raw = net(stack), free(stack)
+    torch.testing.assert_close(motion[..., 3:], raw[..., 3:])
+    torch.testing.assert_close(motion, vehicle_motion(raw))
+    # Without a turn the camera moves along its axis by tz.
+    straight = raw.clone()
+    straight[..., 3:] = 0.0
+    moved = vehicle_motion(straight)
     torch.testing.assert_close(moved[..., :2], torch.zeros_like(moved[..., :2]))
     torch.testing.assert_close(moved[..., 2], raw[..., 2])
-    motion[..., :3].sum().backward()
-    assert net.mounting.grad is not None and float(net.mounting.grad.abs().sum()) > 0
     with pytest.raises(ValueError, match="motion_model"):
         PoseNet(3, WIDTH, motion_model="car")
 
@@ -506,21 +485,19 @@ def test_travel_offsets_of_the_config_are_the_networks():
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.006), (-0.004, 0.003)])
-def test_vehicle_motion_offset_points_a_straight_drive_like_a_mount(offset):
-    """Driving straight, an offset `(o_x, o_y)` from the chord is exactly a camera whose vehicle
-    drives towards `(o_x, o_y, 1)`: the mount of the same numbers; the rotation is untouched."""
+def test_vehicle_motion_offset_points_a_straight_drive_towards_it(offset):
+    """Driving straight, an offset `(o_x, o_y)` from the chord moves the camera towards
+    `(o_x, o_y, 1)`; the rotation is untouched."""
     from vid2depth.models.pose_net import vehicle_motion
 
     raw = torch.tensor([[5.0, -3.0, 0.8, 0.0, 0.0, 0.0]], dtype=torch.float64)
     o = torch.tensor([offset], dtype=torch.float64)
-    got = vehicle_motion(raw, torch.zeros(2, dtype=torch.float64), o)
-    want = vehicle_motion(raw, o[0])
-    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    got = vehicle_motion(raw, o)
     direction = torch.tensor([*offset, 1.0], dtype=torch.float64)
     torch.testing.assert_close(got[0, :3], 0.8 * direction / direction.norm(), atol=1e-12, rtol=0)
+    torch.testing.assert_close(got[0, 3:], raw[0, 3:], atol=0, rtol=0)
     # No offset is the chord's.
-    torch.testing.assert_close(vehicle_motion(raw, torch.zeros(2, dtype=torch.float64), torch.zeros_like(o)),
-                               vehicle_motion(raw, torch.zeros(2, dtype=torch.float64)))
+    torch.testing.assert_close(vehicle_motion(raw, torch.zeros_like(o)), vehicle_motion(raw))
 
 
 def test_vehicle_motion_offset_in_a_turn_is_a_small_angle_from_the_chord():
@@ -539,21 +516,19 @@ def test_vehicle_motion_offset_in_a_turn_is_a_small_angle_from_the_chord():
     raw = want.clone()
     raw[2] = (end[:3, 3] - start[:3, 3]).norm()
     offset = (forward[:2] / forward[2])[None]
-    got = vehicle_motion(raw[None], torch.zeros(2, dtype=torch.float64), offset)[0]
+    got = vehicle_motion(raw[None], offset)[0]
     assert abs(float(got[1] - want[1])) / float(raw[2]) < 1e-4  # the pitch: 5e-3 rad through to 1e-4
     assert abs(float(got[0] - want[0])) / float(raw[2]) < 1e-4
     assert float(got[1]) / float(raw[2]) == pytest.approx(float(forward[1] / forward.norm()), abs=1e-4)
 
 
-@pytest.mark.parametrize("travel_offset", ["vertical", "both"])
-def test_travel_offset_is_the_stacks_mean_sideways_output(travel_offset):
-    """`travel_offset`: every pair's direction is the chord plus the mean over the stack's pairs of
-    the network's `ty` (and with "both" `tx`); gradients reach every pair's outputs it uses and no
-    other."""
+def test_travel_offset_is_the_stacks_mean_vertical_output():
+    """`travel_offset="vertical"`: every pair's direction is the chord plus the mean over the
+    stack's pairs of the network's `ty`; gradients reach every pair's `ty` and not its `tx`."""
     from vid2depth.models.pose_net import vehicle_motion
 
     torch.manual_seed(0)
-    net = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset=travel_offset).eval()
+    net = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="vertical").eval()
     with torch.no_grad():
         net.pred.bias[0::6] += torch.tensor([0.3, 0.5])  # tx of the two pairs (x OUTPUT_SCALE)
         net.pred.bias[1::6] += torch.tensor([-0.2, 0.6])  # ty
@@ -563,23 +538,21 @@ def test_travel_offset_is_the_stacks_mean_sideways_output(travel_offset):
     stack = torch.rand(2, 9, 32, 96)
     got = net(stack)
     free = PoseNet(3, WIDTH).eval()
-    free.load_state_dict({k: v for k, v in net.state_dict().items() if k != "mounting"})
+    free.load_state_dict(net.state_dict())
     raw = free(stack)
     offset = raw[..., :2].mean(dim=1, keepdim=True).expand_as(raw[..., :2]).clone()
-    if travel_offset == "vertical":
-        offset[..., 0] = 0.0
-    torch.testing.assert_close(got, vehicle_motion(raw, net.mounting, offset))
+    offset[..., 0] = 0.0
+    torch.testing.assert_close(got, vehicle_motion(raw, offset))
     torch.testing.assert_close(got[..., 3:], plain(stack)[..., 3:])
     # It moved the direction, by about the mean `ty` of 0.002 rad.
     assert float((got[..., 1] - plain(stack)[..., 1]).abs().min()) > 1e-3
     got[:, 0, 1].sum().backward()  # the first pair's vertical translation
     assert all(float(net.pred.bias.grad[1 + 6 * k].abs()) > 0 for k in range(2))
-    if travel_offset == "vertical":
-        assert all(float(net.pred.bias.grad[6 * k]) == 0 for k in range(2))
+    assert all(float(net.pred.bias.grad[6 * k]) == 0 for k in range(2))
     with pytest.raises(ValueError, match="travel_offset"):
         PoseNet(3, WIDTH, travel_offset="vertical")
     with pytest.raises(ValueError, match="travel_offset"):
-        PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="sideways")
+        PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="both")
 
 
 def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
@@ -587,7 +560,7 @@ def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
 
     motion = torch.tensor([[0.001, 0.002, 0.9, 0.001, -0.011, 0.0005]]).to(torch.bfloat16)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        got = vehicle_motion(motion, torch.zeros(2))
+        got = vehicle_motion(motion)
     assert got.dtype == torch.float32
     # The chord of a -0.011 rad turn leaves at half that angle.
     assert got[0, 0].item() == pytest.approx(0.9 * math.tan(-0.011 / 2), rel=1e-2)

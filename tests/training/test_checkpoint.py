@@ -206,3 +206,47 @@ def test_older_checkpoints_that_learned_the_camera_build_gordons_head(tmp_path):
         "features", False, False)
     assert loaded_pose.intrinsics.linear is not None and not loaded_pose.focal_relative_motion
     assert ModelConfig(learn_intrinsics=True).intrinsics_head == "global"  # what filling guards against
+
+
+def _older_vehicle_checkpoint(path: Path, **removed) -> Path:
+    """A vehicle-model checkpoint as older versions wrote it: the removed fields in its config (at
+    their old defaults unless given) and the pose network's zero `mounting` buffer."""
+    config = Config(model=ModelConfig(width=0.125, motion_model="vehicle"))
+    torch.manual_seed(0)
+    depth_net, pose_net = build_models(config.model)
+    tree = config.to_dict()
+    tree["model"]["learn_mounting"] = False
+    tree["data"].update(crop="random", flip=False, rotation_deg=0.0)
+    tree["loss"].update(automask_stationary=0.0, automask_full_resolution=False)
+    tree["train"].update(lr_decay_fraction=0.0, pose_warmup_steps=0, rotation_pretrain_steps=0,
+                         automask_warmup_steps=0, intrinsics_hold_steps=0)
+    for key, value in removed.items():
+        group, name = key.split("__")
+        tree[group][name] = value
+    weights = {**pose_net.state_dict(), "mounting": torch.zeros(2)}
+    return save_checkpoint(path, {"config": tree, "depth_net": depth_net.state_dict(), "pose_net": weights})
+
+
+def test_older_checkpoints_with_the_removed_options_at_their_defaults_load(tmp_path):
+    path = _older_vehicle_checkpoint(tmp_path / "old.pt")
+    _, pose_net, config = load_models(path, device="cpu")
+    assert config == Config(model=ModelConfig(width=0.125, motion_model="vehicle"))
+    assert "mounting" not in pose_net.state_dict()
+    torch.manual_seed(0)
+    _, reference = build_models(config.model)
+    stack = torch.rand(1, 9, 32, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(pose_net(stack), reference.eval()(stack))
+
+
+@pytest.mark.parametrize("removed, message", [
+    ({"model__learn_mounting": True}, "model.learn_mounting was removed"),
+    ({"train__pose_warmup_steps": 200}, "train.pose_warmup_steps was removed"),
+    ({"data__crop": "principal_point"}, "data.crop was removed"),
+    ({"model__travel_offset": "both"}, "model.travel_offset=both was removed"),
+])
+def test_older_checkpoints_that_used_a_removed_option_are_refused_by_name(tmp_path, removed, message):
+    path = _older_vehicle_checkpoint(tmp_path / "old.pt", **removed)
+    with pytest.raises(ValueError, match=f"old.pt: the stored config is invalid: {message}") as error:
+        load_models(path, device="cpu")
+    assert "\n" not in str(error.value)

@@ -93,10 +93,9 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
     plain, car = config(), config("--vehicle")
     assert (car.model.motion_model, car.model.pose_input, car.model.constant_speed, car.model.travel_offset,
             car.loss.rotation_consistency_weight, car.train.ema_decay) == ("vehicle", "affine_flow", True, "vertical", 1.0, 0.99)
-    assert plain.model.motion_model == "free" and not car.model.learn_mounting and plain.train.ema_decay is None
+    assert plain.model.motion_model == "free" and plain.train.ema_decay is None
     assert car.data == plain.data
     assert dataclasses.replace(car.train, ema_decay=None) == plain.train
-    assert config("--vehicle", "--set", "model.learn_mounting=true").model.learn_mounting
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--data", "d", "--out", "r", "--vehicle", "--hand-held"])
     assert "not allowed with argument" in capsys.readouterr().err
@@ -110,6 +109,9 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
         (["--data", "{tmp}", "--set", "train.lr=-1"], "train.lr must be > 0"),
         (["--data", "{tmp}", "--config", "{tmp}/missing.yaml"], "missing.yaml: config file not found"),
         (["--resume", "--data", "{tmp}"], "nothing to resume"),
+        # Removed options name themselves.
+        (["--data", "{tmp}", "--set", "train.pose_warmup_steps=200"], "train.pose_warmup_steps was removed"),
+        (["--data", "{tmp}", "--set", "model.pose_input=normal_flow"], "model.pose_input=normal_flow was removed"),
     ],
 )
 def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str], message: str) -> None:

@@ -14,7 +14,7 @@ from PIL import Image
 
 import vid2depth.cli.infer as infer_cli
 from vid2depth.cli import main
-from vid2depth.config import GORDON_INTRINSICS, UNKNOWN_CAMERA_HFOV_DEG, LossConfig
+from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG, LossConfig
 from vid2depth.data.synthetic.render import Renderer
 from vid2depth.data.synthetic.scene import make_scene
 from vid2depth.data.synthetic.trajectory import rotation_ry_rx_rz
@@ -185,7 +185,8 @@ def test_learned_intrinsics_default_to_one_square_camera_and_focal_relative_moti
     assert pose_net.intrinsics.linear is None and pose_net.intrinsics.square_pixels
     # Gordon et al.'s way, one set of overrides away: the camera from the bottleneck, fx and fy
     # apart, metric motions.
-    gordon = tiny_config(corridor_root, *GORDON_INTRINSICS)
+    gordon = tiny_config(corridor_root, "model.learn_intrinsics=true", "model.intrinsics_head=features",
+                         "model.focal_relative_motion=false", "model.square_pixels=false")
     assert not gordon.model.motion_is_focal_relative
     _, pose_net = build_models(gordon.model)
     assert not pose_net.focal_relative_motion
@@ -313,29 +314,6 @@ def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, c
     assert main(["infer", str(image), "--checkpoint", str(result.last_checkpoint), "--out", str(tmp_path / "i"),
                  "--ply-frame", "0"]) == 2
     np.testing.assert_array_equal(passed["train_intrinsics"], K)
-
-
-def test_intrinsics_hold_keeps_the_camera_at_its_start_then_learns(corridor_root: Path, tmp_path: Path) -> None:
-    """`train.intrinsics_hold_steps`: the head's weights are untouched (so the camera is exactly the
-    60-degree start) for the held steps while the rest of the pose network learns; then it learns."""
-    config = tiny_config(corridor_root, "model.learn_intrinsics=true", "train.epochs=3", "train.max_steps=3",
-                         "train.intrinsics_hold_steps=3")
-    train(config, tmp_path / "run")
-    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    head = {k: v for k, v in state["pose_net"].items() if k.startswith("intrinsics.")}
-    assert head and all(torch.count_nonzero(v) == 0 for v in head.values())  # as built: zeros
-    start = intrinsics_from_hfov(WIDTH, HEIGHT, UNKNOWN_CAMERA_HFOV_DEG)
-    np.testing.assert_allclose(np.array(state["learned_intrinsics"]), np.asarray(start, dtype=np.float64), rtol=1e-6)
-    assert any(torch.count_nonzero(v) > 0 for k, v in state["pose_net"].items() if k.startswith("pred."))
-    train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=5)), tmp_path / "run", resume=True)
-    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert state["step"] == 5
-    assert any(torch.count_nonzero(v) > 0 for k, v in state["pose_net"].items() if k.startswith("intrinsics."))
-
-
-def test_intrinsics_hold_needs_learned_intrinsics(corridor_root: Path) -> None:
-    with pytest.raises(ValueError, match="intrinsics_hold_steps.*model.learn_intrinsics"):
-        tiny_config(corridor_root, "train.intrinsics_hold_steps=10")
 
 
 def test_intrinsics_of_a_checkpoint_that_did_not_learn(corridor_root: Path, tmp_path: Path, capsys) -> None:

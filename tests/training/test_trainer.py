@@ -125,51 +125,9 @@ class TestRun:
         assert "val/depth_spread" in events.Tags()["scalars"]
         assert "warnings/collapse/text_summary" in events.Tags()["tensors"]
 
-    def test_pose_warmup_trains_only_the_pose_network(self, corridor_root: Path, tmp_path: Path) -> None:
-        config = tiny_config(corridor_root, "train.epochs=2", "train.pose_warmup_steps=4")
-        torch.manual_seed(config.train.seed)
-        initial_depth, initial_pose = build_models(config.model)  # the weights train() starts from
-        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=4)), tmp_path / "warm")
-        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
-        for name, param in initial_depth.named_parameters():
-            assert torch.equal(state["depth_net"][name], param), name
-        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
-        # After the warm-up both train.
-        train(config, tmp_path / "warm", resume=True)
-        state = load_checkpoint(tmp_path / "warm" / "checkpoints" / "last.pt")
-        assert state["step"] == 8
-        assert any(not torch.equal(state["depth_net"][name], param) for name, param in initial_depth.named_parameters())
-
-    def test_automask_warmup_trains_the_first_steps_without_the_mask(
-        self, corridor_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-    ) -> None:
-        # The training steps' losses (those with gradients; validation runs without) have the
-        # auto-mask, for the photometric terms and for ICP, and its variants only after the warm-up.
-        seen = []
-        original = trainer_module.compute_losses
-
-        def recording(images, disps, egomotion, K, cfg, *more):
-            if torch.is_grad_enabled():
-                seen.append((cfg.automask, cfg.icp_mask_moving, cfg.automask_margin, cfg.automask_stationary))
-            return original(images, disps, egomotion, K, cfg, *more)
-
-        monkeypatch.setattr(trainer_module, "compute_losses", recording)
-        config = tiny_config(corridor_root, "train.max_steps=5", "train.epochs=3", "loss.automask=true",
-                             "loss.icp_mask_moving=true", "loss.automask_margin=0.1", "loss.automask_stationary=0.2",
-                             "loss.icp_weight=0.1", "train.automask_warmup_steps=2")
-        train(config, tmp_path / "run")
-        assert seen == [(False, False, 0.0, 0.0)] * 2 + [(True, True, 0.1, 0.2)] * 3
-        # Resumed past the warm-up, the mask stays on.
-        seen.clear()
-        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=6)), tmp_path / "run",
-              resume=True)
-        assert seen == [(True, True, 0.1, 0.2)]
-        with pytest.raises(ValueError, match="automask_warmup_steps"):
-            tiny_config(corridor_root, "train.automask_warmup_steps=-1")
-
     def test_rotation_consistency_trains_and_is_logged(self, corridor_root: Path, tmp_path: Path) -> None:
         config = tiny_config(
-            corridor_root, "train.max_steps=3", "loss.rotation_consistency_weight=1.0", "model.pose_input=normal_flow"
+            corridor_root, "train.max_steps=3", "loss.rotation_consistency_weight=1.0", "model.pose_input=affine_flow"
         )
         train(config, tmp_path / "run")
         logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
@@ -181,33 +139,12 @@ class TestRun:
     def test_vehicle_motion_model_trains_with_the_hand_held_recipe(self, corridor_root: Path, tmp_path: Path) -> None:
         """`model.motion_model=vehicle` beside the three options that touch the motions (the
         consistency term compares rotations only, the refinement turns the vehicle's motions)."""
-        config = tiny_config(corridor_root, "train.max_steps=3", "model.motion_model=vehicle", "model.learn_mounting=true",
+        config = tiny_config(corridor_root, "train.max_steps=3", "model.motion_model=vehicle",
                              "model.pose_input=refined_affine_flow", "loss.rotation_consistency_weight=1.0",
                              "loss.refine_motion=1")
         train(config, tmp_path / "run")
-        state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-        # The mount is learned: Adam moved it from zero in three steps.
-        assert state["pose_net"]["mounting"].abs().min() > 0
         logged = [json.loads(line) for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
         assert all(math.isfinite(row["loss"]) and row["rotation_consistency"] > 0 for row in logged if "loss" in row)
-
-    def test_rotation_pretraining_trains_only_the_pose_network_on_the_turns(self, corridor_root: Path, tmp_path: Path) -> None:
-        config = tiny_config(corridor_root, "train.epochs=2", "train.rotation_pretrain_steps=3", "train.image_log_every=1")
-        torch.manual_seed(config.train.seed)
-        initial_depth, initial_pose = build_models(config.model)
-        train(dataclasses.replace(config, train=dataclasses.replace(config.train, max_steps=3)), tmp_path / "pre")
-        state = load_checkpoint(tmp_path / "pre" / "checkpoints" / "last.pt")
-        for name, param in initial_depth.named_parameters():
-            assert torch.equal(state["depth_net"][name], param), name
-        for name, buffer in initial_depth.named_buffers():  # the depth network did not even run
-            assert torch.equal(state["depth_net"][name], buffer), name
-        assert any(not torch.equal(state["pose_net"][name], param) for name, param in initial_pose.named_parameters())
-        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
-        assert [sorted(k for k in row if k not in ("step", "grad_norm", "examples_per_s")) for row in logged] == [["loss", "rotation_consistency"]] * 3
-        # Then the full loss.
-        train(config, tmp_path / "pre", resume=True)
-        logged = [json.loads(line) for line in (tmp_path / "pre" / "train_log.jsonl").read_text().splitlines()]
-        assert "reconstruction" in logged[-1] and "rotation_consistency" not in logged[-1]
 
     def test_collapse_warning_rule(self) -> None:
         config = TrainConfig(collapse_spread=0.1, collapse_check_from=300)
@@ -275,24 +212,6 @@ class TestRun:
         for p, q, p0 in zip(params, copies, start):
             assert (p - p0).abs().min() > 0  # every weight moved
             torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-8)
-
-    def test_lr_factor(self) -> None:
-        lr_factor = trainer_module.lr_factor
-        assert [lr_factor(done, 0.2) for done in (0.0, 0.8, 0.9, 1.0, 1.3)] == pytest.approx([1, 1, 0.5, 0, 0])
-        assert lr_factor(0.99, 0.0) == 1.0
-
-    def test_lr_decays_linearly_over_the_last_fraction(self, corridor_root: Path, tmp_path: Path, monkeypatch) -> None:
-        seen = []
-        original = trainer_module.train_step
-
-        def recording(depth_net, pose_net, optimizer, *args, **kwargs):
-            seen.append(optimizer.param_groups[0]["lr"])
-            return original(depth_net, pose_net, optimizer, *args, **kwargs)
-
-        monkeypatch.setattr(trainer_module, "train_step", recording)
-        train(tiny_config(corridor_root, "train.lr=1e-3", "train.lr_decay_fraction=0.5", "train.epochs=2"), tmp_path / "run")
-        # 8 steps; the last 4 decay: factors (1 - k / 8) / 0.5 for k = 4 .. 7.
-        assert seen == pytest.approx([1e-3] * 4 + [1e-3, 0.75e-3, 0.5e-3, 0.25e-3])
 
     def test_max_steps_and_time_budget(self, corridor_root: Path, tmp_path: Path) -> None:
         result = train(tiny_config(corridor_root, "train.max_steps=3", "train.epochs=5"), tmp_path / "a")

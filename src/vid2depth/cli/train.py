@@ -128,14 +128,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--hand-held",
         action="store_true",
         help="the recipe for a hand-held (shaky, rotation-dominated) video, applied before the other flags and "
-        f"--set: {' '.join('--set ' + item for item in HAND_HELD)} (docs/handheld.md; not in the paper)",
+        f"--set: {' '.join('--set ' + item for item in HAND_HELD)} (docs/findings.md, 'Hand-held video'; not in the paper)",
     )
     recipe.add_argument(
         "--vehicle",
         action="store_true",
         help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide "
         "sideways; its body may pitch a little on its suspension), applied before the other flags and --set: "
-        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/ego_motion.md §13-15; not in the paper)",
+        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/findings.md, 'Ego-motion on smooth drives'; not in the paper)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)

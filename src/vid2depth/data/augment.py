@@ -4,12 +4,8 @@ One example is `N` frames of the same clip; every transform is applied identical
 frames (a different colour or crop per frame would break photometric consistency). Order, as
 in the release: gamma, brightness, per-channel colour, clip to [0, 1]; then a random zoom of
 each axis by a factor in [1, 1.15] followed by a random crop back to the original size, with
-the intrinsics scaled and shifted to match (with `data.crop="principal_point"` the crop keeps the
-principal point where it was, see `DataConfig.crop`); then, where `data.flip` is on, a horizontal flip of
-every frame with probability 1/2 (monodepth2's augmentation), with the principal point mirrored;
-then, where `data.rotation_deg` is above 0, each frame as seen by its camera turned by a small
-random rotation of its own (`rotate_cameras`), which widens the range of rotations the
-ego-motion network learns from without changing anything else the losses rely on.
+the intrinsics scaled and shifted to match. `rotate_cameras`, the frames as seen by turned
+cameras, serves the rotation-consistency loss (`vid2depth.losses.rotation`).
 
 Randomness comes from an explicit `numpy.random.Generator` seeded by (seed, epoch, index)
 (`example_rng`), so an example's augmentation does not depend on worker processes, on the
@@ -49,10 +45,6 @@ class AugmentParams:
     """First row of the crop in the zoomed image."""
     left: int
     """First column of the crop in the zoomed image."""
-    flip: bool = False
-    """Mirror every frame left to right after the crop."""
-    rotations: tuple[tuple[float, float, float], ...] = ()
-    """Per frame, the `(rx, ry, rz)` radians its camera is turned by (`rotate_cameras`); empty: none."""
 
 
 def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -60,13 +52,8 @@ def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     return np.random.default_rng([seed, epoch, index])
 
 
-def sample_augment_params(
-    rng: np.random.Generator, config: DataConfig, height: int, width: int, K: torch.Tensor | None = None
-) -> AugmentParams:
-    """Draw the augmentation of one `height x width` example from the ranges in `config`.
-
-    `K` (the example's `(3, 3)` intrinsics) is needed where `config.crop` is "principal_point".
-    """
+def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: int, width: int) -> AugmentParams:
+    """Draw the augmentation of one `height x width` example from the ranges in `config`."""
     gamma = float(rng.uniform(*config.gamma_range))
     brightness = float(rng.uniform(*config.brightness_range))
     color = tuple(float(c) for c in rng.uniform(*config.color_range, size=3))
@@ -77,26 +64,7 @@ def sample_augment_params(
     zoom_width = max(width, math.floor(width * scale_x))
     top = int(rng.integers(0, zoom_height - height + 1))
     left = int(rng.integers(0, zoom_width - width + 1))
-    # The offsets are drawn in either crop mode, so that the draws after them stay the same.
-    if config.crop == "principal_point":
-        if K is None:
-            raise ValueError('data.crop="principal_point" needs the example\'s intrinsics')
-        # After the zoom the principal point lies at s (c + 0.5) - 0.5; cropping at the nearest
-        # whole pixel to s (c + 0.5) - 0.5 - c puts it back within half a pixel of c.
-        left = _offset_keeping(float(K[0, 2]), zoom_width / width, zoom_width - width)
-        top = _offset_keeping(float(K[1, 2]), zoom_height / height, zoom_height - height)
-    # Drawn last and only when asked for, so that the other draws stay those of the release.
-    flip = bool(rng.random() < 0.5) if config.flip else False
-    rotations: tuple[tuple[float, float, float], ...] = ()
-    if config.rotation_deg > 0:
-        bound = math.radians(config.rotation_deg)
-        rotations = tuple(tuple(float(a) for a in rng.uniform(-bound, bound, size=3)) for _ in range(config.num_frames))
-    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, flip, rotations)  # type: ignore[arg-type]
-
-
-def _offset_keeping(centre: float, scale: float, most: int) -> int:
-    """The crop offset, in `[0, most]`, that leaves coordinate `centre` where it was after a zoom by `scale`."""
-    return min(max(round((scale - 1.0) * (centre + 0.5)), 0), most)
+    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left)  # type: ignore[arg-type]
 
 
 def photometric_augment(
@@ -157,27 +125,6 @@ def zoom_and_crop(
     return out_images.contiguous(), out_K, None if out_depth is None else out_depth.contiguous()
 
 
-def flip_horizontally(
-    images: torch.Tensor, K: torch.Tensor, depth: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Mirror every frame left to right, with the intrinsics that describe the mirrored image.
-
-    Column `u` moves to `W - 1 - u` (pixel centres at integers), so `cx' = W - 1 - cx`; the
-    focal lengths stay. The mirrored video is that of a mirrored world, in which every motion
-    is as rigid as in the original: the photometric and 3D losses hold unchanged.
-
-    Args:
-        images: `(N, C, H, W)`; K: `(3, 3)`; depth: optional `(N, 1, H, W)`.
-    Returns:
-        images `(N, C, H, W)`, intrinsics `(3, 3)`, depth `(N, 1, H, W)` or None.
-    """
-    width = check_shape(images, ("N", "C", "H", "W"), "images")["W"]
-    check_shape(K, (3, 3), "K")
-    out_K = K.clone()
-    out_K[0, 2] = (width - 1) - K[0, 2]
-    return images.flip(-1), out_K, None if depth is None else depth.flip(-1)
-
-
 def rotate_cameras(images: torch.Tensor, K: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     """Each frame as its camera would have seen it turned about its centre by a rotation of its own.
 
@@ -224,12 +171,4 @@ def augment_example(
     """
     images = photometric_augment(images, params.gamma, params.brightness, params.color)
     images, K, depth = zoom_and_crop(images, K, params.zoom_height, params.zoom_width, params.top, params.left, depth)
-    if params.flip:
-        images, K, depth = flip_horizontally(images, K, depth)
-    if params.rotations:
-        if depth is not None:
-            raise ValueError("the rotation augmentation (data.rotation_deg) does not turn ground-truth depth; "
-                             "train without depth or with data.rotation_deg=0")
-        angles = torch.tensor(params.rotations, dtype=torch.float64)
-        images = rotate_cameras(images, K, angles)
     return images, K, depth

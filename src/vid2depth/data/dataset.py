@@ -164,7 +164,7 @@ class ExampleDataset(Dataset):
         images, K, depth = self._read(ref)
         if self.augment:
             rng = example_rng(self.seed, self.epoch, index if augment_index is None else augment_index)
-            params = sample_augment_params(rng, self.config, self.config.height, self.config.width, K)
+            params = sample_augment_params(rng, self.config, self.config.height, self.config.width)
             images, K, depth = augment_example(images, K, params, depth)
         sample: dict[str, Any] = {"images": images, "K": K, "name": ref.name(), "index": index}
         if depth is not None:

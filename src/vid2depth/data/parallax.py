@@ -4,7 +4,7 @@ Depth is learned from parallax: the part of the image motion that the camera's t
 causes, which differs with depth. Rotation moves the image too, but the same way at every depth,
 so it teaches depth nothing; on a hand-held video it can move the image more than the forward
 motion does, and a depth network trained on its consecutive frames collapses to a constant
-(docs/handheld.md). So the parallax of a pair of frames is measured as what is left of the image
+(docs/findings.md). So the parallax of a pair of frames is measured as what is left of the image
 motion once the best pure rotation is taken out:
 
 1. ORB features (scikit-image) of both frames, matched with a cross-check and a ratio test;
@@ -21,7 +21,7 @@ Frames are measured at most `ANALYSIS_WIDTH` pixels wide. `choose_every` takes t
 stride whose parallax reaches `TARGET_PARALLAX` of the width: on the synthetic street that is 1
 for the car (81 degrees, 1 m a frame), 2 for the 5-fps hand-held ride and 3 for the bike ride at
 30 fps (0.3 m and 0.9 degrees a frame; `python scripts/handheld.py --parallax`). A stride gives
-depth its parallax; it does not make the pose network learn the rotation (docs/handheld.md).
+depth its parallax; it does not make the pose network learn the rotation (docs/findings.md).
 The same fit also gives the turn, how far the rotation alone moves the matched points (their
 median); where it is at least half the parallax at the chosen stride (`looks_hand_held`), the
 video is taken for hand-held and `prepare video` says to train it with `--hand-held`.
@@ -179,7 +179,7 @@ def measure_motion(images: Iterable[np.ndarray], K: np.ndarray, max_every: int =
 def looks_hand_held(parallax: dict[int, float], turn: dict[int, float], every: int) -> bool:
     """Whether the camera's turn moves the image by at least `HAND_HELD_TURN` of the parallax at
     stride `every`: a hand-held video, which `vid2depth train --hand-held` is for
-    (docs/handheld.md). On the synthetic street at the stride `--every auto` picks, the bike
+    (docs/findings.md). On the synthetic street at the stride `--every auto` picks, the bike
     ride's turn is 1.5x its parallax (11.1 against 7.4 pixels at 416 across, stride 3), the 5-fps
     hand-held ride's 1.04x (stride 2), the car's 0.12x (stride 1; `python scripts/handheld.py
     --parallax`)."""

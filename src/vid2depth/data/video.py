@@ -247,7 +247,7 @@ def hand_held_note(name: str, every: int, turn_px: float, parallax_px: float) ->
     """The manifest's note (and `prepare video`'s line) for a stream that `looks_hand_held`."""
     return (f"{name}: at --every {every} the camera's turn moves the image {turn_px:.1f} px between frames, against "
             f"{parallax_px:.1f} px of parallax: a hand-held video. Train with --hand-held "
-            f"(docs/handheld.md); on the synthetic bike ride a longer stride (--every 6) learned better than --every auto's")
+            f"(docs/findings.md); on the synthetic bike ride a longer stride (--every 6) learned better than --every auto's")
 
 
 def prepare_video(path: Path, out: Path, settings: PrepareSettings, camera: CameraSpec, every: int | str = 1,

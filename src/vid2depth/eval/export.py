@@ -47,7 +47,7 @@ FLOAT_NODES = ("/depth_net/heads.", "/Reciprocal", "/Mul")
 disparity heads (conv, sigmoid, scale, offset) and `DepthOutput`'s `1 / disp`. Depth is the
 reciprocal of disparity, so one 8-bit step of a disparity map spanning (0.01, 10) can move a
 far point's depth by tens of percent; quantizing them cost +2.7 % Abs Rel against float32 on the demo's
-test scene (README, "Precision"), leaving them in float32 +0.01 %. They are one-channel convs,
+test scene (docs/findings.md, "Precision and speed"), leaving them in float32 +0.01 %. They are one-channel convs,
 about 8 % of the int8 model's time at 128x416."""
 FLOAT_OPS = ("ConvTranspose",)
 """Operators that int8 export leaves in float32. ONNX Runtime's CPU provider has no 8-bit

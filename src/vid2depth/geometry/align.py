@@ -9,10 +9,9 @@ central-difference Jacobian: two extra warps a step per free component (12 for a
 into one call, at a level's small size.
 
 A camera rotation moves the image whatever the depth, so the alignment measures a turn well even
-through a poor depth map (on the synthetic bike ride, `docs/handheld.md` §8: rotation error 0.60°
+through a poor depth map (on the synthetic bike ride, docs/findings.md, "Hand-held video": rotation error 0.60°
 a frame from the network, 0.21° after alignment through the same network's depth, 0.03° through
-the exact depth). `loss.refine_motion` uses it in training; `scripts/pose_floor.py` measures with
-it how well the frames determine the motion at all.
+the exact depth). `loss.refine_motion` uses it in training.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ The loss asks the ego-motion network's prediction on the turned snippet to equal
 original snippet composed with the known rotations. It needs no ground truth: the rotations are
 the loss's own. It teaches the network what the photometric loss teaches slowly (measured on the
 demo's data: a network trained with the paper's losses did not change its predicted yaw at all
-when the test frames were turned, docs/ego_motion.md section 8): that a rotation of the frames is a
+when the test frames were turned, docs/findings.md): that a rotation of the frames is a
 rotation of the camera, however the scene looks.
 
 Both snippets are cropped by the same margin, larger than any pixel's move under the drawn
@@ -137,8 +137,8 @@ def rotation_consistency_loss(
         original_motion, turned_motion_predicted: `(B, N - 1, 6)` in float32 or float64 (not
             bfloat16: the target is a product of rotations); angles: `(B, N, 3)`.
         rotation_only: compare the three rotation components only (`model.motion_model=vehicle`,
-            whose translation follows from the rotation and a mounting that the turned camera
-            does not share: the turned snippet's exact translation is not one it can predict).
+            whose translation follows from the rotation along the optical axis, which the turned
+            camera does not share: the turned snippet's exact translation is not one it can predict).
     """
     target = turned_motion(original_motion, angles)
     error = turned_motion_predicted - target

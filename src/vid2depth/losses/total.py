@@ -19,11 +19,7 @@ are off by default (the paper's loss):
   noise N(0, 1e-5^2) breaking ties (a still camera). With `min_reprojection` both sides are minima
   over the target's sources, as monodepth2; without it the rule applies to each pair. monodepth2
   keeps the identity error's value at a masked pixel (the minimum over both kinds); here the
-  pixel counts as zero, which changes the loss by a constant without gradient. With
-  `automask_full_resolution` the finest scale's mask, area-averaged, weights the coarser scales
-  (monodepth2 scores every scale at full resolution, where the mask sees full-resolution motion).
-  `automask_stationary` (not monodepth2's) also drops the pixels whose identity error is below a
-  fraction of the image's median: what does not change between frames whatever the depth.
+  pixel counts as zero, which changes the loss by a constant without gradient.
   `automask_margin` (not monodepth2's) asks the warp to beat no motion by that fraction of the
   identity error, so a pixel whose warp is no better than no motion (a car at infinite depth, a
   tie) is dropped, not kept half the time and pulled further out; it needs no tie-break noise.
@@ -129,16 +125,6 @@ def _pixel_error(
     return weights["reconstruction"] * l1 + weights["ssim"] * dssim, l1, dssim
 
 
-def _moves(identity: torch.Tensor, fraction: float) -> torch.Tensor:
-    """`(N, 1, h, w)` bool: where the identity error (without the tie-break noise) exceeds
-    `fraction` of its image's median (`loss.automask_stationary`), so a pixel that does not
-    change at all never counts; all True when `fraction` is 0 (the option off)."""
-    if not fraction:
-        return torch.ones_like(identity, dtype=torch.bool)
-    median = identity.flatten(1).median(dim=1).values
-    return identity > fraction * median[:, None, None, None]
-
-
 def _photometric_terms(
     warped: torch.Tensor,
     sources: torch.Tensor,
@@ -149,16 +135,12 @@ def _photometric_terms(
     cfg: LossConfig,
     weights: dict[str, float],
     use_ssim: bool,
-    given_keep: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The reconstruction and SSIM terms of one scale (module docstring), and the auto-mask.
 
     Args:
         warped, sources, targets: `(P * B, 3, h, w)`, the ordered pairs stacked in `pairs` order.
         mask: `(P * B, 1, h, w)` principled masks (all ones when they are off).
-        given_keep: `(P * B, 1, h, w)` in [0, 1], an auto-mask to use instead of this scale's own
-            (`automask_full_resolution`: the finest scale's, area-averaged); as the computed one,
-            with `min_reprojection` equal for the pairs of one target frame.
     Returns:
         the two terms (scalars, summed over pairs as the paper's) and the auto-mask `(P * B, 1,
         h, w)` in {0, 1} (1 = the warp explains the pixel better than no motion; with
@@ -171,19 +153,14 @@ def _photometric_terms(
         ssim = num_pairs * ssim_map(warped, targets, mask).mean() if use_ssim else mask.new_zeros(())
         return num_pairs * reconstruction_map(warped, targets, mask).mean(), ssim, None
     error, l1, dssim = _pixel_error(warped, targets, weights, use_ssim)
-    identity = unchanged = None
-    if want_automask and given_keep is None:
-        unchanged, _, _ = _pixel_error(sources, targets, weights, use_ssim)  # the identity error
+    identity = None
+    if want_automask:
+        identity, _, _ = _pixel_error(sources, targets, weights, use_ssim)
         # With a margin there are no ties to break: error == identity is dropped.
-        identity = unchanged if cfg.automask_margin else unchanged + AUTOMASK_NOISE * torch.randn_like(unchanged)
+        if not cfg.automask_margin:
+            identity = identity + AUTOMASK_NOISE * torch.randn_like(identity)
     if not cfg.min_reprojection:
-        if given_keep is None:
-            keep = error < (1 - cfg.automask_margin) * identity
-            if cfg.automask_stationary:
-                keep = keep & _moves(unchanged, cfg.automask_stationary)
-            keep = keep.to(mask.dtype)
-        else:
-            keep = given_keep
+        keep = (error < (1 - cfg.automask_margin) * identity).to(mask.dtype)
         counted = mask * keep if cfg.automask else mask
         ssim = num_pairs * ssim_map(warped, targets, counted).mean() if use_ssim else mask.new_zeros(())
         return num_pairs * reconstruction_map(warped, targets, counted).mean(), ssim, keep
@@ -205,13 +182,7 @@ def _photometric_terms(
 
         counted = valid.any(dim=0).to(mask.dtype)
         if want_automask:
-            if given_keep is None:
-                target_keep = chosen(error) < (1 - cfg.automask_margin) * stacked(identity).min(dim=0).values
-                if cfg.automask_stationary:
-                    target_keep = target_keep & _moves(stacked(unchanged).min(dim=0).values, cfg.automask_stationary)
-                target_keep = target_keep.to(mask.dtype)
-            else:
-                target_keep = given_keep[index[0] * batch : (index[0] + 1) * batch]
+            target_keep = (chosen(error) < (1 - cfg.automask_margin) * stacked(identity).min(dim=0).values).to(mask.dtype)
             for i in index:
                 keep[i * batch : (i + 1) * batch] = target_keep
             if cfg.automask:
@@ -276,7 +247,6 @@ def compute_losses(
     loss = zero
     terms: dict[str, torch.Tensor] = {}
     visuals: dict[str, torch.Tensor] = {}
-    finest_keep = None
     for s in range(cfg.num_scales):
         height, width = disps[0][s].shape[-2:]
         # (width / W) equals 1 / 2^s whenever the size divides evenly; otherwise it is the exact
@@ -298,7 +268,8 @@ def compute_losses(
             # The 3D loss's approximate gradient is for the depth and the ego-motion, never the
             # camera (the paper's, `vid2depth.losses.icp`): with `model.learn_intrinsics` the
             # residuals' gradient on P would otherwise reach the learned K through this
-            # backprojection, and it pushes the focal length shorter (README, "Learned intrinsics").
+            # backprojection, and it pushes the focal length shorter (docs/findings.md, "Learned
+            # intrinsics").
             K_inv_s = invert_intrinsics(K_s).detach()
             points_s = [backproject(depth, K_inv_s) for depth in depths_s]  # (B, h, w, 3) each
 
@@ -313,14 +284,9 @@ def compute_losses(
         warped, mask = inverse_warp(sources, torch.cat([depths_s[pair.target] for pair in pairs]), T_src_tgt, K_stack)
         if not cfg.use_principled_masks:
             mask = torch.ones_like(mask)
-        given_keep = None
-        if s > 0 and cfg.automask_full_resolution and finest_keep is not None:
-            given_keep = F.interpolate(finest_keep, size=(height, width), mode="area")
         per_scale["reconstruction"], per_scale["ssim"], keep = _photometric_terms(
-            warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim, given_keep
+            warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim
         )
-        if s == 0:
-            finest_keep = keep
         if icp_here:
             # The release: P = cloud of the target frame j, moved by the ego-motion i <- j
             # that the warp used, then aligned to Q = cloud of the source frame i.
@@ -332,7 +298,7 @@ def compute_losses(
                 metric=cfg.icp_metric,
                 correspondence=cfg.icp_correspondence,
                 iterations=cfg.icp_iterations,
-                valid_tgt=keep[:, 0] >= 0.5 if cfg.icp_mask_moving else None,  # binary, or an area average
+                valid_tgt=keep[:, 0] > 0 if cfg.icp_mask_moving else None,
             )
             per_scale["icp_transform"] = num_pairs * transform_loss / 2**s
             per_scale["icp_residual"] = num_pairs * residual_loss / 2**s

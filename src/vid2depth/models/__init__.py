@@ -24,7 +24,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             square_pixels=cfg.square_pixels,
             motion_features=cfg.pose_input,
             motion_model=cfg.motion_model,
-            learn_mounting=cfg.learn_mounting,
             constant_speed=cfg.constant_speed,
             travel_offset=cfg.travel_offset,
         ),

@@ -22,19 +22,13 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(1, int(round(channels * width)))
 
 
-NORMS = ("batch", "group", "none")
-"""Normalisation after a conv: batch norm (the paper's), group norm (per example, so train and
-test behave alike whatever the batch), or none (the conv gets a bias instead)."""
-
-GROUP_CHANNELS = 8
-"""Channels per group of group norm (fewer groups when a layer has fewer channels)."""
+NORMS = ("batch", "none")
+"""Normalisation after a conv: batch norm (the paper's) or none (the conv gets a bias instead)."""
 
 
 def _norm(channels: int, norm: str) -> nn.Module:
     if norm == "batch":
         return nn.BatchNorm2d(channels, eps=BATCH_NORM_EPS, momentum=BATCH_NORM_MOMENTUM)
-    if norm == "group":
-        return nn.GroupNorm(max(1, channels // GROUP_CHANNELS), channels, eps=BATCH_NORM_EPS)
     if norm == "none":
         return nn.Identity()
     raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")

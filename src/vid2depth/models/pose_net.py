@@ -21,16 +21,9 @@ OUTPUT_SCALE = 0.01
 """SfMLearner found that scaling the prediction by a small constant helps training; the release
 kept it. It makes the initial motions near zero, i.e. near the identity transform."""
 
-CORRELATION_CHANNELS = 32
-"""Channels of the per-frame features that the correlation layer compares."""
-
-CORRELATION_RADIUS = 3
-"""The correlation layer compares each feature with its neighbours up to this many
-half-resolution pixels away on each axis (+-6 pixels of the input)."""
-
 NORMAL_FLOW_BLURS = (1, 3, 7)
-"""Box-blur sizes (pixels) of the grey images whose normal flow the "normal_flow" input adds: the
-unblurred images measure shifts of about a pixel, the blurred ones shifts up to a few pixels."""
+"""Box-blur sizes (pixels) of the grey images whose normal flow the affine inputs add to the stack:
+the unblurred images measure shifts of about a pixel, the blurred ones shifts up to a few pixels."""
 
 NORMAL_FLOW_EPS = 1e-4
 """Added to the squared gradient (grey levels in [0, 1] per pixel) before dividing by it, so that
@@ -43,30 +36,25 @@ AFFINE_RIDGE = 1e-3
 """Ridge of the affine flow fit, relative to the mean diagonal of its normal equations: an image
 without texture along some direction gives that direction's parameters ~0, not noise."""
 
-MOTION_FEATURES = ("stack", "correlation", "normal_flow", "affine_flow", "refined_affine_flow")
-"""What the ego-motion network's strided convs see: "stack", the frames concatenated on channels
-(the paper's and SfMLearner's); "correlation", the same after its first conv with, for each
-neighbouring pair, a local correlation volume of learned per-frame features added (as optical-
-flow networks do, Dosovitskiy et al. FlowNetC, ICCV 2015); "normal_flow", the stack with, for
-each neighbouring pair and blur of `NORMAL_FLOW_BLURS`, the two channels of its normal flow
-(`normal_flow`) added; "affine_flow", the "normal_flow" input and, for each neighbouring pair
-and level of `AFFINE_LEVELS`, the whole image's least-squares affine flow (`affine_flow`), which
-a linear layer of its own (`AFFINE_OUTPUT_SCALE`) adds to the convs' predicted rotations;
-"refined_affine_flow", "affine_flow" with one more level, the coarse-to-fine fit
-`refined_affine_flow`, which measures image motions of many pixels."""
+MOTION_FEATURES = ("stack", "affine_flow", "refined_affine_flow")
+"""What the ego-motion network sees: "stack", the frames concatenated on channels (the paper's and
+SfMLearner's); "affine_flow", the stack with, for each neighbouring pair and blur of
+`NORMAL_FLOW_BLURS`, the two channels of its normal flow (`normal_flow`) added before the convs,
+and, for each neighbouring pair and level of `AFFINE_LEVELS`, the whole image's least-squares affine
+flow (`affine_flow`), which a linear layer of its own (`AFFINE_OUTPUT_SCALE`) adds to the convs'
+predicted rotations; "refined_affine_flow", "affine_flow" with one more level, the coarse-to-fine
+fit `refined_affine_flow`, which measures image motions of many pixels."""
 AFFINE_INPUTS = ("affine_flow", "refined_affine_flow")
-"""The `MOTION_FEATURES` with the affine-flow layer."""
-FLOW_INPUTS = ("normal_flow", *AFFINE_INPUTS)
-"""The `MOTION_FEATURES` whose convs see the normal flows."""
+"""The `MOTION_FEATURES` with the normal flows and the affine-flow layer."""
 
 MOTION_MODELS = ("free", "vehicle")
 """How the network's six outputs become a motion: "free", each component on its own (the paper's);
 "vehicle", the translation's direction follows from the rotation as for a camera on a car
 (`vehicle_motion`)."""
-TRAVEL_OFFSETS = ("none", "vertical", "both")
-"""`PoseNet` `travel_offset` choices: which of the network's sideways outputs turn the vehicle's
-direction of travel away from its chord ("vertical": `ty` only, the body's pitch on its
-suspension; "both": `tx` too, a sideways slip)."""
+TRAVEL_OFFSETS = ("none", "vertical")
+"""`PoseNet` `travel_offset` choices: whether the network's vertical output `ty` turns the
+vehicle's direction of travel up or down from its chord ("vertical": the body's pitch on its
+suspension) or not ("none")."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -189,7 +177,7 @@ def focal_relative(motion: torch.Tensor, K: torch.Tensor, f0: float) -> torch.Te
     stand for pixels of image motion, so that a change of the learned focal length moves the image
     only through what the focal length alone explains: the rotation's flow growing as
     `(u - cx)^2 / f` towards the edges. (With metric motions a shorter focal length shrinks every
-    sideways flow at once, the cheapest way to lower the loss while depth is poor; README,
+    sideways flow at once, the cheapest way to lower the loss while depth is poor; docs/findings.md,
     "Learned intrinsics".) At the head's start (`fx = fy = f0`) it is the identity.
 
     Args:
@@ -206,27 +194,6 @@ def focal_relative(motion: torch.Tensor, K: torch.Tensor, f0: float) -> torch.Te
     # In float32 whatever the network ran in: a bfloat16 product would quantise the focal
     # length's gradient, which the head's float32 island is there to keep.
     return motion.float() * scale[:, None].float()
-
-
-def local_correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Tensor:
-    """Correlation of `a` with `b` shifted by every displacement within `radius`.
-
-    Channel `(dy + radius) * (2 radius + 1) + (dx + radius)` at pixel `(y, x)` is the mean over
-    channels of `a[:, :, y, x] * b[:, :, y + dy, x + dx]`, zero where `b` is out of bounds.
-
-    Args:
-        a, b: `(B, C, H, W)`.
-    Returns:
-        `(B, (2 radius + 1)^2, H, W)`.
-    """
-    check_shape(b, tuple(a.shape), "correlated features")
-    height, width = a.shape[2:]
-    padded = F.pad(b, (radius, radius, radius, radius))
-    size = 2 * radius + 1
-    return torch.stack(
-        [(a * padded[:, :, dy:dy + height, dx:dx + width]).mean(dim=1) for dy in range(size) for dx in range(size)],
-        dim=1,
-    )
 
 
 def _derivative(image: torch.Tensor, dim: int) -> torch.Tensor:
@@ -389,36 +356,33 @@ def refined_affine_flow(first: torch.Tensor, second: torch.Tensor) -> torch.Tens
 
 
 @float32_island
-def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, offset: torch.Tensor | None = None) -> torch.Tensor:
+def vehicle_motion(motion: torch.Tensor, offset: torch.Tensor | None = None) -> torch.Tensor:
     """Motions of a camera on a vehicle that drives along circular arcs.
 
     A wheeled vehicle moves along the direction it faces (it cannot slide sideways; the
     non-holonomic constraint of Scaramuzza, Fraundorfer and Siegwart, "Real-time monocular visual
     odometry for on-road vehicles with 1-point RANSAC", ICRA 2009). Over one frame its path is
     close to a circular arc, and the chord of an arc bisects the headings at its two ends: a camera
-    at the vehicle's centre of rotation whose vehicle faces `d` (a unit vector in camera
-    coordinates) before the motion, and so `R d` after it, moves by `rho (d + R d) / |d + R d|`.
-    So of the network's six outputs `(tx, ty, tz, rx, ry, rz)` the rotation is kept, `tz` becomes
-    the distance `rho` along the chord, and `tx`, `ty` are not used: the translation's direction
-    comes from the rotation, whose image motion is measured far more sharply than a sideways
-    step's (docs/ego_motion.md §13).
+    at the vehicle's centre of rotation that looks where the vehicle drives, along its optical axis
+    `z` before the motion and so `R z` after it, moves by `rho (z + R z) / |z + R z|`. So of the
+    network's six outputs `(tx, ty, tz, rx, ry, rz)` the rotation is kept, `tz` becomes the
+    distance `rho` along the chord, and `tx`, `ty` are not used: the translation's direction comes
+    from the rotation, whose image motion is measured far more sharply than a sideways step's
+    (docs/findings.md, "Ego-motion on smooth drives").
 
     The camera is taken to sit at the centre of rotation (for a car, above the rear axle), as
     Scaramuzza et al.'s model. One `l` ahead of it moves by `(R - I) l` more, sideways `l` times
-    the turn; that offset is not learned: it is not identified by the photometric loss (learned
-    on the demo's drive, whose truth is zero, it grew to several frames' travel behind the
-    camera in 500 steps and took the turn's sideways motion back out, docs/ego_motion.md §13).
+    the turn; that offset is not modelled: the photometric loss does not identify it (learned on
+    the demo's drive, whose truth is zero, it grew to several frames' travel behind the camera).
 
     A car's body also pitches on its suspension (and, less, slips sideways) by a few tenths of a
     degree that change over seconds, not frames: its camera then travels a little above or below
     (beside) where the chord points. `offset` adds that: the direction is
     `(chord + (o_x, o_y, 0)) / |...|`, so for the small angles it is meant for, `o_x` and `o_y`
-    turn it right and down by about that many radians (docs/ego_motion.md §15).
+    turn it right and down by about that many radians.
 
     Args:
         motion: `(..., 6)` the network's motions `T_k_{k+1}` (docs/conventions.md).
-        mounting: `(2,)` the vehicle's forward direction in camera coordinates as
-            `d = (m0, m1, 1) / |(m0, m1, 1)|` (zero: the camera looks where the vehicle goes).
         offset: `(..., 2)` (the shape of `motion` but the last), the direction's offsets
             `(o_x, o_y)` from the chord; None: none.
     Returns:
@@ -427,8 +391,8 @@ def vehicle_motion(motion: torch.Tensor, mounting: torch.Tensor, offset: torch.T
     shape = motion.shape
     vec = motion.reshape(-1, 6)
     R = pose_vec_to_mat(vec)[:, :3, :3]  # (M, 3, 3): the rotation every other user of the motions sees
-    d = F.normalize(torch.cat([mounting, mounting.new_ones(1)]), dim=0)
-    chord = F.normalize(d + R @ d, dim=-1)  # (M, 3)
+    z = vec.new_tensor([0.0, 0.0, 1.0])  # the optical axis, where the vehicle drives
+    chord = F.normalize(z + R @ z, dim=-1)  # (M, 3)
     if offset is not None:
         chord = F.normalize(chord + F.pad(offset.reshape(-1, 2), (0, 1)), dim=-1)
     return torch.cat([vec[:, 2:3] * chord, vec[:, 3:]], dim=-1).reshape(shape)
@@ -450,14 +414,12 @@ class PoseNet(nn.Module):
         square_pixels: with `learn_intrinsics`, learn one focal length for fx and fy.
         motion_features: one of `MOTION_FEATURES` ("stack" is the paper's).
         motion_model: one of `MOTION_MODELS` ("free" is the paper's).
-        learn_mounting: with "vehicle", learn the `mounting` of `vehicle_motion` (started at zero);
-            otherwise it stays zero: the camera looks where the vehicle drives.
         constant_speed: with "vehicle", every neighbour pair of a stack moves the distance of
             the mean of the network's per-pair distances `tz` (the vehicle keeps its speed within
             the snippet); each pair keeps its own rotation.
-        travel_offset: with "vehicle", one of `TRAVEL_OFFSETS`: the network's `ty` (and with
-            "both" `tx`), averaged over the stack's pairs (the body's attitude changes slowly),
-            as `vehicle_motion`'s `offset` of every pair; "none": the chord.
+        travel_offset: with "vehicle", one of `TRAVEL_OFFSETS`: "vertical", the network's `ty`
+            averaged over the stack's pairs (the body's attitude changes slowly), as the vertical
+            `offset` of `vehicle_motion` for every pair; "none": the chord.
     """
 
     def __init__(
@@ -471,7 +433,6 @@ class PoseNet(nn.Module):
         intrinsics_head: str = "features",
         square_pixels: bool = False,
         motion_model: str = "free",
-        learn_mounting: bool = False,
         constant_speed: bool = False,
         travel_offset: str = "none",
     ) -> None:
@@ -502,24 +463,13 @@ class PoseNet(nn.Module):
         self.motion_features = motion_features
         layers = []
         in_ch = 3 * num_frames
-        if motion_features in FLOW_INPUTS:
+        if motion_features in AFFINE_INPUTS:
             in_ch += 2 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)
-        for i, (channels, kernel) in enumerate(zip(CHANNELS, KERNELS)):
+        for channels, kernel in zip(CHANNELS, KERNELS):
             out_ch = scaled_channels(channels, width)
-            if i == 1 and motion_features == "correlation":
-                in_ch += (num_frames - 1) * (2 * CORRELATION_RADIUS + 1) ** 2
             layers.append(conv_bn_relu(in_ch, out_ch, kernel, 2, norm))
             in_ch = out_ch
         self.convs = nn.Sequential(*layers)
-        # Per-frame features at half resolution for the correlation: the same weights for every frame.
-        self.frame_features = (
-            nn.Sequential(
-                conv_bn_relu(3, scaled_channels(CORRELATION_CHANNELS, width), 3, 2, norm),
-                conv_bn_relu(scaled_channels(CORRELATION_CHANNELS, width), scaled_channels(CORRELATION_CHANNELS, width), 3, 1, norm),
-            )
-            if motion_features == "correlation"
-            else None
-        )
         self.pred = nn.Conv2d(in_ch, POSE_VEC_SIZE * (num_frames - 1), 1)
         init_weights(self)
         self.affine_pred = None
@@ -536,12 +486,6 @@ class PoseNet(nn.Module):
         self.intrinsics = (
             IntrinsicsHead(in_ch, intrinsics_head == "features", square_pixels) if learn_intrinsics else None
         )
-        if motion_model == "vehicle":
-            # A buffer when fixed: the state dict has "mounting" either way.
-            if learn_mounting:
-                self.mounting = nn.Parameter(torch.zeros(2))
-            else:
-                self.register_buffer("mounting", torch.zeros(2))
 
     def forward(
         self, stack: torch.Tensor, with_intrinsics: bool = False, extra: torch.Tensor | None = None
@@ -580,13 +524,12 @@ class PoseNet(nn.Module):
 
     def _features(self, stack: torch.Tensor) -> torch.Tensor:
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
-        if self.motion_features in FLOW_INPUTS:
-            images = normalize_image(stack)
+        images = normalize_image(stack)
+        if self.motion_features in AFFINE_INPUTS:
             # The float32 island returns float32; the convs take the stack's dtype (bfloat16
             # weights in bf16 inference).
             return self.convs(torch.cat([images, self._normal_flows(stack).to(images.dtype)], dim=1))
-        images = normalize_image(stack)
-        return self.convs(images) if self.frame_features is None else self._correlated_features(images)
+        return self.convs(images)
 
     @float32_island
     def _normal_flows(self, stack: torch.Tensor) -> torch.Tensor:
@@ -625,21 +568,8 @@ class PoseNet(nn.Module):
                 speed = pred[..., 2:3].mean(dim=-2, keepdim=True).expand_as(pred[..., 2:3])
                 pred = torch.cat([pred[..., :2], speed, pred[..., 3:]], dim=-1)
             offset = None
-            if self.travel_offset != "none":
-                offset = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])
-                if self.travel_offset == "vertical":
-                    offset = torch.cat([torch.zeros_like(offset[..., :1]), offset[..., 1:]], dim=-1)
-            return vehicle_motion(pred, self.mounting, offset)
+            if self.travel_offset == "vertical":
+                mean = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])  # the snippet's (tx, ty)
+                offset = torch.cat([torch.zeros_like(mean[..., :1]), mean[..., 1:]], dim=-1)  # (0, ty)
+            return vehicle_motion(pred, offset)
         return pred
-
-    def _correlated_features(self, images: torch.Tensor) -> torch.Tensor:
-        """The bottleneck with the correlation volumes of neighbouring frames joined after the
-        first conv (both at half resolution)."""
-        batch, _, height, width = images.shape
-        per_frame = self.frame_features(images.reshape(batch * self.num_frames, 3, height, width))
-        per_frame = per_frame.reshape(batch, self.num_frames, *per_frame.shape[1:])  # (B, N, C, h, w)
-        volumes = [
-            local_correlation(per_frame[:, k], per_frame[:, k + 1], CORRELATION_RADIUS) for k in range(self.num_frames - 1)
-        ]
-        features = self.convs[0](images)
-        return self.convs[1:](torch.cat([features, *volumes], dim=1))

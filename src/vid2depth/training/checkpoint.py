@@ -103,7 +103,21 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device | None = 
     if state_digest(state) != state[DIGEST_KEY]:
         raise ValueError(f"{path}: checkpoint content does not match its digest (corrupted or edited)")
     _fill_older_model_fields(state["config"])
+    _drop_removed_weights(state)
     return state
+
+
+REMOVED_WEIGHTS = ("mounting",)
+"""Entries of older pose networks' state dicts that no network has any more: the vehicle model's
+mount direction, a zero buffer unless `model.learn_mounting` (removed; `vid2depth.config` refuses
+a checkpoint that learned it) made it a parameter."""
+
+
+def _drop_removed_weights(state: dict[str, Any]) -> None:
+    for weights in (state, state.get("train_weights", {})):
+        pose_net = weights.get("pose_net", {})
+        for name in REMOVED_WEIGHTS:
+            pose_net.pop(name, None)
 
 
 def _fill_older_model_fields(config: dict[str, Any]) -> None:

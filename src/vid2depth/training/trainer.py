@@ -38,7 +38,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,9 +154,8 @@ class StepOutcome:
     loss: torch.Tensor
     terms: dict[str, torch.Tensor]
     visuals: dict[str, torch.Tensor]
-    disp: torch.Tensor | None
-    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs (None on a
-    rotation-only step, which runs no depth network)."""
+    disp: torch.Tensor
+    """Finest disparity of the first frame, `(B, 1, H, W)`, for image logs."""
     grad_norm: torch.Tensor
     skipped: str | None = None
     """None, "loss" or "gradient": what was non-finite."""
@@ -276,7 +275,7 @@ def forward_losses(
             # motions' image motion held, the `(u - cx)^2 / f` growth of the refined turn. Through
             # the metric motions it would also get (refined - predicted) times the loss's slope at
             # the refined turn, which is not zero (the alignment fits other levels and another
-            # error) and lengthened the focal length whatever it was (README, "Learned
+            # error) and lengthened the focal length whatever it was (docs/findings.md, "Learned
             # intrinsics").
             output = egomotion / unit  # the gradient of unit cancels: the network's output
             egomotion = unit * (output + (refined / unit - output).detach())
@@ -331,26 +330,6 @@ def refined_motions(
     return refined.reshape(batch, pairs, 6)
 
 
-def rotation_consistency_only(
-    pose_net: nn.Module, images: torch.Tensor, K: torch.Tensor, config: Config, precision: str
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The rotation-consistency loss alone, from the ego-motion network alone
-    (`train.rotation_pretrain_steps`): no depth, no warp, a few per cent of a full step.
-
-    Args:
-        images: `(B, N, 3, H, W)` in [0, 1]; K: `(B, 3, 3)`.
-    Returns:
-        `(loss, terms)`, the loss being the unweighted term (it is the only one).
-    """
-    original, turned, angles = turned_snippets(images, K, config.loss.rotation_consistency_angle)
-    with autocast(precision, images.device):
-        motion = pose_net(torch.cat([original, turned]))  # one forward, as DistributedDataParallel needs
-    original_motion, turned_predicted = motion.float().chunk(2)
-    term = rotation_consistency_loss(original_motion, turned_predicted, angles, POSE_OUTPUT_SCALE,
-                                     rotation_only=config.model.motion_model == "vehicle")
-    return term, {"rotation_consistency": term.detach()}
-
-
 def _buffers(*modules: nn.Module) -> list[torch.Tensor]:
     return [b for m in modules for b in m.buffers()]
 
@@ -365,18 +344,10 @@ def train_step(
     precision: str,
     info: DistInfo = DistInfo(),
     K_reference: torch.Tensor | None = None,
-    frozen: Sequence[nn.Module] = (),
-    rotation_only: bool = False,
-    loss_config: LossConfig | None = None,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
-    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`). The parameters of
-    the modules in `frozen` get no update (`train.pose_warmup_steps` freezes the depth network,
-    `train.intrinsics_hold_steps` the pose network's intrinsics head). With `rotation_only`
-    the step is `rotation_consistency_only`'s (`train.rotation_pretrain_steps`): the depth
-    network does not run, and the outcome's `disp` is None. `loss_config` replaces
-    `config.loss` for this step (`train.automask_warmup_steps`; see `_Run.loss_config_at`).
+    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`).
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -388,20 +359,10 @@ def train_step(
     # Batch norm updates its running statistics in the forward pass, before the loss is known.
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
-    if rotation_only:
-        loss, terms = rotation_consistency_only(pose_net, images, K, config, precision)
-        visuals, disp = {}, None
-    else:
-        loss, terms, visuals, disps = forward_losses(
-            depth_net, pose_net, images, K, config, precision, K_reference=K_reference, loss_config=loss_config,
-            rotation_consistency=True,
-        )
-        disp = disps[0][0].detach()
+    loss, terms, visuals, disps = forward_losses(
+        depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
+    )
     loss.backward()
-    for module in frozen:
-        # No gradient, no Adam update: Adam leaves a parameter without a gradient untouched.
-        for p in module.parameters():
-            p.grad = None
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
     grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
     nonfinite = torch.stack([~torch.isfinite(loss.detach()), ~torch.isfinite(grad_norm)])
@@ -416,7 +377,7 @@ def train_step(
         with torch.no_grad():
             for buffer, saved in zip(_buffers(depth_net, pose_net), saved_buffers):
                 buffer.copy_(saved)
-    return StepOutcome(loss.detach(), terms, visuals, disp, grad_norm.detach(), skipped)
+    return StepOutcome(loss.detach(), terms, visuals, disps[0][0].detach(), grad_norm.detach(), skipped)
 
 
 @torch.no_grad()
@@ -600,14 +561,6 @@ def make_optimizer(params: list[nn.Parameter], cfg: TrainConfig) -> torch.optim.
     )
 
 
-def lr_factor(done: float, decay_fraction: float) -> float:
-    """The learning-rate multiplier once the fraction `done` of the run is behind: 1 until the
-    last `decay_fraction` of it, then falling linearly to 0 at the end."""
-    if decay_fraction <= 0:
-        return 1.0
-    return min(1.0, max(0.0, (1.0 - done) / decay_fraction))
-
-
 def _config_differences(a: Config, b: Config) -> list[str]:
     tree_a, tree_b = a.in_effect(), b.in_effect()
     return [
@@ -710,13 +663,11 @@ def collapse_warning(spread: float, config: TrainConfig, step: int) -> str | Non
         f"depth_spread, std/mean per image, {spread:.3f} < train.collapse_spread {threshold:g}); likely causes: "
         f"too little parallax between frames (a larger frame stride: prepare video --every auto or --every N), "
         f"rotation-dominated camera motion (hand-held shake), or objects moving ahead with the camera "
-        f"(--set loss.automask=true); see docs/handheld.md"
+        f"(--set loss.automask=true); see docs/findings.md"
     )
 
 
 def _log_images(writer: Any, outcome: StepOutcome, step: int) -> None:
-    if outcome.disp is None:
-        return
     disp = outcome.disp[0]  # (1, H, W), first example, first frame
     writer.add_image("depth/disp_frame0", (disp - disp.min()) / (disp.max() - disp.min() + 1e-12), step)
     for name, visual in outcome.visuals.items():
@@ -848,31 +799,9 @@ class _Run:
         """The networks validation and checkpoints use: the moving averages when there are."""
         return (self.ema[0].module, self.ema[1].module) if self.ema else self.nets
 
-    def frozen_at(self, step: int) -> list[nn.Module]:
-        """The modules that get no update at `step` (`train_step`'s `frozen`): the depth network
-        during `train.pose_warmup_steps`, the intrinsics head during `train.intrinsics_hold_steps`."""
-        cfg = self.config.train
-        frozen = [self.depth_net] if step < cfg.pose_warmup_steps else []
-        if step < cfg.intrinsics_hold_steps and self.pose_net.intrinsics is not None:
-            frozen.append(self.pose_net.intrinsics)
-        return frozen
-
-    def loss_config_at(self, step: int) -> LossConfig:
-        """The loss of the training step `step`: `config.loss`, without the auto-mask (for the
-        photometric terms and for ICP, and so without its variants) during
-        `train.automask_warmup_steps`."""
-        loss = self.config.loss
-        if step < self.config.train.automask_warmup_steps:
-            return loss.without_automask()
-        return loss
-
     def update_ema(self) -> None:
         for ema, net in zip(self.ema, self.nets):
             ema.update_parameters(net)
-
-    def set_lr_factor(self, factor: float) -> None:
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.config.train.lr * factor
 
     def state(self) -> dict[str, Any]:
         depth_net, pose_net = self.eval_nets
@@ -1064,18 +993,6 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
             return "time_budget"
         return None
 
-    time_done = 0.0
-
-    def done() -> float:
-        """The fraction of the run behind, by steps or by time, whichever is further."""
-        nonlocal time_done
-        if cfg.time_budget_s is not None and (not run.info.enabled or progress.step % STOP_AGREEMENT_EVERY == 0):
-            # Every rank must use the same learning rate, and their clocks differ a little: under
-            # torchrun the time is agreed as often as the stop decision, and held in between.
-            local = (time.monotonic() - started) / cfg.time_budget_s
-            time_done = max_over_ranks(round(local * 1e6), run.info, run.device) / 1e6
-        return max(progress.step / run.total_steps, time_done)
-
     def agreed(reason: str | None) -> str | None:
         """The same stop decision on every rank: the most urgent reason any rank has."""
         code = max_over_ranks(STOP_REASONS.index(reason) + 1 if reason else 0, run.info, run.device)
@@ -1100,14 +1017,9 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 raise_batch_errors(batch)
                 images = batch["images"].to(run.device, non_blocking=True)
                 K = batch["K"].to(run.device, non_blocking=True)
-                if cfg.lr_decay_fraction > 0:
-                    run.set_lr_factor(lr_factor(done(), cfg.lr_decay_fraction))
                 outcome = train_step(
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
                     run.K_reference,
-                    run.frozen_at(progress.step),
-                    progress.step < cfg.rotation_pretrain_steps,  # rotation_only
-                    run.loss_config_at(progress.step),
                 )
                 progress.step += 1
                 bar.update(1)
