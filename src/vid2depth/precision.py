@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import functools
 import os
+import platform
 import warnings
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -76,6 +77,33 @@ def _cpu_flags_have_bf16() -> bool:
     except OSError:
         return False
     return bool(cpu_flags(text) & CPU_BF16_FLAGS)
+
+
+def instruction_set(flags: frozenset[str]) -> str:
+    """The widest vector and matrix extensions among x86 `flags`, for reports: e.g. "AVX2",
+    "AVX-512", "AVX-512 + AVX512-BF16", "AVX-512 + AMX-BF16"; "" when none of them is there."""
+    if "avx512f" in flags:
+        names = ["AVX-512"]
+        names += [label for flag, label in (("avx512_bf16", "AVX512-BF16"), ("amx_bf16", "AMX-BF16")) if flag in flags]
+        return " + ".join(names)
+    return "AVX2" if "avx2" in flags else "AVX" if "avx" in flags else ""
+
+
+def cpu_description() -> str:
+    """This CPU for a report: its model name, its instruction set and whether it runs bfloat16
+    natively, e.g. "AMD EPYC (AVX2, no native bf16)"; the override of `VID2DEPTH_CPU_BF16` is named."""
+    try:
+        text = CPUINFO.read_text()
+    except OSError:
+        text = ""
+    model = next((line.partition(":")[2].strip() for line in text.splitlines()
+                  if line.partition(":")[0].strip() == "model name"), "") or platform.processor() or platform.machine()
+    parts = [instruction_set(cpu_flags(text)) or platform.machine()]
+    parts.append("native bf16" if _cpu_flags_have_bf16() else "no native bf16")
+    override = cpu_bf16_override()
+    if override is not None:
+        parts.append(f"{CPU_BF16_ENV}={int(override)}")
+    return f"{model} ({', '.join(parts)})"
 
 
 def cuda_has_fast_bf16(device: torch.device) -> bool:

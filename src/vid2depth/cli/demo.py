@@ -16,16 +16,17 @@ def register(subparsers) -> None:
         "demo",
         help="train and evaluate on the embedded synthetic world, write an HTML report",
         description="Render a synthetic street dataset, train depth and ego-motion with every loss for a "
-        "wall-clock budget, evaluate against the exact ground truth of held-out scenes, and write a report.",
+        "fixed number of steps, evaluate against the exact ground truth of held-out scenes, and write a report.",
     )
     parser.add_argument("--out", "--output", dest="out", type=Path, default=Path("demo_out"),
                         help="output folder (default: demo_out)")
+    parser.add_argument("--steps", "--max-steps", dest="steps", type=int, default=None, metavar="N",
+                        help=f"training steps per model, the same figures on any machine's speed and load; 0: the "
+                        f"time budget alone (default: {defaults.max_steps}, about {defaults.expected_minutes():.0f} "
+                        f"minutes in all on 2 CPU cores in fp32)")
     parser.add_argument("--budget", type=float, default=None, metavar="SECONDS",
-                        help=f"training seconds per model (default: {defaults.train_budget_s:.0f}, about "
-                             f"{defaults.expected_minutes():.0f} minutes in all on 2 CPU cores)")
-    parser.add_argument("--max-steps", type=int, default=None,
-                        help="also stop each model after this many steps, a budget that ignores the machine's load "
-                        "(default: none, the time budget alone)")
+                        help=f"time cap of each model's training in seconds; a model it stops before its steps is "
+                        f"named in the report (default: {defaults.train_budget_s:.0f})")
     add_world_arguments(parser)
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the world, the weights and the data order (default: 0)")
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     settings = DemoSettings(
         out=args.out,
         train_budget_s=args.budget if args.budget is not None else defaults.train_budget_s,
-        max_steps=args.max_steps,
+        max_steps=defaults.max_steps if args.steps is None else (args.steps or None),
         **world_settings(args),
         lr=args.lr if args.lr is not None else defaults.lr,
         seed=args.seed,

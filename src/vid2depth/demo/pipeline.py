@@ -1,7 +1,8 @@
 """`vid2depth demo`: the whole system on the synthetic world, measured against its ground truth.
 
 It renders a street dataset (training, validation and held-out test scenes), trains both
-networks with every loss for a wall-clock budget, evaluates depth on the test scenes against
+networks with every loss for a fixed number of steps (a wall-clock budget caps each model, and
+the report says when it cut one short), evaluates depth on the test scenes against
 their exact depth and ego-motion by snippet ATE on a test sequence, and writes a report folder
 (metrics in JSON and Markdown, pictures, one HTML page). The trivial baseline of the paper's
 Table 1 ("train set mean": one constant depth everywhere) and a constant-motion baseline (the
@@ -29,7 +30,7 @@ from vid2depth.eval.evaluate import evaluate_pose_snippets, moving_regions, synt
 from vid2depth.eval.infer import model_device, predict_depth, predict_trajectory
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
 from vid2depth.eval.visualize import plot_trajectory
-from vid2depth.precision import for_inference
+from vid2depth.precision import cpu_description, for_inference, resolve_precision
 from vid2depth.training.checkpoint import load_models
 from vid2depth.training.trainer import train
 
@@ -56,9 +57,15 @@ MOVING_ABLATIONS: dict[str, dict] = {
 with a margin that drops ties (see `vid2depth.losses.total`)."""
 
 
-DEMO_OTHER_S = 20.0
-"""Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU
-cores: the README's measured 6 min 47 s in all, less its 390 s of training (17 s, rounded up)."""
+DEMO_STEPS = 700
+"""Training steps per model of the default demo: about 8 minutes in all on 2 CPU cores in fp32."""
+
+DEMO_STEP_S = 0.62
+"""Seconds a default demo's training step takes on 2 CPU cores in fp32 (AMD EPYC Zen 3, AVX2),
+for the help's forecast; measured with the README's demo runs."""
+
+DEMO_OTHER_S = 30.0
+"""Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU cores."""
 
 
 @dataclass(frozen=True)
@@ -67,11 +74,12 @@ class DemoSettings:
 
     out: Path = Path("demo_out")
     """Folder for the data, the runs and the report."""
-    train_budget_s: float = 390.0
-    """Wall-clock seconds of training per model."""
-    max_steps: int | None = None
-    """Also stop each model after this many steps (None: the time budget alone); a budget in
-    steps compares models fairly on a machine whose load changes."""
+    train_budget_s: float = 900.0
+    """Wall-clock cap of training per model, in seconds: it stops a model before `max_steps` only
+    on a machine much slower than 2 CPU cores, and the report then says so."""
+    max_steps: int | None = DEMO_STEPS
+    """Training steps per model (None: the time budget alone). A budget in steps gives the same
+    figures on a fast and a slow or busy machine; one in seconds does not."""
     height: int | None = None
     """Frame height; None picks 64 on CPU and 128 on a GPU."""
     width: int | None = None
@@ -112,16 +120,19 @@ class DemoSettings:
     for every model, so that their models compare and fine-tune alike."""
 
     def expected_minutes(self) -> float:
-        """Wall-clock minutes of the whole demo on 2 CPU cores: every model's budget plus the rest."""
+        """Wall-clock minutes of the whole demo on 2 CPU cores in fp32: every model's steps (or
+        its time cap, if that comes first) plus the rest."""
         # --finetune: park, fine-tuning, street for two budgets, street for one.
         budgets = len(ABLATIONS) if self.ablation else 5 if self.finetune else 1
-        return (budgets * self.train_budget_s + DEMO_OTHER_S) / 60.0
+        per_model = self.train_budget_s if self.max_steps is None else min(self.max_steps * DEMO_STEP_S,
+                                                                            self.train_budget_s)
+        return (budgets * per_model + DEMO_OTHER_S) / 60.0
 
     def __post_init__(self) -> None:
         if not self.train_budget_s > 0:
             raise ValueError(f"training budget must be > 0 seconds, got {self.train_budget_s}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max steps must be >= 1, got {self.max_steps}")
+            raise ValueError(f"--steps must be >= 1 (0 on the command line: the time budget alone), got {self.max_steps}")
         if self.train_scenes < 1 or self.frames_per_scene < 8:
             raise ValueError(
                 f"need >= 1 training scene of >= 8 frames, got {self.train_scenes} x {self.frames_per_scene}"
@@ -342,12 +353,19 @@ def run_demo(settings: DemoSettings) -> Path:
         init_from = None if experiment.init_from is None else chosen_checkpoint(out / "runs" / _slug(experiment.init_from))
         config = _config(settings, experiment, init_from)
         start = f" from {init_from}" if init_from else ""
-        print(f"training '{name}' for {config.train.time_budget_s:.0f} s{start} -> {run_dir}", flush=True)
+        steps = config.train.max_steps
+        length = f"{steps} steps (time cap {config.train.time_budget_s:.0f} s)" if steps else \
+            f"{config.train.time_budget_s:.0f} s"
+        print(f"training '{name}' for {length}{start} -> {run_dir}", flush=True)
         train_started = time.monotonic()
         outcome = train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
+        cut_short = cut_short_warning(name, outcome.stop_reason, outcome.step, steps, config.train.time_budget_s)
+        if cut_short:
+            print(cut_short, flush=True)
         results[name] = _evaluate(run_dir, test_root, settings.device, settings.precision)
         results[name].update(run_dir=run_dir, dataset=experiment.dataset, steps=outcome.step,
-                             train_s=time.monotonic() - train_started)
+                             train_s=time.monotonic() - train_started, cut_short=cut_short,
+                             precision=training_precision(settings))
 
     frames, gts, sequences = _test_frames(test_root)
     constant = train_set_mean_depth(train_root)
@@ -361,8 +379,30 @@ def run_demo(settings: DemoSettings) -> Path:
                          time.monotonic() - started)
 
 
-def _budget(settings: DemoSettings) -> str:
-    return f"{settings.max_steps} steps" if settings.max_steps is not None else f"{settings.train_budget_s:.0f} s"
+def cut_short_warning(name: str, stop_reason: str, step: int, steps: int | None, budget_s: float) -> str | None:
+    """The line that says the time cap stopped model `name` before its `steps`, else None."""
+    if steps is None or stop_reason != "time_budget" or step >= steps:
+        return None
+    return (f"warning: '{name}' stopped at step {step} of {steps}: the time cap of {budget_s:.0f} s came first "
+            f"(a machine slower than the demo's 2 CPU cores, or a busy one); its figures are not those of "
+            f"{steps} steps (--budget raises the cap)")
+
+
+def training_precision(settings: DemoSettings) -> str:
+    """The precision the demo's models train in on this machine ("fp32" or "bf16")."""
+    device = settings.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return resolve_precision(settings.precision, device, (settings.height, settings.width))
+
+
+def machine_line(settings: DemoSettings) -> str:
+    """The machine and precision of a run, for the report: the CPU's instruction set or the GPU."""
+    device = settings.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    where = torch.cuda.get_device_name(torch.device(device)) if device.startswith("cuda") else cpu_description()
+    return f"{where}, {torch.get_num_threads()} threads, training precision {training_precision(settings)}"
 
 
 def _slug(name: str) -> str:
@@ -408,21 +448,25 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
 
     metrics = {
         "settings": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(settings).items()},
+        "machine": machine_line(settings),
+        "precision": training_precision(settings),
         "elapsed_s": elapsed,
         "baseline": {"depth": baseline_depth, "pose": baseline_pose},
         "experiments": {n: {"depth": r["depth"], "pose": r["pose"], "checkpoint": r["checkpoint"],
-                            "steps": r["steps"], "train_s": r["train_s"]}
+                            "steps": r["steps"], "train_s": r["train_s"], "cut_short": r["cut_short"]}
                         for n, r in results.items()},
     }
     (report_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
     tables.append(("Ego-motion on a held-out test sequence", pose_table))
-    markdown = f"# vid2depth demo\n\n{_intro(settings, elapsed)}\n\n" + "".join(
+    warnings = [r["cut_short"] for r in results.values() if r["cut_short"]]
+    intro = _intro(settings, elapsed) + "".join(f"\n\n**{line}**" for line in warnings)
+    markdown = f"# vid2depth demo\n\n{intro}\n\n" + "".join(
         f"## {heading}\n\n{table}\n" for heading, table in tables)
     (report_dir / "metrics.md").write_text(markdown)
     page = report.write_html(
         report_dir,
         "vid2depth demo",
-        _intro(settings, elapsed),
+        intro,
         tables,
         [("Input, predicted depth, ground truth, error", "depth_grid.png"),
          ("Training curves", "training_curves.png"),
@@ -435,11 +479,13 @@ def _write_report(settings, report_dir, results, baseline_depth, baseline_pose, 
 
 def _intro(settings: DemoSettings, elapsed: float) -> str:
     moving = f" with {settings.moving_objects} moving vehicles each" if settings.moving_objects else ""
+    length = (f"{settings.train_budget_s:.0f} s" if settings.max_steps is None else
+              f"{settings.max_steps} steps (time cap {settings.train_budget_s:.0f} s)")
     return (f"Synthetic world, {settings.train_scenes} training scenes{moving} of {settings.frames_per_scene} frames at "
             f"{settings.height}x{settings.width}, width multiplier {settings.width_mult}, "
-            f"{settings.train_budget_s:.0f} s"
-            f"{'' if settings.max_steps is None else f' or {settings.max_steps} steps'} of training per model"
+            f"{length} of training per model"
             f"{' (twice that for street only, both budgets)' if settings.finetune else ''}, seed {settings.seed}; "
+            f"{machine_line(settings)}; "
             f"depth is median-scaled per image and capped at {MAX_DEPTH:g} m; total {elapsed:.0f} s.")
 
 
