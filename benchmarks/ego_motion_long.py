@@ -38,8 +38,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from vid2depth.demo.pipeline import (  # noqa: E402
-    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _test_frames, add_world_arguments, mean_motion_snippets,
-    world_settings,
+    MAX_DEPTH, DemoSettings, Experiment, add_world_arguments, experiment_config, held_out_frames, mean_motion_snippets,
+    world_dataset, world_settings,
 )
 from vid2depth.config import Config  # noqa: E402
 from vid2depth.eval.depth import evaluate_depth_arrays  # noqa: E402
@@ -65,7 +65,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--evaluate-only", action="store_true", help="evaluate the checkpoints of an existing run")
     parser.add_argument("--motion-model", choices=("vehicle", "free"), default="vehicle",
                         help="the demo's ego-motion recipe (default: vehicle, the demo's; free: the paper's, "
-                        "as every run of docs/ego_motion.md before §13)")
+                        "as the free-network rows of docs/findings.md)")
     add_world_arguments(parser)
     return parser.parse_args(argv)
 
@@ -98,7 +98,7 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
     - ``lateral_bias``, ``vertical_bias``: mean predicted minus true sideways and downward
       component of the unit direction;
     - ``pitch_bias``: mean predicted minus true pitch (radians, small-angle), which tilts both the
-      chord of `motion_model=vehicle` and the next step (docs/ego_motion.md §15);
+      chord of `motion_model=vehicle` and the next step (docs/findings.md);
     - ``yaw_gain``: least-squares slope of the predicted yaw on the true yaw (1: turns learned
       at full size, 0: not at all);
     - ``step_ratio_bias``, ``step_ratio_rms``: mean and RMS over the snippets of
@@ -149,7 +149,7 @@ def _chord(R: np.ndarray) -> np.ndarray:
 def with_true_rotation(motions: np.ndarray, poses: np.ndarray, axis: str) -> np.ndarray:
     """`motions` `(S, 2, 4, 4)` with one rotation component (`ROTATION_AXES`) of every motion
     replaced by the ground truth's, and each translation turned with its chord: the same length,
-    the same offset from the chord (docs/ego_motion.md §15), so that a vehicle-model prediction
+    the same offset from the chord, so that a vehicle-model prediction
     stays one. What the ATE would be if only that component were right."""
     true = true_snippet_motions(poses)
     vec = mat_to_pose_vec(torch.from_numpy(motions.reshape(-1, 4, 4))).numpy()
@@ -166,9 +166,10 @@ def vehicle_floors(poses: np.ndarray) -> dict:
     """What `motion_model=vehicle` could score on a sequence with its rotations exact: the ATE
     (SfMLearner, the mean over the 3-frame snippets) of the true rotations, the translation along
     their chord at the snippet's mean true step length (`constant_speed`), and the chord offset
-    by the snippet's mean true offset as `travel_offset` allows: "none", "vertical", "both"
-    (docs/ego_motion.md §15). What is left is what the model cannot express: the offset's
-    change within a snippet, and with "none" the offset itself."""
+    by the snippet's mean true offset: "none" and "vertical" as `model.travel_offset` allows, and
+    "both", the sideways offset too, which the model does not offer (docs/findings.md). What is
+    left is what the model cannot express: the offset's change within a snippet, and with "none"
+    the offset itself."""
     true = true_snippet_motions(poses)
     steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
     chord = _chord(true[..., :3, :3])
@@ -212,7 +213,7 @@ def yaw_response(pose_net: torch.nn.Module, frames: np.ndarray, K: np.ndarray, h
 
 
 def evaluate_run(run_dir: Path, data_root: Path) -> dict:
-    frames, gts, sequences = _test_frames(data_root)
+    frames, gts, sequences = held_out_frames(data_root)
     sequence = sequences[0]
     baseline = ate_over_snippets(sequence.poses, mean_motion_snippets(data_root, len(sequence.poses), SEQ_LENGTH))
     rows = []
@@ -272,10 +273,10 @@ def plot(result: dict, path: Path) -> None:
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
     settings = DemoSettings(out=args.out, motion_model=args.motion_model, **world_settings(args)).resolved()
-    data_root = _dataset(settings, "street", "drive")
+    data_root = world_dataset(settings, "street", "drive")
     run_dir = args.out / "run"
     if not args.evaluate_only:
-        config = _config(settings, Experiment(data_root, "street")).with_overrides(
+        config = experiment_config(settings, Experiment(data_root, "street")).with_overrides(
             [f"train.time_budget_s={args.budget}", f"train.checkpoint_every={args.every}",
              "train.keep_step_checkpoints=true", "train.image_log_every=0", *args.set])
         started = time.monotonic()

@@ -7,8 +7,8 @@ demo`'s config: 64x208, depth width 0.25, lr 1e-3, normalised smoothness, 10 tra
 - park/hand-held (a shaking camera: it rotates) with the true K;
 - the same with `--learn-intrinsics`, which starts from `UNKNOWN_CAMERA_HFOV_DEG` (60 degrees;
   the truth is 50.9, so the start is 17.5 % short in focal length);
-- the same learned as Gordon et al. published (`GORDON_INTRINSICS`: the camera from the
-  ego-motion bottleneck, fx and fy apart, metric motions), the way this option began;
+- the same learned as Gordon et al. published (`GORDON`: the camera from the ego-motion
+  bottleneck, fx and fy apart, metric motions), the way this option began;
 - the same with a K 20 % wrong (fx, fy x 0.8 in every `_cam.txt`), not learned: what a wrong
   guess costs;
 - street/drive (little rotation: mostly forward motion) with `--learn-intrinsics`, to show how
@@ -22,7 +22,7 @@ chosen early carries an early camera). Writes OUT/learned_intrinsics.json and
 OUT/learned_intrinsics.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/learned_intrinsics.py --steps 600 [--out runs/learned_intrinsics]
-        [--runs learned,gordon,true,wrong,street] [--hold-steps 300] [--set model.pose_input=affine_flow ...]
+        [--runs learned,gordon,true,wrong,street] [--set loss.refine_motion=3 ...]
         [--height 64 --width 208 --width-mult 0.25 --scenes 10 --frames 60]
 
 The world's size options (`vid2depth demo`'s) default to the demo's CPU world; the smoke test
@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 
-from vid2depth.config import GORDON_INTRINSICS
 from vid2depth.data.format import format_intrinsics, read_intrinsics, read_split
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, Experiment
@@ -64,7 +63,15 @@ RUNS: dict[str, tuple[str, str, str]] = {
     "street_true": ("street", "drive", "true"),
     "street_gordon": ("street", "drive", "learned"),
 }
-RUN_OVERRIDES = {"gordon": GORDON_INTRINSICS, "street_gordon": GORDON_INTRINSICS}
+GORDON = (
+    "model.learn_intrinsics=true",
+    "model.intrinsics_head=features",
+    "model.focal_relative_motion=false",
+    "model.square_pixels=false",
+)
+"""Overrides that learn the intrinsics as Gordon et al. ("Depth from Videos in the Wild", ICCV
+2019) published: the camera from the ego-motion bottleneck, fx and fy apart, metric motions."""
+RUN_OVERRIDES = {"gordon": GORDON, "street_gordon": GORDON}
 """Settings of a run before `--set`'s."""
 LABELS = {
     "true": "park/hand-held, true K",
@@ -86,9 +93,6 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                         help=f"comma-separated runs out of {','.join(RUNS)} (default learned,gordon,true,wrong,street); "
                         "empty: only the baselines of the worlds already run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the worlds, weights and data order (default 0)")
-    parser.add_argument("--hold-steps", type=int, default=0,
-                        help="train.intrinsics_hold_steps of the learning runs: the camera held at its start for "
-                        "this many first steps (default 0; the runs' names and labels say it)")
     parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                         help="override a field of the demo's config in every run (repeatable; the labels say it, "
                         "the runs' names do not: give such a variant its own --out)")
@@ -120,31 +124,30 @@ def true_intrinsics(root: Path) -> np.ndarray:
     return read_intrinsics(ref.cam_path(root))
 
 
-def run_key(name: str, steps: int, hold: int) -> str:
+def run_key(name: str, steps: int) -> str:
     """The results' key of a run (its folder's name too)."""
-    return f"{name}-hold{hold}_{steps}" if hold and RUNS[name][2] == "learned" else f"{name}_{steps}"
+    return f"{name}_{steps}"
 
 
-def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overrides: Sequence[str] = ()) -> dict:
+def run_one(name: str, settings: DemoSettings, steps: int, overrides: Sequence[str] = ()) -> dict:
     kind, motion, intrinsics = RUNS[name]
-    hold = hold if intrinsics == "learned" else 0
-    root = pipeline._dataset(settings, kind, motion)
+    root = pipeline.world_dataset(settings, kind, motion)
     train_root = wrong_copy(root, root.with_name(root.name + "_wrongK"), WRONG_FACTOR) if intrinsics == "wrong" else root
-    config = pipeline._config(settings, Experiment(train_root, f"{kind}/{motion}"))
+    config = pipeline.experiment_config(settings, Experiment(train_root, f"{kind}/{motion}"))
     config = dataclasses.replace(
         config,
         model=dataclasses.replace(config.model, learn_intrinsics=intrinsics == "learned"),
         train=dataclasses.replace(config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps,
-                                  image_log_every=10**6, intrinsics_hold_steps=hold),
+                                  image_log_every=10**6),
     ).with_overrides([*RUN_OVERRIDES.get(name, ()), *overrides])
-    run_dir = settings.out / "runs" / run_key(name, steps, hold)
+    run_dir = settings.out / "runs" / run_key(name, steps)
     started = time.monotonic()
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
     seconds = time.monotonic() - started
-    result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
+    result = pipeline.evaluate_test_scene(run_dir, root, "cpu", settings.precision)
     truth = true_intrinsics(root)
     row = {
-        "label": LABELS[name] + (f", K held {hold} steps" if hold else "") + "".join(f", {o}" for o in overrides),
+        "label": LABELS[name] + "".join(f", {o}" for o in overrides),
         "steps": steps, "train_s": seconds, "run_dir": str(run_dir),
         "abs_rel": result["depth"]["caps"]["80"]["abs_rel"], "a1": result["depth"]["caps"]["80"]["a1"],
         "ate": result["pose"]["ate_sfmlearner"]["mean"],
@@ -153,7 +156,7 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overri
     last = run_dir / "checkpoints" / "last.pt"
     if pipeline.chosen_checkpoint(run_dir) != last:
         # best.pt may be an early checkpoint, with an early camera: last.pt too.
-        at_last = pipeline._evaluate(run_dir, root, "cpu", settings.precision, last)
+        at_last = pipeline.evaluate_test_scene(run_dir, root, "cpu", settings.precision, last)
         row["last"] = {"abs_rel": at_last["depth"]["caps"]["80"]["abs_rel"], "a1": at_last["depth"]["caps"]["80"]["a1"],
                        "ate": at_last["pose"]["ate_sfmlearner"]["mean"]}
         if intrinsics == "learned":
@@ -175,8 +178,8 @@ def run_one(name: str, settings: DemoSettings, steps: int, hold: int = 0, overri
 def baseline(settings: DemoSettings, kind: str, motion: str) -> dict:
     """The demo's trivial baselines on a world's test scene: one constant depth (the training
     frames' mean, median-scaled per image like every prediction) and the mean training motion."""
-    root = pipeline._dataset(settings, kind, motion)
-    _, gts, sequences = pipeline._test_frames(root)
+    root = pipeline.world_dataset(settings, kind, motion)
+    _, gts, sequences = pipeline.held_out_frames(root)
     constant = pipeline.train_set_mean_depth(root)
     depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (pipeline.MAX_DEPTH,),
                                   crop=None)["caps"]["80"]
@@ -220,15 +223,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     results_path = args.out / "learned_intrinsics.json"
     rows: dict[str, dict] = {}
     for name in names:
-        row = run_one(name, settings, args.steps, args.hold_steps, args.set)
+        row = run_one(name, settings, args.steps, args.set)
         # Read again: another process of this script may share the folder (one run each).
         rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
-        rows[run_key(name, args.steps, args.hold_steps)] = row
+        rows[run_key(name, args.steps)] = row
         results_path.write_text(json.dumps(rows, indent=2) + "\n")
         (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")
         print(table(rows), flush=True)
     rows = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    for kind, motion in sorted({RUNS[key.rsplit("_", 1)[0].split("-hold")[0]][:2] for key, row in rows.items() if "fx" in row}):
+    for kind, motion in sorted({RUNS[key.rsplit("_", 1)[0]][:2] for key, row in rows.items() if "fx" in row}):
         rows[f"baseline_{kind}"] = baseline(settings, kind, motion)
     results_path.write_text(json.dumps(rows, indent=2) + "\n")
     (args.out / "learned_intrinsics.md").write_text(table(rows) + "\n")

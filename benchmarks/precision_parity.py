@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from vid2depth.demo.pipeline import (
-    MAX_DEPTH, DemoSettings, Experiment, _config, _dataset, _evaluate, _test_frames, add_world_arguments,
-    world_settings,
+    MAX_DEPTH, DemoSettings, Experiment, add_world_arguments, evaluate_test_scene, experiment_config, held_out_frames,
+    world_dataset, world_settings,
 )
 from vid2depth.eval.depth import evaluate_depth_arrays
 from vid2depth.eval.export import export_onnx, synthetic_calibration_frames
@@ -57,7 +57,7 @@ def _int8_abs_rel(checkpoint: str, data_root: Path, out: Path) -> float:
     calibration = images_to_tensor(synthetic_calibration_frames(height, width), height, width).numpy()
     paths = export_onnx(depth_net, pose_net, out, height, width, config.model.num_frames, calibration)
     session = ort.InferenceSession(str(paths["depth_int8"]), providers=["CPUExecutionProvider"])
-    frames, gts, _ = _test_frames(data_root)
+    frames, gts, _ = held_out_frames(data_root)
     images = images_to_tensor(frames, height, width).numpy()
     preds = np.concatenate([session.run(None, {"image": images[i : i + 8]})[0][:, 0] for i in range(0, len(images), 8)])
     return evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None)["caps"][f"{MAX_DEPTH:g}"]["abs_rel"]
@@ -67,19 +67,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(args.threads)
     settings = DemoSettings(out=args.out, device="cpu", motion_model="free", **world_settings(args)).resolved()
-    root = _dataset(settings, "street", "drive")
+    root = world_dataset(settings, "street", "drive")
     cap = f"{MAX_DEPTH:g}"
     results: dict = {"steps": args.steps, "train": {}, "infer": {}}
     for precision in ("fp32", "bf16"):
-        config = _config(dataclasses.replace(settings, precision=precision), Experiment(root, "street"))
+        config = experiment_config(dataclasses.replace(settings, precision=precision), Experiment(root, "street"))
         config = config.with_overrides([f"train.max_steps={args.steps}", "train.time_budget_s=null", f"train.seed={args.seed}"])
         run = args.out / "runs" / precision
         train(config, run, resume=(run / "checkpoints" / "last.pt").is_file())
-        results["train"][precision] = _evaluate(run, root, "cpu", precision)["depth"]["caps"][cap]["abs_rel"]
+        results["train"][precision] = evaluate_test_scene(run, root, "cpu", precision)["depth"]["caps"][cap]["abs_rel"]
     fp32_run = args.out / "runs" / "fp32"
     for precision in ("fp32", "bf16"):
-        results["infer"][precision] = _evaluate(fp32_run, root, "cpu", precision)["depth"]["caps"][cap]["abs_rel"]
-    checkpoint = _evaluate(fp32_run, root, "cpu", "fp32")["checkpoint"]
+        results["infer"][precision] = evaluate_test_scene(fp32_run, root, "cpu", precision)["depth"]["caps"][cap]["abs_rel"]
+    checkpoint = evaluate_test_scene(fp32_run, root, "cpu", "fp32")["checkpoint"]
     results["infer"]["int8 (ONNX Runtime)"] = _int8_abs_rel(checkpoint, root, args.out / "onnx")
     for kind in ("train", "infer"):
         base = results[kind]["fp32"]

@@ -1,4 +1,4 @@
-"""Learning from a hand-held ride: the diagnosis and the cross-domain figures of docs/handheld.md.
+"""Learning from a hand-held ride: the diagnosis and the cross-domain figures of docs/findings.md.
 
     python scripts/handheld.py --out handheld_out --steps 300 --runs bike-every1,bike-every3
         [--hand-held] [--set loss.automask=true] [--tag automask] [--every 50] [--figure docs/images/handheld.png]
@@ -17,7 +17,7 @@ height or pitch, or all three), to tell how much of the bike -> street gap is th
 
 Renders the street world seen from a bike (`synth --kind street --motion bike`, at frame strides
 1, 3, 6, 9 and 12) and from a car (the demo's `street`/`drive` data), trains the demo's CPU recipe (64x208,
-width multiplier 0.25, lr 1e-3, mean-normalised smoothness: `vid2depth.demo.pipeline._config`) on
+width multiplier 0.25, lr 1e-3, mean-normalised smoothness: `vid2depth.demo.pipeline.experiment_config`) on
 each chosen run for exactly `--steps` steps, keeping a checkpoint every `--every` steps, and
 evaluates every checkpoint:
 
@@ -117,7 +117,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
 def _data(settings: pipeline.DemoSettings, motion: str, every: int) -> Path:
     """The street world seen with `motion` at frame stride `every`; drive at stride 1 is the demo's data."""
     if (motion, every) == ("drive", 1):
-        return pipeline._dataset(settings, "street", "drive")
+        return pipeline.world_dataset(settings, "street", "drive")
     root = settings.out / "data" / f"street_{motion}_every{every}_{settings.height}x{settings.width}"
     generate_dataset(root, SynthSettings(kind="street", motion=motion, height=settings.height, width=settings.width,
                                          every=every),
@@ -138,7 +138,7 @@ def _depth_scores(depth_net, frames: np.ndarray, gts: np.ndarray, height: int, w
 def evaluate_checkpoint(path: Path, own_root: Path, street_root: Path) -> dict:
     depth_net, pose_net, config = load_models(path, "cpu")
     height, width = config.data.height, config.data.width
-    frames, gts, sequences = pipeline._test_frames(own_root)
+    frames, gts, sequences = pipeline.held_out_frames(own_root)
     sequence = sequences[0]
     starts = list(snippet_starts(len(sequence.frames), config.model.num_frames))
     motions = predict_snippet_motions(pose_net, sequence.frames, starts, config.model.num_frames, height, width)
@@ -146,7 +146,7 @@ def evaluate_checkpoint(path: Path, own_root: Path, street_root: Path) -> dict:
     truth = np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(config.model.num_frames - 1)]
                       for s in starts])  # (S, L-1, 4, 4), T_k_{k+1} like the predictions
     own = _depth_scores(depth_net, frames, gts, height, width)
-    street_frames, street_gts, _ = pipeline._test_frames(street_root)
+    street_frames, street_gts, _ = pipeline.held_out_frames(street_root)
     return {
         "rotation_error_deg": float(rotation_angle_deg(np.swapaxes(motions[..., :3, :3], -1, -2) @ truth[..., :3, :3]).mean()),
         "rotation_pred_deg": float(rotation_angle_deg(motions[..., :3, :3]).mean()),
@@ -160,8 +160,8 @@ def evaluate_checkpoint(path: Path, own_root: Path, street_root: Path) -> dict:
 def run(settings: pipeline.DemoSettings, name: str, steps: int, every: int, overrides: list[str], tag: str) -> dict:
     motion, stride = RUNS[name]
     root = _data(settings, motion, stride)
-    street_root = pipeline._dataset(settings, "street", "drive")
-    config = pipeline._config(settings, pipeline.Experiment(root, name)).with_overrides(
+    street_root = pipeline.world_dataset(settings, "street", "drive")
+    config = pipeline.experiment_config(settings, pipeline.Experiment(root, name)).with_overrides(
         ["train.time_budget_s=null", f"train.max_steps={steps}", f"train.checkpoint_every={every}",
          "train.keep_step_checkpoints=true", "train.image_log_every=0", *overrides])
     run_dir = settings.out / "runs" / f"{name}{'-' + tag if tag else ''}_{steps}"
@@ -223,7 +223,7 @@ def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) 
     if missing:
         raise SystemExit(f"--cameras: no finished run (checkpoints/best.pt) in {', '.join(missing)}")
     networks = {name: load_models(run_dir / "checkpoints" / "best.pt", "cpu") for name, run_dir in runs.items()}
-    street_root = pipeline._dataset(settings, "street", "drive")
+    street_root = pipeline.world_dataset(settings, "street", "drive")
     scores: dict[str, dict[str, dict]] = {name: {} for name in names}
     for camera, fields in CAMERAS.items():
         # The street data's test scene (its seed key does not depend on the number of scenes),
@@ -236,7 +236,7 @@ def camera_table(settings: pipeline.DemoSettings, steps: int, names: list[str]) 
                                                  width=settings.width, **fields),
                              num_scenes=1, frames_per_scene=settings.frames_per_scene, seed=settings.seed,
                              num_val_scenes=1, num_test_scenes=1, workers=settings.workers, progress=False)
-        frames, gts, _ = pipeline._test_frames(root)
+        frames, gts, _ = pipeline.held_out_frames(root)
         for name, (depth_net, _, config) in networks.items():
             scores[name][camera] = _depth_scores(depth_net, frames, gts, config.data.height, config.data.width)
     lines = ["| street test scene seen by | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]

@@ -1,7 +1,7 @@
-"""The robust losses on the moving street world, at equal steps: the README's moving-objects table.
+"""The robust losses on the moving street world, at equal steps: the moving-objects tables of docs/findings.md.
 
     python scripts/moving_objects.py --steps 250 --out moving_out [--rows "Paper's loss;+ both"]
-        [--static-rows all] [--seed 0] [--set train.automask_warmup_steps=300] [--figure docs/images/moving_hole.png]
+        [--static-rows all] [--seed 0] [--set loss.icp_weight=0] [--figure docs/images/moving_hole.png]
         [--height 64 --width 208 --width-mult 0.25 --scenes 6 --frames 60]
 
 Renders the demo's street world (at the demo's CPU size, 64x208, width multiplier 0.25, lr 1e-3,
@@ -55,13 +55,13 @@ def _settings(args: argparse.Namespace, moving: int) -> DemoSettings:
 
 
 def _run(settings: DemoSettings, root: Path, name: str, changes: dict, steps: int, train_changes: dict) -> dict:
-    config = pipeline._config(settings, pipeline.Experiment(root, "street", changes))
+    config = pipeline.experiment_config(settings, pipeline.Experiment(root, "street", changes))
     config = dataclasses.replace(config, train=dataclasses.replace(
         config.train, time_budget_s=None, max_steps=steps, checkpoint_every=steps, image_log_every=10**6,
         **train_changes))
-    run_dir = settings.out / "runs" / f"{pipeline._slug(name)}_{steps}"
+    run_dir = settings.out / "runs" / f"{pipeline.run_slug(name)}_{steps}"
     train(config, run_dir, resume=(run_dir / "checkpoints" / "last.pt").is_file())
-    result = pipeline._evaluate(run_dir, root, "cpu", settings.precision)
+    result = pipeline.evaluate_test_scene(run_dir, root, "cpu", settings.precision)
     np.save(run_dir / "preds.npy", result["preds"])
     depth = result["depth"]["caps"]["80"]
     row = {"abs_rel": depth["abs_rel"], "ate": result["pose"]["ate_sfmlearner"]["mean"], "run_dir": str(run_dir),
@@ -86,7 +86,7 @@ def _table(results: dict) -> str:
 
 def _figure(results: dict, root: Path, path: Path) -> None:
     """The test frame whose moving pixels the paper's loss gets most wrong, with the fix."""
-    frames, gts, sequences = pipeline._test_frames(root)
+    frames, gts, sequences = pipeline.held_out_frames(root)
     moving = np.concatenate([s.moving for s in sequences])
     fix = FIX_ROW if FIX_ROW in results else "+ both"
     preds = {name: np.load(Path(results[name]["run_dir"]) / "preds.npy") for name in ("Paper's loss", fix)}
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
                         help="recipes also trained on the static street (default: the paper's loss only)")
     parser.add_argument("--figure", type=Path, help="also draw the hole and its fix here")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                        help="a loss or train change for every row, e.g. train.automask_warmup_steps=300 "
+                        help="a loss or train change for every row, e.g. loss.icp_weight=0 "
                              "(repeatable; give such a variant its own --out)")
     args = parser.parse_args(argv)
     extra, train_extra = {}, {}
@@ -149,14 +149,14 @@ def main(argv: list[str] | None = None) -> dict:
     moving_root = None  # rendered on first use: a process given only static rows needs none
     for name, changes in MOVING_ABLATIONS.items():
         if wanted is None or name in wanted:
-            moving_root = moving_root or pipeline._dataset(moving, "street", "drive")
+            moving_root = moving_root or pipeline.world_dataset(moving, "street", "drive")
             results[name] = _run(moving, moving_root, name, {**changes, **extra}, args.steps, train_extra)
             print(name, json.dumps(results[name]), flush=True)
     static = _settings(args, 0)
     for name, changes in MOVING_ABLATIONS.items():
         static_name = name + STATIC_SUFFIX
         if (static_name in (wanted or ()) or (wanted is None and (args.static_rows == "all" or static_name == STATIC_ROW))):
-            results[static_name] = _run(static, pipeline._dataset(static, "street", "drive"), static_name,
+            results[static_name] = _run(static, pipeline.world_dataset(static, "street", "drive"), static_name,
                                         {**changes, **extra}, args.steps, train_extra)
             print(static_name, json.dumps(results[static_name]), flush=True)
     # Merged with the rows of earlier or parallel invocations (`--rows`), written whole or not at all.
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> dict:
     partial.replace(path)
     print(_table(results))
     if args.figure is not None:
-        _figure(results, moving_root or pipeline._dataset(moving, "street", "drive"), args.figure)
+        _figure(results, moving_root or pipeline.world_dataset(moving, "street", "drive"), args.figure)
     return results
 
 

@@ -34,7 +34,6 @@ from PIL import Image
 from vid2depth.data.synthetic import load_sequence
 from vid2depth.demo import pipeline
 from vid2depth.eval.evaluate import synthetic_sequence_dirs
-from vid2depth.geometry.pose import mat_to_pose_vec
 from vid2depth.training.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +67,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("world")
     settings = pipeline.DemoSettings(out=out, height=32, width=96, width_mult=0.125, train_scenes=1,
                                      frames_per_scene=8, workers=1, device="cpu").resolved()
-    pipeline._dataset(settings, "street", "drive")
+    pipeline.world_dataset(settings, "street", "drive")
     return out
 
 
@@ -89,6 +88,16 @@ def ego_motion_run(world: Path) -> dict:
              "--set", "train.max_steps=2", "--set", "train.ema_decay=0.5"])
     finally:
         torch.set_num_threads(threads)
+
+
+def test_options_doc(tmp_path: Path, capsys):
+    module = load("scripts/options_doc.py")
+    assert module.main(["--check"]) == 0  # docs/options.md as committed
+    out = tmp_path / "options.md"
+    assert module.main(["--check", "--out", str(out)]) == 1 and not out.exists()
+    assert module.main(["--out", str(out)]) == 0
+    assert out.read_text() == (ROOT / "docs" / "options.md").read_text()
+    assert "stale" in capsys.readouterr().out
 
 
 def test_synth_figure(tmp_path: Path):
@@ -113,29 +122,6 @@ def test_moving_objects(world: Path, tmp_path: Path):
         ["--steps", "1", "--out", str(world), *TINY_WORLD, "--rows", "+ both, static street"])
     assert list(more) == ["Paper's loss", "+ both", "Paper's loss, static street", "+ both, static street"]
     assert json.loads((world / "results_1.json").read_text()).keys() == more.keys()
-
-
-def test_automask_diagnosis(tmp_path: Path):
-    from vid2depth.data.synthetic import SynthSettings, generate_dataset
-
-    data = tmp_path / "moving"
-    generate_dataset(data, SynthSettings(height=32, width=64, moving_objects=3), num_scenes=1, frames_per_scene=4,
-                     num_test_scenes=1, progress=False)
-    gts = pipeline._test_frames(data)[1]
-    run = tmp_path / "run"
-    run.mkdir()
-    # Right up to scale (half the truth, at most 40 m) where the truth is valid; the sky at the cap.
-    np.save(run / "preds.npy", np.where(gts > 0, 0.5 * np.minimum(gts, 80.0), 100.0))
-    result = load("scripts/automask_diagnosis.py").main(["--data", str(data), "--runs", str(run)])
-    shares = result["masked_at_truth"]
-    assert sorted(shares) == [0, 1, 2, 3] and all(0 <= shares[s]["static"] <= 1 for s in shares)
-    for key in ("margin_at_truth", "stationary_at_truth"):
-        assert sorted(result[key]) == [0, 1, 2, 3] and all(0 <= result[key][s]["static"] <= 1 for s in result[key])
-    # The margin only drops more.
-    assert all(result["margin_at_truth"][s]["static"] >= shares[s]["static"] for s in shares)
-    profile = result["runs"][str(run)]
-    assert all(abs(value - 1) < 1e-6 for value in profile["ratio_by_depth"].values() if value == value)
-    assert profile["at_depth_cap"] == pytest.approx((gts == 0).mean())
 
 
 def test_handheld_runs_and_figure(world: Path, street_data: Path, tmp_path: Path):
@@ -187,28 +173,6 @@ def test_handheld_parallax(capsys):
     assert all(f"| {motion} |" in table for motion in ("bike", "handheld", "drive"))
 
 
-def test_pose_gradients(street_data: Path, ego_motion_run: dict, world: Path):
-    module = load("scripts/pose_gradients.py")
-    fresh = module.main([str(street_data), "--batches", "1"])
-    trained = module.main([str(street_data), "--batches", "1", "--checkpoint", str(world / "run/checkpoints/last.pt")])
-    for sums in (fresh, trained):
-        assert set(sums) == {"reconstruction", "ssim", "smoothness", "icp"}
-        assert sums["reconstruction"][2] > 0  # the photometric loss reaches the pose network
-
-
-def test_pose_gradients_names_a_folder_without_a_manifest(tmp_path: Path):
-    with pytest.raises(SystemExit, match="no synthetic dataset"):
-        load("scripts/pose_gradients.py").main([str(tmp_path)])
-
-
-@pytest.mark.parametrize("loss", ["photometric", "consistency"])
-def test_pose_rotation_probe(street_data: Path, loss: str):
-    rows = load("scripts/pose_rotation_probe.py").main(
-        ["--data", str(street_data), "--steps", "1", "--every", "1", "--loss", loss, "--motion-features", "normal_flow"]
-    )
-    assert [row["step"] for row in rows] == [0, 1] and rows[0]["loss"] > 0
-
-
 def test_ego_motion_long(ego_motion_run: dict, world: Path):
     names = {(row["checkpoint"], row["weights"]) for row in ego_motion_run["rows"]}
     assert {("step_0000001.pt", "raw"), ("step_0000002.pt", "eval"), ("last.pt", "eval"), ("best.pt", "raw")} <= names
@@ -257,7 +221,7 @@ def test_ego_motion_long_with_true_rotation_puts_back_one_component():
 
     module = load("benchmarks/ego_motion_long.py")
     raw = torch.tensor([[0.0, 0.0, 0.9, 0.0, -0.011, 0.0]], dtype=torch.float64)
-    step = pose_vec_to_mat(vehicle_motion(raw, torch.zeros(2, dtype=torch.float64)))[0].numpy()
+    step = pose_vec_to_mat(vehicle_motion(raw))[0].numpy()
     poses = np.stack([np.linalg.matrix_power(step, k) for k in range(7)])
     starts = module.snippet_starts(len(poses), module.SEQ_LENGTH)
     exact = np.stack([[np.linalg.inv(poses[s + k]) @ poses[s + k + 1] for k in range(2)] for s in starts])
@@ -265,7 +229,7 @@ def test_ego_motion_long_with_true_rotation_puts_back_one_component():
         np.testing.assert_allclose(module.with_true_rotation(exact, poses, axis), exact, atol=1e-12)
     pitched_raw = raw.clone()
     pitched_raw[0, 3] = 0.003
-    pitched = np.broadcast_to(pose_vec_to_mat(vehicle_motion(pitched_raw, torch.zeros(2, dtype=torch.float64)))[0].numpy(),
+    pitched = np.broadcast_to(pose_vec_to_mat(vehicle_motion(pitched_raw))[0].numpy(),
                               exact.shape).copy()
     np.testing.assert_allclose(module.with_true_rotation(pitched, poses, "pitch"), exact, atol=1e-9)
     assert np.abs(module.with_true_rotation(pitched, poses, "yaw") - exact).max() > 1e-3
@@ -297,68 +261,24 @@ def learned_intrinsics_rows(world: Path) -> dict:
     torch.set_num_threads(1)  # module fixtures start before `one_thread`
     try:
         return load("benchmarks/learned_intrinsics.py").main(
-            ["--out", str(world), "--steps", "1", "--runs", "learned,gordon,wrong", "--hold-steps", "1", *TINY_WORLD])
+            ["--out", str(world), "--steps", "1", "--runs", "learned,gordon,wrong", *TINY_WORLD])
     finally:
         torch.set_num_threads(threads)
 
 
 def test_learned_intrinsics(world: Path, learned_intrinsics_rows: dict):
     rows = learned_intrinsics_rows
-    assert set(rows) == {"learned-hold1_1", "gordon-hold1_1", "wrong_1", "baseline_park"}
-    assert "K held 1 steps" in rows["learned-hold1_1"]["label"]
-    assert "Gordon et al." in rows["gordon-hold1_1"]["label"]
-    for name, head in (("learned-hold1_1", "global"), ("gordon-hold1_1", "features")):
+    assert set(rows) == {"learned_1", "gordon_1", "wrong_1", "baseline_park"}
+    assert "Gordon et al." in rows["gordon_1"]["label"]
+    for name, head in (("learned_1", "global"), ("gordon_1", "features")):
         model = load_checkpoint(world / "runs" / name / "checkpoints" / "last.pt")["config"]["model"]
         assert (model["intrinsics_head"], model["focal_relative_motion"]) == (head, head == "global")
-    assert rows["learned-hold1_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
+    assert rows["learned_1"]["fx"] > 0 and rows["wrong_1"]["fx"] == pytest.approx(0.8 * rows["wrong_1"]["true_fx"])
     assert "--learn-intrinsics" in (world / "learned_intrinsics.md").read_text()
     # best.pt is a file of its own (the step's validation chose it): last.pt is scored too.
-    last = rows["learned-hold1_1"]["last"]
+    last = rows["learned_1"]["last"]
     assert last["fx"] > 0 and last["abs_rel"] > 0
-    assert "(from 60 degrees), K held 1 steps, last.pt |" in (world / "learned_intrinsics.md").read_text()
-
-
-def test_focal_diagnosis(world: Path, learned_intrinsics_rows: dict, tmp_path: Path):
-    checkpoint = world / "runs" / "learned-hold1_1" / "checkpoints" / "last.pt"
-    out = tmp_path / "focal.json"
-    results = load("scripts/focal_diagnosis.py").main(
-        ["--data", str(world / "data" / "park_handheld_32x96"), "--checkpoint", str(checkpoint), "--every", "2", "--scales", "0.8,1,1.2",
-         "--json", str(out)])
-    truth = results["truth"]
-    # The exact depth and motions reconstruct best with the true focal length.
-    assert truth["1"]["reconstruction"] < min(truth["0.8"]["reconstruction"], truth["1.2"]["reconstruction"])
-    pulls = results["checkpoints"][str(checkpoint)]
-    assert {"photometric, as predicted", "photometric, rotations only"} <= pulls.keys()
-    assert pulls.get("3D loss", 0.0) == 0.0  # its approximate gradient never reaches K
-    assert json.loads(out.read_text()) == results
-    # The focal-relative output is read at the K the derivative is taken at, as training reads it
-    # at the learned one: at twice the focal length the turns about x and y are half as large,
-    # the roll (free of the focal length) the same.
-    diagnosis = load("scripts/focal_diagnosis.py")
-    items = diagnosis.snippets(world / "data" / "park_handheld_32x96", 2)
-    once, twice = (diagnosis.focal_pull(items, checkpoint, at) for at in (1.0, 2.0))
-    for axis, ratio in (("rx", 0.5), ("ry", 0.5), ("rz", 1.0)):
-        assert twice[f"rotation gain {axis}"] == pytest.approx(ratio * once[f"rotation gain {axis}"], rel=1e-4)
-    # Away from the data's K too, the pulls through fx and fy add up to the pull through both.
-    both = twice["photometric, as predicted"]
-    assert twice["photometric, fx alone"] + twice["photometric, fy alone"] == pytest.approx(both, rel=1e-3, abs=1e-6)
-
-
-def test_camera_gradient(world: Path, learned_intrinsics_rows: dict, tmp_path: Path):
-    checkpoint = world / "runs" / "learned-hold1_1" / "checkpoints" / "last.pt"
-    out = tmp_path / "camera.json"
-    results = load("scripts/camera_gradient.py").main(
-        ["--checkpoint", str(checkpoint), "--batches", "2", "--set", "loss.refine_motion=1", "--json", str(out)])
-    terms = results["terms"]
-    assert set(terms) == {"total", "without the 3D loss", "without smoothness", "without the refinement distance",
-                          "refinement off"}
-    assert results["focal"] > 0 and terms["total"]["std"] >= 0
-    assert terms["total"]["mean"] != 0  # the photometric terms reach the camera
-    # Neither the 3D loss's approximate gradient nor the distance to the refined motions reaches
-    # it, and smoothness does not depend on it.
-    for name in ("without the 3D loss", "without smoothness", "without the refinement distance"):
-        assert terms[name]["share_mean"] == pytest.approx(0.0, abs=1e-7), name
-    assert json.loads(out.read_text()) == results
+    assert "(from 60 degrees), last.pt |" in (world / "learned_intrinsics.md").read_text()
 
 
 def test_precision_parity(world: Path):
@@ -448,26 +368,3 @@ def test_gpu_check_parses_and_passes_options_the_benchmarks_take():
     for path, options in calls:
         # CUDA is not needed to parse them: a renamed or removed option fails here.
         load(path)._parse(shlex.split(options))
-
-
-def test_pose_floor(street_data: Path, ego_motion_run: dict, world: Path, tmp_path: Path):
-    module = load("scripts/pose_floor.py")
-    # The alignment finds a known motion from a wrong start, with the exact depth.
-    sequence = load_sequence(synthetic_sequence_dirs(street_data, "test")[0])
-    images = torch.from_numpy(np.stack(sequence.frames[:2])).permute(0, 3, 1, 2).float() / 255
-    depth = torch.from_numpy(np.where(sequence.depths[1] > 0, sequence.depths[1], module.SKY_DEPTH)).float()
-    true = mat_to_pose_vec(torch.from_numpy(np.linalg.inv(sequence.poses[0]) @ sequence.poses[1])[None].float())
-    start = true + torch.tensor([[0.02, 0.0, 0.1, 0.0, 0.01, 0.0]])
-    found = module.align(images[:1], images[1:], depth[None, None], start, torch.from_numpy(sequence.K).float()[None], 10)
-    error, wrong = (found - true).abs()[0], (start - true).abs()[0]
-    # The turn is found to a few per cent of the start's error; the forward step to within a
-    # fifth (the photometric optimum itself lies about 2 % of a step from the truth here).
-    assert error[3:].sum() < 0.1 * wrong[3:].sum() and error[:3].sum() < 0.5 * wrong[:3].sum()
-    out = tmp_path / "floor.json"
-    results = module.main(["--data", str(street_data), "--checkpoint", str(world / "run/checkpoints/last.pt"),
-                           "--iterations", "2", "--json", str(out)])
-    rows = results["rows"]
-    assert set(rows) >= {module.BASELINE, "pose network", "exact depth, aligned from the exact motions"}
-    # The mean motion does not turn: its rotation error is the true rotation.
-    assert rows[module.BASELINE]["rotation_error_deg"] == pytest.approx(results["true_rotation_deg"], rel=1e-6)
-    assert json.loads(out.read_text()) == results

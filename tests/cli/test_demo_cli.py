@@ -48,14 +48,14 @@ def test_python_dash_m_runs_the_cli():
 def test_demo_writes_a_complete_report(tmp_path: Path, capsys, monkeypatch):
     # The evaluation runs as on a machine with CUDA (faked): `--device cpu` must keep every
     # tensor on the CPU, which this CPU build of torch would otherwise refuse.
-    evaluate = pipeline._evaluate
+    evaluate = pipeline.evaluate_test_scene
 
     def evaluate_with_cuda_present(*args):
         with monkeypatch.context() as patch:
             patch.setattr(torch.cuda, "is_available", lambda: True)
             return evaluate(*args)
 
-    monkeypatch.setattr(pipeline, "_evaluate", evaluate_with_cuda_present)
+    monkeypatch.setattr(pipeline, "evaluate_test_scene", evaluate_with_cuda_present)
     assert main(["demo", "--out", str(tmp_path), *TINY]) == 0
     report = tmp_path / "report"
     for name in ("index.html", "metrics.json", "metrics.md", "depth_grid.png", "training_curves.png", "trajectory.png"):
@@ -265,7 +265,7 @@ def test_street_models_get_the_vehicle_recipe_and_the_park_worlds_the_papers(tmp
     def models(**changes) -> set[tuple]:
         settings = DemoSettings(out=tmp_path, **changes).resolved()
         experiment = pipeline.Experiment(tmp_path / "data", "street")
-        config = pipeline._config(settings, experiment)
+        config = pipeline.experiment_config(settings, experiment)
         return {(config.model.motion_model, config.model.pose_input, config.model.constant_speed,
                  config.model.travel_offset, config.loss.rotation_consistency_weight, config.train.ema_decay)}
 

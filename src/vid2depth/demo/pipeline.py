@@ -177,7 +177,8 @@ def world_settings(args: argparse.Namespace) -> dict:
                 frames_per_scene=args.frames)
 
 
-def _dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
+def world_dataset(settings: DemoSettings, kind: str, motion: str) -> Path:
+    """The demo's synthetic world of `kind` seen with `motion`, rendered into `settings.out/data` (or reused)."""
     # Only streets have roads for the vehicles (a cross-domain demo trains on a static park).
     moving = settings.moving_objects if kind == "street" else 0
     name = f"{kind}_{motion}_{settings.height}x{settings.width}" + (f"_moving{moving}" if moving else "")
@@ -215,12 +216,12 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
     """The models to train, in order; the training data of the constant baselines; the data
     whose test scenes evaluate them all."""
     if settings.cross_domain:
-        park = _dataset(settings, "park", "handheld")
+        park = world_dataset(settings, "park", "handheld")
         experiments = {"All losses (park/hand-held -> street)": Experiment(park, "park/hand-held")}
-        return experiments, park, _dataset(settings, "street", "drive")
-    street = _dataset(settings, "street", "drive")
+        return experiments, park, world_dataset(settings, "street", "drive")
+    street = world_dataset(settings, "street", "drive")
     if settings.finetune:
-        park = _dataset(settings, "park", "handheld")
+        park = world_dataset(settings, "park", "handheld")
         experiments = {
             "Park only (pre-training)": Experiment(park, "park/hand-held"),
             "Park, then street (fine-tuned)": Experiment(
@@ -235,7 +236,8 @@ def _experiments(settings: DemoSettings) -> tuple[dict[str, Experiment], Path, P
     return {name: Experiment(street, "street", changes) for name, changes in names.items()}, street, street
 
 
-def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
+def experiment_config(settings: DemoSettings, experiment: Experiment, init_from: Path | None = None) -> Config:
+    """The demo's training config of one experiment."""
     config = Config(
         data=DataConfig(roots=(str(experiment.train_root),), height=settings.height, width=settings.width, num_workers=1),
         model=ModelConfig(width=settings.width_mult, learn_intrinsics=settings.learn_intrinsics),
@@ -261,7 +263,8 @@ def _config(settings: DemoSettings, experiment: Experiment, init_from: Path | No
     return config
 
 
-def _test_frames(data_root: Path) -> tuple[np.ndarray, np.ndarray, list]:
+def held_out_frames(data_root: Path) -> tuple[np.ndarray, np.ndarray, list]:
+    """Frames `(F, H, W, 3)`, depths `(F, H, W)` and sequences of the test scenes of `data_root`."""
     frames, depths, sequences = [], [], []
     for directory in synthetic_sequence_dirs(data_root, "test"):
         sequence = load_sequence(directory)
@@ -306,7 +309,7 @@ def chosen_checkpoint(run_dir: Path) -> Path:
     return best if best.is_file() else run_dir / "checkpoints" / "last.pt"
 
 
-def _evaluate(run_dir: Path, data_root_test: Path, device: str, precision: str, checkpoint: Path | None = None) -> dict:
+def evaluate_test_scene(run_dir: Path, data_root_test: Path, device: str, precision: str, checkpoint: Path | None = None) -> dict:
     """Depth and ego-motion on the test scene of `data_root_test`, of `checkpoint` (default: the
     run's `chosen_checkpoint`)."""
     checkpoint = checkpoint or chosen_checkpoint(run_dir)
@@ -314,7 +317,7 @@ def _evaluate(run_dir: Path, data_root_test: Path, device: str, precision: str, 
     depth_net, pose_net, config = load_models(checkpoint, where)
     depth_net, pose_net, _ = for_inference(depth_net, pose_net, precision, model_device(depth_net, where))
     height, width = config.data.height, config.data.width
-    frames, gts, sequences = _test_frames(data_root_test)
+    frames, gts, sequences = held_out_frames(data_root_test)
     preds = predict_depth(depth_net, frames, height, width, where, progress=False)
     depth = evaluate_depth_arrays(list(gts), list(preds), (MAX_DEPTH,), crop=None, regions=moving_regions(sequences))
     sequence = sequences[0]
@@ -349,9 +352,9 @@ def run_demo(settings: DemoSettings) -> Path:
 
     results = {}
     for name, experiment in experiments.items():
-        run_dir = out / "runs" / _slug(name)
-        init_from = None if experiment.init_from is None else chosen_checkpoint(out / "runs" / _slug(experiment.init_from))
-        config = _config(settings, experiment, init_from)
+        run_dir = out / "runs" / run_slug(name)
+        init_from = None if experiment.init_from is None else chosen_checkpoint(out / "runs" / run_slug(experiment.init_from))
+        config = experiment_config(settings, experiment, init_from)
         start = f" from {init_from}" if init_from else ""
         steps = config.train.max_steps
         length = f"{steps} steps (time cap {config.train.time_budget_s:.0f} s)" if steps else \
@@ -362,12 +365,12 @@ def run_demo(settings: DemoSettings) -> Path:
         cut_short = cut_short_warning(name, outcome.stop_reason, outcome.step, steps, config.train.time_budget_s)
         if cut_short:
             print(cut_short, flush=True)
-        results[name] = _evaluate(run_dir, test_root, settings.device, settings.precision)
+        results[name] = evaluate_test_scene(run_dir, test_root, settings.device, settings.precision)
         results[name].update(run_dir=run_dir, dataset=experiment.dataset, steps=outcome.step,
                              train_s=time.monotonic() - train_started, cut_short=cut_short,
                              precision=training_precision(settings))
 
-    frames, gts, sequences = _test_frames(test_root)
+    frames, gts, sequences = held_out_frames(test_root)
     constant = train_set_mean_depth(train_root)
     baseline_depth = evaluate_depth_arrays(list(gts), [np.full_like(g, constant) for g in gts], (MAX_DEPTH,), crop=None,
                                            regions=moving_regions(sequences))
@@ -405,7 +408,8 @@ def machine_line(settings: DemoSettings) -> str:
     return f"{where}, {torch.get_num_threads()} threads, training precision {training_precision(settings)}"
 
 
-def _slug(name: str) -> str:
+def run_slug(name: str) -> str:
+    """The run folder's name of an experiment's name."""
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
