@@ -14,7 +14,7 @@ ego-motion network (one call per 3-frame snippet) is timed at batch 1. Each figu
 median over the timed calls, after warm-up calls; the four depth runtimes take turns call by call,
 so that a change of a shared machine's load falls on all of them alike. Speed-ups are against eager fp32 at the same
 batch and thread count, in the same run. The depth differences against eager fp32 are medians
-over the pixels of random images (accuracy on real scenes: the README's precision table).
+over the pixels of random images (accuracy on the synthetic world's scenes: docs/findings.md, "Precision and speed").
 
     .venv/bin/python benchmarks/bench_infer.py [--threads 2 1] [--batches 1 8] [--iterations 20] [--no-onnx]
 """

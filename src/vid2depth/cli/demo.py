@@ -41,7 +41,7 @@ def register(subparsers) -> None:
                         "ones (default: off, the paper's)")
     parser.add_argument("--motion-model", choices=("vehicle", "free"), default=defaults.motion_model,
                         help="ego-motion recipe of the street-trained models: vehicle, motions along a car's arcs "
-                        "with the rotation read from the image's affine motion (docs/ego_motion.md §13-15), or free, "
+                        "with the rotation read from the image's affine motion (docs/findings.md), or free, "
                         "the paper's network and losses (default: vehicle; --cross-domain and --finetune use free)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--ablation", action="store_true",

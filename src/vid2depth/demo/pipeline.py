@@ -115,7 +115,7 @@ class DemoSettings:
     motion_model: str = "vehicle"
     """The ego-motion recipe of the models trained on the street (a car's camera): "vehicle",
     `vid2depth.config.VEHICLE` (motions along the arcs a car drives, the rotation measured from the
-    image's affine motion; docs/ego_motion.md §13), or "free", the paper's network and losses.
+    image's affine motion; docs/findings.md), or "free", the paper's network and losses.
     `--cross-domain` and `--finetune` train on the hand-held park world too, and keep the paper's
     for every model, so that their models compare and fine-tune alike."""
 

@@ -51,7 +51,7 @@ MOTIONS: dict[str, MotionProfile] = {
     # 6th frame; slower than a car and unstabilised.
     "handheld": MotionProfile(step=0.7, step_variation=0.25, fps=5.0, height=1.4, hfov_deg=50.9, pitch_deg=-3.0,
                               shake_deg=(2.0, 1.5, 2.5), jitter_deg=0.5, sway=(0.15, 0.04), shake_frames=4.0),
-    # A hand-held phone video of a bicycle ride at its full 30 fps (docs/handheld.md): about 0.3 m
+    # A hand-held phone video of a bicycle ride at its full 30 fps (docs/findings.md): about 0.3 m
     # and 0.9 degrees of rotation per frame, 2.3 degrees over three frames (a shake correlated over
     # a few frames), 50.9 degree field of view. Rotation then moves the image about twice as far
     # as the forward motion's parallax does.
