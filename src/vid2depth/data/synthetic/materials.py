@@ -96,8 +96,10 @@ def _street_ground(scene: Scene, x, z, footprint) -> np.ndarray:
         edge = band(side[i], layout.lane_edge - LINE_HALF_WIDTH, layout.lane_edge + LINE_HALF_WIDTH, fw)
         lines = np.maximum(centre, edge)
         if layout.lane_width < layout.lane_edge:  # dashed lines between the lanes of one direction
-            offset = np.abs(np.mod(side[i] + 0.5 * layout.lane_width, layout.lane_width) - 0.5 * layout.lane_width)
-            between = band(offset, -LINE_HALF_WIDTH, LINE_HALF_WIDTH, fw) * band(side[i], 0.5, layout.lane_edge - 0.5, fw)
+            half = 0.5 * layout.lane_width
+            offset = np.abs(np.mod(side[i] + half, layout.lane_width) - half)  # from the nearest lane line
+            between = band(offset, -LINE_HALF_WIDTH, LINE_HALF_WIDTH, fw)
+            between = between * band(side[i], 0.5, layout.lane_edge - 0.5, fw)  # not the centre or edge line
             lines = np.maximum(lines, between * dashes)
         for junction in junctions:  # no lines across a junction's square
             distance = np.hypot(x[i] - junction.x, z[i] - junction.z)

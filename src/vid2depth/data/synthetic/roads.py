@@ -132,11 +132,6 @@ class RoadNetwork:
         sin, cos = np.sin(heading[nearest]), np.cos(heading[nearest])
         return dx * cos - dz * sin, s[nearest] + dx * sin + dz * cos
 
-    def distance_to_roads(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Distance (m) of ground points (x, z) from the nearest centre line of the network."""
-        lateral, _ = self.lateral_and_arclength(x, z)
-        return np.abs(lateral)
-
     def centre_points_near(self, x: float, z: float, radius: float) -> np.ndarray:
         """Centre-line sample points (n, 2) within `radius` m of (x, z)."""
         tree, _, _, px, pz = self._samples

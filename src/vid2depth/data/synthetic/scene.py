@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vid2depth.data.synthetic.roads import RoadNetwork
 from vid2depth.data.synthetic.textures import ValueNoise
 
 SCENE_KINDS: tuple[str, ...] = ("street", "park")
@@ -234,9 +235,9 @@ class Lighting:
 @dataclass(frozen=True)
 class Scene:
     kind: str
-    route: Route
-    """The camera's route: a `Route`, or a `roads.RoadNetwork` (the evaluation worlds), which
-    answers the same queries (`frame_at`, `lateral_and_arclength`, `s_table`)."""
+    route: Route | RoadNetwork
+    """The camera's route: a `Route`, or a `RoadNetwork` (the evaluation worlds), which answers the
+    same queries (`frame_at`, `lateral_and_arclength`, `s_table`)."""
     objects: Objects
     noise: ValueNoise
     ground_tint: np.ndarray
