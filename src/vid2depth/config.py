@@ -514,12 +514,15 @@ class Config:
                 name, value = LEGACY_FIELDS[f"{group}.{name}"](text)
                 tree[group][name] = value
                 continue
-            removed = f"{group}.{name}" in REMOVED_FIELDS
-            if not removed and name not in {f.name for f in fields(GROUPS[group])}:
-                raise ValueError(f"override {item!r}: unknown field {group}.{name}")
-            # `_group_from_dict` refuses a removed field unless it is given its old default.
-            if (isinstance(REMOVED_FIELDS[f"{group}.{name}"], str) if removed
-                    else typing.get_type_hints(GROUPS[group])[name] is str):
+            dotted = f"{group}.{name}"
+            if dotted in REMOVED_FIELDS:
+                # Parsed as its old default's type; `_group_from_dict` refuses any other value.
+                verbatim = isinstance(REMOVED_FIELDS[dotted], str)
+            elif name in {f.name for f in fields(GROUPS[group])}:
+                verbatim = typing.get_type_hints(GROUPS[group])[name] is str
+            else:
+                raise ValueError(f"override {item!r}: unknown field {dotted}")
+            if verbatim:
                 # Taken verbatim: a path such as "runs/a: b" or "2024" must stay a string.
                 tree[group][name] = text
                 continue
