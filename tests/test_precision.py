@@ -54,6 +54,31 @@ class TestCpuDetection:
         assert resolve_precision("fp32", "cpu") == "fp32"  # fp32 never asks
 
 
+class TestDescription:
+    @pytest.mark.parametrize("flags, expected", [
+        ("fpu sse avx avx2 fma", "AVX2"),
+        ("avx avx2 avx512f avx512bw", "AVX-512"),
+        ("avx2 avx512f avx512_bf16", "AVX-512 + AVX512-BF16"),
+        ("avx2 avx512f amx_tile amx_bf16 avx512_bf16", "AVX-512 + AVX512-BF16 + AMX-BF16"),
+        ("fp asimd", ""),
+    ])  # fmt: skip
+    def test_instruction_set(self, flags, expected) -> None:
+        assert precision.instruction_set(frozenset(flags.split())) == expected
+
+    def test_cpu_description_names_the_model_and_the_override(self, tmp_path, monkeypatch) -> None:
+        path = tmp_path / "cpuinfo"
+        path.write_text("processor\t: 0\nmodel name\t: AMD EPYC 7B13\n" + CPUINFO_AVX2[len("processor\t: 0\n"):])
+        monkeypatch.setattr(precision, "CPUINFO", path)
+        monkeypatch.delenv(precision.CPU_BF16_ENV, raising=False)
+        precision._cpu_flags_have_bf16.cache_clear()
+        try:
+            assert precision.cpu_description() == "AMD EPYC 7B13 (AVX2, no native bf16)"
+            monkeypatch.setenv(precision.CPU_BF16_ENV, "1")
+            assert precision.cpu_description() == "AMD EPYC 7B13 (AVX2, no native bf16, VID2DEPTH_CPU_BF16=1)"
+        finally:
+            precision._cpu_flags_have_bf16.cache_clear()
+
+
 class TestResolve:
     @pytest.mark.parametrize("fast, expected", [(True, "bf16"), (False, "fp32")])
     def test_auto_on_cpu_follows_detection(self, monkeypatch, fast: bool, expected: str) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import json
 import shutil
 import subprocess
@@ -69,7 +70,39 @@ def test_demo_writes_a_complete_report(tmp_path: Path, capsys, monkeypatch):
     assert 0 < model["abs_rel"] < 10 and 0 < baseline["abs_rel"] < 10
     assert model["count"] == baseline["count"] > 0
     assert "Train set mean" in (report / "metrics.md").read_text()
-    assert str(report / "index.html") in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert str(report / "index.html") in out
+    # TINY's 2-s cap stops the default 700 steps: said on the console, in the report and its JSON.
+    cut = metrics["experiments"]["All losses"]["cut_short"]
+    assert cut.startswith("warning: 'All losses' stopped at step ") and "of 700" in cut and "2 s" in cut
+    assert cut in out and html.escape(cut) in page and cut in (report / "metrics.md").read_text()
+    # The machine and precision that produced the figures.
+    assert metrics["precision"] == "fp32" or metrics["precision"] == "bf16"
+    assert "no native bf16" in metrics["machine"] or "native bf16" in metrics["machine"]
+    assert f"training precision {metrics['precision']}" in page
+
+
+def test_a_demo_within_its_steps_names_no_cut(tmp_path: Path, capsys):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--steps", "2"]) == 0
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["experiments"]["All losses"]["steps"] == 2
+    assert metrics["experiments"]["All losses"]["cut_short"] is None
+    assert "warning" not in (tmp_path / "report" / "metrics.md").read_text()
+    assert "2 steps (time cap 600 s)" in capsys.readouterr().out
+
+
+def test_the_cut_short_line():
+    assert pipeline.cut_short_warning("m", "max_steps", 700, 700, 900.0) is None
+    assert pipeline.cut_short_warning("m", "time_budget", 700, 700, 900.0) is None  # the cap came with the last step
+    assert pipeline.cut_short_warning("m", "time_budget", 10, None, 900.0) is None  # the time budget alone
+    line = pipeline.cut_short_warning("m", "time_budget", 10, 700, 900.0)
+    assert line.startswith("warning: 'm' stopped at step 10 of 700: the time cap of 900 s came first")
+
+
+def test_the_default_demo_trains_a_fixed_number_of_steps():
+    settings = DemoSettings()
+    assert settings.max_steps == pipeline.DEMO_STEPS and settings.train_budget_s > settings.max_steps * pipeline.DEMO_STEP_S
+    assert DemoSettings(max_steps=None).expected_minutes() == pytest.approx((settings.train_budget_s + pipeline.DEMO_OTHER_S) / 60)
 
 
 def test_demo_ablation_table_has_the_papers_rows(tmp_path: Path):
@@ -138,8 +171,8 @@ def test_moving_ablation_rows():
 def test_bad_settings_are_refused(capsys):
     assert main(["demo", "--budget", "0"]) == 2
     assert "budget" in capsys.readouterr().err
-    assert main(["demo", "--max-steps", "0"]) == 2
-    assert "max steps" in capsys.readouterr().err
+    assert main(["demo", "--steps", "-1"]) == 2
+    assert "--steps must be >= 1" in capsys.readouterr().err
     with pytest.raises(ValueError, match="choose one of"):
         DemoSettings(ablation=True, cross_domain=True)
     with pytest.raises(ValueError, match="choose one of"):

@@ -66,6 +66,11 @@ VEC = torch.tensor([[0.06, -0.04, 0.1, 0.02, -0.015, 0.01]])
 
 
 class TestRecovery:
+    # The bounds of 1e-4 against what converged solves reach: over the surface phases 0-5, with
+    # VEC perturbed by up to 10 % per component for phases 1-5 (AMD EPYC Zen 3, AVX2, float32), the
+    # largest translation / rotation errors were 4.5e-7 / 2.6e-8 (point-to-plane, projective),
+    # 3e-6 (projective point-to-point from a small misalignment), 2.9e-6 (nearest neighbours,
+    # bound 1e-3) and 1.4e-6 for the residual: at least 30x inside every bound.
     def test_point_to_plane_recovers_known_transform(self):
         Q = _surface()
         P, T = _misaligned(Q, VEC)

@@ -449,16 +449,20 @@ def test_cuda_under_autocast_matches_cpu(no_tf32):
     assert gpu_loss.item() == pytest.approx(cpu_loss.item(), rel=1e-4)
 
 
-def test_a_few_adam_steps_on_the_networks_lower_the_loss():
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_few_adam_steps_on_the_networks_lower_the_loss(seed):
     # The whole 2D objective, end to end through both networks: its gradients must be useful.
+    # min(last 3) / first loss after 16 steps, seeds 0-7 (AMD EPYC Zen 3, AVX2, fp32): 0.80, 0.75,
+    # 0.87, 0.75, 0.83, 0.75, 0.77, 0.64; the bound 0.95 is 9 % above the worst. (After 8 steps,
+    # the old length, seed 2 reached 0.94: a bound of 0.9 then held for seed 0 by 3 %.)
     from vid2depth.models import DepthNet, PoseNet
 
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     images, _, _, K = _sliding_scene()
     depth_net, pose_net = DepthNet(width=0.125), PoseNet(num_frames=3, width=0.125)
     optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
     losses = []
-    for _ in range(8):
+    for _ in range(16):
         stacked = depth_net(torch.cat(images))  # scale s: (3 B, 1, h_s, w_s)
         disps = [list(frame) for frame in zip(*(d.chunk(3) for d in stacked))]
         loss, _, _ = compute_losses(images, disps, pose_net(torch.cat(images, dim=1)), K, CFG_2D)
@@ -466,7 +470,7 @@ def test_a_few_adam_steps_on_the_networks_lower_the_loss():
         loss.backward()
         optimizer.step()
         losses.append(loss.item())
-    assert min(losses[-3:]) < 0.9 * losses[0]
+    assert min(losses[-3:]) < 0.95 * losses[0], losses
 
 
 def _constant_frames(values, dtype=torch.float64):

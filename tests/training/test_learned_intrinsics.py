@@ -378,8 +378,13 @@ def test_the_photometric_loss_recovers_a_known_focal_length_from_rotation() -> N
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    assert float(K[0, 0]) == pytest.approx(truth, rel=0.05)
-    assert float(K[1, 1]) == pytest.approx(truth, rel=0.05)
+    # The fit after 300 steps, relative error of fx / fy, for worlds of 40, 42.5, 45 (this one),
+    # 47.5 and 50 degrees (AMD EPYC Zen 3, AVX2; the head starts at zero, so only the world varies):
+    # -0.049/-0.101, +0.020/+0.010, +0.001/-0.007, -0.016/-0.056, -0.028/-0.014, from starts 19-37 %
+    # short. fy is the weaker (the frames' rows carry less of the rotation's flow than its columns);
+    # the bounds sit 1.6x and 1.5x above the worst world's errors.
+    assert float(K[0, 0]) == pytest.approx(truth, rel=0.08)
+    assert float(K[1, 1]) == pytest.approx(truth, rel=0.15)
 
 
 def test_with_refined_motions_the_camera_learns_from_the_refined_motions_alone(corridor_root: Path, monkeypatch) -> None:

@@ -519,9 +519,17 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
 
     The smoothness term is off: on unnormalised disparity (the release's form) it makes a run
     this short collapse to a constant depth, the cheapest way to flatten disparity.
+
+    Measured over train.seed 0-4 (AMD EPYC Zen 3, AVX2, fp32; 16 validation examples, constant
+    0.397): trained Abs Rel 0.220, 0.240, 0.288, 0.267, 0.286 = 0.55, 0.60, 0.73, 0.67, 0.72 of the
+    constant and 0.32, 0.47, 0.69, 0.34, 0.75 of the untrained networks; validation depth_spread
+    0.56, 0.78, 0.73, 0.83, 0.96 (the truth's 0.92). The bounds sit 14 %, 17 % and 88 % beyond the
+    worst seed. The run's earlier length (150 steps of batch 4) was chaotic: over the same seeds it
+    ended at 0.74, 1.55, 0.99, 1.01, 1.67 of the constant, and seed 0's spread of 0.269 fired the
+    collapse warning on this CPU, where it had passed on AVX-512 machines by their rounding.
     """
     height, width = 24, 72
-    root = write_corridor_dataset(tmp_path / "data", num_train=160, num_val=4, height=height, width=width)
+    root = write_corridor_dataset(tmp_path / "data", num_train=160, num_val=16, height=height, width=width)
     config = tiny_config(
         root,
         f"data.height={height}",
@@ -529,17 +537,16 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
         "model.width=0.25",
         "model.pose_width=0.25",
         "loss.smoothness_weight=0",
-        "train.batch_size=4",
+        "train.batch_size=8",
         "train.lr=1e-3",
-        "train.max_steps=150",
+        "train.max_steps=300",
         "train.epochs=100",
-        "train.log_every=50",
+        "train.log_every=100",
         "train.image_log_every=0",
         "train.checkpoint_every=1000",
-        "train.collapse_check_from=150",  # the run's one validation, at its end
-        # fp32, not auto: bf16's rounding differs between CPUs (AMX on Intel, AVX512-BF16 on AMD),
-        # and this 150-step run is sensitive to it (on an AMD EPYC, auto = bf16 ended at Abs Rel
-        # 0.409 against the 0.382 needed; fp32 passes there and on the Intel machines).
+        "train.collapse_check_from=300",  # the run's one validation, at its end
+        # fp32, not auto: this machine-independent bound is measured in fp32; bf16's rounding
+        # differs between CPUs (AMX on Intel, AVX512-BF16 on AMD, emulated elsewhere).
         "train.precision=fp32",
     )
     torch.manual_seed(config.train.seed)
@@ -555,7 +562,7 @@ def test_training_lowers_the_depth_error(tmp_path: Path) -> None:
     )["abs_rel"]
     result = train(config, tmp_path / "run")
     trained = result.val_metrics["abs_rel"]
-    assert trained < 0.8 * untrained and trained < 0.9 * constant, (untrained, constant, trained)
+    assert trained < 0.9 * untrained and trained < 0.85 * constant, (untrained, constant, trained)
     # A run that learns is not taken for a collapse.
     assert result.collapse_warning is None, result.val_metrics["depth_spread"]
 
@@ -635,7 +642,9 @@ def test_refined_motions_pair_each_frame_with_the_next():
     start[..., 3:] = 0.0  # the translations right, no turn
     refined = trainer_module.refined_motions(images, disps, start, K, 10)
     assert torch.equal(refined[..., :3], start[..., :3])  # the translation is held
-    assert (refined[..., 3:] - true[..., 3:]).abs().max() < 1e-3  # turns of 10-20 mrad
+    # Turns of 10-20 mrad. The largest error over the first frame's generator seeds 0-5 (AMD
+    # EPYC Zen 3, AVX2, fp32): 1.6e-4, 2.2e-4, 1.6e-4, 2.2e-4, 1.5e-4, 1.9e-4; 4.5x inside the bound.
+    assert (refined[..., 3:] - true[..., 3:]).abs().max() < 1e-3
 
 
 def test_refine_motion_feeds_the_losses_and_pulls_the_network(corridor_root: Path, tmp_path: Path, monkeypatch):
