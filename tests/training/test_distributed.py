@@ -8,8 +8,13 @@ has no CPU kernel); everything else, the 3D loss included, is the real training 
 Tolerance: float32 sums in a different order (two half-batch means averaged vs one mean) differ
 in the last bits, and Adam divides by the gradient's running size, so a parameter whose gradient
 is near zero can move by up to lr per step either way. Four steps at lr 2e-4 therefore bound any
-difference by 8e-4; we require the largest difference to stay below 2e-4 and nearly all
-parameters to agree to 1e-6.
+difference by about 8e-4, the bound on the largest difference; what tells a correct DDP step
+from a wrong one (unaveraged gradients, a wrong shard) is that nearly all parameters agree to 1e-6.
+
+Measured over train.seed 0-4 (AMD EPYC Zen 3, AVX2, fp32): largest difference 1.6e-4, 1.5e-5,
+2.1e-7, 3.4e-6, 5.7e-7 (5x inside 8e-4; seed 0's was within 22 % of the earlier bound of 2e-4);
+share within 1e-6: 0.9988, 0.99999, 1.0, 0.99998, 1.0 (the worst 0.9 % above 0.99, which a
+wrong step misses by far: it moves every parameter).
 """
 
 from __future__ import annotations
@@ -65,7 +70,7 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 def _assert_close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
     assert a.keys() == b.keys()
     diffs = torch.cat([(a[k] - b[k]).abs().flatten() for k in a])
-    assert diffs.max() < 2e-4, f"largest difference {diffs.max():.3g}"
+    assert diffs.max() < 8e-4, f"largest difference {diffs.max():.3g}"
     assert (diffs < 1e-6).float().mean() > 0.99, f"only {(diffs < 1e-6).float().mean():.3f} agree to 1e-6"
 
 
