@@ -13,8 +13,8 @@ from a wrong one (unaveraged gradients, a wrong shard) is that nearly all parame
 
 Measured over train.seed 0-4 (AMD EPYC Zen 3, AVX2, fp32): largest difference 1.6e-4, 1.5e-5,
 2.1e-7, 3.4e-6, 5.7e-7 (5x inside 8e-4; seed 0's was within 22 % of the earlier bound of 2e-4);
-share within 1e-6: 0.9988, 0.99999, 1.0, 0.99998, 1.0 (the worst 0.9 % above 0.99, which a
-wrong step misses by far: it moves every parameter).
+share of parameters that differ by more than 1e-6: 0.12 %, 0.001 %, 0, 0.002 %, 0 (8x inside the
+1 % allowed, which a wrong step misses by far: it moves nearly every parameter).
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ def _assert_close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> Non
     assert a.keys() == b.keys()
     diffs = torch.cat([(a[k] - b[k]).abs().flatten() for k in a])
     assert diffs.max() < 8e-4, f"largest difference {diffs.max():.3g}"
-    assert (diffs < 1e-6).float().mean() > 0.99, f"only {(diffs < 1e-6).float().mean():.3f} agree to 1e-6"
+    differ = (diffs >= 1e-6).float().mean()
+    assert differ < 0.01, f"{differ:.2%} of the parameters differ by 1e-6 or more"
 
 
 @pytest.fixture(scope="module")
