@@ -1,0 +1,458 @@
+"""Does a recipe transfer? Train on some worlds of the eval family, test on others (issue #36).
+
+Not part of `make bench` (it trains tens of models; docs/transfer.md gives the real command and
+its wall time). For each named recipe (`RECIPES`) and each training source it trains one model
+per training seed and scores it on held-out worlds of the family (docs/worlds.md):
+
+- family: the worlds `--train-worlds` (one dataset folder each, all in `data.roots`), tested on
+  the worlds `--test-worlds`, which no run trains on;
+- demo: the demo's street world (`vid2depth.demo.pipeline.world_dataset`) with as many training
+  scenes as the family's worlds have together, tested on the same family worlds.
+
+Every run starts from the demo's config (`pipeline.experiment_config`: lr 1e-3, normalised
+smoothness, the depth network's width) with the paper's network and losses, then the recipe's
+overrides, then the stop rule: equal wall-clock (`--budget SECONDS`) or equal steps (`--steps N`),
+or both, each a run of its own. A run trains in a subprocess, `python -m vid2depth train`, with
+`OMP_NUM_THREADS` = cores / `--jobs`, `--jobs` at a time; it records its steps and seconds (the
+subprocess's wall clock, start-up included). Each run's chosen checkpoint (`best.pt`, else
+`last.pt`, as the demo's) is scored on the one test scene of every test world as the demo scores
+its test scene (`pipeline.evaluate_test_scene`): depth Abs Rel and δ<1.25, median-scaled per
+image, 80 m cap, and with traffic (`--moving-objects N`) the moving pixels' Abs Rel too; snippet
+ATE (SfMLearner, 3-frame snippets) divided by that sequence's constant-motion baseline: the mean
+training motion of the run's training worlds chained over each snippet (the paper's "Mean
+Odom.", the demo's `mean_motion_snippets`), and, as an optimistic second baseline, the test
+sequence's own mean motion. A run's figures average its test worlds; the tables give mean ± std
+(sample std) over the seeds.
+
+Each run writes RUN/trained.json when it has trained and RUN/result.json when it has been scored;
+a benchmark killed and started again skips what is done (an unfinished training starts over:
+its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
+is scored again). `--evaluate-only` scores every trained run again and trains nothing. Writes OUT/transfer.json (every run and the
+means) and OUT/transfer.md (one table for equal time, one for equal steps).
+
+    .venv/bin/python benchmarks/transfer.py --budget 600 --steps 700 [--out runs/transfer]
+        [--recipes paper,vehicle,hand-held,moving-objects,learned-intrinsics] [--train-on family,demo]
+        [--train-worlds 0,1,2] [--test-worlds 10,11,12] [--seeds 0,1,2] [--jobs 2] [--moving-objects 0]
+        [--evaluate-only] [--height 64 --width 208 --width-mult 0.25 --scenes 3 --frames 60]
+
+`--scenes` and `--frames` are per world: each training world renders `--scenes` training scenes
+and one validation scene, each test world one test scene (and the one training and one
+validation scene that every dataset holds). The size options default to the demo's CPU world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vid2depth.config import HAND_HELD, VEHICLE, Config, config_to_yaml
+from vid2depth.data.synthetic import FamilySettings, family_settings, generate_family_dataset
+from vid2depth.demo import pipeline
+from vid2depth.demo.pipeline import DemoSettings, Experiment
+from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
+from vid2depth.fileio import atomic_write
+from vid2depth.precision import cpu_description
+from vid2depth.training.checkpoint import load_checkpoint
+
+SEQ_LENGTH = 3
+"""Frames per ATE snippet and per training example (the demo's)."""
+CAP = f"{pipeline.MAX_DEPTH:g}"
+"""The depth cap's key in `evaluate_depth_arrays`' results."""
+
+MOVING_RECIPE = "+ both, margin 0.1"
+"""The demo's moving-objects row that the "moving-objects" recipe trains (`pipeline.MOVING_ABLATIONS`)."""
+RECIPES: dict[str, tuple[str, ...]] = {
+    "paper": (),
+    "vehicle": VEHICLE,
+    "hand-held": HAND_HELD,
+    "moving-objects": tuple(f"loss.{field}={json.dumps(value)}"
+                            for field, value in pipeline.MOVING_ABLATIONS[MOVING_RECIPE].items()),
+    "learned-intrinsics": ("model.learn_intrinsics=true",),
+}
+"""Each recipe's overrides of the paper's config: `vid2depth train --vehicle`, `--hand-held` and
+`--learn-intrinsics`, and monodepth2's min-reprojection with the auto-mask that drops ties."""
+SOURCES = ("family", "demo")
+"""Where a run trains: the family's training worlds, or the demo's street world."""
+METRICS = ("abs_rel", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
+"""A run's figures, averaged over its test worlds, and then over the seeds."""
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When a run stops: after `value` steps ("steps") or `value` seconds ("budget")."""
+
+    kind: str
+    value: float
+
+    @property
+    def slug(self) -> str:
+        return f"{int(self.value)}steps" if self.kind == "steps" else f"{self.value:g}s"
+
+    @property
+    def title(self) -> str:
+        return f"Equal steps: {int(self.value)} per run" if self.kind == "steps" else \
+            f"Equal wall-clock: {self.value:g} s per run"
+
+    def overrides(self) -> list[str]:
+        if self.kind == "steps":
+            return [f"train.max_steps={int(self.value)}", "train.time_budget_s=null"]
+        return [f"train.time_budget_s={self.value}", "train.max_steps=null"]
+
+
+@dataclass(frozen=True)
+class Run:
+    """One trained model of the benchmark."""
+
+    recipe: str
+    source: str
+    """"family" or "demo" (`SOURCES`)."""
+    data: str
+    """Its training data in a folder name: the family's worlds or the demo world's scenes."""
+    seed: int
+    rule: StopRule
+
+    @property
+    def key(self) -> str:
+        """The run's folder name and its key in transfer.json."""
+        return f"{self.recipe}_{self.data}_seed{self.seed}_{self.rule.slug}"
+
+
+def _seeds(text: str, option: str, parser: argparse.ArgumentParser) -> list[int]:
+    try:
+        seeds = [int(seed) for seed in text.split(",") if seed.strip()]
+    except ValueError:
+        parser.error(f"{option}: expected comma-separated integers, got {text!r}")
+    if not seeds or any(seed < 0 for seed in seeds) or len(set(seeds)) != len(seeds):
+        parser.error(f"{option}: give distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+def _names(text: str, option: str, choices: Sequence[str], parser: argparse.ArgumentParser) -> list[str]:
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    unknown = [name for name in names if name not in choices]
+    if not names or unknown:
+        parser.error(f"{option}: choose from {','.join(choices)}, got {text!r}")
+    return names
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/transfer"),
+                        help="folder for the worlds, the runs and the tables (default runs/transfer)")
+    parser.add_argument("--recipes", default=",".join(RECIPES),
+                        help=f"comma-separated recipes out of {','.join(RECIPES)} (default: all)")
+    parser.add_argument("--train-on", default=",".join(SOURCES),
+                        help="comma-separated training sources: family (the --train-worlds), demo (the demo's "
+                        "street world) (default: both)")
+    parser.add_argument("--train-worlds", default="0,1,2", help="seeds of the family's training worlds (default 0,1,2)")
+    parser.add_argument("--test-worlds", default="10,11,12",
+                        help="seeds of the family's held-out test worlds (default 10,11,12)")
+    parser.add_argument("--seeds", default="0,1,2", help="training seeds (train.seed) of every recipe (default 0,1,2)")
+    parser.add_argument("--budget", type=float, default=None, help="equal wall-clock: seconds of training per run")
+    parser.add_argument("--steps", type=int, default=None, help="equal steps: training steps per run")
+    parser.add_argument("--moving-objects", type=int, default=0,
+                        help="moving vehicles per scene in every world (default 0: static worlds); the tables then "
+                        "add the moving pixels' Abs Rel")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="runs trained side by side, each with OMP_NUM_THREADS = cores / jobs (default 2)")
+    parser.add_argument("--evaluate-only", action="store_true",
+                        help="score the runs already trained again and rewrite the tables; train nothing")
+    pipeline.add_world_arguments(parser, scenes=3)
+    args = parser.parse_args(argv)
+    args.recipes = _names(args.recipes, "--recipes", tuple(RECIPES), parser)
+    args.train_on = _names(args.train_on, "--train-on", SOURCES, parser)
+    args.train_worlds = _seeds(args.train_worlds, "--train-worlds", parser)
+    args.test_worlds = _seeds(args.test_worlds, "--test-worlds", parser)
+    args.seeds = _seeds(args.seeds, "--seeds", parser)
+    shared = set(args.train_worlds) & set(args.test_worlds)
+    if shared:
+        parser.error(f"--train-worlds and --test-worlds share {sorted(shared)}: a test world must be held out")
+    if args.budget is None and args.steps is None:
+        parser.error("give --budget SECONDS, --steps N or both (each is a set of runs of its own)")
+    if args.budget is not None and not args.budget > 0:
+        parser.error(f"--budget must be > 0, got {args.budget}")
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.moving_objects < 0:
+        parser.error(f"--moving-objects must be >= 0, got {args.moving_objects}")
+    return args
+
+
+def demo_settings(args: argparse.Namespace) -> DemoSettings:
+    """The demo's settings behind every run: its world (seed 0) with one training scene per
+    scene of the family's training worlds together, the world's size, the paper's network."""
+    world = pipeline.world_settings(args)
+    world["train_scenes"] *= len(args.train_worlds)
+    return DemoSettings(out=args.out, device="cpu", workers=args.jobs, seed=0, motion_model="free",
+                        moving_objects=args.moving_objects, **world).resolved()
+
+
+def family_world(settings: DemoSettings, seed: int, role: str, scenes: int) -> Path:
+    """World `seed` of the eval family at the benchmark's size, rendered into OUT/data (or reused):
+    for `role` "train" `scenes` training scenes and a validation scene; for "test" one test scene
+    (and the training and validation scene that every dataset holds)."""
+    name = f"eval_{seed:03d}_{settings.height}x{settings.width}_{settings.frames_per_scene}f"
+    name += f"_{scenes}train" if role == "train" else "_test"
+    name += f"_moving{settings.moving_objects}" if settings.moving_objects else ""
+    root = Path(settings.out) / "data" / name
+    generate_family_dataset(
+        root, FamilySettings(family_settings(seed), settings.height, settings.width, settings.moving_objects),
+        num_scenes=scenes if role == "train" else 1, frames_per_scene=settings.frames_per_scene,
+        num_val_scenes=1, num_test_scenes=0 if role == "train" else 1, workers=settings.workers,
+    )
+    return root
+
+
+def own_mean_motion_snippets(poses: np.ndarray) -> np.ndarray:
+    """`(S, SEQ_LENGTH, 4, 4)` as `pipeline.mean_motion_snippets`, from the mean step of the
+    sequence `poses` `(N, 4, 4)` itself: a baseline that knows the test sequence's mean speed."""
+    steps = [(invert_rigid(poses[k]) @ poses[k + 1])[:3, 3] for k in range(len(poses) - 1)]
+    snippet = np.repeat(np.eye(4)[None], SEQ_LENGTH, axis=0)
+    snippet[:, :3, 3] = np.arange(SEQ_LENGTH)[:, None] * np.mean(steps, axis=0)
+    return np.repeat(snippet[None], len(snippet_starts(len(poses), SEQ_LENGTH)), axis=0)
+
+
+def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[str, dict]:
+    """Per test world, the snippet ATE (SfMLearner) of its test sequence's constant-motion
+    baselines: "train_motion", the mean step of the training worlds `train_roots` chained, and
+    "own_motion", the test sequence's own mean step.
+
+    The mean over the roots of their `mean_motion_snippets` is the mean step of all their training
+    frames chained, as long as every root has as many training steps as the others (the
+    benchmark's family worlds all have `--scenes` x `--frames`; the demo's world is alone)."""
+    result = {}
+    for seed, root in test_roots.items():
+        poses = pipeline.held_out_frames(root)[2][0].poses
+        train_motion = np.mean([pipeline.mean_motion_snippets(r, len(poses), SEQ_LENGTH) for r in train_roots], axis=0)
+        result[str(seed)] = {
+            "train_motion": ate_over_snippets(poses, train_motion)["ate_sfmlearner"]["mean"],
+            "own_motion": ate_over_snippets(poses, own_mean_motion_snippets(poses))["ate_sfmlearner"]["mean"],
+        }
+    return result
+
+
+def run_config(settings: DemoSettings, run: Run, train_roots: Sequence[Path]) -> Config:
+    """The run's training config: the demo's with the paper's network on `train_roots`, the
+    recipe's overrides, the seed and the stop rule."""
+    config = pipeline.experiment_config(settings, Experiment(train_roots[0], run.source))
+    roots = tuple(str(Path(root).resolve()) for root in train_roots)
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, roots=roots))
+    return config.with_overrides([*RECIPES[run.recipe], f"train.seed={run.seed}", *run.rule.overrides(),
+                                  "train.image_log_every=0"])
+
+
+def train_run(config: Config, run_dir: Path, threads: int) -> dict:
+    """Train `config` into `run_dir` (anew) in a subprocess of `vid2depth train` with `threads`
+    threads until its stop rule; its steps and seconds, also written to RUN/trained.json."""
+    shutil.rmtree(run_dir, ignore_errors=True)  # an unfinished run starts over (module doc)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    config_path = run_dir.with_name(run_dir.name + ".yaml")
+    config_path.write_text(config_to_yaml(config))
+    log = run_dir.with_name(run_dir.name + ".log")
+    command = [sys.executable, "-m", "vid2depth", "train", "--config", str(config_path), "--out", str(run_dir)]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    started = time.monotonic()
+    with open(log, "wb") as handle:
+        done = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=env)
+    seconds = time.monotonic() - started
+    if done.returncode != 0:
+        raise RuntimeError(f"{run_dir.name}: vid2depth train failed with exit code {done.returncode}; see {log}")
+    steps = int(load_checkpoint(run_dir / "checkpoints" / "last.pt")["step"])
+    budget, max_steps = config.train.time_budget_s, config.train.max_steps
+    if (steps < max_steps) if max_steps is not None else (seconds < budget):
+        # A SIGTERM stops `vid2depth train` early with exit code 0: not a finished run.
+        raise RuntimeError(f"{run_dir.name}: stopped early, at step {steps} after {seconds:.0f} s; see {log}")
+    trained = {"steps": steps, "train_s": seconds, "threads": threads}
+    _write_json(run_dir / "trained.json", trained)
+    return trained
+
+
+def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, dict], precision: str) -> dict:
+    """The run's chosen checkpoint on the test scene of every test world (module doc), and the
+    figures averaged over the test worlds."""
+    per_world = {}
+    for seed, root in test_roots.items():
+        scored = pipeline.evaluate_test_scene(run_dir, root, "cpu", precision)
+        depth = scored["depth"]["caps"][CAP]
+        ate = scored["pose"]["ate_sfmlearner"]["mean"]
+        base = baseline[str(seed)]
+        per_world[str(seed)] = {
+            "checkpoint": Path(scored["checkpoint"]).name, "depth": depth, "pose": scored["pose"],
+            "abs_rel": depth["abs_rel"], "a1": depth["a1"],
+            "moving_abs_rel": depth["regions"]["moving"]["abs_rel"] if "regions" in depth else None,
+            "ate": ate, "baseline_ate": base["train_motion"], "ate_ratio": ate / base["train_motion"],
+            "own_baseline_ate": base["own_motion"], "ate_own_ratio": ate / base["own_motion"],
+        }
+    means = {name: float(np.mean([w[name] for w in per_world.values()]))
+             for name in METRICS if all(w[name] is not None for w in per_world.values())}
+    return {"test": per_world, "mean": means}
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (ddof 1) of `values`; None for the std of one value."""
+    values = np.asarray(values, dtype=np.float64)
+    return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else None
+
+
+def aggregate(results: Sequence[dict]) -> list[dict]:
+    """One row per (stop rule, recipe, source) of the run `results` (result.json's), in the
+    order met: the seeds, and mean and std over them of the steps, the seconds and every metric
+    that all its runs have."""
+    groups: dict[tuple, list[dict]] = {}
+    for result in results:
+        groups.setdefault((result["rule"], result["recipe"], result["source"]), []).append(result)
+    rows = []
+    for (rule, recipe, source), runs in groups.items():
+        row = {"rule": rule, "recipe": recipe, "source": source, "seeds": [r["seed"] for r in runs]}
+        for name in ("steps", "train_s"):
+            row[name] = mean_std([r["trained"][name] for r in runs])
+        for name in METRICS:
+            if all(name in r["mean"] for r in runs):
+                row[name] = mean_std([r["mean"][name] for r in runs])
+        rows.append(row)
+    return rows
+
+
+def _pm(value: tuple[float, float | None], digits: int) -> str:
+    mean, std = value
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
+
+
+def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
+    """The Markdown table of `aggregate` rows of one stop rule; `sources` labels each source."""
+    moving = any("moving_abs_rel" in row for row in rows)
+    head = ["Recipe", "Trained on", "Seeds", "Steps", "Train s", "Abs Rel" + (" (whole image)" if moving else ""),
+            "δ<1.25", "ATE ÷ constant motion",
+            "ATE ÷ own mean motion (optimistic)"] + (["Abs Rel, moving pixels"] if moving else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        cells = [row["recipe"], sources[row["source"]], str(len(row["seeds"])), f"{row['steps'][0]:.0f}",
+                 f"{row['train_s'][0]:.0f}", _pm(row["abs_rel"], 3), _pm(row["a1"], 3), _pm(row["ate_ratio"], 2),
+                 _pm(row["ate_own_ratio"], 2)]
+        if moving:
+            cells.append(_pm(row["moving_abs_rel"], 3) if "moving_abs_rel" in row else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[StopRule], rows: Sequence[dict],
+             baseline: dict[str, dict], threads: int) -> str:
+    """transfer.md: the protocol, one table per stop rule and the baselines' ATE."""
+    family = ",".join(map(str, args.train_worlds))
+    sources = {"family": f"family worlds {family}", "demo": "the demo's street"}
+    moving = f", {settings.moving_objects} moving vehicles per scene" if settings.moving_objects else ""
+    trained_on = {"family": f"the family's worlds {family} ({args.scenes} training scene(s) × {args.frames} frames "
+                            "each)",
+                  "demo": f"the demo's street world ({settings.train_scenes} training scenes × {args.frames} frames)"}
+    text = [
+        "# Transfer to held-out worlds of the eval family",
+        "",
+        f"Trained on {' or on '.join(trained_on[source] for source in args.train_on)}; tested on the test scene of "
+        f"each of the family's worlds {','.join(map(str, args.test_worlds))}; {settings.height}×{settings.width}, "
+        f"depth-network width {settings.width_mult}{moving}; {cpu_description()}, {args.jobs} run(s) side by side "
+        f"with {threads} thread(s) each. Depth median-scaled per image, {CAP} m cap; ATE (SfMLearner, "
+        f"{SEQ_LENGTH}-frame snippets) divided by the test sequence's constant-motion baseline (the mean training "
+        "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed); "
+        "mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
+    ]
+    for rule in rules:
+        chosen = [row for row in rows if row["rule"] == rule.slug]
+        if chosen:
+            text += ["", f"## {rule.title}", "", table(chosen, sources).rstrip()]
+    text += ["", "## Baselines: ATE of constant motion on each test sequence", "",
+             "| Test world | " + " | ".join(f"mean motion of {sources[s]}" for s in baseline) + " | own mean motion |",
+             "|---|" + "---|" * (len(baseline) + 1)]
+    for seed in map(str, args.test_worlds):
+        first = next(iter(baseline.values()))[seed]
+        text.append(f"| {seed} | " + " | ".join(f"{b[seed]['train_motion']:.4f}" for b in baseline.values())
+                    + f" | {first['own_motion']:.4f} |")
+    return "\n".join(text) + "\n"
+
+
+def _write_json(path: Path, value: dict) -> None:
+    text = json.dumps(value, indent=1) + "\n"
+    atomic_write(path, lambda handle: handle.write(text.encode()))
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    settings = demo_settings(args)
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    torch.set_num_threads(threads)  # the scoring, in this process beside the trainings
+    started = time.monotonic()
+    test_roots = {seed: family_world(settings, seed, "test", 1) for seed in args.test_worlds}
+    train_roots = {}
+    if "family" in args.train_on:
+        train_roots["family"] = [family_world(settings, seed, "train", args.scenes) for seed in args.train_worlds]
+    if "demo" in args.train_on:
+        train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
+    baseline = {source: baselines(roots, test_roots) for source, roots in train_roots.items()}
+    print(f"worlds ready in {time.monotonic() - started:.0f} s", flush=True)
+
+    rules = [StopRule(kind, value) for kind, value in (("budget", args.budget), ("steps", args.steps))
+             if value is not None]
+    data = {"family": "family-" + "-".join(map(str, args.train_worlds)),
+            "demo": f"demo-{settings.train_scenes}scenes"}
+    runs = [Run(recipe, source, data[source], seed, rule) for rule in rules for recipe in args.recipes
+            for source in args.train_on for seed in args.seeds]
+    size = f"{settings.height}x{settings.width}_w{settings.width_mult:g}_{args.scenes}x{args.frames}"
+    size += f"_moving{args.moving_objects}" if args.moving_objects else ""
+    runs_dir = args.out / "runs" / size
+    trained_now: list[str] = []
+
+    def do(run: Run) -> dict | None:
+        run_dir = runs_dir / run.key
+        result = _read_json(run_dir / "result.json")
+        if result is not None and result["test_worlds"] == args.test_worlds and not args.evaluate_only:
+            return result
+        trained = _read_json(run_dir / "trained.json")
+        if trained is None:
+            if args.evaluate_only:
+                print(f"{run.key}: not trained, left out", flush=True)
+                return None
+            print(f"{run.key}: training ({run_dir}.log)", flush=True)
+            trained = train_run(run_config(settings, run, train_roots[run.source]), run_dir, threads)
+            trained_now.append(run.key)
+        result = {"key": run.key, "recipe": run.recipe, "source": run.source, "seed": run.seed, "rule": run.rule.slug,
+                  "overrides": list(RECIPES[run.recipe]), "train_worlds": args.train_worlds if run.source == "family"
+                  else None, "test_worlds": args.test_worlds, "trained": trained,
+                  **score_run(run_dir, test_roots, baseline[run.source], settings.precision)}
+        _write_json(run_dir / "result.json", result)
+        mean = result["mean"]
+        print(f"{run.key}: {trained['steps']} steps in {trained['train_s']:.0f} s; Abs Rel {mean['abs_rel']:.3f}, "
+              f"ATE {mean['ate_ratio']:.2f}x constant motion", flush=True)
+        return result
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        results = [result for result in pool.map(do, runs) if result is not None]
+    rows = aggregate(results)
+    summary = {"runs": {result["key"]: result for result in results}, "baselines": baseline,
+               "means": rows, "trained": trained_now, "wall_s": time.monotonic() - started}
+    _write_json(args.out / "transfer.json", summary)
+    text = markdown(args, settings, rules, rows, baseline, threads)
+    (args.out / "transfer.md").write_text(text)
+    print(text, flush=True)
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""benchmarks/transfer.py: the whole benchmark on a tiny family (two training worlds, one test
+world, 1 scene x 8 frames at 32x96, two recipes, one seed, 2 steps), its resume, the demo source
+without training, and its aggregation and baselines on hand-made numbers.
+
+The figures of the tiny run mean nothing; only what the outputs hold and how they relate is checked.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+import torch
+
+from vid2depth.config import load_config
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["--recipes", "paper,vehicle", "--train-worlds", "0,1", "--test-worlds", "5", "--seeds", "0", "--steps", "2",
+        "--jobs", "2", "--height", "32", "--width", "96", "--width-mult", "0.125", "--scenes", "1", "--frames", "8"]
+"""The smoke run's options, but for its source: 2 recipes, one seed, 2 steps."""
+FAMILY = [*TINY, "--train-on", "family"]
+"""The runs trained: on the family's worlds 0 and 1 (a demo-trained run is the same code on
+another folder, and two more runs would double the test's time)."""
+
+
+def load() -> ModuleType:
+    """benchmarks/transfer.py, imported by path (benchmarks/ is no package)."""
+    spec = importlib.util.spec_from_file_location("bench_transfer", ROOT / "benchmarks" / "transfer.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def transfer() -> ModuleType:
+    return load()
+
+
+@pytest.fixture(scope="module")
+def smoke(transfer: ModuleType, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("transfer")
+    threads = torch.get_num_threads()
+    try:
+        return out, transfer.main(["--out", str(out), *FAMILY])
+    finally:
+        torch.set_num_threads(threads)  # main sets the scoring's thread count
+
+
+def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict]):
+    out, summary = smoke
+    keys = ["paper_family-0-1_seed0_2steps", "vehicle_family-0-1_seed0_2steps"]
+    assert summary["trained"] and sorted(summary["trained"]) == sorted(keys)
+    assert list(summary["runs"]) == keys
+    assert json.loads((out / "transfer.json").read_text()) == json.loads(json.dumps(summary))
+    baselines = summary["baselines"]
+    for key, run in summary["runs"].items():
+        run_dir = next((out / "runs").glob(f"*/{key}"))
+        assert json.loads((run_dir / "result.json").read_text()) == run
+        assert run["overrides"] == list(transfer.RECIPES[run["recipe"]])
+        trained_with = load_config(run_dir / "config.yaml")
+        assert trained_with.model.motion_model == ("vehicle" if run["recipe"] == "vehicle" else "free")
+        assert trained_with.train.max_steps == 2 and trained_with.train.seed == 0
+        trained = run["trained"]
+        assert trained["steps"] == 2 and trained["train_s"] > 0 and trained["threads"] >= 1
+        assert run["test_worlds"] == [5] and list(run["test"]) == ["5"]
+        world = run["test"]["5"]
+        # The ratios are the ATE over the baselines of that test sequence, from the run's training worlds.
+        assert world["baseline_ate"] == baselines[run["source"]]["5"]["train_motion"] > 0
+        assert world["own_baseline_ate"] == baselines[run["source"]]["5"]["own_motion"] > 0
+        assert world["ate_ratio"] == pytest.approx(world["ate"] / world["baseline_ate"])
+        assert world["ate_own_ratio"] == pytest.approx(world["ate"] / world["own_baseline_ate"])
+        assert run["mean"]["ate_ratio"] == pytest.approx(world["ate_ratio"])  # one test world
+        assert run["mean"]["abs_rel"] == world["depth"]["abs_rel"] > 0 and "moving_abs_rel" not in run["mean"]
+    assert summary["runs"]["paper_family-0-1_seed0_2steps"]["train_worlds"] == [0, 1]
+    assert [(row["recipe"], row["source"], row["rule"]) for row in summary["means"]] == [
+        ("paper", "family", "2steps"), ("vehicle", "family", "2steps")]
+    text = (out / "transfer.md").read_text()
+    assert "## Equal steps: 2 per run" in text and "Equal wall-clock" not in text
+    ratio = summary["runs"]["paper_family-0-1_seed0_2steps"]["mean"]["ate_ratio"]
+    assert "| paper | family worlds 0,1 | 1 | 2 |" in text and f" | {ratio:.2f} | " in text
+    assert "| vehicle | family worlds 0,1 | 1 | 2 |" in text and "the demo's street" not in text
+    assert "| 5 | " in text  # the baselines' table
+
+
+def test_a_second_invocation_trains_nothing(transfer: ModuleType, smoke: tuple[Path, dict]):
+    out, summary = smoke
+    last = sorted((out / "runs").glob("*/*/checkpoints/last.pt"))
+    stamps = [path.stat().st_mtime_ns for path in last]
+    threads = torch.get_num_threads()
+    try:
+        again = transfer.main(["--out", str(out), *FAMILY])
+        scored = transfer.main(["--out", str(out), *FAMILY, "--evaluate-only"])
+        # The demo source too: its world and baselines, and its runs (never trained) left out.
+        with_demo = transfer.main(["--out", str(out), *TINY, "--evaluate-only"])
+    finally:
+        torch.set_num_threads(threads)
+    assert again["trained"] == [] and again["runs"] == summary["runs"]
+    assert scored["trained"] == [] and scored["runs"].keys() == summary["runs"].keys()
+    for key, run in scored["runs"].items():
+        assert run["trained"] == summary["runs"][key]["trained"]
+        assert run["mean"]["abs_rel"] == pytest.approx(summary["runs"][key]["mean"]["abs_rel"])
+    assert [path.stat().st_mtime_ns for path in last] == stamps
+    assert with_demo["trained"] == [] and with_demo["runs"].keys() == summary["runs"].keys()
+    demo, family = with_demo["baselines"]["demo"]["5"], with_demo["baselines"]["family"]["5"]
+    assert demo["train_motion"] > 0 and demo["train_motion"] != family["train_motion"]
+    assert demo["own_motion"] == family["own_motion"]  # the test sequence's own, whatever trained
+    text = (out / "transfer.md").read_text()
+    assert "or on the demo's street world (2 training scenes × 8 frames)" in text
+    assert "| mean motion of family worlds 0,1 | mean motion of the demo's street | own mean motion |" in text
+
+
+def test_mean_std_and_aggregate_of_hand_made_numbers(transfer: ModuleType):
+    assert transfer.mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)  # sample std: sqrt((1 + 0 + 1) / 2)
+    assert transfer.mean_std([0.5]) == (0.5, None)
+    mean, std = transfer.mean_std([0.1, 0.4])
+    assert mean == pytest.approx(0.25) and std == pytest.approx(math.sqrt(0.045))
+
+    def result(recipe: str, seed: int, abs_rel: float, ate_ratio: float, steps: int) -> dict:
+        return {"rule": "600s", "recipe": recipe, "source": "family", "seed": seed,
+                "trained": {"steps": steps, "train_s": 600.0},
+                "mean": {"abs_rel": abs_rel, "a1": 0.8, "ate_ratio": ate_ratio, "ate_own_ratio": 2 * ate_ratio}}
+
+    rows = transfer.aggregate([result("paper", 0, 0.2, 1.0, 900), result("vehicle", 0, 0.3, 0.5, 700),
+                               result("paper", 1, 0.4, 2.0, 1100), result("paper", 2, 0.3, 3.0, 1000)])
+    assert [(row["recipe"], row["seeds"]) for row in rows] == [("paper", [0, 1, 2]), ("vehicle", [0])]
+    paper, vehicle = rows
+    assert paper["abs_rel"] == pytest.approx((0.3, 0.1)) and paper["ate_ratio"] == pytest.approx((2.0, 1.0))
+    assert paper["ate_own_ratio"] == pytest.approx((4.0, 2.0)) and paper["steps"] == pytest.approx((1000.0, 100.0))
+    assert paper["a1"] == pytest.approx((0.8, 0.0)) and "moving_abs_rel" not in paper
+    assert vehicle["ate_ratio"] == (0.5, None)
+    text = transfer.table(rows, {"family": "family worlds 0,1,2"})
+    assert ("| paper | family worlds 0,1,2 | 3 | 1000 | 600 | 0.300 ± 0.100 | 0.800 ± 0.000 | 2.00 ± 1.00 | "
+            "4.00 ± 2.00 |") in text
+    assert "| vehicle | family worlds 0,1,2 | 1 | 700 | 600 | 0.300 | 0.800 | 0.50 | 1.00 |" in text
+
+
+def test_own_mean_motion_of_a_steady_drive_is_exact(transfer: ModuleType):
+    """A camera that moves 0.9 m forward every frame: its own mean motion is its motion (ATE 0)."""
+    from vid2depth.eval.pose import ate_over_snippets
+
+    poses = np.repeat(np.eye(4)[None], 7, axis=0)
+    poses[:, 2, 3] = 0.9 * np.arange(7)
+    snippets = transfer.own_mean_motion_snippets(poses)
+    assert snippets.shape == (5, 3, 4, 4)
+    np.testing.assert_allclose(snippets[:, :, 2, 3], [[0.0, 0.9, 1.8]] * 5)
+    assert ate_over_snippets(poses, snippets)["ate_sfmlearner"]["mean"] == pytest.approx(0, abs=1e-12)
+
+
+def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: Path):
+    """Without training: each recipe's overrides reach the config, and each stop rule sets one limit."""
+    args = transfer._parse(["--out", str(tmp_path), "--budget", "600", "--steps", "700"])
+    settings = transfer.demo_settings(args)
+    assert (settings.height, settings.width, settings.width_mult, settings.train_scenes) == (64, 208, 0.25, 9)
+    roots = [tmp_path / "a", tmp_path / "b"]
+    budget, steps = transfer.StopRule("budget", 600.0), transfer.StopRule("steps", 700)
+    config = transfer.run_config(settings, transfer.Run("moving-objects", "family", "family-0-1", 2, budget), roots)
+    assert config.data.roots == tuple(str(root.resolve()) for root in roots)
+    assert (config.train.time_budget_s, config.train.max_steps, config.train.seed) == (600.0, None, 2)
+    assert config.loss.min_reprojection and config.loss.automask and config.loss.automask_margin == 0.1
+    config = transfer.run_config(settings, transfer.Run("hand-held", "family", "family-0-1", 0, steps), roots)
+    assert (config.train.time_budget_s, config.train.max_steps) == (None, 700)
+    assert config.model.pose_input == "refined_affine_flow" and config.loss.refine_motion == 3
+    recipe = lambda name: transfer.run_config(  # noqa: E731
+        settings, transfer.Run(name, "demo", "demo-9scenes", 0, steps), roots)
+    assert recipe("learned-intrinsics").model.learn_intrinsics and not recipe("paper").model.learn_intrinsics
+    paper = recipe("paper")
+    assert paper.model.motion_model == "free" and paper.loss.normalize_smoothness and paper.train.lr == 1e-3
+    assert recipe("vehicle").model.motion_model == "vehicle" and recipe("vehicle").train.ema_decay == 0.99
+    with pytest.raises(SystemExit):
+        transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
+    with pytest.raises(SystemExit):
+        transfer._parse([])  # no stop rule
