@@ -60,18 +60,17 @@ def _shown(name: str, value: float) -> str:
 
 
 def markdown(rows: list[dict], summary: dict) -> str:
-    """The per-seed table and the mean [min–max] row."""
-    head = "| seed | steps | " + " | ".join(LABELS[n] for n in METRICS) + " | precision | machine |"
-    lines = [head, "|" + "---|" * (len(METRICS) + 4)]
+    """The per-seed table (with each seed's baselines: every seed is another world) and the mean
+    [min–max] row."""
+    head = ("| seed | steps | " + " | ".join(LABELS[n] for n in METRICS)
+            + " | constant depth Abs Rel | mean-motion ATE | machine |")
+    lines = [head, "|" + "---|" * (len(METRICS) + 5)]
     for r in rows:
         steps = f"{r['steps']} (cut short)" if r["cut_short"] else str(r["steps"])
         lines.append(f"| {r['seed']} | {steps} | " + " | ".join(_shown(n, r[n]) for n in METRICS)
-                     + f" | {r['precision']} | {r['machine']} |")
+                     + f" | {r['baseline_abs_rel']:.3f} | {r['baseline_ate']:.4f} | {r['machine']} |")
     cells = [f"{_shown(n, s['mean'])} [{_shown(n, s['min'])}–{_shown(n, s['max'])}]" for n, s in summary.items()]
-    lines.append(f"| mean [range] | | " + " | ".join(cells) + " | | |")
-    first = rows[0]
-    lines.append(f"\nBaselines: constant depth Abs Rel {first['baseline_abs_rel']:.3f}; mean training motion ATE "
-                 f"{first['baseline_ate']:.4f}.")
+    lines.append("| mean [range] | | " + " | ".join(cells) + " | | | |")
     return "\n".join(lines) + "\n"
 
 
