@@ -60,12 +60,13 @@ with a margin that drops ties (see `vid2depth.losses.total`)."""
 DEMO_STEPS = 700
 """Training steps per model of the default demo: about 8 minutes in all on 2 CPU cores in fp32."""
 
-DEMO_STEP_S = 0.62
+DEMO_STEP_S = 0.59
 """Seconds a default demo's training step takes on 2 CPU cores in fp32 (AMD EPYC Zen 3, AVX2),
-for the help's forecast; measured with the README's demo runs."""
+for the help's forecast: 413 s for 700 steps in the README's run from a fresh clone."""
 
-DEMO_OTHER_S = 30.0
-"""Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU cores."""
+DEMO_OTHER_S = 15.0
+"""Seconds a default demo spends on all but training (rendering, evaluation, report) on 2 CPU
+cores: the same run's 428 s in all, less its 413 s of training."""
 
 
 @dataclass(frozen=True)
