@@ -168,6 +168,13 @@ def test_moving_ablation_rows():
         _ = pipeline.LossConfig(**changes)  # every row is a valid loss config
 
 
+def test_a_bad_precision_switch_stops_the_demo_before_it_renders(tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setenv("VID2DEPTH_CPU_BF16", "yes")
+    assert main(["demo", "--out", str(tmp_path / "demo"), *TINY]) == 2
+    assert "VID2DEPTH_CPU_BF16 must be 0" in capsys.readouterr().err
+    assert not (tmp_path / "demo" / "data").exists()
+
+
 def test_bad_settings_are_refused(capsys):
     assert main(["demo", "--budget", "0"]) == 2
     assert "budget" in capsys.readouterr().err

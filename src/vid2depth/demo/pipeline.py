@@ -342,6 +342,7 @@ def scale_aligned(trajectory: np.ndarray, ground_truth: np.ndarray) -> np.ndarra
 def run_demo(settings: DemoSettings) -> Path:
     """Run the demo and return the path of the report's HTML page."""
     settings = settings.resolved()
+    training_precision(settings)  # a bad precision or VID2DEPTH_CPU_BF16 stops here, before any rendering
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
     report_dir = out / "report"
