@@ -58,7 +58,7 @@ with a margin that drops ties (see `vid2depth.losses.total`)."""
 
 
 DEMO_STEPS = 700
-"""Training steps per model of the default demo: about 8 minutes in all on 2 CPU cores in fp32."""
+"""Training steps per model of the default demo: about 7 minutes in all on 2 CPU cores in fp32."""
 
 DEMO_STEP_S = 0.59
 """Seconds a default demo's training step takes on 2 CPU cores in fp32 (AMD EPYC Zen 3, AVX2),
