@@ -272,7 +272,8 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = _parse(sys.argv[1:] if argv is None else argv)
-    settings = DemoSettings(out=args.out, motion_model=args.motion_model, **world_settings(args)).resolved()
+    # A wall-clock benchmark: without max_steps=None the demo's default of 700 steps would stop it first.
+    settings = DemoSettings(out=args.out, motion_model=args.motion_model, max_steps=None, **world_settings(args)).resolved()
     data_root = world_dataset(settings, "street", "drive")
     run_dir = args.out / "run"
     if not args.evaluate_only:

@@ -180,6 +180,24 @@ def test_ego_motion_long(ego_motion_run: dict, world: Path):
     assert (world / "ego_motion_long.png").stat().st_size > 0
 
 
+def test_ego_motion_long_trains_for_its_budget_not_the_demos_steps(world: Path, monkeypatch):
+    # The demo stops each model after 700 steps; this benchmark's run is a wall-clock budget.
+    module = load("benchmarks/ego_motion_long.py")
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def record(config, *args, **kwargs):
+        seen.append(config.train)
+        raise Stop
+
+    monkeypatch.setattr(module, "train", record)
+    with pytest.raises(Stop):
+        module.main(["--out", str(world), "--budget", "1800", *TINY_WORLD])
+    assert seen[0].time_budget_s == 1800 and seen[0].max_steps is None
+
+
 def test_ego_motion_long_motion_errors_of_exact_and_scaled_steps():
     """`motion_errors` of a circular drive: the true motions score 0; a second step 10 % longer
     than the first is a step-ratio error of log(1.1) in every snippet, and moves no direction."""
