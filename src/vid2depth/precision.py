@@ -98,8 +98,8 @@ def cpu_description() -> str:
         text = ""
     model = next((line.partition(":")[2].strip() for line in text.splitlines()
                   if line.partition(":")[0].strip() == "model name"), "") or platform.processor() or platform.machine()
-    parts = [instruction_set(cpu_flags(text)) or platform.machine()]
-    parts.append("native bf16" if _cpu_flags_have_bf16() else "no native bf16")
+    flags = cpu_flags(text)
+    parts = [instruction_set(flags) or platform.machine(), "native bf16" if flags & CPU_BF16_FLAGS else "no native bf16"]
     override = cpu_bf16_override()
     if override is not None:
         parts.append(f"{CPU_BF16_ENV}={int(override)}")

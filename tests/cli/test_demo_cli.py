@@ -19,6 +19,7 @@ from vid2depth.cli import main
 from vid2depth.config import Config, load_config
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, chosen_checkpoint, scale_aligned
+from vid2depth.precision import cpu_description, resolve_precision
 from vid2depth.training.checkpoint import load_checkpoint
 
 TINY = ["--budget", "2", "--scenes", "1", "--frames", "8", "--height", "32", "--width", "96",
@@ -76,10 +77,11 @@ def test_demo_writes_a_complete_report(tmp_path: Path, capsys, monkeypatch):
     cut = metrics["experiments"]["All losses"]["cut_short"]
     assert cut.startswith("warning: 'All losses' stopped at step ") and "of 700" in cut and "2 s" in cut
     assert cut in out and html.escape(cut) in page and cut in (report / "metrics.md").read_text()
-    # The machine and precision that produced the figures.
-    assert metrics["precision"] == "fp32" or metrics["precision"] == "bf16"
-    assert "no native bf16" in metrics["machine"] or "native bf16" in metrics["machine"]
-    assert f"training precision {metrics['precision']}" in page
+    # The machine and precision that produced the figures (auto: bf16 on a CPU that has it, else fp32).
+    expected = resolve_precision("auto", "cpu", (32, 96))
+    assert metrics["precision"] == expected
+    assert metrics["machine"] == f"{cpu_description()}, 1 thread, training precision {expected}"
+    assert html.escape(metrics["machine"]) in page
 
 
 def test_a_demo_within_its_steps_names_no_cut(tmp_path: Path, capsys):

@@ -393,21 +393,21 @@ def cut_short_warning(name: str, stop_reason: str, step: int, steps: int | None,
             f"{steps} steps (--budget raises the cap)")
 
 
+def _training_device(settings: DemoSettings) -> str:
+    return ("cuda" if torch.cuda.is_available() else "cpu") if settings.device == "auto" else settings.device
+
+
 def training_precision(settings: DemoSettings) -> str:
     """The precision the demo's models train in on this machine ("fp32" or "bf16")."""
-    device = settings.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    return resolve_precision(settings.precision, device, (settings.height, settings.width))
+    return resolve_precision(settings.precision, _training_device(settings), (settings.height, settings.width))
 
 
 def machine_line(settings: DemoSettings) -> str:
     """The machine and precision of a run, for the report: the CPU's instruction set or the GPU."""
-    device = settings.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = _training_device(settings)
     where = torch.cuda.get_device_name(torch.device(device)) if device.startswith("cuda") else cpu_description()
-    return f"{where}, {torch.get_num_threads()} threads, training precision {training_precision(settings)}"
+    threads = torch.get_num_threads()
+    return f"{where}, {threads} thread{'s' if threads > 1 else ''}, training precision {training_precision(settings)}"
 
 
 def run_slug(name: str) -> str:
