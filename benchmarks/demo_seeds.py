@@ -3,7 +3,8 @@
     python benchmarks/demo_seeds.py --out OUT [--seeds 0,1,2] [any `vid2depth demo` flag ...]
 
 Runs `vid2depth demo --seed S --out OUT/seed_S` for each seed in turn (a seed whose report is
-there already is read back, not run again; a killed one resumes its training), then writes
+there already is read back, not run again, unless this script ran it with other demo flags, which
+it refuses; a killed one resumes its training), then writes
 `OUT/demo_seeds.md` and `OUT/demo_seeds.json`: for every seed and as the mean and range over the
 seeds, the test scene's Abs Rel and δ<1.25 and the test sequence's ATE, alone and as a multiple of
 the mean-training-motion baseline, with the steps each model trained, the training precision and
@@ -23,6 +24,8 @@ from vid2depth.cli import main as vid2depth
 CAP = "80"
 """The depth cap whose metrics are reported (the demo's)."""
 METRICS = ("abs_rel", "a1", "ate", "ate_ratio")
+FLAGS_FILE = "demo_seeds_flags.json"
+"""Beside a seed's demo: the demo flags this script ran it with."""
 LABELS = {"abs_rel": "Abs Rel", "a1": "δ<1.25", "ate": "ATE", "ate_ratio": "ATE × baseline"}
 
 
@@ -88,9 +91,14 @@ def main(argv: list[str] | None = None) -> dict:
     rows = []
     for seed in seeds:
         out = args.out / f"seed_{seed}"
-        report = out / "report" / "metrics.json"
+        report, flags = out / "report" / "metrics.json", out / FLAGS_FILE
+        if flags.is_file() and json.loads(flags.read_text()) != demo_args:
+            raise SystemExit(f"{out} holds the demo of seed {seed} with the flags {json.loads(flags.read_text())}, "
+                             f"not {demo_args}: give another --out")
         if not report.is_file():
             print(f"demo seed {seed} -> {out}", flush=True)
+            out.mkdir(parents=True, exist_ok=True)
+            flags.write_text(json.dumps(demo_args))
             if vid2depth(["demo", "--out", str(out), "--seed", str(seed), *demo_args]) != 0:
                 raise SystemExit(f"the demo of seed {seed} failed: see its output above")
         rows.append(seed_figures(json.loads(report.read_text())))

@@ -63,6 +63,9 @@ def test_two_seeds_end_to_end_and_the_resume(tmp_path: Path, monkeypatch):
     # A second call reads the finished seeds back and trains nothing.
     monkeypatch.setattr(demo_seeds, "vid2depth", lambda argv: pytest.fail(f"ran {argv}"))
     assert demo_seeds.main(["--out", str(tmp_path), "--seeds", "1,0", *TINY])["summary"] == result["summary"]
+    # Other demo flags on the same folder would mix two settings in one table: refused.
+    with pytest.raises(SystemExit, match="with the flags"):
+        demo_seeds.main(["--out", str(tmp_path), "--seeds", "0", *TINY[:-2], "--device", "auto"])
 
 
 def test_the_seeds_and_the_folder_are_its_own(tmp_path: Path):
