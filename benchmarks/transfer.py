@@ -84,6 +84,18 @@ RECIPES: dict[str, tuple[str, ...]] = {
 }
 """Each recipe's overrides of the paper's config: `vid2depth train --vehicle`, `--hand-held` and
 `--learn-intrinsics`, and monodepth2's min-reprojection with the auto-mask that drops ties."""
+VEHICLE_PRIORS = ("model.constant_speed=true", "model.travel_offset=vertical")
+"""The two priors of the vehicle recipe that are exactly true in the demo's world: one speed per
+snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "vehicle-no-priors": tuple(o for o in VEHICLE if o not in VEHICLE_PRIORS),
+    "paper-no-pose-bn": ("model.pose_norm=none",),
+}
+"""Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
+them: the vehicle recipe without its two priors, and the paper's without the pose network's batch
+norm (SfmLearner's pose network has none)."""
+DEFAULT_RECIPES = tuple(RECIPES)
+RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo")
 """Where a run trains: the family's training worlds, or the demo's street world."""
 METRICS = ("abs_rel", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
@@ -152,8 +164,9 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/transfer"),
                         help="folder for the worlds, the runs and the tables (default runs/transfer)")
-    parser.add_argument("--recipes", default=",".join(RECIPES),
-                        help=f"comma-separated recipes out of {','.join(RECIPES)} (default: all)")
+    parser.add_argument("--recipes", default=",".join(DEFAULT_RECIPES),
+                        help=f"comma-separated recipes out of {','.join(RECIPES)} "
+                             f"(default: {','.join(DEFAULT_RECIPES)})")
     parser.add_argument("--train-on", default=",".join(SOURCES),
                         help="comma-separated training sources: family (the --train-worlds), demo (the demo's "
                         "street world) (default: both)")
@@ -412,8 +425,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
              if value is not None]
     data = {"family": "family-" + "-".join(map(str, args.train_worlds)),
             "demo": f"demo-{settings.train_scenes}scenes"}
-    runs = [Run(recipe, source, data[source], seed, rule) for rule in rules for recipe in args.recipes
-            for source in args.train_on for seed in args.seeds]
+    # Seed by seed, so that a benchmark stopped part-way has every recipe at its first seeds.
+    runs = [Run(recipe, source, data[source], seed, rule) for rule in rules for seed in args.seeds
+            for recipe in args.recipes for source in args.train_on]
     size = f"{settings.height}x{settings.width}_w{settings.width_mult:g}_{args.scenes}x{args.frames}"
     size += f"_moving{args.moving_objects}" if args.moving_objects else ""
     runs_dir = args.out / "runs" / size
