@@ -12,6 +12,10 @@ from vid2depth.eval.pose import read_tum_trajectory
 from vid2depth.eval.visualize import read_ply, write_video
 
 
+NATIVE_HEIGHT = 40
+"""`moving_frames`' 48x80 at the checkpoint's 64 columns: 38.4 rows, rounded to a multiple of 8."""
+
+
 def moving_frames(n, height=48, width=80):
     """A textured strip sliding sideways: something for both networks to look at."""
     rng = np.random.default_rng(0)
@@ -30,11 +34,11 @@ def test_single_image(tmp_path, checkpoint):
     assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--output", str(out),
                  "--ply-frame", "0", "--intrinsics", "50,50,39.5,23.5"]) == 0
     depth = np.load(out / "depth" / "frame_000000.npy")
-    assert depth.shape == (HEIGHT, WIDTH) and depth.dtype == np.float32 and np.all(depth > 0)
-    assert np.asarray(Image.open(out / "depth" / "frame_000000.png")).shape == (HEIGHT, WIDTH, 3)
+    assert depth.shape == (NATIVE_HEIGHT, WIDTH) and depth.dtype == np.float32 and np.all(depth > 0)
+    assert np.asarray(Image.open(out / "depth" / "frame_000000.png")).shape == (NATIVE_HEIGHT, WIDTH, 3)
     assert not (out / "trajectory_kitti.txt").exists()  # one frame has no ego-motion
     points, colors = read_ply(out / "cloud_frame_000000.ply")
-    assert points.shape == (HEIGHT * WIDTH, 3) and colors.shape == points.shape
+    assert points.shape == (NATIVE_HEIGHT * WIDTH, 3) and colors.shape == points.shape
     # z of each point is the predicted depth of its pixel
     np.testing.assert_allclose(points[:, 2], depth.reshape(-1), rtol=1e-5)
 
@@ -66,7 +70,7 @@ def test_video(tmp_path, checkpoint):
     assert len(list((out / "depth").glob("frame_*.npy"))) == 5
     video, fps = read_video(out / "depth.mp4")
     assert len(video) == 5 and fps == pytest.approx(10)
-    assert video[0].shape == (2 * HEIGHT, WIDTH, 3)  # input above depth
+    assert video[0].shape == (2 * NATIVE_HEIGHT, WIDTH, 3)  # input above depth
     times, _ = read_tum_trajectory(out / "trajectory_tum.txt")
     np.testing.assert_allclose(times, np.arange(5) / 10)
 
@@ -120,8 +124,60 @@ def test_earlier_outputs_are_refused_or_all_replaced(tmp_path, checkpoint, capsy
 
 def test_resizing_is_reported(tmp_path, checkpoint, capsys):
     Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
-    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o")]) == 0
-    assert f"input frames of 80x48 were resized to the network's {WIDTH}x{HEIGHT}" in capsys.readouterr().out
+    args = ["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--overwrite",
+            "--out", str(tmp_path / "o")]
+    assert main(args) == 0
+    assert (f"input frames of 80x48 were resized to {WIDTH}x{NATIVE_HEIGHT}, their own aspect at the training's "
+            f"pixel scale (set by the width); outputs are at {WIDTH}x{NATIVE_HEIGHT} (--shape native)"
+            in capsys.readouterr().out)
+    assert main([*args, "--shape", "crops"]) == 0
+    assert (f"input frames of 80x48 were cut into 3 crops at the network's {WIDTH}x{HEIGHT}, their depths merged; "
+            f"outputs are at {WIDTH}x{NATIVE_HEIGHT} (--shape crops)" in capsys.readouterr().out)
+    assert main([*args, "--shape", "squash"]) == 0
+    assert (f"input frames of 80x48 were resized to the network's {WIDTH}x{HEIGHT}; outputs are at {WIDTH}x{HEIGHT} "
+            "(--shape squash)" in capsys.readouterr().out)
+    # Frames at the training size are not resized, and nothing says so.
+    Image.fromarray(moving_frames(1, HEIGHT, WIDTH)[0]).save(tmp_path / "small.png")
+    assert main(["infer", str(tmp_path / "small.png"), "--checkpoint", str(checkpoint),
+                 "--out", str(tmp_path / "s")]) == 0
+    assert "resized" not in capsys.readouterr().out
+
+
+def test_shape_flag(tmp_path, checkpoint, capsys):
+    Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
+    sizes = {}
+    for name, flags in (("default", []), ("native", ["--shape", "native"]), ("crops", ["--shape", "crops"]),
+                        ("squash", ["--shape", "squash"]), ("alias", ["--squash"])):
+        out = tmp_path / name
+        assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out", str(out),
+                     *flags]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        sizes[name] = (summary["shape"], np.load(out / "depth" / "frame_000000.npy").shape)
+        assert summary["output_size"] == list(sizes[name][1]) and summary["model_size"] == [HEIGHT, WIDTH]
+    assert sizes == {"default": ("native", (NATIVE_HEIGHT, WIDTH)), "native": ("native", (NATIVE_HEIGHT, WIDTH)),
+                     "crops": ("crops", (NATIVE_HEIGHT, WIDTH)), "squash": ("squash", (HEIGHT, WIDTH)),
+                     "alias": ("squash", (HEIGHT, WIDTH))}
+    np.testing.assert_array_equal(np.load(tmp_path / "alias" / "depth" / "frame_000000.npy"),
+                                  np.load(tmp_path / "squash" / "depth" / "frame_000000.npy"))
+    capsys.readouterr()
+    assert _exit_code(["infer", str(tmp_path / "im.png"), "--checkpoint", str(checkpoint), "--out",
+                       str(tmp_path / "bad"), "--shape", "stretch"]) == 2
+    assert "--shape" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_frames_of_the_training_aspect_are_inferred_as_before(tmp_path, checkpoint):
+    # 64x128 frames for the 32x64 checkpoint: native is the training size, and every file is
+    # byte for byte what --squash (the behaviour before --shape) writes.
+    write_video(tmp_path / "clip.mp4", moving_frames(4, 2 * HEIGHT, 2 * WIDTH), fps=10)
+    files = {}
+    for name, flags in (("native", []), ("squash", ["--squash"])):
+        out = tmp_path / name
+        assert main(["infer", str(tmp_path / "clip.mp4"), "--checkpoint", str(checkpoint), "--out", str(out),
+                     "--ply-frame", "2", *flags]) == 0
+        assert json.loads((out / "summary.json").read_text())["output_size"] == [HEIGHT, WIDTH]
+        files[name] = {p.relative_to(out): p.read_bytes() for p in out.rglob("*")
+                       if p.is_file() and p.name != "summary.json"}
+    assert len(files["native"]) == 13 and files["native"] == files["squash"]
 
 
 def _exit_code(argv) -> int:
@@ -146,15 +202,24 @@ def test_point_clouds_use_the_training_intrinsics(tmp_path, capsys):
     with_K = write_tiny_checkpoint(tmp_path / "k.pt", train_intrinsics=K)
     Image.fromarray(moving_frames(1)[0]).save(tmp_path / "im.png")
     out = tmp_path / "out"
-    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(with_K), "--out", str(out),
-                 "--ply-frame", "0"]) == 0
-    assert "note" not in capsys.readouterr().err
-    points, _ = read_ply(out / "cloud_frame_000000.ply")
-    depth = np.load(out / "depth" / "frame_000000.npy").reshape(-1)
-    u = np.tile(np.arange(WIDTH), HEIGHT)
-    v = np.repeat(np.arange(HEIGHT), WIDTH)
-    np.testing.assert_allclose(points[:, 0], (u - 30.0) * depth / 40.0, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(points[:, 1], (v - 14.0) * depth / 36.0, rtol=1e-4, atol=1e-5)
+    # At the native 40x64 the training frame is taken for the middle 32 rows: cy 4 rows lower.
+    # Squashed to the model size: as stored.
+    for flags, height, cy in (([], NATIVE_HEIGHT, 18.0), (["--squash"], HEIGHT, 14.0)):
+        assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(with_K), "--out", str(out),
+                     "--ply-frame", "0", "--overwrite", *flags]) == 0
+        assert "note" not in capsys.readouterr().err
+        points, _ = read_ply(out / "cloud_frame_000000.ply")
+        depth = np.load(out / "depth" / "frame_000000.npy").reshape(-1)
+        u = np.tile(np.arange(WIDTH), height)
+        v = np.repeat(np.arange(height), WIDTH)
+        np.testing.assert_allclose(points[:, 0], (u - 30.0) * depth / 40.0, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(points[:, 1], (v - cy) * depth / 36.0, rtol=1e-4, atol=1e-5)
+    # The input's camera with the training's sets the native scale: fx 100 against 40, 0.4 -> 16x32.
+    assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(with_K), "--out", str(out), "--overwrite",
+                 "--intrinsics", "100,100,39.5,23.5"]) == 0
+    assert "resized to 32x16, their own aspect at the training's pixel scale (set by the focal length)" in (
+        capsys.readouterr().out)
+    assert np.load(out / "depth" / "frame_000000.npy").shape == (16, 32)
     # An older checkpoint without them: today's field of view, said in one line.
     old = write_tiny_checkpoint(tmp_path / "old.pt")
     assert main(["infer", str(tmp_path / "im.png"), "--checkpoint", str(old), "--out", str(tmp_path / "o2"),

@@ -7,7 +7,7 @@ import sys
 
 from vid2depth.cli import add_precision_flag, intrinsics_arg
 from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
-from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, infer_to_files
+from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, INFER_SHAPES, infer_to_files
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "or a video. Depth is up to scale. Sequences of at least the model's frame count also get "
             "the chained ego-motion trajectory in KITTI and TUM formats (evo reads both) and a plot. "
             "Frames are named frame_000000, frame_000001, ... for every kind of input; summary.json "
-            "maps each name to its source."
+            "maps each name to its source. Outputs are at the frames' own aspect and the training's pixel "
+            "scale (--shape native), or as --shape says."
         ),
     )
     parser.add_argument("input", help=f"an image ({', '.join(IMAGE_SUFFIXES)}), a folder of images, "
@@ -31,12 +32,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--ply-frame", type=int, action="append", default=[], metavar="INDEX",
                         help="write a coloured point cloud (PLY) of this frame index; repeatable (default: none)")
     parser.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
-                        help="camera intrinsics of the input frames in pixels, for point clouds (default: the "
-                             "checkpoint's learned intrinsics (--learn-intrinsics), else its training intrinsics)")
+                        help="camera intrinsics of the input frames in pixels, for point clouds and, with the "
+                             "checkpoint's camera, --shape native's pixel scale (default: the checkpoint's learned "
+                             "intrinsics (--learn-intrinsics), else its training intrinsics)")
     parser.add_argument("--hfov", type=float, default=None,
-                        help="horizontal field of view in degrees, for point clouds when --intrinsics is not given "
+                        help="horizontal field of view of the input frames in degrees, used as --intrinsics is "
+                             "when that is not given "
                              f"(default: the checkpoint's learned, else training intrinsics, else {DEFAULT_HFOV_DEG}, the "
                              "paper's phone camera)")
+    parser.add_argument("--shape", choices=INFER_SHAPES, default="native",
+                        help="how frames meet networks trained at another size, and so the outputs' size: native "
+                             "(default), the whole frame at its own aspect resized to the training's pixel scale "
+                             "(the training camera's focal length where --intrinsics or --hfov and the checkpoint's "
+                             "camera are known, else the training width), a multiple of 8; crops, the upper, middle "
+                             "and lower full-width crops at the training aspect that `prepare --crops three` trains "
+                             "on, each at the training size, their depths merged at the native size (by the width; "
+                             "a frame not taller than the training aspect is one crop, native); squash, the whole "
+                             "frame resized to the training size, stretched unless it has the training aspect (the "
+                             "behaviour before --shape)")
+    parser.add_argument("--squash", dest="shape", action="store_const", const="squash",
+                        help="the same as --shape squash")
     parser.add_argument("--fps", type=float,
                         help="frame rate of an image folder, for TUM timestamps (default: the frame index)")
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE,
@@ -80,10 +95,18 @@ def run(args: argparse.Namespace) -> int:
         fps=args.fps,
         train_intrinsics=train_intrinsics,
         overwrite=args.overwrite,
+        shape=args.shape,
     )
-    (in_h, in_w), (h, w) = summary["input_size"], summary["model_size"]
-    if (in_h, in_w) != (h, w):
-        print(f"input frames of {in_w}x{in_h} were resized to the network's {w}x{h}; outputs are at {w}x{h}")
+    (in_h, in_w), (h, w), (train_h, train_w) = summary["input_size"], summary["output_size"], summary["model_size"]
+    crops = summary.get("crops", 1)
+    if crops > 1:
+        how = f"cut into {crops} crops at the network's {train_w}x{train_h}, their depths merged"
+    elif summary["shape"] == "squash":
+        how = f"resized to the network's {w}x{h}"
+    else:
+        how = f"resized to {w}x{h}, their own aspect at the training's pixel scale (set by the {summary['scale_from']})"
+    if (in_h, in_w) != (h, w) or crops > 1:
+        print(f"input frames of {in_w}x{in_h} were {how}; outputs are at {w}x{h} (--shape {summary['shape']})")
     print(f"{summary['frames']} frame(s) -> {args.out}")
     for kind, paths in summary["outputs"].items():
         print(f"  {kind}: {paths if isinstance(paths, str) else ', '.join(paths)}")

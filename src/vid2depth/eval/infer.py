@@ -539,17 +539,17 @@ def infer_to_files(
     progress: bool = True,
     train_intrinsics: np.ndarray | None = None,
     overwrite: bool = False,
-    shape: str = "squash",
+    shape: str = "native",
 ) -> dict:
     """Depth (and, for sequences, ego-motion) for an image, a folder of images or a video, by
     networks trained on `height x width` frames (the model size).
 
     `shape` (`INFER_SHAPES`) says how the frames meet the networks and so the output size
-    (`output_size`): for "native" the frames' own aspect at the training's pixel scale, set by
-    ``fx_train / fx_input`` where both the input's camera (`intrinsics` or `hfov_deg`) and the
-    training's (`train_intrinsics`) are known (`focal_scale`), else by the width; for "crops" the
-    same size by the width; for "squash" the model size. Writes to `output_dir`, at the output
-    size:
+    (`output_size`): for "native", the default, the frames' own aspect at the training's pixel
+    scale, set by ``fx_train / fx_input`` where both the input's camera (`intrinsics` or
+    `hfov_deg`) and the training's (`train_intrinsics`) are known (`focal_scale`), else by the
+    width; for "crops" the same size by the width; for "squash" the model size. Writes to
+    `output_dir`, at the output size:
 
     - ``depth/NAME.npy`` float32 depth (up to scale), ``depth/NAME.png`` its colour map (near is
       bright; one colour scale for all frames of the input);
