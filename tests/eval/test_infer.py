@@ -441,3 +441,34 @@ class TestInferToFiles:
         with pytest.raises(ValueError, match="over three crops"):
             infer_to_files(ConstantDisp(), FrameIndexPose(), 3, 8, 64, folder, tmp_path / "out", shape="crops")
         assert not (tmp_path / "out").exists()
+
+
+def test_pose_every_and_the_fused_cloud(tmp_path):
+    from vid2depth.eval.fuse import fuse_point_cloud
+    from vid2depth.eval.infer import predict_trajectory
+
+    depth_net, pose_net = _small_models()
+    frames = _textured_frames(8, 32, 64)
+    folder = _image_folder(tmp_path / "seq", frames)
+    K = TestInferToFiles.K_TRAIN
+    summary = infer_to_files(depth_net, pose_net, 3, 32, 64, folder, tmp_path / "out", progress=False,
+                             train_intrinsics=K, pose_every=3, fused_cloud_every=1, fps=5.0)
+    # Frames 0, 3, 6: the trajectory the pose network gives for those frames alone.
+    assert summary["trajectory_frames"] == [0, 3, 6] and summary["pose_every"] == 3
+    poses = read_kitti_poses(tmp_path / "out" / "trajectory_kitti.txt")
+    expected = predict_trajectory(pose_net, [frames[i] for i in (0, 3, 6)], 3, 32, 64)
+    np.testing.assert_allclose(poses, expected, atol=1e-5)
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "out" / "trajectory_tum.txt")[:, 0], [0.0, 0.6, 1.2])
+    # cloud.ply: the depth of those frames moved by those poses (fuse_point_cloud's own result).
+    depths = np.stack([np.load(tmp_path / "out" / "depth" / f"frame_{i:06d}.npy") for i in (0, 3, 6)])
+    want, want_colours = fuse_point_cloud(depths, np.stack([frames[i] for i in (0, 3, 6)]), np.array(K), poses)
+    points, colours = read_ply(tmp_path / "out" / "cloud.ply")
+    np.testing.assert_allclose(points, want, atol=1e-4)
+    np.testing.assert_array_equal(colours, want_colours)
+    assert summary["outputs"]["fused_cloud"] == str(tmp_path / "out" / "cloud.ply")
+    # Too few frames at the stride for a trajectory: refused before any work.
+    with pytest.raises(ValueError, match="2 frame\\(s\\) at --pose-every 4"):
+        infer_to_files(depth_net, pose_net, 3, 32, 64, folder, tmp_path / "o2", progress=False, pose_every=4,
+                       fused_cloud_every=1)
+    with pytest.raises(ValueError, match="--pose-every must be >= 1"):
+        infer_to_files(depth_net, pose_net, 3, 32, 64, folder, tmp_path / "o3", progress=False, pose_every=0)

@@ -31,6 +31,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="replace the outputs of an earlier run in --out (default: refuse to mix them)")
     parser.add_argument("--ply-frame", type=int, action="append", default=[], metavar="INDEX",
                         help="write a coloured point cloud (PLY) of this frame index; repeatable (default: none)")
+    parser.add_argument("--pose-every", type=int, default=1, metavar="N",
+                        help="trajectory of every N-th frame: the frame stride the model was trained at "
+                             "(prepare --every; default 1)")
+    parser.add_argument("--fused-cloud", type=int, nargs="?", const=1, default=None, metavar="K",
+                        help="also write cloud.ply: one point cloud of the whole sequence, every K-th trajectory "
+                             "frame moved by the ego-motion into the first frame's coordinates (K default 1; "
+                             "default: no fused cloud)")
     parser.add_argument("--intrinsics", type=intrinsics_arg, metavar="FX,FY,CX,CY",
                         help="camera intrinsics of the input frames in pixels, for point clouds and, with the "
                              "checkpoint's camera, --shape native's pixel scale (default: the checkpoint's learned "
@@ -96,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         train_intrinsics=train_intrinsics,
         overwrite=args.overwrite,
         shape=args.shape,
+        pose_every=args.pose_every,
+        fused_cloud_every=args.fused_cloud,
     )
     (in_h, in_w), (h, w), (train_h, train_w) = summary["input_size"], summary["output_size"], summary["model_size"]
     crops = summary.get("crops", 1)

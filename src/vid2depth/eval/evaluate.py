@@ -42,7 +42,7 @@ def predict_kitti_depth(
     out = []
     for start in tqdm(range(0, len(frames), batch_size), desc="depth", disable=not progress):
         images = [read_image(frame.image_path(root)) for frame in frames[start : start + batch_size]]
-        out.append(predict_depth(depth_net, images, height, width, device, batch_size))
+        out.append(predict_depth(depth_net, images, height, width, device, batch_size, shape="squash"))
     return np.concatenate(out)
 
 
@@ -89,7 +89,8 @@ def evaluate_pose_snippets(
     if len(frames) != len(gt_poses):
         raise ValueError(f"{len(frames)} frames but {len(gt_poses)} ground-truth poses")
     starts = list(snippet_starts(len(frames), seq_length))
-    motions = predict_snippet_motions(pose_net, frames, starts, seq_length, height, width, device, batch_size, progress)
+    motions = predict_snippet_motions(pose_net, frames, starts, seq_length, height, width, device, batch_size, progress,
+                                     shape="squash")
     return ate_over_snippets(gt_poses, snippet_poses(motions))
 
 
@@ -152,7 +153,7 @@ def evaluate_synthetic_depth(
     gts, preds, names, sequences = [], [], [], []
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
-        preds.extend(predict_depth(depth_net, sequence.frames, height, width, device, batch_size, progress))
+        preds.extend(predict_depth(depth_net, sequence.frames, height, width, device, batch_size, progress, shape="squash"))
         gts.extend(sequence.depths)
         names.extend(f"{directory.name}/{k:06d}" for k in range(len(sequence.depths)))
         sequences.append(sequence)

@@ -43,7 +43,8 @@ DEFAULT_HFOV_DEG = 50.9
 """Horizontal field of view assumed for point clouds when neither the user nor the checkpoint
 gives intrinsics: the phone camera of the paper's bike videos (principal point at the centre)."""
 OUTPUT_PATTERNS: tuple[str, ...] = (
-    "depth", "depth.mp4", "trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png", "cloud_*.ply", "summary.json",
+    "depth", "depth.mp4", "trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png", "cloud_*.ply", "cloud.ply",
+    "summary.json",
 )
 """Everything `infer_to_files` may write into its output folder."""
 INFER_SHAPES: tuple[str, ...] = ("native", "crops", "squash")
@@ -540,6 +541,8 @@ def infer_to_files(
     train_intrinsics: np.ndarray | None = None,
     overwrite: bool = False,
     shape: str = "native",
+    pose_every: int = 1,
+    fused_cloud_every: int | None = None,
 ) -> dict:
     """Depth (and, for sequences, ego-motion) for an image, a folder of images or a video, by
     networks trained on `height x width` frames (the model size).
@@ -556,7 +559,13 @@ def infer_to_files(
     - for a video: ``depth.mp4``, the resized input above its colour-mapped depth;
     - for `num_frames` frames or more: ``trajectory_kitti.txt`` (KITTI odometry format),
       ``trajectory_tum.txt`` (TUM format; timestamps from the video's frame rate, else `fps`,
-      else the frame index) and ``trajectory.png`` (top view); camera-to-first-camera poses;
+      else the frame index) and ``trajectory.png`` (top view); camera-to-first-camera poses of
+      every `pose_every`-th frame (0, N, 2N, ...; ``summary["trajectory_frames"]``), the stride
+      the pose network was trained at (a model trained on every 3rd frame reads the motion
+      between frames 3 apart);
+    - ``cloud.ply`` with `fused_cloud_every` k: one fused point cloud of every k-th trajectory
+      frame, each frame's depth moved by its pose into the first frame's coordinates
+      (`vid2depth.eval.fuse.fuse_point_cloud`; depth and motion share the one monocular scale);
     - ``cloud_NAME.ply`` for each frame index in `ply_frames`, with `intrinsics`, else
       `hfov_deg`, else `train_intrinsics` (the checkpoint's), else `DEFAULT_HFOV_DEG`, brought
       to the output size by `frame_intrinsics`.
@@ -576,6 +585,10 @@ def infer_to_files(
         if len(intrinsics) != 4 or not all(math.isfinite(x) for x in intrinsics) or min(intrinsics[:2]) <= 0:
             raise ValueError(f"--intrinsics must be 4 finite numbers FX,FY,CX,CY with FX, FY > 0, got {intrinsics}")
     check_infer_shape(shape)
+    if pose_every < 1:
+        raise ValueError(f"--pose-every must be >= 1, got {pose_every}")
+    if fused_cloud_every is not None and fused_cloud_every < 1:
+        raise ValueError(f"--fused-cloud must be >= 1 (every k-th trajectory frame), got {fused_cloud_every}")
     output_dir = Path(output_dir)
     earlier = earlier_outputs(output_dir)
     if earlier and not overwrite:
@@ -588,6 +601,10 @@ def infer_to_files(
     for index in ply_frames:
         if not 0 <= index < len(frames):
             raise ValueError(f"point-cloud frame {index} is out of range: the input has {len(frames)} frames")
+    keyframes = list(range(0, len(frames), pose_every))
+    if fused_cloud_every is not None and len(keyframes) < num_frames:
+        raise ValueError(f"a fused cloud needs a trajectory: {len(keyframes)} frame(s) at --pose-every {pose_every}, "
+                         f"fewer than the model's {num_frames}")
     input_height, input_width = frames[0].shape[:2]
     scale = focal_scale(input_height, input_width, intrinsics, hfov_deg, train_intrinsics)
     out_height, out_width = output_size(shape, input_height, input_width, height, width, scale)
@@ -613,27 +630,40 @@ def infer_to_files(
         summary["scale_from"] = "width" if shape == "crops" or scale is None else "focal length"
     if views is not None:
         summary["crops"] = len(views)
-    small = resize_frames(frames, out_height, out_width) if (video_fps is not None or ply_frames) else None
+    wanted = video_fps is not None or ply_frames or fused_cloud_every is not None
+    small = resize_frames(frames, out_height, out_width) if wanted else None
     if video_fps is not None:
         video_path = output_dir / "depth.mp4"
         write_video(video_path, [np.concatenate([im, c], axis=0) for im, c in zip(small, colored)], video_fps)
         summary["outputs"]["video"] = str(video_path)
-    if len(frames) >= num_frames:
+    K = frame_intrinsics(
+        input_height, input_width, out_height, out_width, intrinsics, hfov_deg, train_intrinsics, (height, width)
+    )
+    if len(keyframes) >= num_frames:
         trajectory = predict_trajectory(
-            pose_net, frames, num_frames, height, width, device, batch_size, progress, shape, scale
+            pose_net, [frames[i] for i in keyframes], num_frames, height, width, device, batch_size, progress, shape,
+            scale,
         )
         rate = video_fps or fps
-        timestamps = np.arange(len(frames)) / rate if rate else np.arange(len(frames), dtype=np.float64)
+        index = np.asarray(keyframes, dtype=np.float64)
+        timestamps = index / rate if rate else index
         write_kitti_poses(output_dir / "trajectory_kitti.txt", trajectory)
         write_tum_trajectory(output_dir / "trajectory_tum.txt", trajectory, timestamps)
         plot_trajectory(output_dir / "trajectory.png", [trajectory], ["predicted (up to scale)"])
         summary["outputs"]["trajectory"] = [
             str(output_dir / f) for f in ("trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png")
         ]
+        summary["pose_every"] = pose_every
+        summary["trajectory_frames"] = keyframes
+        if fused_cloud_every is not None:
+            from vid2depth.eval.fuse import fuse_point_cloud, write_fused_ply  # fuse imports this module
+
+            points, colors = fuse_point_cloud(depths[keyframes], small[keyframes], K, trajectory,
+                                              every=fused_cloud_every)
+            write_fused_ply(output_dir / "cloud.ply", points, colors)
+            summary["outputs"]["fused_cloud"] = str(output_dir / "cloud.ply")
+            summary["fused_cloud"] = {"every": fused_cloud_every, "points": int(len(points))}
     if ply_frames:
-        K = frame_intrinsics(
-            input_height, input_width, out_height, out_width, intrinsics, hfov_deg, train_intrinsics, (height, width)
-        )
         summary["outputs"]["point_clouds"] = []
         for index in ply_frames:
             points, colors = point_cloud(depths[index], small[index], K)
