@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "vid2depth.cli.train",
     "vid2depth.cli.evaluate",
     "vid2depth.cli.infer",
+    "vid2depth.cli.fit",
     "vid2depth.cli.export",
     "vid2depth.cli.intrinsics",
     "vid2depth.cli.demo",
