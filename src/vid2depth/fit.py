@@ -18,6 +18,7 @@ continues the training where it stopped, then infers again.
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import json
 import math
@@ -330,6 +331,8 @@ def fit(settings: FitSettings) -> FitResult:
 
     check_writable(settings.out, "--out")
     earlier = _start(settings)
+    if earlier is not None:
+        settings = resumed_settings(settings, earlier)
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
@@ -401,7 +404,8 @@ def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: P
             "width_mult": width_mult, "crops": "three" if crops else "none",
             "every": settings.every if settings.every is not None else "auto",
             "intrinsics_known": known, "intrinsics_source": [c.source for c in cameras],
-            "learn_intrinsics": not known,
+            "cameras": [dataclasses.asdict(c) for c in cameras], "learn_intrinsics": not known,
+            "seed": settings.seed, "lr": settings.lr, "overrides": list(settings.overrides),
         }
         _say(f"training on {device} at {height}x{width} (depth-network width {width_mult:g}), "
              f"{'three crops of each frame' if crops else 'whole frames'}; camera: "
@@ -410,9 +414,7 @@ def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: P
     prepare_settings = PrepareSettings(height=choices["height"], width=choices["width"], seq_length=3,
                                        seed=settings.seed, workers=settings.workers or default_workers())
     roots, motion, notes = [], {}, []
-    for path, name in zip(inputs, names):
-        image, source = first_frame(path)
-        camera = camera_of(settings, path, image, source) if earlier is None else _camera_again(settings, path, choices)
+    for path, name, camera in zip(inputs, names, stored_cameras(choices)):
         root = out / DATA_DIR / name
         result = prepare_video(path, root, prepare_settings, camera, choices["every"], None, choices["crops"])
         roots.append(str(root.resolve()))
@@ -433,14 +435,18 @@ def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: P
     return {"choices": choices, "data_roots": roots, "motion": motion, "prepare_notes": notes}
 
 
-def _camera_again(settings: FitSettings, path: Path, choices: dict):
-    """The camera of an input on `--resume`: the same kind as the first time."""
-    from vid2depth.data.video import camera_spec
+def stored_cameras(choices: dict) -> list:
+    """The `CameraSpec` of each input, as ``fit.json`` stores them (so `--resume` prepares the same data)."""
+    from vid2depth.data.prepare import CameraSpec
 
-    if not choices["intrinsics_known"]:
-        return camera_spec(unknown=True)
-    image, source = first_frame(path)
-    return camera_of(settings, path, image, source)
+    return [CameraSpec(**{**c, "K": None if c["K"] is None else tuple(c["K"])}) for c in choices["cameras"]]
+
+
+def resumed_settings(settings: FitSettings, record: dict) -> FitSettings:
+    """`settings` with what shaped the data and the training taken from the earlier fit: the seed,
+    the learning rate, the `--set` items and the camera; a resumed run refuses any other config."""
+    choices = record["choices"]
+    return dataclasses.replace(settings, seed=choices["seed"], lr=choices["lr"], overrides=tuple(choices["overrides"]))
 
 
 def fit_config(settings: FitSettings, record: dict) -> Config:
@@ -473,6 +479,8 @@ def _train(settings: FitSettings, record: dict, out: Path) -> dict:
     config = fit_config(settings, record)
     run_dir = out / RUN_DIR
     resume = settings.resume and (run_dir / "checkpoints" / "last.pt").is_file()
+    if not resume and run_dir.exists():
+        shutil.rmtree(run_dir)  # a run killed before its first checkpoint: nothing to keep
     result = train(config, run_dir, resume=resume)
     if result.stop_reason == "sigterm":
         raise KeyboardInterrupt(f"SIGTERM at step {result.step}; continue with --resume")
