@@ -17,6 +17,7 @@ from vid2depth.config import HAND_HELD, VEHICLE
 from vid2depth.fit import (
     CPU_FRAME_PIXELS,
     FitSettings,
+    camera_warnings,
     choose_frame_size,
     choose_recipe,
     fit_config,
@@ -68,6 +69,17 @@ def test_recipe_follows_the_measured_motion():
     recipe, why = choose_recipe({"car/a": _report(1, 0.9, 7.7, False), "bike/b": _report(3, 11.1, 7.4, True)})
     assert recipe == "hand-held" and "11.1 px" in why
     assert choose_recipe({})[0] == "vehicle"
+
+
+def test_a_learned_camera_that_hardly_turns_is_warned_of():
+    # A learned camera on a drive only: a hand-held camera's turns determine the focal length, a
+    # given camera needs no warning, and an unmeasured motion (a fixed --every) says nothing.
+    car, bike = {"car/video": _report(1, 0.9, 7.7, False)}, {"bike/video": _report(3, 11.1, 7.4, True)}
+    (warning,) = camera_warnings({"learn_intrinsics": True}, car)
+    assert "focal length" in warning and "--hfov" in warning
+    assert camera_warnings({"learn_intrinsics": True}, {**car, **bike}) == []
+    assert camera_warnings({"learn_intrinsics": False}, car) == []
+    assert camera_warnings({"learn_intrinsics": True}, {}) == []
 
 
 def test_input_names_are_distinct():

@@ -184,6 +184,19 @@ def choose_recipe(motion: dict[str, dict]) -> tuple[str, str]:
     return DRIVING_RECIPE, "the camera travels more than it turns, as a car's (" + "; ".join(lines) + ")"
 
 
+def camera_warnings(choices: dict, motion: dict[str, dict]) -> list[str]:
+    """What the user should know of the camera a fit learns. A camera that hardly turns (no input
+    `looks_hand_held` in `motion`, the `auto_every` reports) leaves the focal length undetermined
+    (docs/findings.md, "Learned intrinsics"; on the synthetic drive of benchmarks/fit_synthetic.py
+    it learned 44.5 degrees for a true 81). Median-scaled depth does not depend on it; the cloud's
+    proportions and the turns do. Nothing is said where the motion was not measured (a fixed --every)."""
+    if not choices.get("learn_intrinsics") or not motion or any(r["hand_held"] for r in motion.values()):
+        return []
+    return ["the camera is learned from a video that hardly turns, which does not determine its focal "
+            "length: the depth maps are unaffected, but the point cloud's proportions and the trajectory's "
+            "turns follow the learned field of view; give --hfov DEG (or --intrinsics) for a faithful cloud"]
+
+
 # --- inputs ------------------------------------------------------------------------------------
 
 
@@ -350,6 +363,9 @@ def fit(settings: FitSettings) -> FitResult:
         prepared = _prepare(settings, inputs, names, out, earlier)
         record.update(prepared)
         record["timings_s"]["prepare"] = round(time.monotonic() - t, 1)
+        record["warnings"] += camera_warnings(record["choices"], record["motion"])
+        for warning in record["warnings"]:
+            _say(warning)
         _write_record(out, record)
         bar.update()
 
