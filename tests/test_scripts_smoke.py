@@ -386,3 +386,22 @@ def test_gpu_check_parses_and_passes_options_the_benchmarks_take():
     for path, options in calls:
         # CUDA is not needed to parse them: a renamed or removed option fails here.
         load(path)._parse(shlex.split(options))
+
+
+def test_fit_synthetic(tmp_path: Path):
+    """benchmarks/fit_synthetic.py: a 12-frame drive at 48x80, a 2-step fit, both inference shapes
+    scored and the cloud compared, then a second call that reuses every finished step."""
+    module = load("benchmarks/fit_synthetic.py")
+    argv = ["--out", str(tmp_path), "--motions", "drive", "--frames", "12", "--height", "48", "--width", "80",
+            "--steps", "2"]
+    assert module.main(argv) == 0
+    (row,) = json.loads((tmp_path / "fit_synthetic.json").read_text())["rows"]
+    assert row["recipe"] == "vehicle" and row["steps"] == 2 and row["training_size"] == [48, 80]
+    for shape in ("fit", "native", "squash"):
+        assert row["scores"][shape]["frames"] == 12 and math.isfinite(row["scores"][shape]["abs_rel"])
+    assert row["cloud"]["points_compared"] <= module.CLOUD_SAMPLE and row["cloud"]["median_distance_m"] >= 0
+    assert "| drive 80x48, 12 frames | vehicle |" in (tmp_path / "fit_synthetic.md").read_text()
+    checkpoint = tmp_path / "fit_drive" / "run" / "checkpoints" / "last.pt"
+    before = checkpoint.stat().st_mtime_ns
+    assert module.main(argv) == 0
+    assert checkpoint.stat().st_mtime_ns == before
