@@ -39,7 +39,8 @@ RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-he
 DRIVING_RECIPE = "vehicle"
 """The recipe of a video that does not look hand-held: on the eval family of worlds, trained on
 three worlds and tested on three others at 700 steps, its ego-motion scored 0.94x the
-constant-motion baseline against the paper config's 1.92x (docs/transfer.md)."""
+constant-motion baseline at both seeds measured, against the paper config's 1.92x and 0.97x
+(docs/transfer.md, "First figures"); on a synthetic drive its fit learns depth (README)."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
