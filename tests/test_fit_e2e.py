@@ -8,6 +8,7 @@ trajectories, the fused cloud, the intrinsics and the report.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -99,8 +100,6 @@ def test_a_drive_fit_learns_depth_and_a_cloud_near_the_truth(drive):
 
 def test_resume_trains_on_and_infers_again(drive, tmp_path):
     scene, out = drive
-    import shutil
-
     copy = tmp_path / "fit"
     shutil.copytree(out, copy)
     assert main(["fit", str(scene / "video.mp4"), "--out", str(copy), "--resume", "--steps", "605"]) == 0
