@@ -22,6 +22,7 @@ from vid2depth.fit import (
     choose_recipe,
     fit_config,
     input_names,
+    resumed_settings,
     score_depth,
     use_crops,
     _full_frame_intrinsics,
@@ -185,3 +186,14 @@ def test_overwrite_never_deletes_an_input(tmp_path, capsys):
     assert main(["fit", str(inside), "--out", str(out), "--overwrite"]) == 2
     assert "--overwrite would delete an input" in capsys.readouterr().err
     assert len(list(inside.iterdir())) == 4 and folder.is_dir()
+
+
+def test_resume_takes_the_seed_lr_overrides_and_given_camera_from_the_record():
+    record = {"choices": {"seed": 3, "lr": 5e-4, "overrides": ["loss.ssim_weight=0.5"],
+                          "given_intrinsics": [100.0, 100.0, 64.0, 36.0], "given_hfov_deg": None}}
+    settings = resumed_settings(FitSettings(inputs=(Path("v.mp4"),), out=Path("o"), hfov_deg=70.0), record)
+    assert (settings.seed, settings.lr, settings.overrides) == (3, 5e-4, ("loss.ssim_weight=0.5",))
+    assert settings.intrinsics == (100.0, 100.0, 64.0, 36.0) and settings.hfov_deg is None
+    record["choices"].update(given_intrinsics=None, given_hfov_deg=50.9)
+    settings = resumed_settings(FitSettings(inputs=(Path("v.mp4"),), out=Path("o")), record)
+    assert settings.intrinsics is None and settings.hfov_deg == 50.9

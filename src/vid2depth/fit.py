@@ -405,9 +405,9 @@ def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: P
         choices = earlier["choices"]
     else:
         device = training_device(settings.device)
-        image, source = first_frame(inputs[0])
-        in_h, in_w = image.shape[:2]
-        cameras = [camera_of(settings, p, *first_frame(p)) for p in inputs]
+        frames = [first_frame(p) for p in inputs]
+        in_h, in_w = frames[0][0].shape[:2]
+        cameras = [camera_of(settings, p, image, source) for p, (image, source) in zip(inputs, frames)]
         known = all(c.known for c in cameras)
         crops = use_crops(in_h, in_w, known)
         if settings.height is not None:
@@ -423,6 +423,8 @@ def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: P
             "intrinsics_known": known, "intrinsics_source": [c.source for c in cameras],
             "cameras": [dataclasses.asdict(c) for c in cameras], "learn_intrinsics": not known,
             "seed": settings.seed, "lr": settings.lr, "overrides": list(settings.overrides),
+            "given_intrinsics": None if settings.intrinsics is None else list(settings.intrinsics),
+            "given_hfov_deg": settings.hfov_deg,
         }
         _say(f"training on {device} at {height}x{width} (depth-network width {width_mult:g}), "
              f"{'three crops of each frame' if crops else 'whole frames'}; camera: "
@@ -461,9 +463,13 @@ def stored_cameras(choices: dict) -> list:
 
 def resumed_settings(settings: FitSettings, record: dict) -> FitSettings:
     """`settings` with what shaped the data and the training taken from the earlier fit: the seed,
-    the learning rate, the `--set` items and the camera; a resumed run refuses any other config."""
+    the learning rate, the `--set` items and the camera given (`--intrinsics`, `--hfov`), so that
+    a resumed fit writes the same intrinsics.txt; a resumed run refuses any other config."""
     choices = record["choices"]
-    return dataclasses.replace(settings, seed=choices["seed"], lr=choices["lr"], overrides=tuple(choices["overrides"]))
+    given = choices.get("given_intrinsics")
+    return dataclasses.replace(settings, seed=choices["seed"], lr=choices["lr"], overrides=tuple(choices["overrides"]),
+                               intrinsics=settings.intrinsics if given is None else tuple(given),
+                               hfov_deg=choices.get("given_hfov_deg", settings.hfov_deg))
 
 
 def fit_config(settings: FitSettings, record: dict) -> Config:
