@@ -47,7 +47,9 @@ from vid2depth.data.augment import rotate_cameras  # noqa: E402
 from vid2depth.geometry.camera import scale_intrinsics  # noqa: E402
 from vid2depth.geometry.pose import mat_to_pose_vec, pose_vec_to_mat  # noqa: E402
 from vid2depth.eval.infer import images_to_tensor, predict_depth, predict_snippet_motions, snippet_poses  # noqa: E402
-from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts, translation_angle_deg  # noqa: E402
+from vid2depth.eval.pose import (  # noqa: E402
+    ate_over_snippets, snippet_starts, translation_angle_deg, true_snippet_motions, vehicle_chord, vehicle_floors,
+)
 from vid2depth.models import build_models  # noqa: E402
 from vid2depth.training.checkpoint import load_checkpoint  # noqa: E402
 from vid2depth.training.trainer import train  # noqa: E402
@@ -80,13 +82,6 @@ def _networks(state: dict, weights: str) -> tuple[torch.nn.Module, torch.nn.Modu
     return depth_net.eval(), pose_net.eval(), config
 
 
-def true_snippet_motions(poses: np.ndarray) -> np.ndarray:
-    """`(S, SEQ_LENGTH - 1, 4, 4)`: the true motions `T_k_{k+1}` of every snippet of a sequence
-    whose ground truth is `poses` `(N, 4, 4)`, in `predict_snippet_motions`'s layout."""
-    return np.stack([[invert_rigid(poses[s + k]) @ poses[s + k + 1] for k in range(SEQ_LENGTH - 1)]
-                     for s in snippet_starts(len(poses), SEQ_LENGTH)])
-
-
 def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
     """What the ATE is made of, over the first motion of every 3-frame snippet of a sequence.
 
@@ -106,7 +101,7 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
       its first, the other thing the scale-aligned ATE charges (0: the steps in the true ratio).
     """
     predicted = motions[:, 0]
-    true, true_second = true_snippet_motions(poses)[:, :2].transpose(1, 0, 2, 3)
+    true, true_second = true_snippet_motions(poses, SEQ_LENGTH)[:, :2].transpose(1, 0, 2, 3)
     unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)  # noqa: E731
     d_pred, d_true = unit(predicted[:, :3, 3]), unit(true[:, :3, 3])
     log_ratio = lambda first, second: np.log(  # noqa: E731
@@ -127,7 +122,7 @@ def motion_errors(motions: np.ndarray, poses: np.ndarray) -> dict:
 def with_true_step_ratio(motions: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """`motions` `(S, 2, 4, 4)` with each snippet's second translation rescaled so that the ratio
     of its length to the first's is the ground truth's (directions and rotations unchanged)."""
-    length = np.linalg.norm(true_snippet_motions(poses)[..., :3, 3], axis=-1)
+    length = np.linalg.norm(true_snippet_motions(poses, SEQ_LENGTH)[..., :3, 3], axis=-1)
     predicted = np.linalg.norm(motions[..., :3, 3], axis=-1)
     factor = (length[:, 1] / length[:, 0]) / (predicted[:, 1] / predicted[:, 0])
     out = motions.copy()
@@ -139,50 +134,20 @@ ROTATION_AXES = {"pitch": 0, "yaw": 1, "roll": 2}
 """The rotation components of a pose vector (`rx, ry, rz`, docs/conventions.md)."""
 
 
-def _chord(R: np.ndarray) -> np.ndarray:
-    """`(..., 3)` the unit chord of `vid2depth.models.pose_net.vehicle_motion` (camera looking ahead)."""
-    forward = np.array([0.0, 0.0, 1.0])
-    chord = forward + R @ forward
-    return chord / np.linalg.norm(chord, axis=-1, keepdims=True)
-
-
 def with_true_rotation(motions: np.ndarray, poses: np.ndarray, axis: str) -> np.ndarray:
     """`motions` `(S, 2, 4, 4)` with one rotation component (`ROTATION_AXES`) of every motion
     replaced by the ground truth's, and each translation turned with its chord: the same length,
     the same offset from the chord, so that a vehicle-model prediction
     stays one. What the ATE would be if only that component were right."""
-    true = true_snippet_motions(poses)
+    true = true_snippet_motions(poses, SEQ_LENGTH)
     vec = mat_to_pose_vec(torch.from_numpy(motions.reshape(-1, 4, 4))).numpy()
     vec[:, 3 + ROTATION_AXES[axis]] = mat_to_pose_vec(torch.from_numpy(true.reshape(-1, 4, 4))).numpy()[:, 3 + ROTATION_AXES[axis]]
     out = pose_vec_to_mat(torch.from_numpy(vec)).numpy().reshape(motions.shape)
     t = motions[..., :3, 3]
     length = np.linalg.norm(t, axis=-1, keepdims=True)
-    direction = _chord(out[..., :3, :3]) + (t / length - _chord(motions[..., :3, :3]))
+    direction = vehicle_chord(out[..., :3, :3]) + (t / length - vehicle_chord(motions[..., :3, :3]))
     out[..., :3, 3] = length * direction / np.linalg.norm(direction, axis=-1, keepdims=True)
     return out
-
-
-def vehicle_floors(poses: np.ndarray) -> dict:
-    """What `motion_model=vehicle` could score on a sequence with its rotations exact: the ATE
-    (SfMLearner, the mean over the 3-frame snippets) of the true rotations, the translation along
-    their chord at the snippet's mean true step length (`constant_speed`), and the chord offset
-    by the snippet's mean true offset: "none" and "vertical" as `model.travel_offset` allows, and
-    "both", the sideways offset too, which the model does not offer (docs/findings.md). What is
-    left is what the model cannot express: the offset's change within a snippet, and with "none"
-    the offset itself."""
-    true = true_snippet_motions(poses)
-    steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
-    chord = _chord(true[..., :3, :3])
-    offset = (true[..., :3, 3] / steps - chord).mean(axis=1, keepdims=True)  # (S, 1, 3)
-    floors = {}
-    for name, axes in (("none", []), ("vertical", [1]), ("both", [0, 1])):
-        direction = chord.copy()
-        direction[..., axes] += offset[..., axes]
-        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-        motions = true.copy()
-        motions[..., :3, 3] = steps.mean(axis=1, keepdims=True) * direction
-        floors[name] = ate_over_snippets(poses, snippet_poses(motions))["ate_sfmlearner"]["mean"]
-    return floors
 
 
 YAW_PROBE = 0.01
@@ -246,7 +211,7 @@ def evaluate_run(run_dir: Path, data_root: Path) -> dict:
                          "yaw_response": yaw_response(pose_net, sequence.frames, sequence.K, height, width)})
             print(json.dumps(rows[-1]), flush=True)
     return {"baseline_ate": baseline["ate_sfmlearner"]["mean"], "baseline_ate_std": baseline["ate_sfmlearner"]["std"],
-            "vehicle_floors": vehicle_floors(sequence.poses), "rows": rows}
+            "vehicle_floors": vehicle_floors(sequence.poses, SEQ_LENGTH), "rows": rows}
 
 
 def plot(result: dict, path: Path) -> None:

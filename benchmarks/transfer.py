@@ -62,7 +62,7 @@ from vid2depth.config import HAND_HELD, VEHICLE, Config, config_to_yaml
 from vid2depth.data.synthetic import FamilySettings, family_settings, generate_family_dataset
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, Experiment
-from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
+from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts, travel_direction_deg, vehicle_floors
 from vid2depth.fileio import atomic_write
 from vid2depth.precision import cpu_description
 from vid2depth.training.checkpoint import load_checkpoint
@@ -259,6 +259,21 @@ def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[
     return result
 
 
+def test_sequences(test_roots: dict[int, Path]) -> dict[str, dict]:
+    """Per test world, what its test drive asks of an ego-motion model: the mean direction of travel
+    in the camera's frame (`travel_direction_deg`: yaw right, pitch up, degrees; the camera's mount
+    on its car, averaged with the drive's bends) and `vehicle_floors`, the ATE (SfMLearner) that
+    the vehicle motion model would score with exact rotations and step lengths, with its chord
+    along the optical axis, tilted by the vertical offset (`model.travel_offset=vertical`), or by
+    a sideways one too."""
+    result = {}
+    for seed, root in test_roots.items():
+        poses = pipeline.held_out_frames(root)[2][0].poses
+        result[str(seed)] = {"travel_direction_deg": travel_direction_deg(poses),
+                             "vehicle_floors": vehicle_floors(poses, SEQ_LENGTH)}
+    return result
+
+
 def run_config(settings: DemoSettings, run: Run, train_roots: Sequence[Path]) -> Config:
     """The run's training config: the demo's with the paper's network on `train_roots`, the
     recipe's overrides, the seed and the stop rule."""
@@ -364,7 +379,7 @@ def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
 
 
 def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[StopRule], rows: Sequence[dict],
-             baseline: dict[str, dict], threads: int) -> str:
+             baseline: dict[str, dict], sequences: dict[str, dict], threads: int) -> str:
     """transfer.md: the protocol, one table per stop rule and the baselines' ATE."""
     family = ",".join(map(str, args.train_worlds))
     sources = {"family": f"family worlds {family}", "demo": "the demo's street"}
@@ -394,6 +409,18 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
         first = next(iter(baseline.values()))[seed]
         text.append(f"| {seed} | " + " | ".join(f"{b[seed]['train_motion']:.4f}" for b in baseline.values())
                     + f" | {first['own_motion']:.4f} |")
+    text += ["", "## What each test drive asks of the vehicle model", "",
+             "The mean direction of travel in the camera's frame (yaw right, pitch up: how the camera sits on its "
+             "car), and the ATE of the vehicle motion model with exact rotations and step lengths, its chord along "
+             "the optical axis (no offset), tilted by the vertical offset (`model.travel_offset=vertical`) or by a "
+             "sideways one too (not in the model). A learned model's ATE cannot go below its offset's floor but "
+             "by chance.", "",
+             "| Test world | travel yaw, pitch (°) | floor: no offset | vertical offset | both offsets |",
+             "|---|---|---|---|---|"]
+    for seed in map(str, args.test_worlds):
+        (yaw, pitch), floors = sequences[seed]["travel_direction_deg"], sequences[seed]["vehicle_floors"]
+        text.append(f"| {seed} | {yaw:+.2f}, {pitch:+.2f} | {floors['none']:.4f} | {floors['vertical']:.4f} | "
+                    f"{floors['both']:.4f} |")
     return "\n".join(text) + "\n"
 
 
@@ -419,6 +446,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "demo" in args.train_on:
         train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
     baseline = {source: baselines(roots, test_roots) for source, roots in train_roots.items()}
+    sequences = test_sequences(test_roots)
     print(f"worlds ready in {time.monotonic() - started:.0f} s", flush=True)
 
     rules = [StopRule(kind, value) for kind, value in (("budget", args.budget), ("steps", args.steps))
@@ -460,9 +488,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results = [result for result in pool.map(do, runs) if result is not None]
     rows = aggregate(results)
     summary = {"runs": {result["key"]: result for result in results}, "baselines": baseline,
-               "means": rows, "trained": trained_now, "wall_s": time.monotonic() - started}
+               "test_sequences": sequences, "means": rows, "trained": trained_now, "wall_s": time.monotonic() - started}
     _write_json(args.out / "transfer.json", summary)
-    text = markdown(args, settings, rules, rows, baseline, threads)
+    text = markdown(args, settings, rules, rows, baseline, sequences, threads)
     (args.out / "transfer.md").write_text(text)
     print(text, flush=True)
     return summary

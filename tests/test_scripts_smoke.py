@@ -253,26 +253,6 @@ def test_ego_motion_long_with_true_rotation_puts_back_one_component():
     assert np.abs(module.with_true_rotation(pitched, poses, "yaw") - exact).max() > 1e-3
 
 
-def test_ego_motion_long_vehicle_floors():
-    """`vehicle_floors`: a drive along a circle is the vehicle model's exactly (every floor 0); a
-    camera that also travels 0.01 to the side and 0.005 below its chord is charged for it until
-    the offset is modelled: "vertical" takes the vertical part away, "both" all of it."""
-    from vid2depth.geometry.pose import pose_vec_to_mat
-
-    module = load("benchmarks/ego_motion_long.py")
-    turn = -0.011
-    for offset, want in (((0.0, 0.0), ("zero", "zero", "zero")), ((0.01, 0.005), ("some", "some", "zero"))):
-        direction = np.array([math.tan(turn / 2) + offset[0], offset[1], 1.0])
-        t = 0.9 * direction / np.linalg.norm(direction)
-        step = pose_vec_to_mat(torch.tensor([[*t, 0.0, turn, 0.0]], dtype=torch.float64))[0].numpy()
-        poses = np.stack([np.linalg.matrix_power(step, k) for k in range(8)])
-        floors = module.vehicle_floors(poses)
-        for name, kind in zip(("none", "vertical", "both"), want):
-            assert (floors[name] < 1e-6) == (kind == "zero"), (offset, name, floors)  # 0.9 m steps
-        if offset[0]:
-            assert floors["none"] > floors["vertical"] > 1e-3  # the sideways part is still charged
-
-
 @pytest.fixture(scope="module")
 def learned_intrinsics_rows(world: Path) -> dict:
     threads = torch.get_num_threads()

@@ -87,6 +87,12 @@ def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict])
     assert "| paper | family worlds 0,1 | 1 | 2 |" in text and f" | {ratio:.2f} | " in text
     assert "| vehicle | family worlds 0,1 | 1 | 2 |" in text and "the demo's street" not in text
     assert "| 5 | " in text  # the baselines' table
+    # What the test drive asks of the vehicle model: its direction of travel and the model's floors.
+    drive = summary["test_sequences"]["5"]
+    assert len(drive["travel_direction_deg"]) == 2 and set(drive["vehicle_floors"]) == {"none", "vertical", "both"}
+    assert drive["vehicle_floors"]["none"] >= drive["vehicle_floors"]["vertical"] >= 0
+    yaw, pitch = drive["travel_direction_deg"]
+    assert f"| 5 | {yaw:+.2f}, {pitch:+.2f} | {drive['vehicle_floors']['none']:.4f} |" in text
 
 
 def test_a_second_invocation_trains_nothing(transfer: ModuleType, smoke: tuple[Path, dict]):

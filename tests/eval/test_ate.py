@@ -17,9 +17,14 @@ from vid2depth.eval.pose import (
     snippet_ate,
     snippet_starts,
     translation_angle_deg,
+    travel_direction_deg,
+    true_snippet_motions,
+    vehicle_chord,
+    vehicle_floors,
     write_tum_trajectory,
 )
 from vid2depth.geometry.pose import pose_vec_to_mat
+from vid2depth.models.pose_net import vehicle_motion
 
 
 def random_trajectory(n, seed=0):
@@ -159,3 +164,85 @@ def test_rotation_and_translation_angles_by_hand():
     t_pred = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 5.0], [0.0, 0.0, 0.0]])
     t_true = np.array([[2.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
     np.testing.assert_allclose(translation_angle_deg(t_pred, t_true), [0.0, 45.0, 180.0, 90.0], atol=1e-6)
+
+
+def _drive(step: np.ndarray, frames: int = 8) -> np.ndarray:
+    """Camera-to-world poses of a camera that moves by the same `step` (6-vector or 4x4) every frame."""
+    step = pose_vectors_to_matrices(np.asarray(step, dtype=np.float64)[None])[0] if np.ndim(step) == 1 else step
+    return chain_trajectory(np.repeat(step[None], frames - 1, axis=0))
+
+
+def test_true_snippet_motions_are_each_snippets_steps():
+    poses = random_trajectory(7, seed=3)
+    motions = true_snippet_motions(poses, 3)
+    assert motions.shape == (5, 2, 4, 4)
+    np.testing.assert_allclose(motions[2, 1], invert_rigid(poses[3]) @ poses[4], atol=1e-12)
+    np.testing.assert_allclose(chain_trajectory(motions[4])[2], relative_to_first(poses[4:7])[2], atol=1e-12)
+
+
+def test_vehicle_chord_is_the_networks_vehicle_motion():
+    """The chord bisects the headings (a quarter turn: 45 degrees), and it is the direction that
+    `pose_net.vehicle_motion` gives a motion with no offset."""
+    quarter = pose_vectors_to_matrices(np.array([[0, 0, 0, 0, math.pi / 2, 0]]))[0, :3, :3]
+    np.testing.assert_allclose(vehicle_chord(quarter), [math.sqrt(0.5), 0, math.sqrt(0.5)], atol=1e-12)
+    vec = torch.tensor([[0.0, 0.0, 0.7, 0.01, -0.04, 0.02]], dtype=torch.float64)
+    motion = pose_vectors_to_matrices(vehicle_motion(vec).numpy())[0]
+    np.testing.assert_allclose(motion[:3, 3], 0.7 * vehicle_chord(motion[:3, :3]), atol=1e-12)
+
+
+def test_vehicle_floors_of_a_car_on_an_arc_are_zero():
+    """A camera that drives along the chord of its turn at one speed: the vehicle model is exact."""
+    vec = torch.tensor([[0.0, 0.0, 0.9, 0.0, 0.03, 0.0]], dtype=torch.float64)
+    poses = _drive(vehicle_motion(vec).numpy()[0])
+    assert vehicle_floors(poses, 3) == pytest.approx({"none": 0, "vertical": 0, "both": 0}, abs=1e-12)
+    assert travel_direction_deg(poses)[1] == pytest.approx(0, abs=1e-9)
+
+
+@pytest.mark.parametrize("yaw, pitch", [(0.0, 3.0), (-2.0, 0.0), (1.5, -4.0)])
+def test_vehicle_floors_of_a_mounted_camera_by_hand(yaw, pitch):
+    """A straight drive whose travel is `yaw` right and `pitch` up of the optical axis (a camera
+    turned and pitched on its car) at d = 0.8 a frame. Along the axis (no offset) every 3-frame
+    snippet's scale-aligned error is d sin(angle) at frame 1 and 2 d sin(angle) at frame 2, so its
+    ATE is d sin(angle) sqrt(5) / 3; the vertical offset leaves the sideways part of it, both
+    offsets only an error of second order (they are added to the unit chord)."""
+    d = 0.8
+    a, b = math.radians(yaw), math.radians(pitch)
+    direction = np.array([math.sin(a) * math.cos(b), -math.sin(b), math.cos(a) * math.cos(b)])
+    poses = _drive(np.array([*(d * direction), 0, 0, 0]))
+    assert travel_direction_deg(poses) == pytest.approx((yaw, pitch), abs=1e-9)
+    floors = vehicle_floors(poses, 3)
+
+    def ate(predicted):  # of a snippet whose direction is `predicted` instead of the truth
+        angle = math.atan2(np.linalg.norm(np.cross(predicted, direction)), np.dot(predicted, direction))
+        return d * math.sin(angle) * math.sqrt(5) / 3
+
+    assert floors["none"] == pytest.approx(ate(np.array([0.0, 0.0, 1.0])), rel=1e-9)
+    # The vertical offset is added to the unit chord: (0, y, 1), which leaves the sideways part
+    # (and a pitch error of second order).
+    assert floors["vertical"] == pytest.approx(ate(np.array([0.0, direction[1], 1.0])), rel=1e-6, abs=1e-12)
+    assert floors["both"] == pytest.approx(ate(np.array([direction[0], direction[1], 1.0])), rel=1e-6)
+    assert floors["both"] < 1e-2 * floors["none"]
+
+
+def test_vehicle_floors_of_a_turning_drive_with_an_offset():
+    """`vehicle_floors`: a drive along a circle is the vehicle model's exactly (every floor 0); a
+    camera that also travels 0.01 to the side and 0.005 below its chord is charged for it until
+    the offset is modelled: "vertical" takes the vertical part away, "both" all of it."""
+    turn = -0.011
+    for offset, want in (((0.0, 0.0), ("zero", "zero", "zero")), ((0.01, 0.005), ("some", "some", "zero"))):
+        direction = np.array([math.tan(turn / 2) + offset[0], offset[1], 1.0])
+        t = 0.9 * direction / np.linalg.norm(direction)
+        step = pose_vec_to_mat(torch.tensor([[*t, 0.0, turn, 0.0]], dtype=torch.float64))[0].numpy()
+        poses = np.stack([np.linalg.matrix_power(step, k) for k in range(8)])
+        floors = vehicle_floors(poses, 3)
+        for name, kind in zip(("none", "vertical", "both"), want):
+            assert (floors[name] < 1e-6) == (kind == "zero"), (offset, name, floors)  # 0.9 m steps
+        if offset[0]:
+            assert floors["none"] > floors["vertical"] > 1e-3  # the sideways part is still charged
+
+
+def test_travel_direction_refuses_a_sequence_that_does_not_move():
+    with pytest.raises(ValueError, match="does not move"):
+        travel_direction_deg(np.repeat(np.eye(4)[None], 3, axis=0))
+    with pytest.raises(ValueError, match=">= 2 poses"):
+        travel_direction_deg(np.eye(4)[None])

@@ -168,6 +168,70 @@ def ate_over_snippets(gt_poses: np.ndarray, pred_snippets: np.ndarray) -> dict:
     return result
 
 
+def true_snippet_motions(poses: np.ndarray, seq_length: int) -> np.ndarray:
+    """`(S, seq_length - 1, 4, 4)`: the true motions ``T_k_{k+1}`` of every snippet of a sequence
+    whose ground truth is `poses` `(N, 4, 4)` (camera-to-world), snippet by snippet as
+    `snippet_starts` orders them."""
+    poses = _check_poses(poses, "poses")
+    steps = invert_rigid(poses[:-1]) @ poses[1:]
+    return np.stack([steps[s : s + seq_length - 1] for s in snippet_starts(len(poses), seq_length)])
+
+
+def vehicle_chord(R: np.ndarray) -> np.ndarray:
+    """`(..., 3)` the unit chord ``(z + R z) / |z + R z|`` of rotations `R` `(..., 3, 3)`: the
+    direction a car looking along its optical axis ``z`` drives while it turns by `R`
+    (`vid2depth.models.pose_net.vehicle_motion`)."""
+    forward = np.array([0.0, 0.0, 1.0])
+    chord = forward + np.asarray(R, dtype=np.float64) @ forward
+    return chord / np.linalg.norm(chord, axis=-1, keepdims=True)
+
+
+VEHICLE_OFFSETS = {"none": (), "vertical": (1,), "both": (0, 1)}
+"""`vehicle_floors`' offsets of the chord: none, the vertical component (`model.travel_offset=vertical`)
+or the vertical and the sideways one."""
+
+
+def vehicle_floors(poses: np.ndarray, seq_length: int) -> dict[str, float]:
+    """What the vehicle motion model could score on a sequence if its rotations were exact.
+
+    For each offset of `VEHICLE_OFFSETS`, the mean snippet ATE (SfMLearner) of the true rotations
+    with the translation along their chord (`vehicle_chord`), at the snippet's mean true step
+    length (`model.constant_speed`), the chord tilted by the snippet's mean true offset from it in
+    the offset's components. What is left is what that model cannot express: with "none", the
+    direction of travel off the optical axis (a camera mounted pitched or turned on its car);
+    with "vertical", the sideways part of it; with every offset, its change within a snippet and
+    the ratio of the snippet's step lengths.
+    """
+    true = true_snippet_motions(poses, seq_length)
+    steps = np.linalg.norm(true[..., :3, 3], axis=-1, keepdims=True)  # (S, L - 1, 1)
+    chord = vehicle_chord(true[..., :3, :3])
+    offset = (true[..., :3, 3] / np.maximum(steps, 1e-12) - chord).mean(axis=1, keepdims=True)  # (S, 1, 3)
+    floors = {}
+    for name, axes in VEHICLE_OFFSETS.items():
+        direction = chord.copy()
+        direction[..., list(axes)] += offset[..., list(axes)]
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+        motions = true.copy()
+        motions[..., :3, 3] = steps.mean(axis=1, keepdims=True) * direction
+        snippets = np.stack([chain_trajectory(m) for m in motions])
+        floors[name] = ate_over_snippets(poses, snippets)["ate_sfmlearner"]["mean"]
+    return floors
+
+
+def travel_direction_deg(poses: np.ndarray) -> tuple[float, float]:
+    """`(yaw, pitch)` in degrees of the mean direction of travel in the camera's frame over a
+    sequence `poses` `(N, 4, 4)`: the mean of its frame-to-frame translations ``T_k_{k+1}``; yaw
+    positive to the right (``+x``), pitch positive upwards (``-y``). Zero for a camera that looks
+    along the way it travels."""
+    poses = _check_poses(poses, "poses")
+    if len(poses) < 2:
+        raise ValueError(f"a direction of travel needs >= 2 poses, got {len(poses)}")
+    x, y, z = (invert_rigid(poses[:-1]) @ poses[1:])[:, :3, 3].mean(axis=0)
+    if x == y == z == 0:
+        raise ValueError("the sequence does not move: it has no direction of travel")
+    return float(np.degrees(np.arctan2(x, z))), float(np.degrees(np.arctan2(-y, np.hypot(x, z))))
+
+
 def format_ate(results: dict[str, dict], method: str = "vid2depth") -> str:
     """A table of ATE per sequence, both numbers clearly labelled."""
     lines = [
