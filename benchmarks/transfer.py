@@ -96,8 +96,11 @@ them: the vehicle recipe without its two priors, and the paper's without the pos
 norm (SfmLearner's pose network has none)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
-SOURCES = ("family", "demo")
-"""Where a run trains: the family's training worlds, or the demo's street world."""
+SOURCES = ("family", "demo", "own")
+"""Where a run trains: the family's training worlds, the demo's street world, or each test world's
+own training drives ("own": one model per test world, the same camera and car on other streets)."""
+DEFAULT_SOURCES = ("family", "demo")
+"""The sources of issue #36's protocol: held-out worlds, with cameras that no run trained on."""
 METRICS = ("abs_rel", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
 """A run's figures, averaged over its test worlds, and then over the seeds."""
 
@@ -130,11 +133,13 @@ class Run:
 
     recipe: str
     source: str
-    """"family" or "demo" (`SOURCES`)."""
+    """"family", "demo" or "own" (`SOURCES`)."""
     data: str
-    """Its training data in a folder name: the family's worlds or the demo world's scenes."""
+    """Its training data in a folder name: the family's worlds, the demo world's scenes or the test world's own."""
     seed: int
     rule: StopRule
+    own_world: int | None = None
+    """With source "own": the test world whose own training drives it trains on, and the only one it is tested on."""
 
     @property
     def key(self) -> str:
@@ -167,9 +172,10 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--recipes", default=",".join(DEFAULT_RECIPES),
                         help=f"comma-separated recipes out of {','.join(RECIPES)} "
                              f"(default: {','.join(DEFAULT_RECIPES)})")
-    parser.add_argument("--train-on", default=",".join(SOURCES),
+    parser.add_argument("--train-on", default=",".join(DEFAULT_SOURCES),
                         help="comma-separated training sources: family (the --train-worlds), demo (the demo's "
-                        "street world) (default: both)")
+                        "street world), own (for each test world a model of its own, trained on that world's own "
+                        "training drives: the same camera, other streets) (default: family,demo)")
     parser.add_argument("--train-worlds", default="0,1,2", help="seeds of the family's training worlds (default 0,1,2)")
     parser.add_argument("--test-worlds", default="10,11,12",
                         help="seeds of the family's held-out test worlds (default 10,11,12)")
@@ -218,14 +224,16 @@ def demo_settings(args: argparse.Namespace) -> DemoSettings:
 def family_world(settings: DemoSettings, seed: int, role: str, scenes: int) -> Path:
     """World `seed` of the eval family at the benchmark's size, rendered into OUT/data (or reused):
     for `role` "train" `scenes` training scenes and a validation scene; for "test" one test scene
-    (and the training and validation scene that every dataset holds)."""
+    (and the training and validation scene that every dataset holds); for "own" (a test world's
+    own training data) `scenes` training scenes, a validation scene and the same test scene as
+    "test" (a scene's seed is its world's, its split and its index)."""
     name = f"eval_{seed:03d}_{settings.height}x{settings.width}_{settings.frames_per_scene}f"
-    name += f"_{scenes}train" if role == "train" else "_test"
+    name += {"train": f"_{scenes}train", "test": "_test", "own": f"_{scenes}train_test"}[role]
     name += f"_moving{settings.moving_objects}" if settings.moving_objects else ""
     root = Path(settings.out) / "data" / name
     generate_family_dataset(
         root, FamilySettings(family_settings(seed), settings.height, settings.width, settings.moving_objects),
-        num_scenes=scenes if role == "train" else 1, frames_per_scene=settings.frames_per_scene,
+        num_scenes=1 if role == "test" else scenes, frames_per_scene=settings.frames_per_scene,
         num_val_scenes=1, num_test_scenes=0 if role == "train" else 1, workers=settings.workers,
     )
     return root
@@ -340,10 +348,19 @@ def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
 def aggregate(results: Sequence[dict]) -> list[dict]:
     """One row per (stop rule, recipe, source) of the run `results` (result.json's), in the
     order met: the seeds, and mean and std over them of the steps, the seconds and every metric
-    that all its runs have."""
-    groups: dict[tuple, list[dict]] = {}
+    that all its runs have. Runs of one seed with the "own" source (one per test world) count as
+    one, the mean of theirs."""
+    by_seed: dict[tuple, list[dict]] = {}
     for result in results:
-        groups.setdefault((result["rule"], result["recipe"], result["source"]), []).append(result)
+        by_seed.setdefault((result["rule"], result["recipe"], result["source"], result["seed"]), []).append(result)
+    groups: dict[tuple, list[dict]] = {}
+    for (rule, recipe, source, seed), runs in by_seed.items():
+        # A seed of the "own" source is one model per test world: its figures are their mean.
+        merged = runs[0] if len(runs) == 1 else {
+            "seed": seed, "trained": {name: float(np.mean([r["trained"][name] for r in runs])) for name in ("steps", "train_s")},
+            "mean": {name: float(np.mean([r["mean"][name] for r in runs])) for name in METRICS
+                     if all(name in r["mean"] for r in runs)}}
+        groups.setdefault((rule, recipe, source), []).append(merged)
     rows = []
     for (rule, recipe, source), runs in groups.items():
         row = {"rule": rule, "recipe": recipe, "source": source, "seeds": [r["seed"] for r in runs]}
@@ -382,11 +399,13 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
              baseline: dict[str, dict], sequences: dict[str, dict], threads: int) -> str:
     """transfer.md: the protocol, one table per stop rule and the baselines' ATE."""
     family = ",".join(map(str, args.train_worlds))
-    sources = {"family": f"family worlds {family}", "demo": "the demo's street"}
+    sources = {"family": f"family worlds {family}", "demo": "the demo's street", "own": "each test world's own drives"}
     moving = f", {settings.moving_objects} moving vehicles per scene" if settings.moving_objects else ""
     trained_on = {"family": f"the family's worlds {family} ({args.scenes} training scene(s) × {args.frames} frames "
                             "each)",
-                  "demo": f"the demo's street world ({settings.train_scenes} training scenes × {args.frames} frames)"}
+                  "demo": f"the demo's street world ({settings.train_scenes} training scenes × {args.frames} frames)",
+                  "own": f"each test world's own other drives (one model per test world, {own_scenes(args)} training "
+                         f"scenes × {args.frames} frames)"}
     text = [
         "# Transfer to held-out worlds of the eval family",
         "",
@@ -424,6 +443,12 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
     return "\n".join(text) + "\n"
 
 
+def own_scenes(args: argparse.Namespace) -> int:
+    """Training scenes of a test world's own data (source "own"): as many as the family's training
+    worlds have together, so that every source trains on as many frames."""
+    return args.scenes * len(args.train_worlds)
+
+
 def _write_json(path: Path, value: dict) -> None:
     text = json.dumps(value, indent=1) + "\n"
     atomic_write(path, lambda handle: handle.write(text.encode()))
@@ -446,6 +471,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "demo" in args.train_on:
         train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
     baseline = {source: baselines(roots, test_roots) for source, roots in train_roots.items()}
+    own_roots = {}
+    if "own" in args.train_on:
+        own_roots = {seed: family_world(settings, seed, "own", own_scenes(args)) for seed in args.test_worlds}
+        # Each test world's constant motion is the mean motion of its own training drives.
+        baseline["own"] = {str(seed): baselines([root], {seed: test_roots[seed]})[str(seed)]
+                           for seed, root in own_roots.items()}
     sequences = test_sequences(test_roots)
     print(f"worlds ready in {time.monotonic() - started:.0f} s", flush=True)
 
@@ -454,8 +485,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     data = {"family": "family-" + "-".join(map(str, args.train_worlds)),
             "demo": f"demo-{settings.train_scenes}scenes"}
     # Seed by seed, so that a benchmark stopped part-way has every recipe at its first seeds.
-    runs = [Run(recipe, source, data[source], seed, rule) for rule in rules for seed in args.seeds
-            for recipe in args.recipes for source in args.train_on]
+    runs = [run for rule in rules for seed in args.seeds for recipe in args.recipes for source in args.train_on
+            for run in ([Run(recipe, source, f"own-{world}", seed, rule, world) for world in args.test_worlds]
+                        if source == "own" else [Run(recipe, source, data[source], seed, rule)])]
     size = f"{settings.height}x{settings.width}_w{settings.width_mult:g}_{args.scenes}x{args.frames}"
     size += f"_moving{args.moving_objects}" if args.moving_objects else ""
     runs_dir = args.out / "runs" / size
@@ -463,8 +495,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     def do(run: Run) -> dict | None:
         run_dir = runs_dir / run.key
+        tested_on = [run.own_world] if run.source == "own" else args.test_worlds
         result = _read_json(run_dir / "result.json")
-        if result is not None and result["test_worlds"] == args.test_worlds and not args.evaluate_only:
+        if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
             return result
         trained = _read_json(run_dir / "trained.json")
         if trained is None:
@@ -472,12 +505,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 print(f"{run.key}: not trained, left out", flush=True)
                 return None
             print(f"{run.key}: training ({run_dir}.log)", flush=True)
-            trained = train_run(run_config(settings, run, train_roots[run.source]), run_dir, threads)
+            roots = [own_roots[run.own_world]] if run.source == "own" else train_roots[run.source]
+            trained = train_run(run_config(settings, run, roots), run_dir, threads)
             trained_now.append(run.key)
         result = {"key": run.key, "recipe": run.recipe, "source": run.source, "seed": run.seed, "rule": run.rule.slug,
-                  "overrides": list(RECIPES[run.recipe]), "train_worlds": args.train_worlds if run.source == "family"
-                  else None, "test_worlds": args.test_worlds, "trained": trained,
-                  **score_run(run_dir, test_roots, baseline[run.source], settings.precision)}
+                  "overrides": list(RECIPES[run.recipe]),
+                  "train_worlds": {"family": args.train_worlds, "own": [run.own_world]}.get(run.source),
+                  "test_worlds": tested_on, "trained": trained,
+                  **score_run(run_dir, {seed: test_roots[seed] for seed in tested_on}, baseline[run.source],
+                              settings.precision)}
         _write_json(run_dir / "result.json", result)
         mean = result["mean"]
         print(f"{run.key}: {trained['steps']} steps in {trained['train_s']:.0f} s; Abs Rel {mean['abs_rel']:.3f}, "

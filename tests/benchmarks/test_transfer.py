@@ -17,6 +17,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from vid2depth.config import load_config
 
@@ -120,6 +121,44 @@ def test_a_second_invocation_trains_nothing(transfer: ModuleType, smoke: tuple[P
     text = (out / "transfer.md").read_text()
     assert "or on the demo's street world (2 training scenes × 8 frames)" in text
     assert "| mean motion of family worlds 0,1 | mean motion of the demo's street | own mean motion |" in text
+
+
+def test_the_own_source_trains_one_model_per_test_world_on_its_own_drives(transfer: ModuleType, smoke: tuple[Path, dict]):
+    """`--train-on own`: a model per test world, trained on that world's own training scenes (as
+    many as the family's training worlds hold together) and tested on the same test scene as every
+    other source; its constant motion is the mean motion of those scenes."""
+    out, family = smoke
+    threads = torch.get_num_threads()
+    try:
+        summary = transfer.main(["--out", str(out), *TINY, "--recipes", "paper", "--train-on", "own"])
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["trained"] == ["paper_own-5_seed0_2steps"]
+    run = summary["runs"]["paper_own-5_seed0_2steps"]
+    assert run["source"] == "own" and run["train_worlds"] == [5] and run["test_worlds"] == [5]
+    own_root = out / "data" / "eval_005_32x96_8f_2train_test"
+    assert load_config(next((out / "runs").glob("*/paper_own-5_seed0_2steps")) / "config.yaml").data.roots == (
+        str(own_root.resolve()),)
+    # The own data's test scene is the test world's: the same pixels.
+    test_root = out / "data" / "eval_005_32x96_8f_test"
+    for name in ("000000.png", "000007.png"):
+        own = np.asarray(Image.open(own_root / "sequences" / "test_000" / "image" / name))
+        assert np.array_equal(own, np.asarray(Image.open(test_root / "sequences" / "test_000" / "image" / name)))
+    own_base = summary["baselines"]["own"]["5"]
+    assert run["test"]["5"]["baseline_ate"] == own_base["train_motion"] != family["baselines"]["family"]["5"]["train_motion"]
+    assert own_base["own_motion"] == family["baselines"]["family"]["5"]["own_motion"]
+    assert "| paper | each test world's own drives | 1 | 2 |" in (out / "transfer.md").read_text()
+
+
+def test_aggregate_takes_the_own_sources_worlds_of_a_seed_as_one(transfer: ModuleType):
+    def result(seed: int, world: int, abs_rel: float) -> dict:
+        return {"rule": "700steps", "recipe": "paper", "source": "own", "seed": seed, "key": f"{seed}-{world}",
+                "trained": {"steps": 700, "train_s": 300.0 + world},
+                "mean": {"abs_rel": abs_rel, "a1": 0.5, "ate_ratio": 1.0, "ate_own_ratio": 2.0}}
+
+    [row] = transfer.aggregate([result(0, 10, 0.2), result(0, 11, 0.4), result(1, 10, 0.5), result(1, 11, 0.7)])
+    assert row["seeds"] == [0, 1] and row["abs_rel"] == pytest.approx((0.45, math.sqrt(0.045)))
+    assert row["train_s"] == pytest.approx((310.5, 0.0))
 
 
 def test_mean_std_and_aggregate_of_hand_made_numbers(transfer: ModuleType):
