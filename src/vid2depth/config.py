@@ -30,7 +30,7 @@ POSE_INPUTS = ("stack", "affine_flow", "refined_affine_flow")
 keeps equal: the config does not import the models)."""
 MOTION_MODELS = ("free", "vehicle")
 """`model.motion_model` choices (the same as `vid2depth.models.pose_net.MOTION_MODELS`)."""
-TRAVEL_OFFSETS = ("none", "vertical")
+TRAVEL_OFFSETS = ("none", "vertical", "both")
 """`model.travel_offset` choices (the same as `vid2depth.models.pose_net.TRAVEL_OFFSETS`)."""
 INTRINSICS_HEADS = ("features", "global")
 """`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
@@ -84,7 +84,6 @@ stores that value still loads, any other value is refused by name."""
 REMOVED_VALUES: dict[str, tuple[str, ...]] = {
     "model.pose_norm": ("group",),
     "model.pose_input": ("correlation", "normal_flow"),
-    "model.travel_offset": ("both",),
 }
 """Values of fields that remain, removed for the same reason (docs/findings.md)."""
 
@@ -127,8 +126,9 @@ class ModelConfig:
     mean of the network's per-pair distances."""
     travel_offset: str = "none"
     """With `motion_model=vehicle`: "vertical", the direction of travel tilts up or down from the
-    chord by the snippet's mean `ty` output (a car's body pitching on its suspension); "none", the
-    chord."""
+    chord by the snippet's mean `ty` output (a car's body pitching on its suspension, a camera
+    mounted pitched); "both", sideways by the mean `tx` too (a camera turned on its car); "none",
+    the chord."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
