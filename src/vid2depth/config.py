@@ -129,6 +129,9 @@ class ModelConfig:
     chord by the snippet's mean `ty` output (a car's body pitching on its suspension, a camera
     mounted pitched); "both", sideways by the mean `tx` too (a camera turned on its car); "none",
     the chord."""
+    learn_mount: bool = False
+    """With `motion_model=vehicle`: learn one direction of travel off the chord for all the data,
+    two numbers added to `travel_offset`'s (the camera's mount on its car: one camera only)."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
@@ -164,6 +167,8 @@ class ModelConfig:
         _check_choice("model.travel_offset", self.travel_offset, TRAVEL_OFFSETS)
         if self.travel_offset != "none" and self.motion_model != "vehicle":
             raise ValueError("model.travel_offset needs model.motion_model=vehicle")
+        if self.learn_mount and self.motion_model != "vehicle":
+            raise ValueError("model.learn_mount needs model.motion_model=vehicle")
 
 
 @dataclass(frozen=True)

@@ -585,3 +585,35 @@ def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():
     assert got.dtype == torch.float32
     # The chord of a -0.011 rad turn leaves at half that angle.
     assert got[0, 0].item() == pytest.approx(0.9 * math.tan(-0.011 / 2), rel=1e-2)
+
+
+def test_learned_mount_turns_every_pairs_direction_by_the_same_offset():
+    """`learn_mount`: one learned `(o_x, o_y)` added to every pair's offset (here beside the
+    vertical travel offset); zero at the start, so a new model moves along the chord; the
+    gradient reaches it, and a free or mount-less model has no such parameter."""
+    from vid2depth.models.pose_net import vehicle_motion
+
+    torch.manual_seed(0)
+    net = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="vertical", learn_mount=True).eval()
+    with torch.no_grad():
+        net.pred.bias[2::6] += 100.0
+    plain = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="vertical").eval()
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if k != "mount"})
+    stack = torch.rand(2, 9, 32, 96)
+    torch.testing.assert_close(net(stack), plain(stack))  # started at zero
+    with torch.no_grad():
+        net.mount.copy_(torch.tensor([0.03, -0.05]))
+    free = PoseNet(3, WIDTH).eval()
+    free.load_state_dict(plain.state_dict())
+    raw = free(stack)
+    offset = raw[..., :2].mean(dim=1, keepdim=True).expand_as(raw[..., :2]).clone()
+    offset[..., 0] = 0.0
+    got = net(stack)
+    torch.testing.assert_close(got, vehicle_motion(raw, offset + torch.tensor([0.03, -0.05])))
+    direction = got[..., :3] / got[..., :3].norm(dim=-1, keepdim=True)
+    assert float(direction[..., 0].min()) > 0.02  # turned right by about 0.03 rad
+    got[..., 0].sum().backward()
+    assert float(net.mount.grad[0].abs()) > 0
+    assert "mount" not in dict(plain.named_parameters()) and "mount" not in dict(free.named_parameters())
+    with pytest.raises(ValueError, match="learn_mount"):
+        PoseNet(3, WIDTH, learn_mount=True)

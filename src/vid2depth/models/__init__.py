@@ -26,5 +26,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             motion_model=cfg.motion_model,
             constant_speed=cfg.constant_speed,
             travel_offset=cfg.travel_offset,
+            learn_mount=cfg.learn_mount,
         ),
     )

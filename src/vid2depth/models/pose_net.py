@@ -421,6 +421,9 @@ class PoseNet(nn.Module):
             averaged over the stack's pairs (the body's attitude changes slowly), as the vertical
             `offset` of `vehicle_motion` for every pair; "both", `(tx, ty)` so averaged as both
             offsets; "none": the chord.
+        learn_mount: with "vehicle", a learned `(o_x, o_y)` (started at zero) added to every
+            pair's offset: one direction of travel off the chord for all the data, the camera's
+            mount on its car.
     """
 
     def __init__(
@@ -436,6 +439,7 @@ class PoseNet(nn.Module):
         motion_model: str = "free",
         constant_speed: bool = False,
         travel_offset: str = "none",
+        learn_mount: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -456,9 +460,14 @@ class PoseNet(nn.Module):
             raise ValueError(f"PoseNet travel_offset must be one of {TRAVEL_OFFSETS}, got {travel_offset!r}")
         if travel_offset != "none" and motion_model != "vehicle":
             raise ValueError("PoseNet travel_offset needs motion_model='vehicle'")
+        if learn_mount and motion_model != "vehicle":
+            raise ValueError("PoseNet learn_mount needs motion_model='vehicle'")
         self.motion_model = motion_model
         self.constant_speed = constant_speed
         self.travel_offset = travel_offset
+        # The mount: the direction of travel's offsets (o_x, o_y) from the chord, in radians for
+        # small angles, so that Adam moves it by about its learning rate a step.
+        self.mount = nn.Parameter(torch.zeros(2)) if learn_mount else None
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -573,5 +582,8 @@ class PoseNet(nn.Module):
                 offset = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])  # the snippet's (tx, ty)
                 if self.travel_offset == "vertical":
                     offset = torch.cat([torch.zeros_like(offset[..., :1]), offset[..., 1:]], dim=-1)  # (0, ty)
+            if self.mount is not None:
+                mount = self.mount.to(pred.dtype).expand_as(pred[..., :2])
+                offset = mount if offset is None else offset + mount
             return vehicle_motion(pred, offset)
         return pred
