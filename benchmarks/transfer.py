@@ -90,14 +90,12 @@ snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
 ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-no-priors": tuple(o for o in VEHICLE if o not in VEHICLE_PRIORS),
     "paper-no-pose-bn": ("model.pose_norm=none",),
-    "vehicle-sideways": tuple(o if o != "model.travel_offset=vertical" else "model.travel_offset=both" for o in VEHICLE),
     "vehicle-mount": (*VEHICLE, "model.learn_mount=true"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its two priors, the paper's without the pose network's batch
-norm (SfmLearner's pose network has none), and the vehicle recipe whose direction of travel also
-turns sideways off the chord per snippet (`model.travel_offset=both`) or by one learned mount for
-all the data (`model.learn_mount`: a camera turned or pitched on its car)."""
+norm (SfmLearner's pose network has none), and the vehicle recipe with one learned direction of
+travel off the chord for all the data (`model.learn_mount`: a camera turned or pitched on its car)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

@@ -30,7 +30,7 @@ POSE_INPUTS = ("stack", "affine_flow", "refined_affine_flow")
 keeps equal: the config does not import the models)."""
 MOTION_MODELS = ("free", "vehicle")
 """`model.motion_model` choices (the same as `vid2depth.models.pose_net.MOTION_MODELS`)."""
-TRAVEL_OFFSETS = ("none", "vertical", "both")
+TRAVEL_OFFSETS = ("none", "vertical")
 """`model.travel_offset` choices (the same as `vid2depth.models.pose_net.TRAVEL_OFFSETS`)."""
 INTRINSICS_HEADS = ("features", "global")
 """`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
@@ -84,6 +84,7 @@ stores that value still loads, any other value is refused by name."""
 REMOVED_VALUES: dict[str, tuple[str, ...]] = {
     "model.pose_norm": ("group",),
     "model.pose_input": ("correlation", "normal_flow"),
+    "model.travel_offset": ("both",),
 }
 """Values of fields that remain, removed for the same reason (docs/findings.md)."""
 
@@ -127,8 +128,7 @@ class ModelConfig:
     travel_offset: str = "none"
     """With `motion_model=vehicle`: "vertical", the direction of travel tilts up or down from the
     chord by the snippet's mean `ty` output (a car's body pitching on its suspension, a camera
-    mounted pitched); "both", sideways by the mean `tx` too (a camera turned on its car); "none",
-    the chord."""
+    mounted pitched); "none", the chord."""
     learn_mount: bool = False
     """With `motion_model=vehicle`: learn one direction of travel off the chord for all the data,
     two numbers added to `travel_offset`'s (the camera's mount on its car: one camera only)."""

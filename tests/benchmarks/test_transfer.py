@@ -218,8 +218,8 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     paper = recipe("paper")
     assert paper.model.motion_model == "free" and paper.loss.normalize_smoothness and paper.train.lr == 1e-3
     assert recipe("vehicle").model.motion_model == "vehicle" and recipe("vehicle").train.ema_decay == 0.99
-    assert recipe("vehicle").model.travel_offset == "vertical" and recipe("vehicle-sideways").model.travel_offset == "both"
-    assert recipe("vehicle-sideways").model.constant_speed and recipe("vehicle-sideways").model.pose_input == "affine_flow"
+    mount = recipe("vehicle-mount").model
+    assert mount.learn_mount and mount.travel_offset == "vertical" and not recipe("vehicle").model.learn_mount
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):

@@ -552,28 +552,7 @@ def test_travel_offset_is_the_stacks_mean_vertical_output():
     with pytest.raises(ValueError, match="travel_offset"):
         PoseNet(3, WIDTH, travel_offset="vertical")
     with pytest.raises(ValueError, match="travel_offset"):
-        PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="up")
-
-
-def test_travel_offset_both_is_the_stacks_mean_sideways_and_vertical_output():
-    """`travel_offset="both"`: the chord plus the stack's mean `(tx, ty)`, a camera turned and
-    pitched on its car; gradients reach every pair's `tx` and `ty`."""
-    from vid2depth.models.pose_net import vehicle_motion
-
-    torch.manual_seed(0)
-    net = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="both").eval()
-    with torch.no_grad():
-        net.pred.bias[0::6] += torch.tensor([0.3, 0.5])
-        net.pred.bias[1::6] += torch.tensor([-0.2, 0.6])
-        net.pred.bias[2::6] += 100.0
-    free = PoseNet(3, WIDTH).eval()
-    free.load_state_dict(net.state_dict())
-    stack = torch.rand(2, 9, 32, 96)
-    raw = free(stack)
-    got = net(stack)
-    torch.testing.assert_close(got, vehicle_motion(raw, raw[..., :2].mean(dim=1, keepdim=True).expand_as(raw[..., :2])))
-    got[:, 0, 0].sum().backward()  # the first pair's sideways translation
-    assert all(float(net.pred.bias.grad[6 * k].abs()) > 0 for k in range(2))
+        PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="both")
 
 
 def test_vehicle_motion_runs_in_float32_under_bfloat16_autocast():

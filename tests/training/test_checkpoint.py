@@ -243,6 +243,7 @@ def test_older_checkpoints_with_the_removed_options_at_their_defaults_load(tmp_p
     ({"model__learn_mounting": True}, "model.learn_mounting was removed"),
     ({"train__pose_warmup_steps": 200}, "train.pose_warmup_steps was removed"),
     ({"data__crop": "principal_point"}, "data.crop was removed"),
+    ({"model__travel_offset": "both"}, "model.travel_offset=both was removed"),
 ])
 def test_older_checkpoints_that_used_a_removed_option_are_refused_by_name(tmp_path, removed, message):
     path = _older_vehicle_checkpoint(tmp_path / "old.pt", **removed)

@@ -51,10 +51,10 @@ MOTION_MODELS = ("free", "vehicle")
 """How the network's six outputs become a motion: "free", each component on its own (the paper's);
 "vehicle", the translation's direction follows from the rotation as for a camera on a car
 (`vehicle_motion`)."""
-TRAVEL_OFFSETS = ("none", "vertical", "both")
-"""`PoseNet` `travel_offset` choices: which of the network's outputs turn the vehicle's direction
-of travel away from its chord: none ("none"), the vertical `ty` ("vertical": the body's pitch on
-its suspension, a camera mounted pitched) or `tx` too ("both": a camera turned on its car)."""
+TRAVEL_OFFSETS = ("none", "vertical")
+"""`PoseNet` `travel_offset` choices: whether the network's vertical output `ty` turns the
+vehicle's direction of travel up or down from its chord ("vertical": the body's pitch on its
+suspension, a camera mounted pitched) or not ("none")."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -419,8 +419,7 @@ class PoseNet(nn.Module):
             the snippet); each pair keeps its own rotation.
         travel_offset: with "vehicle", one of `TRAVEL_OFFSETS`: "vertical", the network's `ty`
             averaged over the stack's pairs (the body's attitude changes slowly), as the vertical
-            `offset` of `vehicle_motion` for every pair; "both", `(tx, ty)` so averaged as both
-            offsets; "none": the chord.
+            `offset` of `vehicle_motion` for every pair; "none": the chord.
         learn_mount: with "vehicle", a learned `(o_x, o_y)` (started at zero) added to every
             pair's offset: one direction of travel off the chord for all the data, the camera's
             mount on its car.
@@ -578,10 +577,9 @@ class PoseNet(nn.Module):
                 speed = pred[..., 2:3].mean(dim=-2, keepdim=True).expand_as(pred[..., 2:3])
                 pred = torch.cat([pred[..., :2], speed, pred[..., 3:]], dim=-1)
             offset = None
-            if self.travel_offset != "none":
-                offset = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])  # the snippet's (tx, ty)
-                if self.travel_offset == "vertical":
-                    offset = torch.cat([torch.zeros_like(offset[..., :1]), offset[..., 1:]], dim=-1)  # (0, ty)
+            if self.travel_offset == "vertical":
+                mean = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])  # the snippet's (tx, ty)
+                offset = torch.cat([torch.zeros_like(mean[..., :1]), mean[..., 1:]], dim=-1)  # (0, ty)
             if self.mount is not None:
                 mount = self.mount.to(pred.dtype).expand_as(pred[..., :2])
                 offset = mount if offset is None else offset + mount
