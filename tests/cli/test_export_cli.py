@@ -22,6 +22,7 @@ RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics
     ("refined_affine_flow", {"motion_model": "vehicle"}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical"}),
+    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical", "learn_mount": True}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])
