@@ -8,6 +8,9 @@ per training seed and scores it on held-out worlds of the family (docs/worlds.md
   the worlds `--test-worlds`, which no run trains on;
 - demo: the demo's street world (`vid2depth.demo.pipeline.world_dataset`) with as many training
   scenes as the family's worlds have together, tested on the same family worlds.
+- own (`--train-on own`, not in the default): for each test world a model of its own, trained on
+  that world's own other drives (the same camera and car, as many scenes as the family's worlds
+  have together) and tested on its test scene.
 
 Every run starts from the demo's config (`pipeline.experiment_config`: lr 1e-3, normalised
 smoothness, the depth network's width) with the paper's network and losses, then the recipe's
@@ -31,7 +34,7 @@ is scored again). `--evaluate-only` scores every trained run again and trains no
 means) and OUT/transfer.md (one table for equal time, one for equal steps).
 
     .venv/bin/python benchmarks/transfer.py --budget 600 --steps 700 [--out runs/transfer]
-        [--recipes paper,vehicle,hand-held,moving-objects,learned-intrinsics] [--train-on family,demo]
+        [--recipes paper,vehicle,hand-held,moving-objects,learned-intrinsics] [--train-on family,demo[,own]]
         [--train-worlds 0,1,2] [--test-worlds 10,11,12] [--seeds 0,1,2] [--jobs 2] [--moving-objects 0]
         [--evaluate-only] [--height 64 --width 208 --width-mult 0.25 --scenes 3 --frames 60]
 
@@ -269,7 +272,7 @@ def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[
     return result
 
 
-def test_sequences(test_roots: dict[int, Path]) -> dict[str, dict]:
+def drive_floors(test_roots: dict[int, Path]) -> dict[str, dict]:
     """Per test world, what its test drive asks of an ego-motion model: the mean direction of travel
     in the camera's frame (`travel_direction_deg`: yaw right, pitch up, degrees; the camera's mount
     on its car, averaged with the drive's bends) and `vehicle_floors`, the ATE (SfMLearner) that
@@ -479,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         # Each test world's constant motion is the mean motion of its own training drives.
         baseline["own"] = {str(seed): baselines([root], {seed: test_roots[seed]})[str(seed)]
                            for seed, root in own_roots.items()}
-    sequences = test_sequences(test_roots)
+    sequences = drive_floors(test_roots)
     print(f"worlds ready in {time.monotonic() - started:.0f} s", flush=True)
 
     rules = [StopRule(kind, value) for kind, value in (("budget", args.budget), ("steps", args.steps))
