@@ -253,8 +253,13 @@ def own_mean_motion_snippets(poses: np.ndarray) -> np.ndarray:
     return np.repeat(snippet[None], len(snippet_starts(len(poses), SEQ_LENGTH)), axis=0)
 
 
-def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[str, dict]:
-    """Per test world, the snippet ATE (SfMLearner) of its test sequence's constant-motion
+def test_drive_poses(test_roots: dict[int, Path]) -> dict[int, np.ndarray]:
+    """Per test world, the ground-truth poses `(N, 4, 4)` of its test scene, read once."""
+    return {seed: pipeline.held_out_frames(root)[2][0].poses for seed, root in test_roots.items()}
+
+
+def baselines(train_roots: Sequence[Path], test_poses: dict[int, np.ndarray]) -> dict[str, dict]:
+    """Per test world, the snippet ATE (SfMLearner) of its test sequence's (`test_poses`) constant-motion
     baselines: "train_motion", the mean step of the training worlds `train_roots` chained, and
     "own_motion", the test sequence's own mean step.
 
@@ -262,8 +267,7 @@ def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[
     frames chained, as long as every root has as many training steps as the others (the
     benchmark's family worlds all have `--scenes` x `--frames`; the demo's world is alone)."""
     result = {}
-    for seed, root in test_roots.items():
-        poses = pipeline.held_out_frames(root)[2][0].poses
+    for seed, poses in test_poses.items():
         train_motion = np.mean([pipeline.mean_motion_snippets(r, len(poses), SEQ_LENGTH) for r in train_roots], axis=0)
         result[str(seed)] = {
             "train_motion": ate_over_snippets(poses, train_motion)["ate_sfmlearner"]["mean"],
@@ -272,7 +276,7 @@ def baselines(train_roots: Sequence[Path], test_roots: dict[int, Path]) -> dict[
     return result
 
 
-def drive_floors(test_roots: dict[int, Path]) -> dict[str, dict]:
+def drive_floors(test_poses: dict[int, np.ndarray]) -> dict[str, dict]:
     """Per test world, what its test drive asks of an ego-motion model: the mean direction of travel
     in the camera's frame (`travel_direction_deg`: yaw right, pitch up, degrees; the camera's mount
     on its car, averaged with the drive's bends) and `vehicle_floors`, the ATE (SfMLearner) that
@@ -280,8 +284,7 @@ def drive_floors(test_roots: dict[int, Path]) -> dict[str, dict]:
     along the optical axis, tilted by the vertical offset (`model.travel_offset=vertical`), or by
     a sideways one too."""
     result = {}
-    for seed, root in test_roots.items():
-        poses = pipeline.held_out_frames(root)[2][0].poses
+    for seed, poses in test_poses.items():
         result[str(seed)] = {"travel_direction_deg": travel_direction_deg(poses),
                              "vehicle_floors": vehicle_floors(poses, SEQ_LENGTH)}
     return result
@@ -475,14 +478,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
         train_roots["family"] = [family_world(settings, seed, "train", args.scenes) for seed in args.train_worlds]
     if "demo" in args.train_on:
         train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
-    baseline = {source: baselines(roots, test_roots) for source, roots in train_roots.items()}
+    poses = test_drive_poses(test_roots)
+    baseline = {source: baselines(roots, poses) for source, roots in train_roots.items()}
     own_roots = {}
     if "own" in args.train_on:
         own_roots = {seed: family_world(settings, seed, "own", own_scenes(args)) for seed in args.test_worlds}
         # Each test world's constant motion is the mean motion of its own training drives.
-        baseline["own"] = {str(seed): baselines([root], {seed: test_roots[seed]})[str(seed)]
+        baseline["own"] = {str(seed): baselines([root], {seed: poses[seed]})[str(seed)]
                            for seed, root in own_roots.items()}
-    sequences = drive_floors(test_roots)
+    sequences = drive_floors(poses)
     print(f"worlds ready in {time.monotonic() - started:.0f} s", flush=True)
 
     rules = [StopRule(kind, value) for kind, value in (("budget", args.budget), ("steps", args.steps))

@@ -197,3 +197,6 @@ def test_resume_takes_the_seed_lr_overrides_and_given_camera_from_the_record():
     record["choices"].update(given_intrinsics=None, given_hfov_deg=50.9)
     settings = resumed_settings(FitSettings(inputs=(Path("v.mp4"),), out=Path("o")), record)
     assert settings.intrinsics is None and settings.hfov_deg == 50.9
+    # A fit.json written before the camera was stored keeps this invocation's camera flags.
+    old = {"choices": {"seed": 0, "lr": 1e-3, "overrides": []}}
+    assert resumed_settings(FitSettings(inputs=(Path("v.mp4"),), out=Path("o"), hfov_deg=64.0), old).hfov_deg == 64.0

@@ -39,8 +39,9 @@ RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-he
 DRIVING_RECIPE = "vehicle"
 """The recipe of a video that does not look hand-held: on the eval family of worlds, trained on
 three worlds and tested on three others at 700 steps, its ego-motion scored 0.94x the
-constant-motion baseline at both seeds measured, against the paper config's 1.92x and 0.97x
-(docs/transfer.md, "First figures"); on a synthetic drive its fit learns depth (README)."""
+constant-motion baseline at each of three seeds, against the paper config's 1.40 +- 0.48x; trained
+on a test world's own drives, 2.75x against 7.19x (docs/transfer.md, "Figures"); on a synthetic
+drive its fit learns depth (README)."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
@@ -466,10 +467,12 @@ def resumed_settings(settings: FitSettings, record: dict) -> FitSettings:
     the learning rate, the `--set` items and the camera given (`--intrinsics`, `--hfov`), so that
     a resumed fit writes the same intrinsics.txt; a resumed run refuses any other config."""
     choices = record["choices"]
-    given = choices.get("given_intrinsics")
+    camera = {}
+    if "given_intrinsics" in choices:  # a fit.json of before these keys keeps this invocation's flags
+        given = choices["given_intrinsics"]
+        camera = {"intrinsics": None if given is None else tuple(given), "hfov_deg": choices["given_hfov_deg"]}
     return dataclasses.replace(settings, seed=choices["seed"], lr=choices["lr"], overrides=tuple(choices["overrides"]),
-                               intrinsics=settings.intrinsics if given is None else tuple(given),
-                               hfov_deg=choices.get("given_hfov_deg", settings.hfov_deg))
+                               **camera)
 
 
 def fit_config(settings: FitSettings, record: dict) -> Config:

@@ -19,7 +19,8 @@ def write_tiny_checkpoint(
     model: dict | None = None,
 ) -> Path:
     """A checkpoint of random weights; without `train_intrinsics` (3x3) it is one of before they were stored.
-    `model`: more fields of the model config; a learned camera's head is set off its start."""
+    `model`: more fields of the model config; a learned camera's head and a learned mount are set
+    off their start."""
     torch.manual_seed(seed)
     config = Config.from_dict(
         {
@@ -31,6 +32,9 @@ def write_tiny_checkpoint(
     if pose_net.intrinsics is not None:
         for parameter in pose_net.intrinsics.parameters():
             torch.nn.init.normal_(parameter, std=1.0)
+    if pose_net.mount is not None:
+        with torch.no_grad():
+            pose_net.mount.copy_(torch.tensor([0.03, -0.02]))
     state = {"config": config.to_dict(), "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}
     if train_intrinsics is not None:
         state["train_intrinsics"] = [[float(x) for x in row] for row in train_intrinsics]
