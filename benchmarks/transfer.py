@@ -20,7 +20,9 @@ or both, each a run of its own. A run trains in a subprocess, `python -m vid2dep
 subprocess's wall clock, start-up included). Each run's chosen checkpoint (`best.pt`, else
 `last.pt`, as the demo's) is scored on the one test scene of every test world as the demo scores
 its test scene (`pipeline.evaluate_test_scene`): depth Abs Rel and δ<1.25, median-scaled per
-image, 80 m cap, and with traffic (`--moving-objects N`) the moving pixels' Abs Rel too; snippet
+image, 80 m cap, and with traffic (`--moving-objects N`) the moving pixels' Abs Rel too; the Abs
+Rel divided by that of a constant depth map on the same frames (the score of a depth network that
+has learned nothing, median-scaled as every prediction: 1.0 means no depth was learned); snippet
 ATE (SfMLearner, 3-frame snippets) divided by that sequence's constant-motion baseline: the mean
 training motion of the run's training worlds chained over each snippet (the paper's "Mean
 Odom.", the demo's `mean_motion_snippets`), and, as an optimistic second baseline, the test
@@ -30,8 +32,10 @@ sequence's own mean motion. A run's figures average its test worlds; the tables 
 Each run writes RUN/trained.json when it has trained and RUN/result.json when it has been scored;
 a benchmark killed and started again skips what is done (an unfinished training starts over:
 its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
-is scored again). `--evaluate-only` scores every trained run again and trains nothing. Writes OUT/transfer.json (every run and the
-means) and OUT/transfer.md (one table for equal time, one for equal steps).
+is scored again; a result.json from before the constant depth map's ratio gets it from its stored
+Abs Rel). `--evaluate-only` scores every trained run again and trains nothing. Writes
+OUT/transfer.json (every run and the means) and OUT/transfer.md (one table for equal time, one for
+equal steps).
 
     .venv/bin/python benchmarks/transfer.py --budget 600 --steps 700 [--out runs/transfer]
         [--recipes paper,vehicle,hand-held,moving-objects,learned-intrinsics] [--train-on family,demo[,own]]
@@ -65,6 +69,7 @@ from vid2depth.config import HAND_HELD, VEHICLE, Config, config_to_yaml
 from vid2depth.data.synthetic import FamilySettings, family_settings, generate_family_dataset
 from vid2depth.demo import pipeline
 from vid2depth.demo.pipeline import DemoSettings, Experiment
+from vid2depth.eval.depth import evaluate_depth_arrays
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts, travel_direction_deg, vehicle_floors
 from vid2depth.fileio import atomic_write
 from vid2depth.precision import cpu_description
@@ -106,7 +111,7 @@ SOURCES = ("family", "demo", "own")
 own training drives ("own": one model per test world, the same camera and car on other streets)."""
 DEFAULT_SOURCES = ("family", "demo")
 """The sources of issue #36's protocol: held-out worlds, with cameras that no run trained on."""
-METRICS = ("abs_rel", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
+METRICS = ("abs_rel", "abs_rel_ratio", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
 """A run's figures, averaged over its test worlds, and then over the seeds."""
 
 
@@ -253,9 +258,23 @@ def own_mean_motion_snippets(poses: np.ndarray) -> np.ndarray:
     return np.repeat(snippet[None], len(snippet_starts(len(poses), SEQ_LENGTH)), axis=0)
 
 
-def test_drive_poses(test_roots: dict[int, Path]) -> dict[int, np.ndarray]:
-    """Per test world, the ground-truth poses `(N, 4, 4)` of its test scene, read once."""
-    return {seed: pipeline.held_out_frames(root)[2][0].poses for seed, root in test_roots.items()}
+def constant_depth_scores(gts: Sequence[np.ndarray]) -> dict[str, float]:
+    """Abs Rel and δ<1.25 of a constant depth map on the ground truths `gts` `(H, W)`, scored as
+    every prediction is (median-scaled per image, so the constant becomes each image's median
+    ground truth; dense ground truth, the 80 m cap): what a depth network scores that has learned
+    nothing."""
+    depth = evaluate_depth_arrays(list(gts), [np.ones_like(gt) for gt in gts], (pipeline.MAX_DEPTH,), crop=None)
+    return {name: depth["caps"][CAP][name] for name in ("abs_rel", "a1")}
+
+
+def test_drives(test_roots: dict[int, Path]) -> tuple[dict[int, np.ndarray], dict[str, dict]]:
+    """Per test world, read once: the ground-truth poses `(N, 4, 4)` of its test scene, and
+    `constant_depth_scores` of its ground-truth depth (keyed by the world's seed as a string)."""
+    poses, constant = {}, {}
+    for seed, root in test_roots.items():
+        _, gts, sequences = pipeline.held_out_frames(root)
+        poses[seed], constant[str(seed)] = sequences[0].poses, constant_depth_scores(gts)
+    return poses, constant
 
 
 def baselines(train_roots: Sequence[Path], test_poses: dict[int, np.ndarray]) -> dict[str, dict]:
@@ -326,8 +345,10 @@ def train_run(config: Config, run_dir: Path, threads: int) -> dict:
     return trained
 
 
-def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, dict], precision: str) -> dict:
-    """The run's chosen checkpoint on the test scene of every test world (module doc), and the
+def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, dict], constant: dict[str, dict],
+              precision: str) -> dict:
+    """The run's chosen checkpoint on the test scene of every test world (module doc), with the ATE
+    over the constant-motion `baseline` and the Abs Rel over the `constant` depth map's, and the
     figures averaged over the test worlds."""
     per_world = {}
     for seed, root in test_roots.items():
@@ -337,14 +358,30 @@ def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, di
         base = baseline[str(seed)]
         per_world[str(seed)] = {
             "checkpoint": Path(scored["checkpoint"]).name, "depth": depth, "pose": scored["pose"],
-            "abs_rel": depth["abs_rel"], "a1": depth["a1"],
+            "abs_rel": depth["abs_rel"], "a1": depth["a1"], "constant_abs_rel": constant[str(seed)]["abs_rel"],
+            "abs_rel_ratio": depth["abs_rel"] / constant[str(seed)]["abs_rel"],
             "moving_abs_rel": depth["regions"]["moving"]["abs_rel"] if "regions" in depth else None,
             "ate": ate, "baseline_ate": base["train_motion"], "ate_ratio": ate / base["train_motion"],
             "own_baseline_ate": base["own_motion"], "ate_own_ratio": ate / base["own_motion"],
         }
-    means = {name: float(np.mean([w[name] for w in per_world.values()]))
-             for name in METRICS if all(w[name] is not None for w in per_world.values())}
-    return {"test": per_world, "mean": means}
+    return {"test": per_world, "mean": world_means(per_world)}
+
+
+def world_means(per_world: dict[str, dict]) -> dict[str, float]:
+    """Each of `METRICS` that every test world of a run has, averaged over them."""
+    return {name: float(np.mean([w[name] for w in per_world.values()]))
+            for name in METRICS if all(w.get(name) is not None for w in per_world.values())}
+
+
+def with_constant_depth(result: dict, constant: dict[str, dict]) -> dict:
+    """`result` (a result.json scored before the Abs Rel over a constant depth map was) with that
+    ratio added from its stored Abs Rel, without scoring the run again; a result that has it as it is."""
+    if "abs_rel_ratio" in result["mean"]:
+        return result
+    per_world = {seed: {**world, "constant_abs_rel": constant[seed]["abs_rel"],
+                        "abs_rel_ratio": world["abs_rel"] / constant[seed]["abs_rel"]}
+                 for seed, world in result["test"].items()}
+    return {**result, "test": per_world, "mean": world_means(per_world)}
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
@@ -390,12 +427,13 @@ def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
     """The Markdown table of `aggregate` rows of one stop rule; `sources` labels each source."""
     moving = any("moving_abs_rel" in row for row in rows)
     head = ["Recipe", "Trained on", "Seeds", "Steps", "Train s", "Abs Rel" + (" (whole image)" if moving else ""),
-            "δ<1.25", "ATE ÷ constant motion",
+            "Abs Rel ÷ constant depth", "δ<1.25", "ATE ÷ constant motion",
             "ATE ÷ own mean motion (optimistic)"] + (["Abs Rel, moving pixels"] if moving else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in rows:
         cells = [row["recipe"], sources[row["source"]], str(len(row["seeds"])), f"{row['steps'][0]:.0f}",
-                 f"{row['train_s'][0]:.0f}", _pm(row["abs_rel"], 3), _pm(row["a1"], 3), _pm(row["ate_ratio"], 2),
+                 f"{row['train_s'][0]:.0f}", _pm(row["abs_rel"], 3), _pm(row["abs_rel_ratio"], 2),
+                 _pm(row["a1"], 3), _pm(row["ate_ratio"], 2),
                  _pm(row["ate_own_ratio"], 2)]
         if moving:
             cells.append(_pm(row["moving_abs_rel"], 3) if "moving_abs_rel" in row else "–")
@@ -404,8 +442,8 @@ def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
 
 
 def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[StopRule], rows: Sequence[dict],
-             baseline: dict[str, dict], sequences: dict[str, dict], threads: int) -> str:
-    """transfer.md: the protocol, one table per stop rule and the baselines' ATE."""
+             baseline: dict[str, dict], constant: dict[str, dict], sequences: dict[str, dict], threads: int) -> str:
+    """transfer.md: the protocol, one table per stop rule, the baselines' ATE and the constant depth map's scores."""
     family = ",".join(map(str, args.train_worlds))
     sources = {"family": f"family worlds {family}", "demo": "the demo's street", "own": "each test world's own drives"}
     moving = f", {settings.moving_objects} moving vehicles per scene" if settings.moving_objects else ""
@@ -420,7 +458,8 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
         f"Trained on {' or on '.join(trained_on[source] for source in args.train_on)}; tested on the test scene of "
         f"each of the family's worlds {','.join(map(str, args.test_worlds))}; {settings.height}×{settings.width}, "
         f"depth-network width {settings.width_mult}{moving}; {cpu_description()}, {args.jobs} run(s) side by side "
-        f"with {threads} thread(s) each. Depth median-scaled per image, {CAP} m cap; ATE (SfMLearner, "
+        f"with {threads} thread(s) each. Depth median-scaled per image, {CAP} m cap, and divided by a constant "
+        "depth map's Abs Rel on the same frames (1.0: no depth learned); ATE (SfMLearner, "
         f"{SEQ_LENGTH}-frame snippets) divided by the test sequence's constant-motion baseline (the mean training "
         "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed); "
         "mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
@@ -429,13 +468,16 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
         chosen = [row for row in rows if row["rule"] == rule.slug]
         if chosen:
             text += ["", f"## {rule.title}", "", table(chosen, sources).rstrip()]
-    text += ["", "## Baselines: ATE of constant motion on each test sequence", "",
-             "| Test world | " + " | ".join(f"mean motion of {sources[s]}" for s in baseline) + " | own mean motion |",
-             "|---|" + "---|" * (len(baseline) + 1)]
+    text += ["", "## Baselines on each test sequence: constant motion and a constant depth map", "",
+             "ATE of constant motion, and the depth scores of a constant depth map (median-scaled: each image's "
+             "median ground truth), which a depth network that has learned nothing scores.", "",
+             "| Test world | " + " | ".join(f"ATE, mean motion of {sources[s]}" for s in baseline)
+             + " | ATE, own mean motion | constant depth: Abs Rel | δ<1.25 |",
+             "|---|" + "---|" * (len(baseline) + 3)]
     for seed in map(str, args.test_worlds):
         first = next(iter(baseline.values()))[seed]
         text.append(f"| {seed} | " + " | ".join(f"{b[seed]['train_motion']:.4f}" for b in baseline.values())
-                    + f" | {first['own_motion']:.4f} |")
+                    + f" | {first['own_motion']:.4f} | {constant[seed]['abs_rel']:.3f} | {constant[seed]['a1']:.3f} |")
     text += ["", "## What each test drive asks of the vehicle model", "",
              "The mean direction of travel in the camera's frame (yaw right, pitch up: how the camera sits on its "
              "car), and the ATE of the vehicle motion model with exact rotations and step lengths, its chord along "
@@ -478,7 +520,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         train_roots["family"] = [family_world(settings, seed, "train", args.scenes) for seed in args.train_worlds]
     if "demo" in args.train_on:
         train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
-    poses = test_drive_poses(test_roots)
+    poses, constant = test_drives(test_roots)
     baseline = {source: baselines(roots, poses) for source, roots in train_roots.items()}
     own_roots = {}
     if "own" in args.train_on:
@@ -507,7 +549,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
         tested_on = [run.own_world] if run.source == "own" else args.test_worlds
         result = _read_json(run_dir / "result.json")
         if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
-            return result
+            completed = with_constant_depth(result, constant)
+            if completed is not result:
+                _write_json(run_dir / "result.json", completed)
+            return completed
         trained = _read_json(run_dir / "trained.json")
         if trained is None:
             if args.evaluate_only:
@@ -522,20 +567,21 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   "train_worlds": {"family": args.train_worlds, "own": [run.own_world]}.get(run.source),
                   "test_worlds": tested_on, "trained": trained,
                   **score_run(run_dir, {seed: test_roots[seed] for seed in tested_on}, baseline[run.source],
-                              settings.precision)}
+                              constant, settings.precision)}
         _write_json(run_dir / "result.json", result)
         mean = result["mean"]
-        print(f"{run.key}: {trained['steps']} steps in {trained['train_s']:.0f} s; Abs Rel {mean['abs_rel']:.3f}, "
+        print(f"{run.key}: {trained['steps']} steps in {trained['train_s']:.0f} s; Abs Rel {mean['abs_rel']:.3f} "
+              f"({mean['abs_rel_ratio']:.2f}x a constant depth map's), "
               f"ATE {mean['ate_ratio']:.2f}x constant motion", flush=True)
         return result
 
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         results = [result for result in pool.map(do, runs) if result is not None]
     rows = aggregate(results)
-    summary = {"runs": {result["key"]: result for result in results}, "baselines": baseline,
+    summary = {"runs": {result["key"]: result for result in results}, "baselines": baseline, "constant_depth": constant,
                "test_sequences": sequences, "means": rows, "trained": trained_now, "wall_s": time.monotonic() - started}
     _write_json(args.out / "transfer.json", summary)
-    text = markdown(args, settings, rules, rows, baseline, sequences, threads)
+    text = markdown(args, settings, rules, rows, baseline, constant, sequences, threads)
     (args.out / "transfer.md").write_text(text)
     print(text, flush=True)
     return summary

@@ -79,6 +79,9 @@ def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict])
         assert world["ate_own_ratio"] == pytest.approx(world["ate"] / world["own_baseline_ate"])
         assert run["mean"]["ate_ratio"] == pytest.approx(world["ate_ratio"])  # one test world
         assert run["mean"]["abs_rel"] == world["depth"]["abs_rel"] > 0 and "moving_abs_rel" not in run["mean"]
+        # The Abs Rel over that of a constant depth map on the same test frames.
+        assert world["constant_abs_rel"] == summary["constant_depth"]["5"]["abs_rel"] > 0
+        assert run["mean"]["abs_rel_ratio"] == pytest.approx(world["abs_rel"] / world["constant_abs_rel"])
     assert summary["runs"]["paper_family-0-1_seed0_2steps"]["train_worlds"] == [0, 1]
     assert [(row["recipe"], row["source"], row["rule"]) for row in summary["means"]] == [
         ("paper", "family", "2steps"), ("vehicle", "family", "2steps")]
@@ -87,7 +90,8 @@ def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict])
     ratio = summary["runs"]["paper_family-0-1_seed0_2steps"]["mean"]["ate_ratio"]
     assert "| paper | family worlds 0,1 | 1 | 2 |" in text and f" | {ratio:.2f} | " in text
     assert "| vehicle | family worlds 0,1 | 1 | 2 |" in text and "the demo's street" not in text
-    assert "| 5 | " in text  # the baselines' table
+    constant = summary["constant_depth"]["5"]
+    assert 0 < constant["a1"] < 1 and f" | {constant['abs_rel']:.3f} | {constant['a1']:.3f} |" in text  # the baselines
     # What the test drive asks of the vehicle model: its direction of travel and the model's floors.
     drive = summary["test_sequences"]["5"]
     assert len(drive["travel_direction_deg"]) == 2 and set(drive["vehicle_floors"]) == {"none", "vertical", "both"}
@@ -120,7 +124,8 @@ def test_a_second_invocation_trains_nothing(transfer: ModuleType, smoke: tuple[P
     assert demo["own_motion"] == family["own_motion"]  # the test sequence's own, whatever trained
     text = (out / "transfer.md").read_text()
     assert "or on the demo's street world (2 training scenes × 8 frames)" in text
-    assert "| mean motion of family worlds 0,1 | mean motion of the demo's street | own mean motion |" in text
+    assert ("| ATE, mean motion of family worlds 0,1 | ATE, mean motion of the demo's street | ATE, own mean motion | "
+            "constant depth: Abs Rel | δ<1.25 |") in text
 
 
 def test_the_own_source_trains_one_model_per_test_world_on_its_own_drives(transfer: ModuleType, smoke: tuple[Path, dict]):
@@ -170,7 +175,8 @@ def test_mean_std_and_aggregate_of_hand_made_numbers(transfer: ModuleType):
     def result(recipe: str, seed: int, abs_rel: float, ate_ratio: float, steps: int) -> dict:
         return {"rule": "600s", "recipe": recipe, "source": "family", "seed": seed,
                 "trained": {"steps": steps, "train_s": 600.0},
-                "mean": {"abs_rel": abs_rel, "a1": 0.8, "ate_ratio": ate_ratio, "ate_own_ratio": 2 * ate_ratio}}
+                "mean": {"abs_rel": abs_rel, "abs_rel_ratio": 2 * abs_rel, "a1": 0.8, "ate_ratio": ate_ratio,
+                         "ate_own_ratio": 2 * ate_ratio}}
 
     rows = transfer.aggregate([result("paper", 0, 0.2, 1.0, 900), result("vehicle", 0, 0.3, 0.5, 700),
                                result("paper", 1, 0.4, 2.0, 1100), result("paper", 2, 0.3, 3.0, 1000)])
@@ -181,9 +187,33 @@ def test_mean_std_and_aggregate_of_hand_made_numbers(transfer: ModuleType):
     assert paper["a1"] == pytest.approx((0.8, 0.0)) and "moving_abs_rel" not in paper
     assert vehicle["ate_ratio"] == (0.5, None)
     text = transfer.table(rows, {"family": "family worlds 0,1,2"})
-    assert ("| paper | family worlds 0,1,2 | 3 | 1000 | 600 | 0.300 ± 0.100 | 0.800 ± 0.000 | 2.00 ± 1.00 | "
-            "4.00 ± 2.00 |") in text
-    assert "| vehicle | family worlds 0,1,2 | 1 | 700 | 600 | 0.300 | 0.800 | 0.50 | 1.00 |" in text
+    assert ("| paper | family worlds 0,1,2 | 3 | 1000 | 600 | 0.300 ± 0.100 | 0.60 ± 0.20 | 0.800 ± 0.000 | "
+            "2.00 ± 1.00 | 4.00 ± 2.00 |") in text
+    assert "| vehicle | family worlds 0,1,2 | 1 | 700 | 600 | 0.300 | 0.60 | 0.800 | 0.50 | 1.00 |" in text
+
+
+def test_a_constant_depth_maps_scores_by_hand(transfer: ModuleType):
+    """Median-scaled, a constant map becomes each image's median ground truth. Image 1: median 10,
+    Abs Rel (2/8 + 0 + 0 + 0 + 2/12 + 20/30) / 6, and δ<1.25 for 4 of 6 pixels (10/8 = 1.25 is not
+    below 1.25); image 2: exact (its unknown pixel, 0, not counted). The images' mean."""
+    first = np.array([[8.0, 10.0, 12.0], [10.0, 10.0, 30.0]], dtype=np.float32)
+    second = np.array([[5.0, 5.0, 0.0]], dtype=np.float32)
+    scores = transfer.constant_depth_scores([first, second])
+    assert scores["abs_rel"] == pytest.approx((2 / 8 + 2 / 12 + 20 / 30) / 6 / 2)
+    assert scores["a1"] == pytest.approx((4 / 6 + 1) / 2)
+
+
+def test_a_result_scored_before_the_constant_depth_ratio_gets_it_from_its_abs_rel(transfer: ModuleType):
+    old = {"key": "k", "test": {"10": {"abs_rel": 0.3, "a1": 0.5, "ate_ratio": 1.0, "ate_own_ratio": 2.0},
+                                "11": {"abs_rel": 0.6, "a1": 0.7, "ate_ratio": 3.0, "ate_own_ratio": 4.0}},
+           "mean": {"abs_rel": 0.45, "a1": 0.6, "ate_ratio": 2.0, "ate_own_ratio": 3.0}}
+    constant = {"10": {"abs_rel": 0.6, "a1": 0.2}, "11": {"abs_rel": 0.5, "a1": 0.3}}
+    completed = transfer.with_constant_depth(old, constant)
+    assert completed["test"]["11"]["constant_abs_rel"] == 0.5
+    assert completed["mean"]["abs_rel_ratio"] == pytest.approx((0.3 / 0.6 + 0.6 / 0.5) / 2)
+    assert completed["mean"]["abs_rel"] == pytest.approx(0.45) and completed["mean"]["ate_ratio"] == pytest.approx(2.0)
+    assert "abs_rel_ratio" not in old["mean"]  # the stored result is not changed in place
+    assert transfer.with_constant_depth(completed, constant) is completed
 
 
 def test_own_mean_motion_of_a_steady_drive_is_exact(transfer: ModuleType):
