@@ -32,8 +32,8 @@ sequence's own mean motion. A run's figures average its test worlds; the tables 
 Each run writes RUN/trained.json when it has trained and RUN/result.json when it has been scored;
 a benchmark killed and started again skips what is done (an unfinished training starts over:
 its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
-is scored again; a result.json from before the constant depth map's ratio gets it from its stored
-Abs Rel). `--evaluate-only` scores every trained run again and trains nothing. Writes
+is scored again, and one whose recipe has changed since it trained, trained again; a result.json
+from before the constant depth map's ratio gets it from its stored Abs Rel). `--evaluate-only` scores every trained run again and trains nothing. Writes
 OUT/transfer.json (every run and the means) and OUT/transfer.md (one table for equal time, one for
 equal steps).
 
@@ -95,15 +95,18 @@ RECIPES: dict[str, tuple[str, ...]] = {
 VEHICLE_PRIORS = ("model.constant_speed=true", "model.travel_offset=vertical")
 """The two priors of the vehicle recipe that are exactly true in the demo's world: one speed per
 snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
+MOUNT = "model.learn_mount=true"
+"""The vehicle recipe's learned direction of travel off the chord (a camera turned or pitched on its car)."""
+VEHICLE_NO_MOUNT = tuple(o for o in VEHICLE if o != MOUNT)
 ABLATIONS: dict[str, tuple[str, ...]] = {
-    "vehicle-no-priors": tuple(o for o in VEHICLE if o not in VEHICLE_PRIORS),
+    "vehicle-no-mount": VEHICLE_NO_MOUNT,
+    "vehicle-no-priors": tuple(o for o in VEHICLE_NO_MOUNT if o not in VEHICLE_PRIORS),
     "paper-no-pose-bn": ("model.pose_norm=none",),
-    "vehicle-mount": (*VEHICLE, "model.learn_mount=true"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
-them: the vehicle recipe without its two priors, the paper's without the pose network's batch
-norm (SfmLearner's pose network has none), and the vehicle recipe with one learned direction of
-travel off the chord for all the data (`model.learn_mount`: a camera turned or pitched on its car)."""
+them: the vehicle recipe without its learned mount (`model.learn_mount`), that one without its two
+priors too, and the paper's without the pose network's batch norm (SfmLearner's pose network has
+none)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")
@@ -548,6 +551,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         run_dir = runs_dir / run.key
         tested_on = [run.own_world] if run.source == "own" else args.test_worlds
         result = _read_json(run_dir / "result.json")
+        if result is not None and result["overrides"] != list(RECIPES[run.recipe]):
+            # The recipe changed since this run trained: its figures are another recipe's.
+            print(f"{run.key}: trained with {result['overrides']}, not the recipe's {list(RECIPES[run.recipe])}; "
+                  "training again", flush=True)
+            result = None
+            (run_dir / "trained.json").unlink()
         if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
             completed = with_constant_depth(result, constant)
             if completed is not result:

@@ -51,13 +51,16 @@ VEHICLE = (
     "model.travel_offset=vertical",
     "loss.rotation_consistency_weight=1.0",
     "train.ema_decay=0.99",
+    "model.learn_mount=true",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default;
-docs/findings.md, "Ego-motion on smooth drives"): the translation moves along the arc the rotation
-implies (a car cannot slide sideways), tilted up or down by the body's pitch on its suspension, at
-one speed through each snippet; the rotation is measured from the image's affine motion, which the
-rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
-average of the weights. None of them is in the paper."""
+docs/findings.md, "Ego-motion on smooth drives" and "Ego-motion on other cameras"): the
+translation moves along the arc the rotation implies (a car cannot slide sideways), tilted up or
+down by the body's pitch on its suspension, at one speed through each snippet, in one learned
+direction off the chord for all the data (the camera's mount on its car); the rotation is
+measured from the image's affine motion, which the rotation-consistency loss teaches the network
+to read; and validation and checkpoints use a moving average of the weights. None of them is in
+the paper."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 UNKNOWN_CAMERA_HFOV_DEG = 60.0

@@ -155,6 +155,23 @@ def test_the_own_source_trains_one_model_per_test_world_on_its_own_drives(transf
     assert "| paper | each test world's own drives | 1 | 2 |" in (out / "transfer.md").read_text()
 
 
+def test_a_run_trained_with_another_recipe_is_trained_again(transfer: ModuleType, smoke: tuple[Path, dict]):
+    """A recipe changed since its run trained (here: a result.json that names other overrides):
+    its figures are not the recipe's, so the run trains again; the other run is kept."""
+    out, _ = smoke
+    key = "paper_family-0-1_seed0_2steps"
+    result_path = next((out / "runs").glob(f"*/{key}")) / "result.json"
+    result = json.loads(result_path.read_text())
+    result_path.write_text(json.dumps({**result, "overrides": ["model.pose_norm=none"]}))
+    threads = torch.get_num_threads()
+    try:
+        again = transfer.main(["--out", str(out), *FAMILY])
+    finally:
+        torch.set_num_threads(threads)
+    assert again["trained"] == [key] and again["runs"][key]["overrides"] == []
+    assert json.loads(result_path.read_text())["overrides"] == []
+
+
 def test_aggregate_takes_the_own_sources_worlds_of_a_seed_as_one(transfer: ModuleType):
     def result(seed: int, world: int, abs_rel: float) -> dict:
         return {"rule": "700steps", "recipe": "paper", "source": "own", "seed": seed, "key": f"{seed}-{world}",
@@ -248,8 +265,10 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     paper = recipe("paper")
     assert paper.model.motion_model == "free" and paper.loss.normalize_smoothness and paper.train.lr == 1e-3
     assert recipe("vehicle").model.motion_model == "vehicle" and recipe("vehicle").train.ema_decay == 0.99
-    mount = recipe("vehicle-mount").model
-    assert mount.learn_mount and mount.travel_offset == "vertical" and not recipe("vehicle").model.learn_mount
+    vehicle, no_mount, no_priors = (recipe(name).model for name in ("vehicle", "vehicle-no-mount", "vehicle-no-priors"))
+    assert vehicle.learn_mount and vehicle.travel_offset == "vertical" and vehicle.constant_speed
+    assert not no_mount.learn_mount and no_mount.travel_offset == "vertical" and no_mount.motion_model == "vehicle"
+    assert not no_priors.learn_mount and no_priors.travel_offset == "none" and not no_priors.constant_speed
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):
