@@ -68,6 +68,8 @@ class TestValidation:
             (lambda: ModelConfig(constant_speed=True), "model.constant_speed"),
             (lambda: ModelConfig(travel_offset="vertical"), "model.travel_offset"),
             (lambda: ModelConfig(learn_mount=True), "model.learn_mount"),
+            (lambda: ModelConfig(motion_model="vehicle", mount_axes="vertical"), "model.mount_axes"),
+            (lambda: ModelConfig(motion_model="vehicle", learn_mount=True, mount_axes="x"), "model.mount_axes"),
             (lambda: ModelConfig(motion_model="vehicle", travel_offset="up"), "model.travel_offset"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),
@@ -309,7 +311,7 @@ class TestRemovedOptions:
             Config.from_dict({group: {name: value, **({"motion_model": "vehicle"} if name == "travel_offset" else {})}})
 
     def test_the_field_count(self) -> None:
-        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 73
+        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 74
 
 
 class TestOptionsDoc:

@@ -47,6 +47,7 @@ def test_a_drive_gets_the_vehicle_recipe_and_every_output(drive):
     record = json.loads((out / "fit.json").read_text())
     choices = record["choices"]
     assert choices["recipe"] == "vehicle" and choices["learn_intrinsics"]
+    assert "mount_deg" not in record["outputs"]  # the vehicle recipe learns no mount
     assert (choices["height"], choices["width"], choices["crops"]) == (72, 128, "none")
     assert record["training"]["steps"] == 600
     summary = record["outputs"]["inputs"]["video"]
@@ -118,3 +119,21 @@ def test_a_hand_held_ride_gets_the_hand_held_recipe(tmp_path_factory, capsys):
     assert record["choices"]["recipe"] == "hand-held" and record["choices"]["strides"]["video"] > 1
     assert not any("focal length" in w for w in record["warnings"])
     assert (out / "video" / "cloud.ply").is_file() and (out / "report.html").is_file()
+
+
+def test_a_learned_mount_is_printed_and_stored(tmp_path_factory, capsys):
+    """`--set model.learn_mount=true`: the direction the camera travels in, as the pose network's
+    learned mount says (`mount_angles_deg`), in fit.json and on the terminal."""
+    from vid2depth.models.pose_net import mount_angles_deg
+    from vid2depth.training.checkpoint import load_checkpoint
+
+    scene = _video(tmp_path_factory, "drive", 16)
+    out = tmp_path_factory.mktemp("fit_mount") / "fit"
+    assert main(["fit", str(scene / "video.mp4"), "--out", str(out), "--steps", "3",
+                 "--set", "model.learn_mount=true"]) == 0
+    record = json.loads((out / "fit.json").read_text())
+    mount = record["outputs"]["mount_deg"]
+    state = load_checkpoint(Path(record["outputs"]["checkpoint"]))
+    right, down = mount_angles_deg(state["pose_net"]["mount"])
+    assert mount == {"right": right, "down": down} and (right, down) != (0.0, 0.0)  # 3 Adam steps moved it
+    assert f"{right:+.1f} deg to the right and {down:+.1f} deg down" in capsys.readouterr().err

@@ -32,6 +32,8 @@ MOTION_MODELS = ("free", "vehicle")
 """`model.motion_model` choices (the same as `vid2depth.models.pose_net.MOTION_MODELS`)."""
 TRAVEL_OFFSETS = ("none", "vertical")
 """`model.travel_offset` choices (the same as `vid2depth.models.pose_net.TRAVEL_OFFSETS`)."""
+MOUNT_AXES = ("both", "vertical")
+"""`model.mount_axes` choices (the same as `vid2depth.models.pose_net.MOUNT_AXES`)."""
 INTRINSICS_HEADS = ("features", "global")
 """`model.intrinsics_head` choices (the same as `vid2depth.models.pose_net.INTRINSICS_HEADS`)."""
 HAND_HELD = (
@@ -51,16 +53,15 @@ VEHICLE = (
     "model.travel_offset=vertical",
     "loss.rotation_consistency_weight=1.0",
     "train.ema_decay=0.99",
-    "model.learn_mount=true",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default;
-docs/findings.md, "Ego-motion on smooth drives" and "Ego-motion on other cameras"): the
-translation moves along the arc the rotation implies (a car cannot slide sideways), tilted up or
-down by the body's pitch on its suspension, at one speed through each snippet, in one learned
-direction off the chord for all the data (the camera's mount on its car); the rotation is
-measured from the image's affine motion, which the rotation-consistency loss teaches the network
-to read; and validation and checkpoints use a moving average of the weights. None of them is in
-the paper."""
+docs/findings.md, "Ego-motion on smooth drives"): the translation moves along the arc the rotation
+implies (a car cannot slide sideways), tilted up or down by the body's pitch on its suspension, at
+one speed through each snippet; the rotation is measured from the image's affine motion, which the
+rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
+average of the weights. None of them is in the paper. `model.learn_mount` is not in it: its
+sideways angle drifts by about a degree where nothing identifies it, which on the demo's straight
+camera tripled the ATE (docs/findings.md, "Ego-motion on other cameras")."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 UNKNOWN_CAMERA_HFOV_DEG = 60.0
@@ -135,6 +136,9 @@ class ModelConfig:
     learn_mount: bool = False
     """With `motion_model=vehicle`: learn one direction of travel off the chord for all the data,
     two numbers added to `travel_offset`'s (the camera's mount on its car: one camera only)."""
+    mount_axes: str = "both"
+    """With `learn_mount`: "both" learns the mount's sideways and vertical angles, "vertical" its
+    vertical one alone (the sideways one is not identified by the photometric loss and drifts)."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
@@ -172,6 +176,9 @@ class ModelConfig:
             raise ValueError("model.travel_offset needs model.motion_model=vehicle")
         if self.learn_mount and self.motion_model != "vehicle":
             raise ValueError("model.learn_mount needs model.motion_model=vehicle")
+        _check_choice("model.mount_axes", self.mount_axes, MOUNT_AXES)
+        if self.mount_axes != "both" and not self.learn_mount:
+            raise ValueError(f"model.mount_axes={self.mount_axes} needs model.learn_mount=true")
 
 
 @dataclass(frozen=True)

@@ -530,17 +530,23 @@ def chosen_checkpoint(training: dict) -> Path:
 def _infer(settings: FitSettings, record: dict, names: list[str], out: Path) -> dict:
     """Stage 3: depth for every frame, the trajectory at the training stride, the fused cloud."""
     from vid2depth.eval.infer import checkpoint_intrinsics, infer_to_files, model_device
+    from vid2depth.models.pose_net import mount_angles_deg
     from vid2depth.precision import for_inference
     from vid2depth.training.checkpoint import load_checkpoint, models_from_state
 
     checkpoint = chosen_checkpoint(record["training"])
     state = load_checkpoint(checkpoint)
     depth_net, pose_net, config = models_from_state(state, checkpoint, record["choices"]["device"])
+    outputs = {"checkpoint": str(checkpoint)}
+    if getattr(pose_net, "mount", None) is not None:
+        right, down = mount_angles_deg(pose_net.mount)
+        outputs["mount_deg"] = {"right": right, "down": down}
+        _say(f"learned mount: on a straight road the camera travels {right:+.1f} deg to the right and {down:+.1f} "
+             "deg down of its optical axis (beside each snippet's own pitch)")
     device = model_device(depth_net)
     depth_net, pose_net, _ = for_inference(depth_net, pose_net, settings.precision, device)
     known = checkpoint_intrinsics(state)
     train_K = None if known is None else known[0]
-    outputs = {"checkpoint": str(checkpoint)}
     intrinsics = _full_frame_intrinsics(settings, record, train_K)
     if intrinsics is not None:
         outputs["intrinsics"] = intrinsics

@@ -596,3 +596,39 @@ def test_learned_mount_turns_every_pairs_direction_by_the_same_offset():
     assert "mount" not in dict(plain.named_parameters()) and "mount" not in dict(free.named_parameters())
     with pytest.raises(ValueError, match="learn_mount"):
         PoseNet(3, WIDTH, learn_mount=True)
+
+
+def test_mount_angles_are_the_angles_of_a_straight_chords_direction():
+    """`mount_angles_deg` by hand (one axis at a time) and against `vehicle_motion`'s translation
+    of a straight drive (no rotation) with that offset."""
+    from vid2depth.models.pose_net import mount_angles_deg, vehicle_motion
+
+    right, down = mount_angles_deg(torch.tensor([math.tan(math.radians(2.0)), 0.0]))
+    assert right == pytest.approx(2.0) and down == pytest.approx(0.0, abs=1e-12)
+    right, down = mount_angles_deg(torch.tensor([0.0, math.tan(math.radians(-1.5))]))
+    assert right == pytest.approx(0.0, abs=1e-12) and down == pytest.approx(-1.5)
+    mount = torch.tensor([0.04, -0.07], dtype=torch.float64)
+    t = vehicle_motion(torch.tensor([[0.0, 0.0, 1.3, 0.0, 0.0, 0.0]], dtype=torch.float64), mount[None])[0, :3]
+    right, down = mount_angles_deg(mount)
+    assert right == pytest.approx(math.degrees(math.atan2(t[0], t[2])))
+    assert down == pytest.approx(math.degrees(math.atan2(t[1], math.hypot(t[0], t[2]))))
+
+
+def test_a_vertical_mount_learns_its_vertical_angle_alone():
+    """`mount_axes="vertical"`: the mount's sideways offset is not used and gets no gradient;
+    its vertical one acts as with both axes."""
+    torch.manual_seed(0)
+    both = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="vertical", learn_mount=True).eval()
+    vertical = PoseNet(3, WIDTH, motion_model="vehicle", travel_offset="vertical", learn_mount=True,
+                       mount_axes="vertical").eval()
+    vertical.load_state_dict(both.state_dict())
+    with torch.no_grad():
+        both.mount.copy_(torch.tensor([0.0, -0.05]))
+        vertical.mount.copy_(torch.tensor([0.03, -0.05]))
+    stack = torch.rand(2, 9, 32, 96)
+    got = vertical(stack)
+    torch.testing.assert_close(got, both(stack))  # the sideways 0.03 is ignored
+    got[..., :3].sum().backward()
+    assert float(vertical.mount.grad[0]) == 0.0 and float(vertical.mount.grad[1].abs()) > 0
+    with pytest.raises(ValueError, match="mount_axes"):
+        PoseNet(3, WIDTH, motion_model="vehicle", learn_mount=True, mount_axes="sideways")

@@ -27,5 +27,6 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             constant_speed=cfg.constant_speed,
             travel_offset=cfg.travel_offset,
             learn_mount=cfg.learn_mount,
+            mount_axes=cfg.mount_axes,
         ),
     )

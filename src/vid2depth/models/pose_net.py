@@ -55,6 +55,8 @@ TRAVEL_OFFSETS = ("none", "vertical")
 """`PoseNet` `travel_offset` choices: whether the network's vertical output `ty` turns the
 vehicle's direction of travel up or down from its chord ("vertical": the body's pitch on its
 suspension, a camera mounted pitched) or not ("none")."""
+MOUNT_AXES = ("both", "vertical")
+"""`PoseNet` `mount_axes` choices: the learned mount's sideways and vertical offsets, or the vertical alone."""
 
 AFFINE_LEVELS = ((1, 1), (1, 3), (1, 7), (4, 1), (4, 3))
 """The `(pool, blur)` pairs at which "affine_flow" fits each neighbour pair: the image averaged
@@ -398,6 +400,14 @@ def vehicle_motion(motion: torch.Tensor, offset: torch.Tensor | None = None) -> 
     return torch.cat([vec[:, 2:3] * chord, vec[:, 3:]], dim=-1).reshape(shape)
 
 
+def mount_angles_deg(mount: torch.Tensor) -> tuple[float, float]:
+    """The direction of travel that a learned mount `(o_x, o_y)` (`PoseNet.mount`) gives a straight
+    drive's chord, `(o_x, o_y, 1) / |...|` (`vehicle_motion`), as its angles in degrees off the
+    optical axis: to the right (yaw) and down (the image's y), `(atan o_x, atan2(o_y, |(o_x, 1)|))`."""
+    o_x, o_y = (float(value) for value in mount.detach().double().cpu())
+    return math.degrees(math.atan(o_x)), math.degrees(math.atan2(o_y, math.hypot(o_x, 1.0)))
+
+
 class PoseNet(nn.Module):
     """Ego-motion network.
 
@@ -423,6 +433,8 @@ class PoseNet(nn.Module):
         learn_mount: with "vehicle", a learned `(o_x, o_y)` (started at zero) added to every
             pair's offset: one direction of travel off the chord for all the data, the camera's
             mount on its car.
+        mount_axes: with `learn_mount`, one of `MOUNT_AXES`: "both" learns `(o_x, o_y)`,
+            "vertical" `o_y` alone (`o_x` stays zero: it gets no gradient).
     """
 
     def __init__(
@@ -439,6 +451,7 @@ class PoseNet(nn.Module):
         constant_speed: bool = False,
         travel_offset: str = "none",
         learn_mount: bool = False,
+        mount_axes: str = "both",
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -461,12 +474,15 @@ class PoseNet(nn.Module):
             raise ValueError("PoseNet travel_offset needs motion_model='vehicle'")
         if learn_mount and motion_model != "vehicle":
             raise ValueError("PoseNet learn_mount needs motion_model='vehicle'")
+        if mount_axes not in MOUNT_AXES:
+            raise ValueError(f"PoseNet mount_axes must be one of {MOUNT_AXES}, got {mount_axes!r}")
         self.motion_model = motion_model
         self.constant_speed = constant_speed
         self.travel_offset = travel_offset
         # The mount: the direction of travel's offsets (o_x, o_y) from the chord, in radians for
         # small angles, so that Adam moves it by about its learning rate a step.
         self.mount = nn.Parameter(torch.zeros(2)) if learn_mount else None
+        self.mount_axes = mount_axes
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
@@ -581,7 +597,10 @@ class PoseNet(nn.Module):
                 mean = pred[..., :2].mean(dim=-2, keepdim=True).expand_as(pred[..., :2])  # the snippet's (tx, ty)
                 offset = torch.cat([torch.zeros_like(mean[..., :1]), mean[..., 1:]], dim=-1)  # (0, ty)
             if self.mount is not None:
-                mount = self.mount.to(pred.dtype).expand_as(pred[..., :2])
+                mount = self.mount.to(pred.dtype)
+                if self.mount_axes == "vertical":
+                    mount = torch.cat([torch.zeros_like(mount[:1]), mount[1:]])
+                mount = mount.expand_as(pred[..., :2])
                 offset = mount if offset is None else offset + mount
             return vehicle_motion(pred, offset)
         return pred
