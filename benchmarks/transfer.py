@@ -96,17 +96,17 @@ VEHICLE_PRIORS = ("model.constant_speed=true", "model.travel_offset=vertical")
 """The two priors of the vehicle recipe that are exactly true in the demo's world: one speed per
 snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
 MOUNT = "model.learn_mount=true"
-"""The vehicle recipe's learned direction of travel off the chord (a camera turned or pitched on its car)."""
-VEHICLE_NO_MOUNT = tuple(o for o in VEHICLE if o != MOUNT)
+"""A learned direction of travel off the chord for all the data (a camera turned or pitched on its car)."""
 ABLATIONS: dict[str, tuple[str, ...]] = {
-    "vehicle-no-mount": VEHICLE_NO_MOUNT,
-    "vehicle-no-priors": tuple(o for o in VEHICLE_NO_MOUNT if o not in VEHICLE_PRIORS),
+    "vehicle-no-priors": tuple(o for o in VEHICLE if o not in VEHICLE_PRIORS),
     "paper-no-pose-bn": ("model.pose_norm=none",),
+    "vehicle-mount": (*VEHICLE, MOUNT),
+    "vehicle-pitch-mount": (*VEHICLE, MOUNT, "model.mount_axes=vertical"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
-them: the vehicle recipe without its learned mount (`model.learn_mount`), that one without its two
-priors too, and the paper's without the pose network's batch norm (SfmLearner's pose network has
-none)."""
+them: the vehicle recipe without its two priors, the paper's without the pose network's batch
+norm (SfmLearner's pose network has none), and the vehicle recipe with a learned mount
+(`model.learn_mount`), both its angles or the vertical one alone (`model.mount_axes=vertical`)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")
