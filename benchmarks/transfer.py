@@ -33,7 +33,8 @@ Each run writes RUN/trained.json when it has trained and RUN/result.json when it
 a benchmark killed and started again skips what is done (an unfinished training starts over:
 its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
 is scored again, and one whose recipe has changed since it trained, trained again; a result.json
-from before the constant depth map's ratio gets it from its stored Abs Rel). `--evaluate-only` scores every trained run again and trains nothing. Writes
+from before the constant depth map's ratio gets it from its stored Abs Rel). `--evaluate-only`
+scores every trained run again and trains nothing (a run of a changed recipe is left out). Writes
 OUT/transfer.json (every run and the means) and OUT/transfer.md (one table for equal time, one for
 equal steps).
 
@@ -554,9 +555,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if result is not None and result["overrides"] != list(RECIPES[run.recipe]):
             # The recipe changed since this run trained: its figures are another recipe's.
             print(f"{run.key}: trained with {result['overrides']}, not the recipe's {list(RECIPES[run.recipe])}; "
-                  "training again", flush=True)
+                  + ("left out" if args.evaluate_only else "training again"), flush=True)
+            if args.evaluate_only:
+                return None
             result = None
-            (run_dir / "trained.json").unlink()
+            (run_dir / "trained.json").unlink(missing_ok=True)
         if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
             completed = with_constant_depth(result, constant)
             if completed is not result:

@@ -165,6 +165,8 @@ def test_a_run_trained_with_another_recipe_is_trained_again(transfer: ModuleType
     result_path.write_text(json.dumps({**result, "overrides": ["model.pose_norm=none"]}))
     threads = torch.get_num_threads()
     try:
+        scored = transfer.main(["--out", str(out), *FAMILY, "--evaluate-only"])
+        assert key not in scored["runs"] and (result_path.parent / "trained.json").is_file()  # left out, kept
         again = transfer.main(["--out", str(out), *FAMILY])
     finally:
         torch.set_num_threads(threads)
