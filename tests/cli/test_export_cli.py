@@ -23,6 +23,7 @@ RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical"}),
     ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical", "learn_mount": True}),
+    ("affine_flow", {"motion_model": "vehicle", "travel_offset": "vertical", "learn_mount": True, "mount_axes": "vertical"}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])
