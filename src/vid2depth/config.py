@@ -61,7 +61,7 @@ one speed through each snippet; the rotation is measured from the image's affine
 rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
 average of the weights. None of them is in the paper. `model.learn_mount` is not in it: its
 sideways angle drifts by about a degree where nothing identifies it, which on the demo's straight
-camera tripled the ATE (docs/findings.md, "Ego-motion on other cameras")."""
+camera tripled the ATE at seed 0 (docs/findings.md, "Ego-motion on other cameras")."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 UNKNOWN_CAMERA_HFOV_DEG = 60.0

@@ -40,8 +40,8 @@ DRIVING_RECIPE = "vehicle"
 """The recipe of a video that does not look hand-held: on the eval family of worlds, trained on
 three worlds and tested on three others at 700 steps, its ego-motion scored 0.94x the
 constant-motion baseline at each of three seeds, against the paper config's 1.40 +- 0.48x; trained
-on a test world's own drives, 2.75x against 7.19x (docs/transfer.md, "Figures"); on a synthetic
-drive its fit learns depth (README)."""
+on a test world's own drives, 3.18 +- 0.55x (three seeds) against 7.19x (seed 0; docs/transfer.md,
+"Figures"); on a synthetic drive its fit learns depth (README)."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
