@@ -271,7 +271,7 @@ def constant_depth_scores(gts: Sequence[np.ndarray]) -> dict[str, float]:
     return {name: depth["caps"][CAP][name] for name in ("abs_rel", "a1")}
 
 
-def test_drives(test_roots: dict[int, Path]) -> tuple[dict[int, np.ndarray], dict[str, dict]]:
+def read_test_drives(test_roots: dict[int, Path]) -> tuple[dict[int, np.ndarray], dict[str, dict]]:
     """Per test world, read once: the ground-truth poses `(N, 4, 4)` of its test scene, and
     `constant_depth_scores` of its ground-truth depth (keyed by the world's seed as a string)."""
     poses, constant = {}, {}
@@ -524,7 +524,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         train_roots["family"] = [family_world(settings, seed, "train", args.scenes) for seed in args.train_worlds]
     if "demo" in args.train_on:
         train_roots["demo"] = [pipeline.world_dataset(settings, "street", "drive")]
-    poses, constant = test_drives(test_roots)
+    poses, constant = read_test_drives(test_roots)
     baseline = {source: baselines(roots, poses) for source, roots in train_roots.items()}
     own_roots = {}
     if "own" in args.train_on:

@@ -2,28 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from bench_module import load_benchmark
 
-ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--steps", "1", "--budget", "600", "--scenes", "1", "--frames", "8", "--height", "32", "--width", "96",
         "--width-mult", "0.125", "--workers", "1", "--device", "cpu"]  # fmt: skip
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("smoke_demo_seeds", ROOT / "benchmarks" / "demo_seeds.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-demo_seeds = _load()
+demo_seeds = load_benchmark("demo_seeds")
 
 
 @pytest.fixture(autouse=True)

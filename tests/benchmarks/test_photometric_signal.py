@@ -3,25 +3,19 @@ tiny world (two frames at 32x96, two variants, the demo's street)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
+from bench_module import load_benchmark
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def signal() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_photometric_signal", ROOT / "benchmarks" / "photometric_signal.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("photometric_signal")
 
 
 K = np.array([[100.0, 0.0, 6.0], [0.0, 100.0, 4.0], [0.0, 0.0, 1.0]])

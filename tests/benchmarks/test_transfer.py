@@ -7,21 +7,19 @@ The figures of the tiny run mean nothing; only what the outputs hold and how the
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
 import torch
+from bench_module import load_benchmark
 from PIL import Image
 
 from vid2depth.config import load_config
 
-ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--recipes", "paper,vehicle", "--train-worlds", "0,1", "--test-worlds", "5", "--seeds", "0", "--steps", "2",
         "--jobs", "2", "--height", "32", "--width", "96", "--width-mult", "0.125", "--scenes", "1", "--frames", "8"]
 """The smoke run's options, but for its source: 2 recipes, one seed, 2 steps."""
@@ -30,18 +28,9 @@ FAMILY = [*TINY, "--train-on", "family"]
 another folder, and two more runs would double the test's time)."""
 
 
-def load() -> ModuleType:
-    """benchmarks/transfer.py, imported by path (benchmarks/ is no package)."""
-    spec = importlib.util.spec_from_file_location("bench_transfer", ROOT / "benchmarks" / "transfer.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def transfer() -> ModuleType:
-    return load()
+    return load_benchmark("transfer")
 
 
 @pytest.fixture(scope="module")
