@@ -96,18 +96,19 @@ RECIPES: dict[str, tuple[str, ...]] = {
 VEHICLE_PRIORS = ("model.constant_speed=true", "model.travel_offset=vertical")
 """The two priors of the vehicle recipe that are exactly true in the demo's world: one speed per
 snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
-MOUNT = "model.learn_mount=true"
-"""A learned direction of travel off the chord for all the data (a camera turned or pitched on its car)."""
+MOUNT = ("model.learn_mount=true", "model.mount_axes=vertical")
+"""The vehicle recipe's learned vertical angle of travel off the chord for all the data (a camera
+pitched on its car)."""
 ABLATIONS: dict[str, tuple[str, ...]] = {
-    "vehicle-no-priors": tuple(o for o in VEHICLE if o not in VEHICLE_PRIORS),
+    "vehicle-no-mount": tuple(o for o in VEHICLE if o not in MOUNT),
+    "vehicle-no-priors": tuple(o for o in VEHICLE if o not in MOUNT + VEHICLE_PRIORS),
     "paper-no-pose-bn": ("model.pose_norm=none",),
-    "vehicle-mount": (*VEHICLE, MOUNT),
-    "vehicle-pitch-mount": (*VEHICLE, MOUNT, "model.mount_axes=vertical"),
+    "vehicle-both-mount": (*VEHICLE, "model.mount_axes=both"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
-them: the vehicle recipe without its two priors, the paper's without the pose network's batch
-norm (SfmLearner's pose network has none), and the vehicle recipe with a learned mount
-(`model.learn_mount`), both its angles or the vertical one alone (`model.mount_axes=vertical`)."""
+them: the vehicle recipe without its learned mount, and without the mount and its two priors as
+well; the paper's without the pose network's batch norm (SfmLearner's pose network has none); and
+the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its sideways one too)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

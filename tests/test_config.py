@@ -14,6 +14,7 @@ from vid2depth.config import (
     DataConfig,
     LossConfig,
     ModelConfig,
+    VEHICLE,
     TrainConfig,
     config_to_yaml,
     field_docs,
@@ -68,7 +69,6 @@ class TestValidation:
             (lambda: ModelConfig(constant_speed=True), "model.constant_speed"),
             (lambda: ModelConfig(travel_offset="vertical"), "model.travel_offset"),
             (lambda: ModelConfig(learn_mount=True), "model.learn_mount"),
-            (lambda: ModelConfig(motion_model="vehicle", mount_axes="vertical"), "model.mount_axes"),
             (lambda: ModelConfig(motion_model="vehicle", learn_mount=True, mount_axes="x"), "model.mount_axes"),
             (lambda: ModelConfig(motion_model="vehicle", travel_offset="up"), "model.travel_offset"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
@@ -165,6 +165,17 @@ class TestOverrides:
         config = base.with_overrides(["train.seed=1", "train.seed=2"])
         assert config.train.seed == 2
         assert base.train.seed == 0
+
+    def test_the_vehicle_recipe_turns_its_mount_off_with_one_override(self) -> None:
+        """`--vehicle --set model.learn_mount=false`: the recipe's `mount_axes=vertical` stays but
+        acts only with the learned mount, so the config builds and compares equal, in effect, to one
+        that never set it."""
+        off = Config().with_overrides([*VEHICLE, "model.learn_mount=false"])
+        assert not off.model.learn_mount and off.model.mount_axes == "vertical"
+        plain = Config().with_overrides([o for o in VEHICLE if "mount" not in o])
+        assert off.in_effect() == plain.in_effect() and off.to_dict() != plain.to_dict()
+        on = Config().with_overrides(list(VEHICLE))
+        assert on.in_effect()["model"]["mount_axes"] == "vertical"
 
     def test_string_fields_are_verbatim(self) -> None:
         config = Config().with_overrides(["data.root=/runs/a: b", "data.train_split=2024"])

@@ -47,7 +47,8 @@ def test_a_drive_gets_the_vehicle_recipe_and_every_output(drive):
     record = json.loads((out / "fit.json").read_text())
     choices = record["choices"]
     assert choices["recipe"] == "vehicle" and choices["learn_intrinsics"]
-    assert "mount_deg" not in record["outputs"]  # the vehicle recipe learns no mount
+    mount = record["outputs"]["mount_deg"]  # the vehicle recipe learns the mount's vertical angle alone
+    assert mount["right"] == 0.0 and mount["down"] != 0.0
     assert (choices["height"], choices["width"], choices["crops"]) == (72, 128, "none")
     assert record["training"]["steps"] == 600
     summary = record["outputs"]["inputs"]["video"]
@@ -122,18 +123,19 @@ def test_a_hand_held_ride_gets_the_hand_held_recipe(tmp_path_factory, capsys):
 
 
 def test_a_learned_mount_is_printed_and_stored(tmp_path_factory, capsys):
-    """`--set model.learn_mount=true`: the direction the camera travels in, as the pose network's
-    learned mount says (`mount_angles_deg`), in fit.json and on the terminal."""
+    """`--set model.mount_axes=both` (the vehicle recipe learns the vertical angle alone): the
+    direction the camera travels in, as the pose network's learned mount says (`mount_angles_deg`),
+    in fit.json and on the terminal."""
     from vid2depth.models.pose_net import mount_angles_deg
     from vid2depth.training.checkpoint import load_checkpoint
 
     scene = _video(tmp_path_factory, "drive", 16)
     out = tmp_path_factory.mktemp("fit_mount") / "fit"
     assert main(["fit", str(scene / "video.mp4"), "--out", str(out), "--steps", "3",
-                 "--set", "model.learn_mount=true"]) == 0
+                 "--set", "model.mount_axes=both"]) == 0
     record = json.loads((out / "fit.json").read_text())
     mount = record["outputs"]["mount_deg"]
     state = load_checkpoint(Path(record["outputs"]["checkpoint"]))
     right, down = mount_angles_deg(state["pose_net"]["mount"])
-    assert mount == {"right": right, "down": down} and (right, down) != (0.0, 0.0)  # 3 Adam steps moved it
+    assert mount == {"right": right, "down": down} and right != 0.0 and down != 0.0  # 3 Adam steps moved both
     assert f"{right:+.1f} deg to the right and {down:+.1f} deg down" in capsys.readouterr().err

@@ -51,19 +51,26 @@ VEHICLE = (
     "model.pose_input=affine_flow",
     "model.constant_speed=true",
     "model.travel_offset=vertical",
+    "model.learn_mount=true",
+    "model.mount_axes=vertical",
     "loss.rotation_consistency_weight=1.0",
     "train.ema_decay=0.99",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default;
 docs/findings.md, "Ego-motion on smooth drives"): the translation moves along the arc the rotation
 implies (a car cannot slide sideways), tilted up or down by the body's pitch on its suspension, at
-one speed through each snippet; the rotation is measured from the image's affine motion, which the
+one speed through each snippet, and by one learned vertical angle for all the data (the camera
+mounted pitched on its car; docs/findings.md, "Ego-motion on other cameras": 1.38x the constant
+motion on the eval family's own drives against 3.18x without it, 3 seeds, and the same figures on
+the demo's straight camera); the rotation is measured from the image's affine motion, which the
 rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
-average of the weights. None of them is in the paper. `model.learn_mount` is not in it: its
-sideways angle drifts by about a degree where nothing identifies it, which on the demo's straight
-camera tripled the ATE at seed 0 (docs/findings.md, "Ego-motion on other cameras")."""
+average of the weights. None of them is in the paper. The mount's sideways angle is not learned
+(`model.mount_axes=both`): nothing identifies it, and its drift of about a degree tripled the ATE
+of the demo's straight camera at seed 0."""
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
+LEARNED_MOUNT_FIELDS = ("mount_axes",)
+"""Fields of the model group that act only with `model.learn_mount`."""
 UNKNOWN_CAMERA_HFOV_DEG = 60.0
 """The horizontal field of view assumed for a camera nobody knows: the nominal intrinsics of
 `prepare video --unknown-intrinsics` and the start of the learned intrinsics
@@ -137,8 +144,9 @@ class ModelConfig:
     """With `motion_model=vehicle`: learn one direction of travel off the chord for all the data,
     two numbers added to `travel_offset`'s (the camera's mount on its car: one camera only)."""
     mount_axes: str = "both"
-    """With `learn_mount`: "both" learns the mount's sideways and vertical angles, "vertical" its
-    vertical one alone (the sideways one is not identified by the photometric loss and drifts)."""
+    """With `learn_mount` (no effect without it): "both" learns the mount's sideways and vertical
+    angles, "vertical" its vertical one alone (the sideways one is not identified by the
+    photometric loss and drifts)."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
@@ -177,8 +185,6 @@ class ModelConfig:
         if self.learn_mount and self.motion_model != "vehicle":
             raise ValueError("model.learn_mount needs model.motion_model=vehicle")
         _check_choice("model.mount_axes", self.mount_axes, MOUNT_AXES)
-        if self.mount_axes != "both" and not self.learn_mount:
-            raise ValueError(f"model.mount_axes={self.mount_axes} needs model.learn_mount=true")
 
 
 @dataclass(frozen=True)
@@ -482,10 +488,14 @@ class Config:
 
     def in_effect(self) -> dict[str, dict[str, Any]]:
         """`to_dict` without the fields that change nothing here (`LEARNED_CAMERA_FIELDS` when the
-        intrinsics are not learned), for comparing two runs' configs."""
+        intrinsics are not learned, `LEARNED_MOUNT_FIELDS` when the mount is not), for comparing
+        two runs' configs."""
         tree = self.to_dict()
         if not self.model.learn_intrinsics:
             for name in LEARNED_CAMERA_FIELDS:
+                del tree["model"][name]
+        if not self.model.learn_mount:
+            for name in LEARNED_MOUNT_FIELDS:
                 del tree["model"][name]
         return tree
 

@@ -37,10 +37,11 @@ from vid2depth.config import HAND_HELD, VEHICLE, Config, DataConfig, LossConfig,
 RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-held": HAND_HELD}
 """What `--recipe` may name: the paper's config, `train --vehicle`'s and `train --hand-held`'s."""
 DRIVING_RECIPE = "vehicle"
-"""The recipe of a video that does not look hand-held: on the eval family of worlds, trained on
-three worlds and tested on three others at 700 steps, its ego-motion scored 0.94x the
-constant-motion baseline at each of three seeds, against the paper config's 1.40 +- 0.48x; trained
-on a test world's own drives, 3.18 +- 0.55x (three seeds) against 7.19x (seed 0; docs/transfer.md,
+"""The recipe of a video that does not look hand-held: on the eval family of worlds at 700 steps,
+trained on a test world's own drives (one camera, as a fit's), its ego-motion scored 1.38 +- 0.44x
+the constant-motion baseline over three seeds, against 7.19x for the paper's config (seed 0);
+trained on three worlds and tested on three others, the recipe without its learned mount scored
+0.94x at each of three seeds, against the paper config's 1.40 +- 0.48x (docs/transfer.md,
 "Figures"); on a synthetic drive its fit learns depth (README)."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""

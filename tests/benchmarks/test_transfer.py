@@ -256,11 +256,12 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     paper = recipe("paper")
     assert paper.model.motion_model == "free" and paper.loss.normalize_smoothness and paper.train.lr == 1e-3
     assert recipe("vehicle").model.motion_model == "vehicle" and recipe("vehicle").train.ema_decay == 0.99
-    vehicle, mount, pitch, no_priors = (recipe(name).model for name in (
-        "vehicle", "vehicle-mount", "vehicle-pitch-mount", "vehicle-no-priors"))
-    assert not vehicle.learn_mount and vehicle.travel_offset == "vertical" and vehicle.constant_speed
-    assert mount.learn_mount and mount.mount_axes == "both" and mount.travel_offset == "vertical"
-    assert pitch.learn_mount and pitch.mount_axes == "vertical" and pitch.constant_speed
+    vehicle, both, no_mount, no_priors = (recipe(name).model for name in (
+        "vehicle", "vehicle-both-mount", "vehicle-no-mount", "vehicle-no-priors"))
+    assert vehicle.learn_mount and vehicle.mount_axes == "vertical" and vehicle.travel_offset == "vertical"
+    assert vehicle.constant_speed
+    assert both.learn_mount and both.mount_axes == "both" and both.travel_offset == "vertical" and both.constant_speed
+    assert not no_mount.learn_mount and no_mount.travel_offset == "vertical" and no_mount.constant_speed
     assert not no_priors.learn_mount and no_priors.travel_offset == "none" and not no_priors.constant_speed
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out

@@ -92,8 +92,8 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
 
     plain, car = config(), config("--vehicle")
     assert (car.model.motion_model, car.model.pose_input, car.model.constant_speed, car.model.travel_offset,
-            car.model.learn_mount, car.loss.rotation_consistency_weight, car.train.ema_decay) == (
-        "vehicle", "affine_flow", True, "vertical", False, 1.0, 0.99)
+            car.model.learn_mount, car.model.mount_axes, car.loss.rotation_consistency_weight,
+            car.train.ema_decay) == ("vehicle", "affine_flow", True, "vertical", True, "vertical", 1.0, 0.99)
     assert plain.model.motion_model == "free" and plain.train.ema_decay is None and not plain.model.learn_mount
     assert car.data == plain.data
     assert dataclasses.replace(car.train, ema_decay=None) == plain.train
