@@ -5,6 +5,7 @@ The end-to-end runs on synthetic videos are in test_fit_e2e.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -105,6 +106,18 @@ def test_fit_config_applies_the_recipe_budget_and_overrides():
                                      overrides=("train.lr=5e-4",)), _record("vehicle", learn=False))
     assert vehicle.to_dict() == vehicle.with_overrides(list(VEHICLE)).to_dict()
     assert vehicle.train.max_steps == 50 and vehicle.train.time_budget_s is None and vehicle.train.lr == 5e-4
+    assert vehicle.model.learn_mount and vehicle.model.mount_axes == "vertical"
+
+
+def test_a_fit_that_learns_the_camera_learns_no_mount():
+    """The vehicle recipe's mount is off where the camera is learned (`LEARNED_CAMERA_OVERRIDES`),
+    and `--set` still wins over it."""
+    settings = FitSettings(inputs=(Path("v.mp4"),), out=Path("o"))
+    learned = fit_config(settings, _record("vehicle", learn=True))
+    assert learned.model.learn_intrinsics and not learned.model.learn_mount
+    assert learned.model.motion_model == "vehicle" and learned.model.constant_speed
+    asked = fit_config(dataclasses.replace(settings, overrides=("model.learn_mount=true",)), _record("vehicle", learn=True))
+    assert asked.model.learn_mount and asked.model.mount_axes == "vertical"
 
 
 def test_learned_intrinsics_scale_to_the_full_frame():

@@ -23,6 +23,10 @@ from vid2depth.eval.visualize import read_ply
 from vid2depth.fit import score_depth
 
 SCENE = "train_000"
+# The drive's 600-step fit takes about 5 minutes alone on 2 cores of an AMD EPYC Zen 3, but on a
+# container 2.6x slower with a one-thread job beside it, it ran past the suite's 600-s limit: this
+# module's limit is 30 minutes (still a guard against a hang).
+pytestmark = pytest.mark.timeout(1800)
 
 
 def _video(tmp_path_factory, motion: str, frames: int) -> Path:
@@ -47,8 +51,7 @@ def test_a_drive_gets_the_vehicle_recipe_and_every_output(drive):
     record = json.loads((out / "fit.json").read_text())
     choices = record["choices"]
     assert choices["recipe"] == "vehicle" and choices["learn_intrinsics"]
-    mount = record["outputs"]["mount_deg"]  # the vehicle recipe learns the mount's vertical angle alone
-    assert mount["right"] == 0.0 and mount["down"] != 0.0
+    assert "mount_deg" not in record["outputs"]  # with a learned camera a fit learns no mount
     assert (choices["height"], choices["width"], choices["crops"]) == (72, 128, "none")
     assert record["training"]["steps"] == 600
     summary = record["outputs"]["inputs"]["video"]
@@ -82,6 +85,8 @@ def test_a_drive_fit_learns_depth_and_a_cloud_near_the_truth(drive):
     # Abs Rel over the constant map's (0.752), measured on an AMD EPYC Zen 3 (fp32) with --seed
     # 0/1/2/3/4: 0.387/0.616/0.632/0.605/0.634 (at 300 steps they spread from 0.46 to 0.92, hence
     # 600). Another CPU's rounding makes another run, so the bound is 26 % above the worst seed.
+    # With the vehicle recipe's learned mount, seeds 0/1/2 scored 0.327/0.661/0.783, which is why
+    # a fit that learns the camera leaves the mount off (vid2depth.fit.LEARNED_CAMERA_OVERRIDES).
     assert scores["abs_rel"] < 0.8 * scores["constant_abs_rel"], scores
     record = json.loads((out / "fit.json").read_text())
     stride = record["choices"]["strides"]["video"]
@@ -123,16 +128,17 @@ def test_a_hand_held_ride_gets_the_hand_held_recipe(tmp_path_factory, capsys):
 
 
 def test_a_learned_mount_is_printed_and_stored(tmp_path_factory, capsys):
-    """`--set model.mount_axes=both` (the vehicle recipe learns the vertical angle alone): the
-    direction the camera travels in, as the pose network's learned mount says (`mount_angles_deg`),
-    in fit.json and on the terminal."""
+    """`--set model.learn_mount=true --set model.mount_axes=both` (a fit that learns the camera
+    learns no mount; the vehicle recipe's mount is its vertical angle alone): the direction the
+    camera travels in, as the pose network's learned mount says (`mount_angles_deg`), in fit.json
+    and on the terminal."""
     from vid2depth.models.pose_net import mount_angles_deg
     from vid2depth.training.checkpoint import load_checkpoint
 
     scene = _video(tmp_path_factory, "drive", 16)
     out = tmp_path_factory.mktemp("fit_mount") / "fit"
     assert main(["fit", str(scene / "video.mp4"), "--out", str(out), "--steps", "3",
-                 "--set", "model.mount_axes=both"]) == 0
+                 "--set", "model.learn_mount=true", "--set", "model.mount_axes=both"]) == 0
     record = json.loads((out / "fit.json").read_text())
     mount = record["outputs"]["mount_deg"]
     state = load_checkpoint(Path(record["outputs"]["checkpoint"]))

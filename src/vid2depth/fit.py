@@ -38,11 +38,18 @@ RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-he
 """What `--recipe` may name: the paper's config, `train --vehicle`'s and `train --hand-held`'s."""
 DRIVING_RECIPE = "vehicle"
 """The recipe of a video that does not look hand-held: on the eval family of worlds at 700 steps,
-trained on a test world's own drives (one camera, as a fit's), its ego-motion scored 1.38 +- 0.44x
-the constant-motion baseline over three seeds, against 7.19x for the paper's config (seed 0);
-trained on three worlds and tested on three others, the recipe without its learned mount scored
-0.94x at each of three seeds, against the paper config's 1.40 +- 0.48x (docs/transfer.md,
-"Figures"); on a synthetic drive its fit learns depth (README)."""
+trained on a test world's own drives (one known camera), its ego-motion scored 1.38 +- 0.44x the
+constant-motion baseline over three seeds, and 3.18 +- 0.55x without its mount (as a fit that
+learns the camera runs it), against 7.19x for the paper's config (seed 0); trained on three worlds
+and tested on three others, 0.93 +- 0.03x with the mount and 0.94x without, against the paper
+config's 1.40 +- 0.48x (docs/transfer.md, "Figures"); on a synthetic drive its fit learns depth
+(README)."""
+LEARNED_CAMERA_OVERRIDES: dict[str, tuple[str, ...]] = {"vehicle": ("model.learn_mount=false",)}
+"""What a fit adds to its recipe when it learns the camera. The vehicle recipe's learned mount was
+measured with known intrinsics; on a drive, which leaves the learned focal length undetermined, it
+drifted on a level camera (0.08, 0.24 and 0.60 degrees down at seeds 0/1/2 of the suite's 600-step
+drive fit) and the worst seed's depth fell to 0.78x the constant map's Abs Rel against 0.63x
+without it (docs/findings.md, "Your own video")."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
@@ -478,8 +485,8 @@ def resumed_settings(settings: FitSettings, record: dict) -> FitSettings:
 
 def fit_config(settings: FitSettings, record: dict) -> Config:
     """The training config of a fit: the demo's CPU-tested base (lr, mean-normalised smoothness),
-    the chosen frame size and width, the recipe, learned intrinsics when the camera is unknown, the
-    budget, then `--set`."""
+    the chosen frame size and width, the recipe, learned intrinsics when the camera is unknown (and
+    then `LEARNED_CAMERA_OVERRIDES`), the budget, then `--set`."""
     choices = record["choices"]
     budget = settings.budget_s
     if budget is None and settings.steps is None:
@@ -496,7 +503,10 @@ def fit_config(settings: FitSettings, record: dict) -> Config:
                           init_from="" if settings.init_from is None else str(Path(settings.init_from).resolve()),
                           log_every=5, image_log_every=200, checkpoint_every=100),
     )
-    return config.with_overrides([*RECIPES[choices["recipe"]], *settings.overrides])
+    recipe = RECIPES[choices["recipe"]]
+    if choices["learn_intrinsics"]:
+        recipe = (*recipe, *LEARNED_CAMERA_OVERRIDES.get(choices["recipe"], ()))
+    return config.with_overrides([*recipe, *settings.overrides])
 
 
 def _train(settings: FitSettings, record: dict, out: Path) -> dict:
