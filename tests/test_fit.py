@@ -110,7 +110,7 @@ def test_fit_config_applies_the_recipe_budget_and_overrides():
 
 
 def test_a_fit_that_learns_the_camera_learns_no_mount():
-    """The vehicle recipe's mount is off where the camera is learned (`LEARNED_CAMERA_OVERRIDES`),
+    """The vehicle recipe's mount is off where the camera is learned (`vid2depth.config.vehicle_recipe`),
     and `--set` still wins over it."""
     settings = FitSettings(inputs=(Path("v.mp4"),), out=Path("o"))
     learned = fit_config(settings, _record("vehicle", learn=True))

@@ -61,12 +61,27 @@ docs/findings.md, "Ego-motion on smooth drives"): the translation moves along th
 implies (a car cannot slide sideways), tilted up or down by the body's pitch on its suspension, at
 one speed through each snippet, and by one learned vertical angle for all the data (the camera
 mounted pitched on its car; docs/findings.md, "Ego-motion on other cameras": 1.38x the constant
-motion on the eval family's own drives against 3.18x without it, 3 seeds, and the same figures on
-the demo's straight camera); the rotation is measured from the image's affine motion, which the
-rotation-consistency loss teaches the network to read; and validation and checkpoints use a moving
+motion on the eval family's own drives against 3.18x without it, 3 seeds, and nearly the same
+figures on the demo's level camera; not where the camera is learned too, `vehicle_recipe`); the
+rotation is measured from the image's affine motion, which the rotation-consistency loss teaches
+the network to read; and validation and checkpoints use a moving
 average of the weights. None of them is in the paper. The mount's sideways angle is not learned
 (`model.mount_axes=both`): nothing identifies it, and its drift of about a degree tripled the ATE
 of the demo's straight camera at seed 0."""
+VEHICLE_LEARNED_CAMERA = ("model.learn_mount=false",)
+"""What the vehicle recipe adds where the camera is learned too (`train --vehicle
+--learn-intrinsics`, a `vid2depth fit` without `--hfov`, `demo --learn-intrinsics`): no mount. Its
+gain was measured with known cameras; a drive leaves a learned focal length undetermined, and on
+the suite's 600-step drive fit the mount drifted on a level camera (0.08, 0.24 and 0.60 degrees
+down at seeds 0/1/2) and the worst seed's depth fell to 0.78x the constant map's Abs Rel against
+0.63x without it (docs/findings.md, "Your own video")."""
+
+
+def vehicle_recipe(learn_intrinsics: bool) -> tuple[str, ...]:
+    """`VEHICLE`, and `VEHICLE_LEARNED_CAMERA` after it where the camera is learned."""
+    return (*VEHICLE, *VEHICLE_LEARNED_CAMERA) if learn_intrinsics else VEHICLE
+
+
 LEARNED_CAMERA_FIELDS = ("intrinsics_head", "focal_relative_motion", "square_pixels")
 """Fields of the model group that act only with `model.learn_intrinsics`."""
 LEARNED_MOUNT_FIELDS = ("mount_axes",)

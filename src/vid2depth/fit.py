@@ -32,7 +32,16 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from vid2depth.config import HAND_HELD, VEHICLE, Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from vid2depth.config import (
+    HAND_HELD,
+    VEHICLE,
+    Config,
+    DataConfig,
+    LossConfig,
+    ModelConfig,
+    TrainConfig,
+    vehicle_recipe,
+)
 
 RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-held": HAND_HELD}
 """What `--recipe` may name: the paper's config, `train --vehicle`'s and `train --hand-held`'s."""
@@ -44,12 +53,6 @@ learns the camera runs it), against 7.19x for the paper's config (seed 0); train
 and tested on three others, 0.93 +- 0.03x with the mount and 0.94x without, against the paper
 config's 1.40 +- 0.48x (docs/transfer.md, "Figures"); on a synthetic drive its fit learns depth
 (README)."""
-LEARNED_CAMERA_OVERRIDES: dict[str, tuple[str, ...]] = {"vehicle": ("model.learn_mount=false",)}
-"""What a fit adds to its recipe when it learns the camera. The vehicle recipe's learned mount was
-measured with known intrinsics; on a drive, which leaves the learned focal length undetermined, it
-drifted on a level camera (0.08, 0.24 and 0.60 degrees down at seeds 0/1/2 of the suite's 600-step
-drive fit) and the worst seed's depth fell to 0.78x the constant map's Abs Rel against 0.63x
-without it (docs/findings.md, "Your own video")."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
@@ -485,8 +488,8 @@ def resumed_settings(settings: FitSettings, record: dict) -> FitSettings:
 
 def fit_config(settings: FitSettings, record: dict) -> Config:
     """The training config of a fit: the demo's CPU-tested base (lr, mean-normalised smoothness),
-    the chosen frame size and width, the recipe, learned intrinsics when the camera is unknown (and
-    then `LEARNED_CAMERA_OVERRIDES`), the budget, then `--set`."""
+    the chosen frame size and width, the recipe, learned intrinsics when the camera is unknown (and then
+    the vehicle recipe without its mount: `vid2depth.config.vehicle_recipe`), the budget, then `--set`."""
     choices = record["choices"]
     budget = settings.budget_s
     if budget is None and settings.steps is None:
@@ -504,8 +507,8 @@ def fit_config(settings: FitSettings, record: dict) -> Config:
                           log_every=5, image_log_every=200, checkpoint_every=100),
     )
     recipe = RECIPES[choices["recipe"]]
-    if choices["learn_intrinsics"]:
-        recipe = (*recipe, *LEARNED_CAMERA_OVERRIDES.get(choices["recipe"], ()))
+    if choices["recipe"] == "vehicle":
+        recipe = vehicle_recipe(choices["learn_intrinsics"])
     return config.with_overrides([*recipe, *settings.overrides])
 
 

@@ -314,6 +314,11 @@ def test_street_models_get_the_vehicle_recipe_and_the_park_worlds_the_papers(tmp
     car = Config().with_overrides(list(VEHICLE))
     assert models() == models(ablation=True) == {(car.model.motion_model, car.model.pose_input, True, "vertical", 1.0, 0.99)}
     assert car.model.motion_model == "vehicle"
+    settings = DemoSettings(out=tmp_path).resolved()
+    street = pipeline.Experiment(tmp_path / "data", "street")
+    assert pipeline.experiment_config(settings, street).model.learn_mount
+    learned = pipeline.experiment_config(DemoSettings(out=tmp_path, learn_intrinsics=True).resolved(), street)
+    assert learned.model.learn_intrinsics and not learned.model.learn_mount  # vid2depth.config.vehicle_recipe
     paper = {("free", "stack", False, "none", 0.0, None)}
     assert models(motion_model="free") == models(cross_domain=True) == models(finetune=True) == paper
     with pytest.raises(ValueError, match="--motion-model"):

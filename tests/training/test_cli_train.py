@@ -97,6 +97,11 @@ def test_vehicle_sets_its_recipe_and_excludes_hand_held(capsys) -> None:
     assert plain.model.motion_model == "free" and plain.train.ema_decay is None and not plain.model.learn_mount
     assert car.data == plain.data
     assert dataclasses.replace(car.train, ema_decay=None) == plain.train
+    # A learned camera, by the flag or by --set: the recipe without its mount; --set still wins.
+    for learned in (config("--vehicle", "--learn-intrinsics"), config("--vehicle", "--set", "model.learn_intrinsics=true")):
+        assert learned.model.learn_intrinsics and not learned.model.learn_mount and learned.model.constant_speed
+    assert config("--vehicle", "--learn-intrinsics", "--set", "model.learn_mount=true").model.learn_mount
+    assert not config("--learn-intrinsics").model.learn_mount
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--data", "d", "--out", "r", "--vehicle", "--hand-held"])
     assert "not allowed with argument" in capsys.readouterr().err

@@ -1,10 +1,11 @@
 """`vid2depth train`: learn depth and ego-motion from a prepared data folder.
 
-The config is built once, in this order: defaults (or, with `--resume`, the run's own
+The config is built in this order: defaults (or, with `--resume`, the run's own
 config.yaml), then the frame size and count of the data's manifest.json (where neither a flag,
 `--config` nor `--set` gives them), then `--config FILE.yaml`, then `--hand-held`'s or
-`--vehicle`'s recipe (`vid2depth.config.HAND_HELD`, `VEHICLE`), then the convenience flags, then
-`--set a.b=c` items.
+`--vehicle`'s recipe (`vid2depth.config.HAND_HELD`, `VEHICLE`), then the convenience flags (and
+with `--vehicle` and a learned camera, `VEHICLE_LEARNED_CAMERA`: no mount), then `--set a.b=c`
+items.
 `--print-config` prints the result and exits. `--init-from CHECKPOINT` (fine-tuning) takes only
 the weights from the checkpoint, never its config, and excludes `--resume`.
 
@@ -24,7 +25,16 @@ from pathlib import Path
 import yaml
 
 from vid2depth.cli import add_precision_flag
-from vid2depth.config import HAND_HELD, ICP_CORRESPONDENCES, ICP_METRICS, VEHICLE, Config, config_to_yaml, load_config
+from vid2depth.config import (
+    HAND_HELD,
+    ICP_CORRESPONDENCES,
+    ICP_METRICS,
+    VEHICLE,
+    VEHICLE_LEARNED_CAMERA,
+    Config,
+    config_to_yaml,
+    load_config,
+)
 
 EXIT_DIVERGED = 3
 
@@ -135,7 +145,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide "
         "sideways; its body may pitch a little on its suspension, and its camera sit pitched on it), applied before the other flags and --set: "
-        f"{' '.join('--set ' + item for item in VEHICLE)} (docs/findings.md, 'Ego-motion on smooth drives'; not in the paper)",
+        f"{' '.join('--set ' + item for item in VEHICLE)}, and {' '.join('--set ' + item for item in VEHICLE_LEARNED_CAMERA)} "
+        "where the camera is learned (docs/findings.md, 'Ego-motion on smooth drives'; not in the paper)",
     )
     _show_config_defaults(parser)
     parser.set_defaults(func=run)
@@ -242,6 +253,9 @@ def build_config(args: argparse.Namespace) -> Config:
             overrides += [f"{name}={value}" for name in _fields(flag)]
     try:
         config = load_config(args.config, [*overrides, *args.overrides], base=base)
+        if getattr(args, "vehicle", False) and config.model.learn_intrinsics:
+            # A learned camera (by a flag, --set or --config): the recipe without its mount, before --set.
+            config = load_config(args.config, [*overrides, *VEHICLE_LEARNED_CAMERA, *args.overrides], base=base)
     except ValueError as error:
         raise _with_flag_names(error, args) from None
     if not config.data.roots:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vid2depth.config import MOTION_MODELS, VEHICLE, Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from vid2depth.config import MOTION_MODELS, Config, DataConfig, LossConfig, ModelConfig, TrainConfig, vehicle_recipe
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
 from vid2depth.demo import report
 from vid2depth.eval.depth import evaluate_depth_arrays, format_region_table
@@ -260,7 +260,7 @@ def experiment_config(settings: DemoSettings, experiment: Experiment, init_from:
         ),
     )
     if settings.motion_model == "vehicle" and not (settings.cross_domain or settings.finetune):
-        return config.with_overrides(list(VEHICLE))
+        return config.with_overrides(list(vehicle_recipe(settings.learn_intrinsics)))
     return config
 
 
