@@ -99,16 +99,28 @@ snippet, and a translation tilted by the body's pitch (issue #36, item 3)."""
 MOUNT = ("model.learn_mount=true", "model.mount_axes=vertical")
 """The vehicle recipe's learned vertical angle of travel off the chord for all the data (a camera
 pitched on its car)."""
+PHOTOMETRIC = ("loss.ssim_weight=0.85", "loss.reconstruction_weight=0.15")
+"""The vehicle recipe's photometric weights (monodepth2's), in place of the paper's 0.85 L1 and 0.15 SSIM."""
+SMOOTHNESS = ("loss.smoothness_weight=0.01",)
+"""The vehicle recipe's weaker smoothness, in place of the paper's 0.05."""
+VEHICLE_LOSS = ("loss.normalize_smoothness=true", *PHOTOMETRIC, *SMOOTHNESS)
+"""The vehicle recipe's loss: `PHOTOMETRIC` and `SMOOTHNESS` on mean-normalised disparity (which
+the benchmark's demo settings normalise anyway)."""
 ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-no-mount": tuple(o for o in VEHICLE if o not in MOUNT),
     "vehicle-no-priors": tuple(o for o in VEHICLE if o not in MOUNT + VEHICLE_PRIORS),
     "paper-no-pose-bn": ("model.pose_norm=none",),
     "vehicle-both-mount": (*VEHICLE, "model.mount_axes=both"),
+    "vehicle-paper-loss": tuple(o for o in VEHICLE if o not in VEHICLE_LOSS),
+    "vehicle-paper-photometric": tuple(o for o in VEHICLE if o not in PHOTOMETRIC),
+    "vehicle-paper-smoothness": tuple(o for o in VEHICLE if o not in SMOOTHNESS),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
 well; the paper's without the pose network's batch norm (SfmLearner's pose network has none); and
-the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its sideways one too)."""
+the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its sideways one too);
+and the vehicle recipe with the paper's loss weights (the recipe until 2026-12-25), with the
+paper's photometric weights alone, and with the paper's smoothness weight alone."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

@@ -55,6 +55,10 @@ VEHICLE = (
     "model.mount_axes=vertical",
     "loss.rotation_consistency_weight=1.0",
     "train.ema_decay=0.99",
+    "loss.normalize_smoothness=true",
+    "loss.ssim_weight=0.85",
+    "loss.reconstruction_weight=0.15",
+    "loss.smoothness_weight=0.01",
 )
 """Overrides for a camera on a car (`vid2depth train --vehicle`, the demo's default;
 docs/findings.md, "Ego-motion on smooth drives"): the translation moves along the arc the rotation
@@ -64,10 +68,15 @@ mounted pitched on its car; docs/findings.md, "Ego-motion on other cameras": 1.3
 motion on the eval family's own drives against 3.18x without it, 3 seeds, and nearly the same
 figures on the demo's level camera; not where the camera is learned too, `vehicle_recipe`); the
 rotation is measured from the image's affine motion, which the rotation-consistency loss teaches
-the network to read; and validation and checkpoints use a moving
-average of the weights. None of them is in the paper. The mount's sideways angle is not learned
+the network to read; validation and checkpoints use a moving average of the weights; and the
+photometric loss weighs SSIM 0.85 and L1 0.15 (monodepth2's weights, the paper's the other way
+round) beside a smoothness of 0.01 on mean-normalised disparity (the paper's 0.05 on raw
+disparity): on the eval family's compressed, hazy frames the paper's weights left the depth near
+a constant map's (0.95x its Abs Rel), these 0.76x, every seed better (docs/findings.md, "Depth
+on the eval family"). None of them is in the paper. The mount's sideways angle is not learned
 (`model.mount_axes=both`): nothing identifies it, and its drift of about a degree tripled the ATE
-of the demo's straight camera at seed 0."""
+of the demo's straight camera at seed 0 (measured, as the mount's own-drive figures, with the
+paper's loss weights)."""
 VEHICLE_LEARNED_CAMERA = ("model.learn_mount=false",)
 """What the vehicle recipe adds where the camera is learned too (`train --vehicle
 --learn-intrinsics`, a `vid2depth fit` without `--hfov`, `demo --learn-intrinsics`): no mount. Its

@@ -263,6 +263,10 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     assert both.learn_mount and both.mount_axes == "both" and both.travel_offset == "vertical" and both.constant_speed
     assert not no_mount.learn_mount and no_mount.travel_offset == "vertical" and no_mount.constant_speed
     assert not no_priors.learn_mount and no_priors.travel_offset == "none" and not no_priors.constant_speed
+    car_loss, paper_loss = recipe("vehicle").loss, recipe("vehicle-paper-loss").loss
+    assert (car_loss.ssim_weight, car_loss.reconstruction_weight, car_loss.smoothness_weight) == (0.85, 0.15, 0.01)
+    assert (paper_loss.ssim_weight, paper_loss.reconstruction_weight, paper_loss.smoothness_weight) == (0.15, 0.85, 0.05)
+    assert recipe("vehicle-paper-loss").model == vehicle and paper_loss.normalize_smoothness
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):

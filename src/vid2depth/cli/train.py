@@ -144,7 +144,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--vehicle",
         action="store_true",
         help="the recipe for a camera on a car (it drives along arcs at a steady speed and cannot slide "
-        "sideways; its body may pitch a little on its suspension, and its camera sit pitched on it), applied before the other flags and --set: "
+        "sideways; its body may pitch a little on its suspension, and its camera sit pitched on it), with monodepth2's "
+        "SSIM-heavy photometric weights and a weaker smoothness, applied before the other flags and --set: "
         f"{' '.join('--set ' + item for item in VEHICLE)}, and {' '.join('--set ' + item for item in VEHICLE_LEARNED_CAMERA)} "
         "where the camera is learned (docs/findings.md, 'Ego-motion on smooth drives'; not in the paper)",
     )
