@@ -86,7 +86,9 @@ def test_a_drive_fit_learns_depth_and_a_cloud_near_the_truth(drive):
     # 0/1/2/3/4: 0.387/0.616/0.632/0.605/0.634 (at 300 steps they spread from 0.46 to 0.92, hence
     # 600). Another CPU's rounding makes another run, so the bound is 26 % above the worst seed.
     # With the vehicle recipe's learned mount, seeds 0/1/2 scored 0.327/0.661/0.783, which is why
-    # a fit that learns the camera leaves the mount off (vid2depth.config.vehicle_recipe).
+    # a fit that learns the camera leaves the mount off (vid2depth.config.vehicle_recipe). With the
+    # recipe's loss weights of 2026-12-25 (SSIM 0.85, L1 0.15, smoothness 0.01), seeds 0/1/2 scored
+    # 0.311/0.568/0.530 (seed 0 from the suite at two threads, 1 and 2 at one thread).
     assert scores["abs_rel"] < 0.8 * scores["constant_abs_rel"], scores
     record = json.loads((out / "fit.json").read_text())
     stride = record["choices"]["strides"]["video"]
