@@ -47,12 +47,13 @@ RECIPES: dict[str, tuple[str, ...]] = {"paper": (), "vehicle": VEHICLE, "hand-he
 """What `--recipe` may name: the paper's config, `train --vehicle`'s and `train --hand-held`'s."""
 DRIVING_RECIPE = "vehicle"
 """The recipe of a video that does not look hand-held: on the eval family of worlds at 700 steps,
-trained on a test world's own drives (one known camera), its ego-motion scored 1.38 +- 0.44x the
-constant-motion baseline over three seeds, and 3.18 +- 0.55x without its mount (as a fit that
-learns the camera runs it), against 7.19x for the paper's config (seed 0); trained on three worlds
-and tested on three others, 0.93 +- 0.03x with the mount and 0.94x without, against the paper
-config's 1.40 +- 0.48x (docs/transfer.md, "Figures"); on a synthetic drive its fit learns depth
-(README)."""
+trained on three worlds and tested on three others, its depth scored 0.76 +- 0.06x a constant
+map's Abs Rel and its ego-motion 0.89 +- 0.03x the constant-motion baseline (three seeds), against
+the paper config's 0.93x and 1.40 +- 0.48x; trained on a test world's own drives (one known camera,
+with the paper's loss weights, the recipe's until 2026-12-25), its ego-motion scored 1.38 +- 0.44x,
+and 3.18 +- 0.55x without its mount (as a fit that learns the camera runs it), against 7.19x for
+the paper's config (seed 0) (docs/transfer.md, "Figures"); on a synthetic drive its fit learns
+depth (README)."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
