@@ -26,14 +26,16 @@ has learned nothing, median-scaled as every prediction: 1.0 means no depth was l
 ATE (SfMLearner, 3-frame snippets) divided by that sequence's constant-motion baseline: the mean
 training motion of the run's training worlds chained over each snippet (the paper's "Mean
 Odom.", the demo's `mean_motion_snippets`), and, as an optimistic second baseline, the test
-sequence's own mean motion. A run's figures average its test worlds; the tables give mean ± std
-(sample std) over the seeds.
+sequence's own mean motion; and the same ATE ratio with the test scene's mount calibrated from its
+own frames first (`vid2depth evaluate pose --calibrate-mount vertical`, `vid2depth.eval.mount`).
+A run's figures average its test worlds; the tables give mean ± std (sample std) over the seeds.
 
 Each run writes RUN/trained.json when it has trained and RUN/result.json when it has been scored;
 a benchmark killed and started again skips what is done (an unfinished training starts over:
 its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
 is scored again, and one whose recipe has changed since it trained, trained again; a result.json
-from before the constant depth map's ratio gets it from its stored Abs Rel). `--evaluate-only`
+from before the constant depth map's ratio gets it from its stored Abs Rel, and one from before the
+mount calibration is scored again). `--evaluate-only`
 scores every trained run again and trains nothing (a run of a changed recipe is left out). Writes
 OUT/transfer.json (every run and the means) and OUT/transfer.md (one table for equal time, one for
 equal steps).
@@ -106,6 +108,9 @@ SMOOTHNESS = ("loss.smoothness_weight=0.01",)
 VEHICLE_LOSS = ("loss.normalize_smoothness=true", *PHOTOMETRIC, *SMOOTHNESS)
 """The vehicle recipe's loss: `PHOTOMETRIC` and `SMOOTHNESS` on mean-normalised disparity (which
 the benchmark's demo settings normalise anyway)."""
+FREE_MOTION_DROPS = ("model.motion_model=vehicle", *VEHICLE_PRIORS, *MOUNT)
+"""What the vehicle recipe has that only acts with its motion model: the model itself, its two
+priors and its mount; without them the translation is free (six components, the paper's)."""
 ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-no-mount": tuple(o for o in VEHICLE if o not in MOUNT),
     "vehicle-no-priors": tuple(o for o in VEHICLE if o not in MOUNT + VEHICLE_PRIORS),
@@ -114,13 +119,17 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-paper-loss": tuple(o for o in VEHICLE if o not in VEHICLE_LOSS),
     "vehicle-paper-photometric": tuple(o for o in VEHICLE if o not in PHOTOMETRIC),
     "vehicle-paper-smoothness": tuple(o for o in VEHICLE if o not in SMOOTHNESS),
+    "paper-vehicle-loss": VEHICLE_LOSS,
+    "vehicle-free-motion": tuple(o for o in VEHICLE if o not in (*FREE_MOTION_DROPS,)),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
 well; the paper's without the pose network's batch norm (SfmLearner's pose network has none); and
 the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its sideways one too);
 and the vehicle recipe with the paper's loss weights (the recipe until 2026-12-25), with the
-paper's photometric weights alone, and with the paper's smoothness weight alone."""
+paper's photometric weights alone, and with the paper's smoothness weight alone; the paper's
+recipe with the vehicle recipe's loss weights; and the vehicle recipe with a free motion (its pose
+input, rotation-consistency loss, moving average and loss weights kept)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")
@@ -128,7 +137,10 @@ SOURCES = ("family", "demo", "own")
 own training drives ("own": one model per test world, the same camera and car on other streets)."""
 DEFAULT_SOURCES = ("family", "demo")
 """The sources of issue #36's protocol: held-out worlds, with cameras that no run trained on."""
-METRICS = ("abs_rel", "abs_rel_ratio", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
+MOUNT_CALIBRATION = "vertical"
+"""The axes of the test-time mount calibration whose ATE the benchmark also reports
+(`vid2depth evaluate pose --calibrate-mount`, `vid2depth.eval.mount`)."""
+METRICS = ("abs_rel", "abs_rel_ratio", "a1", "ate_ratio", "ate_own_ratio", "ate_mount_ratio", "moving_abs_rel")
 """A run's figures, averaged over its test worlds, and then over the seeds."""
 
 
@@ -369,9 +381,10 @@ def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, di
     figures averaged over the test worlds."""
     per_world = {}
     for seed, root in test_roots.items():
-        scored = pipeline.evaluate_test_scene(run_dir, root, "cpu", precision)
+        scored = pipeline.evaluate_test_scene(run_dir, root, "cpu", precision, calibrate_mount=MOUNT_CALIBRATION)
         depth = scored["depth"]["caps"][CAP]
         ate = scored["pose"]["ate_sfmlearner"]["mean"]
+        ate_mount = scored["pose_mount"]["ate_sfmlearner"]["mean"]
         base = baseline[str(seed)]
         per_world[str(seed)] = {
             "checkpoint": Path(scored["checkpoint"]).name, "depth": depth, "pose": scored["pose"],
@@ -380,6 +393,7 @@ def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, di
             "moving_abs_rel": depth["regions"]["moving"]["abs_rel"] if "regions" in depth else None,
             "ate": ate, "baseline_ate": base["train_motion"], "ate_ratio": ate / base["train_motion"],
             "own_baseline_ate": base["own_motion"], "ate_own_ratio": ate / base["own_motion"],
+            "mount": scored["pose_mount"]["mount"], "ate_mount": ate_mount, "ate_mount_ratio": ate_mount / base["train_motion"],
         }
     return {"test": per_world, "mean": world_means(per_world)}
 
@@ -445,13 +459,14 @@ def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
     moving = any("moving_abs_rel" in row for row in rows)
     head = ["Recipe", "Trained on", "Seeds", "Steps", "Train s", "Abs Rel" + (" (whole image)" if moving else ""),
             "Abs Rel ÷ constant depth", "δ<1.25", "ATE ÷ constant motion",
-            "ATE ÷ own mean motion (optimistic)"] + (["Abs Rel, moving pixels"] if moving else [])
+            "ATE ÷ own mean motion (optimistic)", "ATE ÷ constant motion, mount calibrated"] + (["Abs Rel, moving pixels"] if moving else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in rows:
         cells = [row["recipe"], sources[row["source"]], str(len(row["seeds"])), f"{row['steps'][0]:.0f}",
                  f"{row['train_s'][0]:.0f}", _pm(row["abs_rel"], 3), _pm(row["abs_rel_ratio"], 2),
                  _pm(row["a1"], 3), _pm(row["ate_ratio"], 2),
-                 _pm(row["ate_own_ratio"], 2)]
+                 _pm(row["ate_own_ratio"], 2),
+                 _pm(row["ate_mount_ratio"], 2) if "ate_mount_ratio" in row else "–"]
         if moving:
             cells.append(_pm(row["moving_abs_rel"], 3) if "moving_abs_rel" in row else "–")
         lines.append("| " + " | ".join(cells) + " |")
@@ -478,8 +493,9 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
         f"with {threads} thread(s) each. Depth median-scaled per image, {CAP} m cap, and divided by a constant "
         "depth map's Abs Rel on the same frames (1.0: no depth learned); ATE (SfMLearner, "
         f"{SEQ_LENGTH}-frame snippets) divided by the test sequence's constant-motion baseline (the mean training "
-        "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed); "
-        "mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
+        "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed), "
+        f"and by the former once more with the test scene's mount calibrated from its frames (--calibrate-mount "
+        f"{MOUNT_CALIBRATION}); mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
     ]
     for rule in rules:
         chosen = [row for row in rows if row["rule"] == rule.slug]
@@ -573,7 +589,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 return None
             result = None
             (run_dir / "trained.json").unlink(missing_ok=True)
-        if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
+        # A result scored before the mount calibration was is scored again (its training kept).
+        if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only \
+                and "ate_mount_ratio" in result["mean"]:
             completed = with_constant_depth(result, constant)
             if completed is not result:
                 _write_json(run_dir / "result.json", completed)
