@@ -74,6 +74,15 @@ class TestPhotometricCost:
             mount.photometric_cost(images, depth, earlier, mount.apply_mount(pairs, mount.mount_rotation(0, 3)), K, pool=4)
 
 
+    def test_chunks_do_not_change_it(self, drive, monkeypatch):
+        _, images, depth, starts, motions = drive
+        earlier, pairs = mount.snippet_pairs(motions, starts)
+        K = torch.from_numpy(drive[0].K).float()
+        whole = mount.photometric_cost(images, depth, earlier, pairs, K, pool=2)
+        monkeypatch.setattr(mount, "CHUNK", 3)  # 11 pairs in chunks of 3, 3, 3, 2
+        assert mount.photometric_cost(images, depth, earlier, pairs, K, pool=2) == pytest.approx(whole, rel=1e-6)
+
+
 class TestCalibrateMount:
     @pytest.mark.parametrize(("axes", "error"), [("vertical", (0.0, -3.0)), ("both", (-2.0, -3.0))])
     def test_recovers_a_mount_through_exact_depth(self, drive, axes, error):

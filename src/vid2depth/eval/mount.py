@@ -12,8 +12,9 @@ a translation off the axis moves near pixels more than far ones, which no rotati
 translation, and one scale of them all, that minimises the mean L1 photometric error of warping
 each neighbour pair both ways through the depth network's depth, inside the principled mask.
 The rotations of the motions are kept. The search is a grid, coarse to fine over pooled frames:
-the cost is smooth and nearly a bowl in the two angles, and a grid cannot run off where a
-Gauss-Newton step through a poor depth map could. It reads only frames, no ground truth.
+on the eval family the cost was smooth and close to a bowl in the pitch, and a grid stays inside
+its reach, where a Gauss-Newton step through a poor depth map need not. It reads only frames, no
+ground truth. Measured: docs/findings.md, "Reading the mount from the test drive".
 """
 
 from __future__ import annotations
@@ -38,8 +39,11 @@ LEVELS: tuple[tuple[int, float, float], ...] = ((4, MAX_ANGLE_DEG, 1.0), (2, 1.5
 """`(pool, reach, step)` per level, coarse to fine: frames averaged over `pool x pool` pixels, a
 grid of `±reach` degrees in both angles at `step` around the previous level's best."""
 SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.25), np.log(4.0), 17)))
-"""Factors of the translations tried at the coarse level before the angles: a network's depth and
-its motion agree in scale on its own cameras, not necessarily on another."""
+"""Factors of the translations tried at the coarse level, before the angles and again after them: a
+network's depth and its motion agree in scale on its own cameras, not necessarily on another (on
+the eval family's unseen cameras the best factor reached 3.4)."""
+CHUNK = 64
+"""Pairs warped at once by `photometric_cost` (memory, not the result)."""
 MOUNT_AXES = ("vertical", "both")
 """What `calibrate_mount` may turn: the pitch alone, or the yaw too. The yaw is the weaker: a
 sideways translation moves the image much as a turn does, which the motions' rotations already
@@ -119,13 +123,19 @@ def photometric_cost(
     later = earlier + 1
     forward = torch.as_tensor(motions, dtype=images.dtype, device=images.device)
     backward = torch.as_tensor(invert_rigid(motions), dtype=images.dtype, device=images.device)
-    source = _pool(torch.cat([images[earlier], images[later]]), pool)
-    target = _pool(torch.cat([images[later], images[earlier]]), pool)
-    depth = _pool(torch.cat([depths[later], depths[earlier]]), pool)
-    K_level = scale_intrinsics(K, 1.0 / pool, 1.0 / pool).expand(len(source), 3, 3)
-    warped, mask = inverse_warp(source, depth, torch.cat([forward, backward]), K_level)
-    error = ((warped - target).abs() * mask).sum()
-    return float(error / (mask.sum() * images.shape[1]).clamp_min(1.0))
+    K_level = scale_intrinsics(K, 1.0 / pool, 1.0 / pool)
+    error = count = 0.0
+    for start in range(0, len(earlier), CHUNK):
+        part = slice(start, start + CHUNK)
+        a, b = earlier[part], later[part]
+        source = _pool(torch.cat([images[a], images[b]]), pool)
+        target = _pool(torch.cat([images[b], images[a]]), pool)
+        depth = _pool(torch.cat([depths[b], depths[a]]), pool)
+        warped, mask = inverse_warp(source, depth, torch.cat([forward[part], backward[part]]),
+                                    K_level.expand(len(source), 3, 3))
+        error += float(((warped - target).abs() * mask).sum())
+        count += float(mask.sum()) * images.shape[1]
+    return error / max(count, 1.0)
 
 
 def calibrate_mount(
