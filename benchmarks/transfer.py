@@ -26,16 +26,14 @@ has learned nothing, median-scaled as every prediction: 1.0 means no depth was l
 ATE (SfMLearner, 3-frame snippets) divided by that sequence's constant-motion baseline: the mean
 training motion of the run's training worlds chained over each snippet (the paper's "Mean
 Odom.", the demo's `mean_motion_snippets`), and, as an optimistic second baseline, the test
-sequence's own mean motion; and the same ATE ratio with the test scene's mount calibrated from its
-own frames first (`vid2depth evaluate pose --calibrate-mount vertical`, `vid2depth.eval.mount`).
-A run's figures average its test worlds; the tables give mean ± std (sample std) over the seeds.
+sequence's own mean motion. A run's figures average its test worlds; the tables give mean ± std
+(sample std) over the seeds.
 
 Each run writes RUN/trained.json when it has trained and RUN/result.json when it has been scored;
 a benchmark killed and started again skips what is done (an unfinished training starts over:
 its time budget would otherwise restart; a run scored on other test worlds than `--test-worlds`
 is scored again, and one whose recipe has changed since it trained, trained again; a result.json
-from before the constant depth map's ratio gets it from its stored Abs Rel, and one from before the
-mount calibration is scored again). `--evaluate-only`
+from before the constant depth map's ratio gets it from its stored Abs Rel). `--evaluate-only`
 scores every trained run again and trains nothing (a run of a changed recipe is left out). Writes
 OUT/transfer.json (every run and the means) and OUT/transfer.md (one table for equal time, one for
 equal steps).
@@ -120,7 +118,7 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-paper-photometric": tuple(o for o in VEHICLE if o not in PHOTOMETRIC),
     "vehicle-paper-smoothness": tuple(o for o in VEHICLE if o not in SMOOTHNESS),
     "paper-vehicle-loss": VEHICLE_LOSS,
-    "vehicle-free-motion": tuple(o for o in VEHICLE if o not in (*FREE_MOTION_DROPS,)),
+    "vehicle-free-motion": tuple(o for o in VEHICLE if o not in FREE_MOTION_DROPS),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
@@ -137,10 +135,7 @@ SOURCES = ("family", "demo", "own")
 own training drives ("own": one model per test world, the same camera and car on other streets)."""
 DEFAULT_SOURCES = ("family", "demo")
 """The sources of issue #36's protocol: held-out worlds, with cameras that no run trained on."""
-MOUNT_CALIBRATION = "vertical"
-"""The axes of the test-time mount calibration whose ATE the benchmark also reports
-(`vid2depth evaluate pose --calibrate-mount`, `vid2depth.eval.mount`)."""
-METRICS = ("abs_rel", "abs_rel_ratio", "a1", "ate_ratio", "ate_own_ratio", "ate_mount_ratio", "moving_abs_rel")
+METRICS = ("abs_rel", "abs_rel_ratio", "a1", "ate_ratio", "ate_own_ratio", "moving_abs_rel")
 """A run's figures, averaged over its test worlds, and then over the seeds."""
 
 
@@ -381,10 +376,9 @@ def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, di
     figures averaged over the test worlds."""
     per_world = {}
     for seed, root in test_roots.items():
-        scored = pipeline.evaluate_test_scene(run_dir, root, "cpu", precision, calibrate_mount=MOUNT_CALIBRATION)
+        scored = pipeline.evaluate_test_scene(run_dir, root, "cpu", precision)
         depth = scored["depth"]["caps"][CAP]
         ate = scored["pose"]["ate_sfmlearner"]["mean"]
-        ate_mount = scored["pose_mount"]["ate_sfmlearner"]["mean"]
         base = baseline[str(seed)]
         per_world[str(seed)] = {
             "checkpoint": Path(scored["checkpoint"]).name, "depth": depth, "pose": scored["pose"],
@@ -393,7 +387,6 @@ def score_run(run_dir: Path, test_roots: dict[int, Path], baseline: dict[str, di
             "moving_abs_rel": depth["regions"]["moving"]["abs_rel"] if "regions" in depth else None,
             "ate": ate, "baseline_ate": base["train_motion"], "ate_ratio": ate / base["train_motion"],
             "own_baseline_ate": base["own_motion"], "ate_own_ratio": ate / base["own_motion"],
-            "mount": scored["pose_mount"]["mount"], "ate_mount": ate_mount, "ate_mount_ratio": ate_mount / base["train_motion"],
         }
     return {"test": per_world, "mean": world_means(per_world)}
 
@@ -459,14 +452,13 @@ def table(rows: Sequence[dict], sources: dict[str, str]) -> str:
     moving = any("moving_abs_rel" in row for row in rows)
     head = ["Recipe", "Trained on", "Seeds", "Steps", "Train s", "Abs Rel" + (" (whole image)" if moving else ""),
             "Abs Rel ÷ constant depth", "δ<1.25", "ATE ÷ constant motion",
-            "ATE ÷ own mean motion (optimistic)", "ATE ÷ constant motion, mount calibrated"] + (["Abs Rel, moving pixels"] if moving else [])
+            "ATE ÷ own mean motion (optimistic)"] + (["Abs Rel, moving pixels"] if moving else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in rows:
         cells = [row["recipe"], sources[row["source"]], str(len(row["seeds"])), f"{row['steps'][0]:.0f}",
                  f"{row['train_s'][0]:.0f}", _pm(row["abs_rel"], 3), _pm(row["abs_rel_ratio"], 2),
                  _pm(row["a1"], 3), _pm(row["ate_ratio"], 2),
-                 _pm(row["ate_own_ratio"], 2),
-                 _pm(row["ate_mount_ratio"], 2) if "ate_mount_ratio" in row else "–"]
+                 _pm(row["ate_own_ratio"], 2)]
         if moving:
             cells.append(_pm(row["moving_abs_rel"], 3) if "moving_abs_rel" in row else "–")
         lines.append("| " + " | ".join(cells) + " |")
@@ -493,9 +485,8 @@ def markdown(args: argparse.Namespace, settings: DemoSettings, rules: Sequence[S
         f"with {threads} thread(s) each. Depth median-scaled per image, {CAP} m cap, and divided by a constant "
         "depth map's Abs Rel on the same frames (1.0: no depth learned); ATE (SfMLearner, "
         f"{SEQ_LENGTH}-frame snippets) divided by the test sequence's constant-motion baseline (the mean training "
-        "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed), "
-        f"and by the former once more with the test scene's mount calibrated from its frames (--calibrate-mount "
-        f"{MOUNT_CALIBRATION}); mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
+        "motion chained) and by its own mean motion (an optimistic baseline that knows the test sequence's speed); "
+        "mean ± std over the seeds (benchmarks/transfer.py, docs/transfer.md).",
     ]
     for rule in rules:
         chosen = [row for row in rows if row["rule"] == rule.slug]
@@ -589,9 +580,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 return None
             result = None
             (run_dir / "trained.json").unlink(missing_ok=True)
-        # A result scored before the mount calibration was is scored again (its training kept).
-        if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only \
-                and "ate_mount_ratio" in result["mean"]:
+        if result is not None and result["test_worlds"] == tested_on and not args.evaluate_only:
             completed = with_constant_depth(result, constant)
             if completed is not result:
                 _write_json(run_dir / "result.json", completed)

@@ -67,10 +67,6 @@ def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict])
         assert world["ate_ratio"] == pytest.approx(world["ate"] / world["baseline_ate"])
         assert world["ate_own_ratio"] == pytest.approx(world["ate"] / world["own_baseline_ate"])
         assert run["mean"]["ate_ratio"] == pytest.approx(world["ate_ratio"])  # one test world
-        # The same ATE with the test scene's mount calibrated from its frames (the pitch alone).
-        assert world["ate_mount_ratio"] == pytest.approx(world["ate_mount"] / world["baseline_ate"])
-        assert world["mount"]["yaw_deg"] == 0.0 and world["mount"]["cost_after"] <= world["mount"]["cost_before"]
-        assert run["mean"]["ate_mount_ratio"] == pytest.approx(world["ate_mount_ratio"])
         assert run["mean"]["abs_rel"] == world["depth"]["abs_rel"] > 0 and "moving_abs_rel" not in run["mean"]
         # The Abs Rel over that of a constant depth map on the same test frames.
         assert world["constant_abs_rel"] == summary["constant_depth"]["5"]["abs_rel"] > 0
@@ -82,8 +78,6 @@ def test_runs_results_and_tables(transfer: ModuleType, smoke: tuple[Path, dict])
     assert "## Equal steps: 2 per run" in text and "Equal wall-clock" not in text
     ratio = summary["runs"]["paper_family-0-1_seed0_2steps"]["mean"]["ate_ratio"]
     assert "| paper | family worlds 0,1 | 1 | 2 |" in text and f" | {ratio:.2f} | " in text
-    calibrated = summary["runs"]["paper_family-0-1_seed0_2steps"]["mean"]["ate_mount_ratio"]
-    assert "| ATE ÷ constant motion, mount calibrated |" in text and f" | {calibrated:.2f} |\n" in text
     assert "| vehicle | family worlds 0,1 | 1 | 2 |" in text and "the demo's street" not in text
     constant = summary["constant_depth"]["5"]
     assert 0 < constant["a1"] < 1 and f" | {constant['abs_rel']:.3f} | {constant['a1']:.3f} |" in text  # the baselines
@@ -167,24 +161,6 @@ def test_a_run_trained_with_another_recipe_is_trained_again(transfer: ModuleType
         torch.set_num_threads(threads)
     assert again["trained"] == [key] and again["runs"][key]["overrides"] == []
     assert json.loads(result_path.read_text())["overrides"] == []
-
-
-def test_a_result_from_before_the_mount_calibration_is_scored_again(transfer: ModuleType, smoke: tuple[Path, dict]):
-    """A result.json without the calibrated ATE is scored again, and its training kept."""
-    out, _ = smoke
-    key = "vehicle_family-0-1_seed0_2steps"
-    run_dir = next((out / "runs").glob(f"*/{key}"))
-    result = json.loads((run_dir / "result.json").read_text())
-    old = {**result, "mean": {k: v for k, v in result["mean"].items() if k != "ate_mount_ratio"}}
-    (run_dir / "result.json").write_text(json.dumps(old))
-    stamp = (run_dir / "checkpoints" / "last.pt").stat().st_mtime_ns
-    threads = torch.get_num_threads()
-    try:
-        again = transfer.main(["--out", str(out), *FAMILY])
-    finally:
-        torch.set_num_threads(threads)
-    assert again["trained"] == [] and (run_dir / "checkpoints" / "last.pt").stat().st_mtime_ns == stamp
-    assert again["runs"][key]["mean"]["ate_mount_ratio"] == pytest.approx(result["mean"]["ate_mount_ratio"])
 
 
 def test_aggregate_takes_the_own_sources_worlds_of_a_seed_as_one(transfer: ModuleType):

@@ -162,29 +162,3 @@ def test_json_folder_is_created_and_an_unwritable_one_fails_first(tmp_path, chec
     assert err.out == ""  # failed before evaluating: no table printed
     lines = err.err.strip().splitlines()
     assert len(lines) == 1 and f"{blocker / 'ate.json'}: --json cannot be made" in lines[0]
-
-
-def test_pose_with_the_mount_calibrated(tmp_path, checkpoint, capsys):
-    """`--calibrate-mount` reads each sequence's intrinsics from its calib.txt, scaled to the model's
-    size, and reports the calibrated mount beside the ATE."""
-    from vid2depth.eval.kitti_odometry import odometry_intrinsics
-    from vid2depth.training.checkpoint import load_models
-
-    odo = make_kitti_odometry(tmp_path / "odo", sequences={"09": 6})
-    _, _, config = load_models(checkpoint, "cpu")
-    height, width = config.data.height, config.data.width
-    K = odometry_intrinsics(odo.root, "09", height, width)
-    sx, sy = width / odo.width, height / odo.height
-    np.testing.assert_allclose(K, [[odo.P2[0, 0] * sx, 0, (odo.P2[0, 2] + 0.5) * sx - 0.5],
-                                   [0, odo.P2[1, 1] * sy, (odo.P2[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]], rtol=1e-6)
-    assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(odo.root),
-                 "--sequences", "09", "--calibrate-mount", "both", "--json", str(tmp_path / "ate.json")]) == 0
-    assert "09: mount calibrated to" in capsys.readouterr().out
-    result = json.loads((tmp_path / "ate.json").read_text())["09"]
-    assert set(result["mount"]) == {"yaw_deg", "pitch_deg", "scale", "cost_before", "cost_after"}
-    assert abs(result["mount"]["yaw_deg"]) <= 12 and abs(result["mount"]["pitch_deg"]) <= 12
-    assert result["mount"]["cost_after"] <= result["mount"]["cost_before"] and result["num_snippets"] == 4
-    with pytest.raises(SystemExit):
-        main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--kitti-odometry", str(odo.root),
-              "--calibrate-mount", "sideways"])
-    assert "invalid choice: 'sideways'" in capsys.readouterr().err

@@ -59,17 +59,6 @@ def test_cli_depth_and_pose(world, checkpoint, tmp_path, capsys):
     assert pose["test_000"]["num_snippets"] == FRAMES - 2 and pose["test_000"]["ate_sfmlearner"]["mean"] > 0
 
 
-def test_cli_pose_with_the_mount_calibrated(world, checkpoint, tmp_path, capsys):
-    assert main(["evaluate", "pose", "--checkpoint", str(checkpoint), "--synthetic", str(world),
-                 "--calibrate-mount", "vertical", "--json", str(tmp_path / "p.json")]) == 0
-    printed = capsys.readouterr().out
-    pose = json.loads((tmp_path / "p.json").read_text())
-    for scene in ("test_000", "test_001"):
-        assert f"{scene}: mount calibrated to +0.00 deg right" in printed
-        assert pose[scene]["mount"]["yaw_deg"] == 0.0 and abs(pose[scene]["mount"]["pitch_deg"]) <= 12
-        assert pose[scene]["num_snippets"] == FRAMES - 2
-
-
 def test_cli_predictions_file(world, tmp_path, capsys):
     depths = np.concatenate([load_sequence(p).depths for p in synthetic_sequence_dirs(world, "val")])
     np.save(tmp_path / "pred.npy", np.where(depths > 0, depths, 1.0))

@@ -12,7 +12,6 @@ from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, format_region
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE
 from vid2depth.data.kitti_odometry import parse_sequences
 from vid2depth.eval.kitti_odometry import DEFAULT_SEQUENCES
-from vid2depth.eval.mount import MOUNT_AXES
 from vid2depth.eval.pose import format_ate
 
 PREDICTION_KINDS = ("depth", "disp")
@@ -68,11 +67,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pose.add_argument("--sequences", type=_sequences, default=DEFAULT_SEQUENCES,
                       help="odometry sequences, as in `prepare kitti-odometry`: e.g. 09-10 or 09,10 "
                            f"(default: {','.join(DEFAULT_SEQUENCES)})")
-    pose.add_argument("--calibrate-mount", choices=MOUNT_AXES, default=None,
-                      help="first calibrate each sequence's camera mount from its own frames (no ground truth): "
-                           "the one turn of every predicted translation, 'vertical' (pitch) or 'both' (and yaw), "
-                           "that best explains the sequence through the model's depth; for a camera the model "
-                           "never trained on (default: off)")
     pose.add_argument("--num-frames", "--seq-length", dest="num_frames", type=int,
                       help="snippet length; must equal the model's frame count (default: the model's)")
     _common(pose)
@@ -156,8 +150,7 @@ def run_pose(args: argparse.Namespace) -> int:
     from vid2depth.eval import evaluate as ev
 
     _check_json(args)
-    depth_net, pose_net, config = _load(args)
-    mount = None if args.calibrate_mount is None else ev.MountSetup(depth_net, args.calibrate_mount)
+    _, pose_net, config = _load(args)
     num_frames = config.model.num_frames
     if args.num_frames is not None and args.num_frames != num_frames:
         raise ValueError(
@@ -165,14 +158,10 @@ def run_pose(args: argparse.Namespace) -> int:
         )
     size = (num_frames, config.data.height, config.data.width, args.device, args.batch_size)
     if args.kitti_odometry is not None:
-        results = ev.evaluate_kitti_odometry(pose_net, args.kitti_odometry, args.sequences, *size, mount=mount)
+        results = ev.evaluate_kitti_odometry(pose_net, args.kitti_odometry, args.sequences, *size)
     else:
-        results = ev.evaluate_synthetic_pose(pose_net, args.synthetic, *size, split=args.split, mount=mount)
+        results = ev.evaluate_synthetic_pose(pose_net, args.synthetic, *size, split=args.split)
     print(format_ate(results, args.method))
-    for name, result in results.items():
-        if "mount" in result:
-            print(f"{name}: mount calibrated to {result['mount']['yaw_deg']:+.2f} deg right, "
-                  f"{result['mount']['pitch_deg']:+.2f} deg up")
     if args.json:
         write_json(results, args.json)
     return 0

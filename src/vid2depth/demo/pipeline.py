@@ -26,7 +26,7 @@ from vid2depth.config import MOTION_MODELS, Config, DataConfig, LossConfig, Mode
 from vid2depth.data.synthetic import SynthSettings, generate_dataset, load_sequence
 from vid2depth.demo import report
 from vid2depth.eval.depth import evaluate_depth_arrays, format_region_table
-from vid2depth.eval.evaluate import MountSetup, evaluate_pose_snippets, moving_regions, synthetic_sequence_dirs
+from vid2depth.eval.evaluate import evaluate_pose_snippets, moving_regions, synthetic_sequence_dirs
 from vid2depth.eval.infer import model_device, predict_depth, predict_trajectory
 from vid2depth.eval.pose import ate_over_snippets, invert_rigid, snippet_starts
 from vid2depth.eval.visualize import plot_trajectory
@@ -310,11 +310,9 @@ def chosen_checkpoint(run_dir: Path) -> Path:
     return best if best.is_file() else run_dir / "checkpoints" / "last.pt"
 
 
-def evaluate_test_scene(run_dir: Path, data_root_test: Path, device: str, precision: str, checkpoint: Path | None = None,
-                        calibrate_mount: str | None = None) -> dict:
+def evaluate_test_scene(run_dir: Path, data_root_test: Path, device: str, precision: str, checkpoint: Path | None = None) -> dict:
     """Depth and ego-motion on the test scene of `data_root_test`, of `checkpoint` (default: the
-    run's `chosen_checkpoint`); with `calibrate_mount` (`vid2depth.eval.mount.MOUNT_AXES`), also
-    ``"pose_mount"``, the ego-motion with the test scene's mount calibrated from its frames."""
+    run's `chosen_checkpoint`)."""
     checkpoint = checkpoint or chosen_checkpoint(run_dir)
     where = None if device == "auto" else device
     depth_net, pose_net, config = load_models(checkpoint, where)
@@ -328,12 +326,7 @@ def evaluate_test_scene(run_dir: Path, data_root_test: Path, device: str, precis
         pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, where, progress=False
     )
     trajectory = predict_trajectory(pose_net, sequence.frames, config.model.num_frames, height, width, where)
-    result = {"checkpoint": str(checkpoint), "depth": depth, "pose": pose, "preds": preds, "trajectory": trajectory}
-    if calibrate_mount is not None:
-        result["pose_mount"] = evaluate_pose_snippets(
-            pose_net, sequence.frames, sequence.poses, config.model.num_frames, height, width, where, progress=False,
-            mount=MountSetup(depth_net, calibrate_mount, sequence.K))
-    return result
+    return {"checkpoint": str(checkpoint), "depth": depth, "pose": pose, "preds": preds, "trajectory": trajectory}
 
 
 def scale_aligned(trajectory: np.ndarray, ground_truth: np.ndarray) -> np.ndarray:

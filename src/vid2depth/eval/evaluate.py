@@ -9,9 +9,7 @@ snippet ATE as KITTI odometry. Where every scene has moving-object masks (`synth
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +23,7 @@ from vid2depth.data.synthetic.scene import VEHICLE_KINDS
 from vid2depth.eval.depth import DEFAULT_CAPS, evaluate_depth_arrays
 from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, predict_depth, predict_snippet_motions, read_image, snippet_poses
 from vid2depth.eval.kitti_depth import KittiFrame, VelodyneGroundTruth
-from vid2depth.eval.kitti_odometry import load_odometry_sequence, odometry_intrinsics
-from vid2depth.eval.mount import MOUNT_AXES, calibrated_snippet_motions
+from vid2depth.eval.kitti_odometry import load_odometry_sequence
 from vid2depth.eval.pose import ate_over_snippets, snippet_starts
 
 
@@ -73,24 +70,6 @@ def evaluate_kitti_depth(
     )
 
 
-@dataclass(frozen=True)
-class MountSetup:
-    """How the ego-motion evaluations calibrate each sequence's mount (`vid2depth.eval.mount`):
-    with this depth network, about these axes (`vid2depth.eval.mount.MOUNT_AXES`), through the
-    intrinsics `K` `(3, 3)` of the frames as given. The KITTI odometry and synthetic evaluations
-    read `K` from each sequence; `evaluate_pose_snippets` needs it given."""
-
-    depth_net: nn.Module
-    axes: str = "vertical"
-    K: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if self.axes not in MOUNT_AXES:
-            raise ValueError(f"mount axes must be one of {MOUNT_AXES}, got {self.axes!r}")
-        if self.K is not None and np.asarray(self.K).shape != (3, 3):
-            raise ValueError(f"K must be (3, 3), got {np.asarray(self.K).shape}")
-
-
 def evaluate_pose_snippets(
     pose_net: nn.Module,
     frames: np.ndarray | Sequence[np.ndarray],
@@ -101,29 +80,18 @@ def evaluate_pose_snippets(
     device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = True,
-    mount: MountSetup | None = None,
 ) -> dict:
     """ATE over all snippets of `seq_length` frames of one sequence (see `vid2depth.eval.pose`).
-
-    With `mount`, the motions' translations are turned first by the camera's mount as the
-    sequence's own frames calibrate it (`vid2depth.eval.mount`); the result then also holds
-    ``"mount"``, the calibration (degrees).
 
     Args:
         frames: `(N, H, W, 3)` RGB uint8; gt_poses: `(N, 4, 4)` camera-to-world.
     """
     if len(frames) != len(gt_poses):
         raise ValueError(f"{len(frames)} frames but {len(gt_poses)} ground-truth poses")
-    if mount is not None and mount.K is None:
-        raise ValueError("calibrating the mount needs the frames' intrinsics K")
     starts = list(snippet_starts(len(frames), seq_length))
     motions = predict_snippet_motions(pose_net, frames, starts, seq_length, height, width, device, batch_size, progress,
                                      shape="squash")
-    if mount is None:
-        return ate_over_snippets(gt_poses, snippet_poses(motions))
-    motions, calibration = calibrated_snippet_motions(mount.depth_net, np.asarray(frames), motions, starts, mount.K,
-                                                      height, width, mount.axes, device, batch_size)
-    return {**ate_over_snippets(gt_poses, snippet_poses(motions)), "mount": dataclasses.asdict(calibration)}
+    return ate_over_snippets(gt_poses, snippet_poses(motions))
 
 
 def evaluate_kitti_odometry(
@@ -136,17 +104,13 @@ def evaluate_kitti_odometry(
     device: str | torch.device | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = True,
-    mount: MountSetup | None = None,
 ) -> dict[str, dict]:
-    """ATE per KITTI odometry sequence: ``{sequence: ate_over_snippets result}``; with `mount`
-    (its `K` not read: each sequence's calib.txt gives it), each sequence's mount calibrated first."""
+    """ATE per KITTI odometry sequence: ``{sequence: ate_over_snippets result}``."""
     results = {}
     for sequence in sequences:
         frames, poses = load_odometry_sequence(root, sequence, height, width, progress)
-        setup = None if mount is None else dataclasses.replace(
-            mount, K=odometry_intrinsics(root, sequence, height, width))
         results[sequence] = evaluate_pose_snippets(
-            pose_net, frames, poses, seq_length, height, width, device, batch_size, progress, setup
+            pose_net, frames, poses, seq_length, height, width, device, batch_size, progress
         )
     return results
 
@@ -245,15 +209,12 @@ def evaluate_synthetic_pose(
     batch_size: int = DEFAULT_BATCH_SIZE,
     split: str = "test",
     progress: bool = True,
-    mount: MountSetup | None = None,
 ) -> dict[str, dict]:
-    """Snippet ATE per scene of the split: ``{scene: ate_over_snippets result}``; with `mount` (its
-    `K` not read: each scene's own intrinsics), each scene's mount calibrated first."""
+    """Snippet ATE per scene of the split: ``{scene: ate_over_snippets result}``."""
     results = {}
     for directory in synthetic_sequence_dirs(root, split):
         sequence = load_sequence(directory)
         results[directory.name] = evaluate_pose_snippets(
-            pose_net, sequence.frames, sequence.poses, seq_length, height, width, device, batch_size, progress,
-            None if mount is None else dataclasses.replace(mount, K=sequence.K),
+            pose_net, sequence.frames, sequence.poses, seq_length, height, width, device, batch_size, progress
         )
     return results

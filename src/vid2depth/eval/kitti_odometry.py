@@ -15,34 +15,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-import torch
-
-from vid2depth.data.format import read_kitti_poses as read_poses
-from vid2depth.data.kitti_calib import read_odometry_projection
 from vid2depth.eval.infer import IMAGE_SUFFIXES, read_image, resize_frames
-from vid2depth.geometry.camera import scale_intrinsics
+from vid2depth.data.format import read_kitti_poses as read_poses
 
 DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
 """The two test sequences of the paper's Table 2 (SfMLearner's split)."""
-
-
-def _image_files(root: Path, sequence: str) -> list[Path]:
-    image_dir = root / "sequences" / sequence / "image_2"
-    if not image_dir.is_dir():
-        raise FileNotFoundError(f"KITTI odometry images {image_dir} do not exist")
-    return sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def odometry_intrinsics(root: str | Path, sequence: str, height: int, width: int) -> np.ndarray:
-    """`(3, 3)` the left colour camera's intrinsics (`P2[:3, :3]` of `sequences/SS/calib.txt`) for
-    the sequence's frames resized to `height x width`, as `load_odometry_sequence` gives them."""
-    root = Path(root)
-    files = _image_files(root, sequence)
-    if not files:
-        raise ValueError(f"sequence {sequence}: no images in {root / 'sequences' / sequence / 'image_2'}")
-    in_height, in_width = read_image(files[0]).shape[:2]
-    K = torch.from_numpy(read_odometry_projection(root / "sequences" / sequence / "calib.txt", 2)[:, :3].copy())
-    return scale_intrinsics(K, width / in_width, height / in_height).numpy()
 
 
 def load_odometry_sequence(
@@ -56,7 +33,9 @@ def load_odometry_sequence(
     """
     root = Path(root)
     image_dir = root / "sequences" / sequence / "image_2"
-    files = _image_files(root, sequence)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"KITTI odometry images {image_dir} do not exist")
+    files = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     poses = read_poses(root / "poses" / f"{sequence}.txt")
     if len(files) != len(poses):
         raise ValueError(f"sequence {sequence}: {len(files)} images in {image_dir} but {len(poses)} poses")
