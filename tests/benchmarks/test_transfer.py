@@ -267,6 +267,15 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     assert (car_loss.ssim_weight, car_loss.reconstruction_weight, car_loss.smoothness_weight) == (0.85, 0.15, 0.01)
     assert (paper_loss.ssim_weight, paper_loss.reconstruction_weight, paper_loss.smoothness_weight) == (0.15, 0.85, 0.05)
     assert recipe("vehicle-paper-loss").model == vehicle and paper_loss.normalize_smoothness
+    # The paper's recipe with the vehicle recipe's loss; the vehicle recipe with a free motion.
+    weights = lambda loss: (loss.ssim_weight, loss.reconstruction_weight, loss.smoothness_weight,  # noqa: E731
+                            loss.normalize_smoothness, loss.rotation_consistency_weight)
+    assert recipe("paper-vehicle-loss").model == paper.model
+    assert weights(recipe("paper-vehicle-loss").loss) == (0.85, 0.15, 0.01, True, 0.0)
+    free = recipe("vehicle-free-motion")
+    assert free.model.motion_model == "free" and free.model.pose_input == "affine_flow" and not free.model.learn_mount
+    assert not free.model.constant_speed and free.model.travel_offset == "none"
+    assert free.loss == car_loss and free.train.ema_decay == 0.99
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):
