@@ -325,6 +325,10 @@ class DataConfig:
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range (1 <= low <= high), then a random crop back to
     height x width."""
+    mount_pitch_deg: float = 0.0
+    """Half-range, degrees in [0, 10], of a random pitch turning all frames of a training example
+    about the camera's centre (`vid2depth.data.augment.pitch_cameras`): a camera mounted at another
+    pitch, its travel tilted as much; what it sees beyond the frame is left out of the loss. 0: off."""
     num_workers: int = 2
     """DataLoader worker processes, >= 0 (0 reads in the training process)."""
 
@@ -355,6 +359,8 @@ class DataConfig:
                 f"data.scale_range must start at >= 1 so that the zoomed image covers the crop, "
                 f"got {self.scale_range}"
             )
+        if not 0 <= self.mount_pitch_deg <= 10:
+            raise ValueError(f"data.mount_pitch_deg must be in [0, 10] degrees, got {self.mount_pitch_deg}")
         if self.num_workers < 0:
             raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
 
@@ -496,6 +502,11 @@ class Config:
             # Its coarsest level (the trainer's REFINE_LEVELS) averages the frames over 4 x 4 pixels.
             raise ValueError(f"loss.refine_motion aligns at a quarter of the frame size: data.height x data.width "
                              f"({self.data.height}x{self.data.width}) must be divisible by 4")
+        if self.model.learn_intrinsics and self.data.augment and self.data.mount_pitch_deg > 0:
+            raise ValueError(
+                "data.mount_pitch_deg turns the frames with the data's intrinsics, which model.learn_intrinsics "
+                "replaces: a turn of the data's camera is not one of the learned camera"
+            )
         if self.model.learn_intrinsics and self.loss.rotation_consistency_weight > 0 and not self.model.motion_is_focal_relative:
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
             # with metric motions a turn of the data's camera is not one of the learned camera.
