@@ -123,6 +123,8 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "paper-vehicle-loss": VEHICLE_LOSS,
     "vehicle-free-motion": tuple(o for o in VEHICLE if o not in FREE_MOTION_DROPS),
     "vehicle-mount-pitch": (*VEHICLE, f"data.mount_pitch_deg={MOUNT_PITCH_DEG:g}"),
+    "vehicle-pose-coordinates": (*VEHICLE, "model.pose_coordinates=true"),
+    "vehicle-coordinates-pitch": (*VEHICLE, "model.pose_coordinates=true", f"data.mount_pitch_deg={MOUNT_PITCH_DEG:g}"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
@@ -132,7 +134,8 @@ and the vehicle recipe with the paper's loss weights (the recipe until 2026-12-2
 paper's photometric weights alone, and with the paper's smoothness weight alone; the paper's
 recipe with the vehicle recipe's loss weights; the vehicle recipe with a free motion (its pose
 input, rotation-consistency loss, moving average and loss weights kept); and the vehicle recipe
-on training cameras turned to random pitches (`MOUNT_PITCH_DEG`)."""
+on training cameras turned to random pitches (`MOUNT_PITCH_DEG`), with an ego-motion network that
+sees each pixel's position (`model.pose_coordinates`), and with both."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

@@ -326,7 +326,7 @@ class TestRemovedOptions:
             Config.from_dict({group: {name: value, **({"motion_model": "vehicle"} if name == "travel_offset" else {})}})
 
     def test_the_field_count(self) -> None:
-        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 75
+        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 76
 
 
 class TestOptionsDoc:

@@ -171,6 +171,9 @@ class ModelConfig:
     """With `learn_mount` (no effect without it): "both" learns the mount's sideways and vertical
     angles, "vertical" its vertical one alone (the sideways one is not identified by the
     photometric loss and drifts)."""
+    pose_coordinates: bool = False
+    """Two more input channels of the ego-motion network, each pixel's offset from the image's
+    centre (CoordConv), so that it can tell where in the image a motion is; off: the paper's."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
