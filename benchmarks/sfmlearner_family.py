@@ -35,6 +35,7 @@ import fcntl
 import json
 import os
 import pty
+import select
 import signal
 import struct
 import subprocess
@@ -122,11 +123,12 @@ def train(args: argparse.Namespace, data: Path, seed: int) -> dict:
                                    start_new_session=True)
         os.close(follower)
         while process.poll() is None and time.monotonic() - started < args.budget:
-            try:
-                chunk = os.read(leader, 65536)
-            except OSError:
-                break
-            log.write(chunk)
+            ready, _, _ = select.select([leader], [], [], 1.0)
+            if ready:
+                try:
+                    log.write(os.read(leader, 65536))
+                except OSError:  # the terminal closed: the process ended
+                    break
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGTERM)
             process.wait(timeout=60)
