@@ -106,9 +106,6 @@ SMOOTHNESS = ("loss.smoothness_weight=0.01",)
 VEHICLE_LOSS = ("loss.normalize_smoothness=true", *PHOTOMETRIC, *SMOOTHNESS)
 """The vehicle recipe's loss: `PHOTOMETRIC` and `SMOOTHNESS` on mean-normalised disparity (which
 the benchmark's demo settings normalise anyway)."""
-MOUNT_PITCH_DEG = 5.0
-"""`vehicle-mount-pitch`'s `data.mount_pitch_deg`: training cameras turned by up to 5 degrees
-up or down, so that the ego-motion network must read the direction of travel from the image."""
 FREE_MOTION_DROPS = ("model.motion_model=vehicle", *VEHICLE_PRIORS, *MOUNT)
 """What the vehicle recipe has that only acts with its motion model: the model itself, its two
 priors and its mount; without them the translation is free (six components, the paper's)."""
@@ -122,9 +119,6 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-paper-smoothness": tuple(o for o in VEHICLE if o not in SMOOTHNESS),
     "paper-vehicle-loss": VEHICLE_LOSS,
     "vehicle-free-motion": tuple(o for o in VEHICLE if o not in FREE_MOTION_DROPS),
-    "vehicle-mount-pitch": (*VEHICLE, f"data.mount_pitch_deg={MOUNT_PITCH_DEG:g}"),
-    "vehicle-pose-coordinates": (*VEHICLE, "model.pose_coordinates=true"),
-    "vehicle-coordinates-pitch": (*VEHICLE, "model.pose_coordinates=true", f"data.mount_pitch_deg={MOUNT_PITCH_DEG:g}"),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
@@ -132,10 +126,8 @@ well; the paper's without the pose network's batch norm (SfmLearner's pose netwo
 the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its sideways one too);
 and the vehicle recipe with the paper's loss weights (the recipe until 2026-12-25), with the
 paper's photometric weights alone, and with the paper's smoothness weight alone; the paper's
-recipe with the vehicle recipe's loss weights; the vehicle recipe with a free motion (its pose
-input, rotation-consistency loss, moving average and loss weights kept); and the vehicle recipe
-on training cameras turned to random pitches (`MOUNT_PITCH_DEG`), with an ego-motion network that
-sees each pixel's position (`model.pose_coordinates`), and with both."""
+recipe with the vehicle recipe's loss weights; and the vehicle recipe with a free motion (its pose
+input, rotation-consistency loss, moving average and loss weights kept)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

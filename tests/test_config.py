@@ -72,10 +72,6 @@ class TestValidation:
             (lambda: ModelConfig(motion_model="vehicle", learn_mount=True, mount_axes="x"), "model.mount_axes"),
             (lambda: ModelConfig(motion_model="vehicle", travel_offset="up"), "model.travel_offset"),
             (lambda: DataConfig(num_workers=-1), "data.num_workers"),
-            (lambda: DataConfig(mount_pitch_deg=-1.0), "data.mount_pitch_deg"),
-            (lambda: DataConfig(mount_pitch_deg=12.0), "data.mount_pitch_deg"),
-            (lambda: Config(data=DataConfig(mount_pitch_deg=3.0), model=ModelConfig(learn_intrinsics=True)),
-             "data.mount_pitch_deg turns the frames with the data's intrinsics"),
             (lambda: Config(data=DataConfig(num_frames=5)), "num_frames"),
             (lambda: Config(data=DataConfig(height=100)), "divisible"),
             (lambda: Config(model={"width": 1.0}), "Config.model"),  # type: ignore[arg-type]
@@ -326,7 +322,7 @@ class TestRemovedOptions:
             Config.from_dict({group: {name: value, **({"motion_model": "vehicle"} if name == "travel_offset" else {})}})
 
     def test_the_field_count(self) -> None:
-        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 76
+        assert sum(len(dataclasses.fields(group)) for group in GROUPS.values()) == 74
 
 
 class TestOptionsDoc:

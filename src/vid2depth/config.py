@@ -104,7 +104,9 @@ REMOVED_FIELDS: dict[str, Any] = {
     "data.crop": "random",
     "data.flip": False,
     "data.rotation_deg": 0.0,
+    "data.mount_pitch_deg": 0.0,
     "model.learn_mounting": False,
+    "model.pose_coordinates": False,
     "loss.automask_full_resolution": False,
     "loss.automask_stationary": 0.0,
     "train.lr_decay_fraction": 0.0,
@@ -171,9 +173,6 @@ class ModelConfig:
     """With `learn_mount` (no effect without it): "both" learns the mount's sideways and vertical
     angles, "vertical" its vertical one alone (the sideways one is not identified by the
     photometric loss and drifts)."""
-    pose_coordinates: bool = False
-    """Two more input channels of the ego-motion network, each pixel's offset from the image's
-    centre (CoordConv), so that it can tell where in the image a motion is; off: the paper's."""
     learn_intrinsics: bool = False
     """Learn the camera's fx, fy, cx, cy with the networks (after Gordon et al., ICCV 2019); their
     batch average replaces the data's intrinsics. Needed for data prepared with
@@ -328,10 +327,6 @@ class DataConfig:
     scale_range: tuple[float, float] = (1.0, 1.15)
     """Random zoom per axis, uniform in this range (1 <= low <= high), then a random crop back to
     height x width."""
-    mount_pitch_deg: float = 0.0
-    """Half-range, degrees in [0, 10], of a random pitch turning all frames of a training example
-    about the camera's centre (`vid2depth.data.augment.pitch_cameras`): a camera mounted at another
-    pitch, its travel tilted as much; what it sees beyond the frame is left out of the loss. 0: off."""
     num_workers: int = 2
     """DataLoader worker processes, >= 0 (0 reads in the training process)."""
 
@@ -362,8 +357,6 @@ class DataConfig:
                 f"data.scale_range must start at >= 1 so that the zoomed image covers the crop, "
                 f"got {self.scale_range}"
             )
-        if not 0 <= self.mount_pitch_deg <= 10:
-            raise ValueError(f"data.mount_pitch_deg must be in [0, 10] degrees, got {self.mount_pitch_deg}")
         if self.num_workers < 0:
             raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
 
@@ -505,11 +498,6 @@ class Config:
             # Its coarsest level (the trainer's REFINE_LEVELS) averages the frames over 4 x 4 pixels.
             raise ValueError(f"loss.refine_motion aligns at a quarter of the frame size: data.height x data.width "
                              f"({self.data.height}x{self.data.width}) must be divisible by 4")
-        if self.model.learn_intrinsics and self.data.augment and self.data.mount_pitch_deg > 0:
-            raise ValueError(
-                "data.mount_pitch_deg turns the frames with the data's intrinsics, which model.learn_intrinsics "
-                "replaces: a turn of the data's camera is not one of the learned camera"
-            )
         if self.model.learn_intrinsics and self.loss.rotation_consistency_weight > 0 and not self.model.motion_is_focal_relative:
             # Its turns are homographies K R K^-1 of the data's K, which learned intrinsics replace:
             # with metric motions a turn of the data's camera is not one of the learned camera.

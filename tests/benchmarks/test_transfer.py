@@ -276,12 +276,6 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     assert free.model.motion_model == "free" and free.model.pose_input == "affine_flow" and not free.model.learn_mount
     assert not free.model.constant_speed and free.model.travel_offset == "none"
     assert free.loss == car_loss and free.train.ema_decay == 0.99
-    pitched = recipe("vehicle-mount-pitch")
-    assert pitched.data.mount_pitch_deg == 5.0 and recipe("vehicle").data.mount_pitch_deg == 0.0
-    assert pitched.model == vehicle and pitched.loss == car_loss
-    coordinates, both_new = recipe("vehicle-pose-coordinates"), recipe("vehicle-coordinates-pitch")
-    assert coordinates.model.pose_coordinates and not vehicle.pose_coordinates and coordinates.data.mount_pitch_deg == 0
-    assert both_new.model.pose_coordinates and both_new.data.mount_pitch_deg == 5.0
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):

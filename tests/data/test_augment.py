@@ -12,7 +12,6 @@ from vid2depth.data.augment import (
     augment_example,
     example_rng,
     photometric_augment,
-    pitch_cameras,
     rotate_cameras,
     sample_augment_params,
     zoom_and_crop,
@@ -162,79 +161,12 @@ class TestSampling:
 def test_augment_example_composes_both() -> None:
     images = ramp_images(3, 16, 48).float().clamp(0, 1)
     params = AugmentParams(1.0, 0.5, (1.0, 1.0, 1.0), 16, 48, 0, 0)
-    out, out_K, depth, valid = augment_example(images, K, params)
+    out, out_K, depth = augment_example(images, K, params)
     torch.testing.assert_close(out, images * 0.5)
     torch.testing.assert_close(out_K, K)
-    assert depth is None and valid is None
+    assert depth is None
     params = AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 20, 60, 2, 5)
-    out, out_K, _, _ = augment_example(images, K, params)
+    out, out_K, _ = augment_example(images, K, params)
     expected_images, expected_K, _ = zoom_and_crop(images, K, 20, 60, 2, 5)
     torch.testing.assert_close(out, expected_images)
     torch.testing.assert_close(out_K, expected_K)
-
-
-class TestPitch:
-    """A camera mounted at another pitch (`data.mount_pitch_deg`)."""
-
-    def test_no_pitch_returns_the_frames(self) -> None:
-        images, depth = torch.rand(2, 3, 16, 48), torch.rand(2, 1, 16, 48) + 1
-        out, valid, out_depth = pitch_cameras(images, K, 0.0, depth)
-        torch.testing.assert_close(out, images)
-        torch.testing.assert_close(out_depth, depth)
-        assert valid.shape == (2, 1, 16, 48) and bool((valid == 1).all())
-
-    @pytest.mark.parametrize("pitch", [0.05, -0.08])
-    def test_rows_move_by_the_rotation_and_the_band_beyond_the_frame_is_invalid(self, pitch) -> None:
-        # Channel 0 holds each pixel's row: the turned view at row v shows the original row
-        # cy + fy * tan(atan((v - cy) / fy) - pitch) at the principal column (a ray's elevation
-        # drops by the pitch in the original camera when the view turns up), exact for a ramp.
-        height, width = 16, 48
-        images = torch.stack([torch.arange(height, dtype=torch.float64)[:, None].expand(height, width)] * 3)[None]
-        out, valid, _ = pitch_cameras(images.expand(2, 3, height, width), K.double(), pitch)
-        fy, cy, cx = 42.0, 7.5, 23.5
-        rows = torch.arange(height, dtype=torch.float64)
-        expected = cy + fy * torch.tan(torch.atan((rows - cy) / fy) - pitch)
-        inside = (expected >= 0) & (expected <= height - 1)
-        column = round(cx)  # 23.5: the mean of columns 23 and 24, where a row stays a row
-        seen = (out[0, 0, :, 23] + out[0, 0, :, 24]) / 2
-        torch.testing.assert_close(seen[inside], expected[inside], atol=0.02, rtol=0)
-        # Up (positive) sees rows above row 0 at the top of the frame; down, below the last row.
-        assert bool((valid[0, 0, :, column] == inside.to(valid.dtype)).all()), (valid[0, 0, :, column], inside)
-        assert (not inside[0]) if pitch > 0 else (not inside[-1])
-        assert bool(inside[height // 2])
-        torch.testing.assert_close(valid[0], valid[1])
-
-    def test_a_wall_ahead_is_farther_along_the_turned_axis(self) -> None:
-        # A wall at z = 10 seen along the turned optical axis lies 10 / cos(pitch) away.
-        pitch = 0.1
-        depth = torch.full((1, 1, 16, 48), 10.0, dtype=torch.float64)
-        images = torch.rand(1, 3, 16, 48, dtype=torch.float64)
-        _, valid, turned = pitch_cameras(images, K.double(), pitch, depth)
-        # The principal point (23.5, 7.5) lies between four pixels; their mean is near its value.
-        centre = turned[0, 0, 7:9, 23:25]
-        torch.testing.assert_close(centre.mean(), torch.tensor(10.0 / np.cos(pitch), dtype=torch.float64), atol=0.05, rtol=0)
-        assert bool((turned[valid == 0] == 0).all()) and bool((turned[valid == 1] > 0).all())
-
-    def test_sampling_adds_the_pitch_last_and_only_when_on(self) -> None:
-        on = DataConfig(mount_pitch_deg=4.0)
-        pitches = []
-        for index in range(100):
-            base = sample_augment_params(example_rng(0, 0, index), DataConfig(), 32, 96)
-            pitched = sample_augment_params(example_rng(0, 0, index), on, 32, 96)
-            assert base.pitch == 0.0
-            assert pitched == AugmentParams(base.gamma, base.brightness, base.color, base.zoom_height, base.zoom_width,
-                                            base.top, base.left, pitched.pitch)
-            pitches.append(pitched.pitch)
-        assert max(np.abs(pitches)) <= np.radians(4.0) and np.std(pitches) > np.radians(1.5)
-
-    def test_the_mask_goes_through_the_zoom(self) -> None:
-        images = torch.rand(3, 3, 16, 48)
-        params = AugmentParams(1.0, 1.0, (1.0, 1.0, 1.0), 18, 52, 1, 2, pitch=0.06)
-        out, out_K, _, valid = augment_example(images, K, params)
-        turned, turned_valid, _ = pitch_cameras(images, K, 0.06)
-        expected, expected_K, _ = zoom_and_crop(turned, K, 18, 52, 1, 2)
-        mask, _, _ = zoom_and_crop(turned_valid, K, 18, 52, 1, 2)
-        torch.testing.assert_close(out, expected)
-        torch.testing.assert_close(out_K, expected_K)
-        assert valid.shape == (3, 1, 16, 48)
-        assert bool((valid == (mask > 1 - 1e-6).float()).all()) and 0 < valid.mean() < 1

@@ -86,20 +86,6 @@ class TestSamples:
         assert first["images"].shape == (N, 3, H, W) and first["depth"].shape == (N, 1, H, W)
         assert 0 <= first["images"].min() and first["images"].max() <= 1
 
-    def test_a_pitched_run_carries_the_valid_pixels_and_draws_the_rest_alike(self, root: Path) -> None:
-        plain = ExampleDataset(data_config(root), "train", augment=True, seed=3)
-        pitched = ExampleDataset(data_config(root, mount_pitch_deg=8.0), "train", augment=True, seed=3)
-        assert "valid" not in plain[1]
-        sample = pitched[1]
-        assert sample["valid"].shape == (N, 1, H, W) and set(sample["valid"].unique().tolist()) <= {0.0, 1.0}
-        assert sample["valid"].mean() < 1  # 8 degrees at fy = 11 px: a row or more beyond the frame
-        torch.testing.assert_close(sample["K"], plain[1]["K"])  # the same zoom and crop
-        assert not torch.equal(sample["images"], plain[1]["images"])
-        batch = collate_examples([pitched[0], pitched[1]])
-        assert batch["valid"].shape == (2, N, 1, H, W)
-        # Validation is never augmented: no mask.
-        assert "valid" not in ExampleDataset(data_config(root, mount_pitch_deg=8.0), "val")[0]
-
 
 class TestBadData:
     def test_missing_and_empty_split(self, root: Path) -> None:

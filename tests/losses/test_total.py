@@ -205,30 +205,6 @@ class TestSwitches:
         # The strip that left the view is now compared with border padding.
         assert unmasked["reconstruction"] > 100 * masked["reconstruction"]
 
-    def test_valid_masks_leave_out_what_the_frames_did_not_see(self):
-        # A pitched camera's frames (`data.mount_pitch_deg`) carry the pixels they really saw.
-        images, disps, egomotion, K = _sliding_scene()
-        disps = [[d * 1.3 for d in frame] for frame in disps]  # wrong depth: every pixel errs
-        _, plain, plain_visuals = compute_losses(images, disps, egomotion, K, CFG_2D)
-        ones = [torch.ones(B, 1, H, W) for _ in images]
-        _, same, _ = compute_losses(images, disps, egomotion, K, CFG_2D, valid=ones)
-        for name in ("reconstruction", "ssim", "smoothness"):
-            torch.testing.assert_close(same[name], plain[name])
-        # Frame 1's top half unseen: pairs into frame 1 lose those target pixels; pairs out of it
-        # lose the pixels that would read them; frames 0 and 2 (no pair between them) keep all.
-        top = torch.ones(B, 1, H, W)
-        top[:, :, : H // 2] = 0
-        _, half, visuals = compute_losses(images, disps, egomotion, K, CFG_2D, valid=[ones[0], top, ones[2]])
-        for key in ("mask/1_from_0", "mask/1_from_2", "mask/0_from_1", "mask/2_from_1"):
-            assert bool((visuals[key][:, :, : H // 2 - 1] == 0).all()), key
-            torch.testing.assert_close(visuals[key][:, :, H // 2 + 1 :], plain_visuals[key][:, :, H // 2 + 1 :])
-        assert 0.3 * plain["reconstruction"] < half["reconstruction"] < 0.8 * plain["reconstruction"]
-        _, none, _ = compute_losses(images, disps, egomotion, K, CFG_2D, valid=[torch.zeros(B, 1, H, W)] * 3)
-        assert none["reconstruction"] == 0 and none["ssim"] == 0
-        torch.testing.assert_close(none["smoothness"], plain["smoothness"])
-        with pytest.raises(ValueError, match=r"valid\[1\]"):
-            compute_losses(images, disps, egomotion, K, CFG_2D, valid=[ones[0], torch.ones(B, 1, H, W - 1), ones[2]])
-
     def test_no_smoothness(self):
         images, _, egomotion, K = _sliding_scene()
         noisy = [[torch.rand(B, 1, H // 2**s, W // 2**s) + 0.1 for s in range(4)] for _ in range(3)]

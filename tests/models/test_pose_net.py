@@ -632,38 +632,3 @@ def test_a_vertical_mount_learns_its_vertical_angle_alone():
     assert float(vertical.mount.grad[0]) == 0.0 and float(vertical.mount.grad[1].abs()) > 0
     with pytest.raises(ValueError, match="mount_axes"):
         PoseNet(3, WIDTH, motion_model="vehicle", learn_mount=True, mount_axes="sideways")
-
-
-def test_pixel_coordinates_are_the_affine_fits_offsets_from_the_centre():
-    from vid2depth.models.pose_net import pixel_coordinates
-
-    coords = pixel_coordinates(3, 4, torch.float64, torch.device("cpu"))
-    assert coords.shape == (1, 2, 3, 4)
-    # Half the width is 2: columns -1.5, -0.5, 0.5, 1.5 -> -0.75 ... 0.75; rows -1, 0, 1 -> -0.5, 0, 0.5.
-    torch.testing.assert_close(coords[0, 0, 1], torch.tensor([-0.75, -0.25, 0.25, 0.75], dtype=torch.float64))
-    torch.testing.assert_close(coords[0, 1, :, 2], torch.tensor([-0.5, 0.0, 0.5], dtype=torch.float64))
-
-
-@pytest.mark.parametrize("pose_input", ["stack", "affine_flow"])
-def test_coordinates_are_two_more_input_channels_that_tell_where(pose_input):
-    torch.manual_seed(0)
-    plain = PoseNet(3, WIDTH, motion_features=pose_input)
-    torch.manual_seed(0)
-    net = PoseNet(3, WIDTH, motion_features=pose_input, coordinates=True).eval()
-    first = next(m for m in net.convs.modules() if isinstance(m, torch.nn.Conv2d))
-    plain_first = next(m for m in plain.convs.modules() if isinstance(m, torch.nn.Conv2d))
-    assert first.in_channels == plain_first.in_channels + 2
-    # Only the coordinates' weights tell the two channels apart: zeroed, the network is the
-    # plain one's function of the same weights.
-    with torch.no_grad():
-        first.weight[:, -2:] = 0
-        plain_first.weight.copy_(first.weight[:, :-2])
-        for mine, theirs in zip(net.state_dict().items(), plain.state_dict().items()):
-            if mine[1].shape == theirs[1].shape:
-                theirs[1].copy_(mine[1])
-    stack = torch.rand(2, 9, 32, 96)
-    with torch.no_grad():
-        torch.testing.assert_close(net(stack), plain.eval()(stack))
-    stack.requires_grad_(True)
-    net.train()(stack).sum().backward()
-    assert all(p.grad is not None for p in net.parameters())

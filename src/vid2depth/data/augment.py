@@ -4,12 +4,8 @@ One example is `N` frames of the same clip; every transform is applied identical
 frames (a different colour or crop per frame would break photometric consistency). Order, as
 in the release: gamma, brightness, per-channel colour, clip to [0, 1]; then a random zoom of
 each axis by a factor in [1, 1.15] followed by a random crop back to the original size, with
-the intrinsics scaled and shifted to match. Not in the release: with `data.mount_pitch_deg`,
-before the zoom, every frame of the example is turned by one random pitch about the camera's
-centre (`pitch_cameras`), the street as a camera mounted at another pitch would have seen it,
-with a mask of the pixels that the turned view sees beyond the frame. `rotate_cameras`, the
-frames as seen by turned cameras, also serves the rotation-consistency loss
-(`vid2depth.losses.rotation`).
+the intrinsics scaled and shifted to match. `rotate_cameras`, the frames as seen by turned
+cameras, serves the rotation-consistency loss (`vid2depth.losses.rotation`).
 
 Randomness comes from an explicit `numpy.random.Generator` seeded by (seed, epoch, index)
 (`example_rng`), so an example's augmentation does not depend on worker processes, on the
@@ -49,8 +45,6 @@ class AugmentParams:
     """First row of the crop in the zoomed image."""
     left: int
     """First column of the crop in the zoomed image."""
-    pitch: float = 0.0
-    """Turn of every frame about the camera's x axis, radians (`pitch_cameras`); 0: none."""
 
 
 def example_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -70,9 +64,7 @@ def sample_augment_params(rng: np.random.Generator, config: DataConfig, height: 
     zoom_width = max(width, math.floor(width * scale_x))
     top = int(rng.integers(0, zoom_height - height + 1))
     left = int(rng.integers(0, zoom_width - width + 1))
-    # Drawn last and only when on, so that the other draws are those of a run without it.
-    pitch = math.radians(float(rng.uniform(-1.0, 1.0)) * config.mount_pitch_deg) if config.mount_pitch_deg > 0 else 0.0
-    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left, pitch)  # type: ignore[arg-type]
+    return AugmentParams(gamma, brightness, color, zoom_height, zoom_width, top, left)  # type: ignore[arg-type]
 
 
 def photometric_augment(
@@ -167,76 +159,16 @@ def rotate_cameras(images: torch.Tensor, K: torch.Tensor, angles: torch.Tensor) 
     return F.grid_sample(images, normalized, mode="bilinear", padding_mode="border", align_corners=True)
 
 
-def pitch_cameras(
-    images: torch.Tensor, K: torch.Tensor, pitch: float, depth: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Every frame as its camera would have seen it mounted turned by `pitch` about its x axis.
-
-    The same rotation `R = Rx(pitch)` for all frames (`rotate_cameras`, whose convention it
-    follows: `R` maps the turned camera's coordinates to the original's; a positive pitch turns
-    the view up): the motion between neighbours becomes `R^-1 T R`, so a car's direction of travel
-    tilts by the pitch in the turned camera's coordinates while the image's focus of expansion
-    moves with it. A pitch moves whole rows (`y' = (cos a y - sin a) / (sin a y + cos a)` in
-    normalised coordinates), so the turned view's pixels that come from beyond the frame form a
-    band at the top or the bottom, and slivers at its corners: `valid` marks the rest.
-
-    Args:
-        images: `(N, C, H, W)`; K: `(3, 3)`; pitch: radians; depth: optional `(N, 1, H, W)`
-            z-depth (0 = unknown).
-    Returns:
-        images `(N, C, H, W)` (border pixels repeat the edge), valid `(N, 1, H, W)` in {0, 1},
-        and the turned cameras' z-depth `(N, 1, H, W)` (nearest source pixel; 0 where unknown or
-        beyond the frame) or None.
-    """
-    dims = check_shape(images, ("N", "C", "H", "W"), "images")
-    check_shape(K, (3, 3), "K")
-    count, height, width = dims["N"], dims["H"], dims["W"]
-    angles = torch.zeros(count, 3, dtype=torch.float64)
-    angles[:, 0] = pitch
-    turned = rotate_cameras(images, K, angles.to(images.device))
-    work = torch.float64
-    K64 = K.to(work)
-    R = euler_to_rotation(angles[:1].to(images.device))[0]
-    grid = pixel_grid(height, width, images.device, work)
-    rays = torch.cat([grid, torch.ones_like(grid[..., :1])], dim=-1)  # (H, W, 3)
-    source = rays @ (K64 @ R @ invert_intrinsics(K64[None])[0]).T
-    pixels = source[..., :2] / source[..., 2:]
-    inside = ((pixels[..., 0] >= 0) & (pixels[..., 0] <= width - 1) & (pixels[..., 1] >= 0)
-              & (pixels[..., 1] <= height - 1))
-    valid = inside.to(images.dtype).expand(count, 1, height, width).clone()
-    if depth is None:
-        return turned, valid, None
-    check_shape(depth, (count, 1, height, width), "depth")
-    nearest = pixels.round().long()
-    cols, rows = nearest[..., 0].clamp(0, width - 1), nearest[..., 1].clamp(0, height - 1)
-    z_source = depth[:, 0, rows, cols].to(work)  # (N, H, W)
-    # The source pixel's point is z_source K^-1 p_s; the turned camera sees R^T of it.
-    source_rays = torch.cat([pixels, torch.ones_like(pixels[..., :1])], dim=-1) @ invert_intrinsics(K64[None])[0].T
-    z_turned = z_source * (source_rays @ R)[..., 2]  # (R^T r)_z = r . R[:, 2]
-    z_turned = torch.where(inside & (z_source > 0), z_turned, torch.zeros_like(z_turned))
-    return turned, valid, z_turned[:, None].to(depth.dtype)
-
-
 def augment_example(
     images: torch.Tensor, K: torch.Tensor, params: AugmentParams, depth: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Apply one draw of all augmentations to an example.
 
     Args:
         images: `(N, 3, H, W)` in [0, 1]; K: `(3, 3)`; depth: optional `(N, 1, H, W)`.
     Returns:
-        images `(N, 3, H, W)` in [0, 1], intrinsics `(3, 3)`, depth `(N, 1, H, W)` or None, and
-        with a pitch (`params.pitch`) the valid pixels `(N, 1, H, W)` in {0, 1}, else None.
+        images `(N, 3, H, W)` in [0, 1], intrinsics `(3, 3)`, depth `(N, 1, H, W)` or None.
     """
     images = photometric_augment(images, params.gamma, params.brightness, params.color)
-    valid = None
-    if params.pitch:
-        images, valid, depth = pitch_cameras(images, K, params.pitch, depth)
-    if valid is not None:
-        # The mask goes through the zoom with the images; a pixel stays valid only where every
-        # pixel its bilinear resize reads was.
-        images = torch.cat([images, valid], dim=1)
     images, K, depth = zoom_and_crop(images, K, params.zoom_height, params.zoom_width, params.top, params.left, depth)
-    if valid is not None:
-        images, valid = images[:, :3], (images[:, 3:] > 1 - 1e-6).to(images.dtype)
-    return images, K, depth, valid
+    return images, K, depth

@@ -165,12 +165,8 @@ class ExampleDataset(Dataset):
         if self.augment:
             rng = example_rng(self.seed, self.epoch, index if augment_index is None else augment_index)
             params = sample_augment_params(rng, self.config, self.config.height, self.config.width)
-            images, K, depth, valid = augment_example(images, K, params, depth)
+            images, K, depth = augment_example(images, K, params, depth)
         sample: dict[str, Any] = {"images": images, "K": K, "name": ref.name(), "index": index}
-        if self.augment and self.config.mount_pitch_deg > 0:
-            # Every example of a pitched run carries the mask (all ones at a zero draw) so that
-            # batches collate alike.
-            sample["valid"] = valid if valid is not None else torch.ones_like(images[:, :1])
         if depth is not None:
             sample["depth"] = depth
         return sample

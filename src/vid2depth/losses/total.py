@@ -201,7 +201,6 @@ def compute_losses(
     K: torch.Tensor,
     cfg: LossConfig,
     icp_egomotion: torch.Tensor | None = None,
-    valid: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """The weighted training loss and its parts.
 
@@ -215,9 +214,6 @@ def compute_losses(
         icp_egomotion: the same motions as `egomotion` for the 3D loss, whose gradient must not
             reach what `egomotion` carries besides the network's motion (the learned focal length
             with `model.focal_relative_motion`); default `egomotion`.
-        valid: per frame `(B, 1, H, W)` in {0, 1}, the pixels the frame really saw (a pitched
-            camera's, `vid2depth.data.augment.pitch_cameras`): a pair's photometric terms leave
-            out the target pixels that are not, and those whose source pixel is not; default all.
     Returns:
         loss: scalar, `sum_t weight_t * terms[t]` over the terms that are on.
         terms: detached scalars. `reconstruction`, `ssim`, `smoothness`, `icp` are the unweighted
@@ -232,11 +228,6 @@ def compute_losses(
     count as zero (as the release).
     """
     dims = _check_inputs(images, disps, egomotion, K, cfg.num_scales)
-    if valid is not None:
-        if len(valid) != len(images):
-            raise ValueError(f"got {len(images)} images but valid masks for {len(valid)} frames")
-        for i, v in enumerate(valid):
-            check_shape(v, (dims["B"], 1, dims["H"], dims["W"]), f"valid[{i}]")
     use_ssim = cfg.use_ssim and cfg.ssim_weight > 0
     use_smoothness = cfg.smoothness_weight > 0
     weights = {
@@ -264,10 +255,6 @@ def compute_losses(
         images_s = [
             image if s == 0 else F.interpolate(image, size=(height, width), mode="area") for image in images
         ]
-        # A coarse pixel is valid where all the fine pixels it averages are.
-        valid_s = None if valid is None else [
-            v if s == 0 else (F.interpolate(v, size=(height, width), mode="area") > 1 - 1e-6).to(v.dtype) for v in valid
-        ]
         depths_s = [disp_to_depth(frame_disps[s]) for frame_disps in disps]
         per_scale = {name: zero for name in (*TERMS, "icp_transform", "icp_residual")}
 
@@ -294,15 +281,9 @@ def compute_losses(
         targets = torch.cat([images_s[pair.target] for pair in pairs])
         T_src_tgt = torch.cat([pair.T_src_tgt for pair in pairs])
         K_stack = K_s.repeat(num_pairs, 1, 1)
-        if valid_s is not None:
-            # The source's mask is warped with it, as a fourth channel.
-            sources = torch.cat([sources, torch.cat([valid_s[pair.source] for pair in pairs])], dim=1)
         warped, mask = inverse_warp(sources, torch.cat([depths_s[pair.target] for pair in pairs]), T_src_tgt, K_stack)
         if not cfg.use_principled_masks:
             mask = torch.ones_like(mask)
-        if valid_s is not None:
-            seen = torch.cat([valid_s[pair.target] for pair in pairs]) * (warped[:, 3:] > 1 - 1e-6).to(mask.dtype)
-            mask, warped, sources = mask * seen, warped[:, :3], sources[:, :3]
         per_scale["reconstruction"], per_scale["ssim"], keep = _photometric_terms(
             warped, sources, targets, mask, pairs, batch, cfg, weights, use_ssim
         )

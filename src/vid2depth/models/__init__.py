@@ -28,6 +28,5 @@ def build_models(cfg: ModelConfig) -> tuple[DepthNet, PoseNet]:
             travel_offset=cfg.travel_offset,
             learn_mount=cfg.learn_mount,
             mount_axes=cfg.mount_axes,
-            coordinates=cfg.pose_coordinates,
         ),
     )

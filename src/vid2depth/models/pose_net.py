@@ -408,15 +408,6 @@ def mount_angles_deg(mount: torch.Tensor) -> tuple[float, float]:
     return math.degrees(math.atan(o_x)), math.degrees(math.atan2(o_y, math.hypot(o_x, 1.0)))
 
 
-def pixel_coordinates(height: int, width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """`(1, 2, H, W)`: each pixel's `(x, y)` offset from the image's centre divided by half the
-    width (`affine_flow`'s coordinates): x in `[-1 + 1/W, 1 - 1/W]`, y as far as the height reaches."""
-    half = width / 2
-    x = (torch.arange(width, dtype=dtype, device=device) - (width - 1) / 2) / half
-    y = (torch.arange(height, dtype=dtype, device=device) - (height - 1) / 2) / half
-    return torch.stack([x.expand(height, width), y[:, None].expand(height, width)])[None]
-
-
 class PoseNet(nn.Module):
     """Ego-motion network.
 
@@ -444,10 +435,6 @@ class PoseNet(nn.Module):
             mount on its car.
         mount_axes: with `learn_mount`, one of `MOUNT_AXES`: "both" learns `(o_x, o_y)`,
             "vertical" `o_y` alone (`o_x` stays zero: it gets no gradient).
-        coordinates: two more input channels, each pixel's offset from the image's centre, x
-            and y divided by half the width (`pixel_coordinates`; CoordConv, Liu et al.,
-            NeurIPS 2018), so that the convs, whose outputs are averaged over the image, can
-            tell where in the image a motion is (a car's focus of expansion).
     """
 
     def __init__(
@@ -465,7 +452,6 @@ class PoseNet(nn.Module):
         travel_offset: str = "none",
         learn_mount: bool = False,
         mount_axes: str = "both",
-        coordinates: bool = False,
     ) -> None:
         super().__init__()
         if num_frames < 2:
@@ -500,9 +486,8 @@ class PoseNet(nn.Module):
         self.focal_relative_motion = focal_relative_motion
         self.num_frames = num_frames
         self.motion_features = motion_features
-        self.coordinates = coordinates
         layers = []
-        in_ch = 3 * num_frames + (2 if coordinates else 0)
+        in_ch = 3 * num_frames
         if motion_features in AFFINE_INPUTS:
             in_ch += 2 * len(NORMAL_FLOW_BLURS) * (num_frames - 1)
         for channels, kernel in zip(CHANNELS, KERNELS):
@@ -564,15 +549,12 @@ class PoseNet(nn.Module):
 
     def _features(self, stack: torch.Tensor) -> torch.Tensor:
         """The bottleneck `(B, C, h, w)` of a `(B, 3N, H, W)` stack."""
-        inputs = [normalize_image(stack)]
+        images = normalize_image(stack)
         if self.motion_features in AFFINE_INPUTS:
             # The float32 island returns float32; the convs take the stack's dtype (bfloat16
             # weights in bf16 inference).
-            inputs.append(self._normal_flows(stack).to(inputs[0].dtype))
-        if self.coordinates:
-            coords = pixel_coordinates(stack.shape[-2], stack.shape[-1], inputs[0].dtype, stack.device)
-            inputs.append(coords.expand(stack.shape[0], -1, -1, -1))
-        return self.convs(torch.cat(inputs, dim=1) if len(inputs) > 1 else inputs[0])
+            return self.convs(torch.cat([images, self._normal_flows(stack).to(images.dtype)], dim=1))
+        return self.convs(images)
 
     @float32_island
     def _normal_flows(self, stack: torch.Tensor) -> torch.Tensor:

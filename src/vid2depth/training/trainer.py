@@ -188,7 +188,6 @@ def forward_losses(
     loss_config: LossConfig | None = None,
     K_reference: torch.Tensor | None = None,
     rotation_consistency: bool = False,
-    valid: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], list[list[torch.Tensor]]]:
     """Both networks and the loss on one batch.
 
@@ -206,8 +205,6 @@ def forward_losses(
             median); needed, and only used, with `model.learn_intrinsics`.
         rotation_consistency: add the rotation-consistency term where its weight is on (training
             does; validation does not, since its turns are random).
-        valid: `(B, N, 1, H, W)` pixels that the frames really saw (`data.mount_pitch_deg`'s
-            examples); the photometric loss leaves the others out. Default: all.
     Returns:
         `(loss, terms, visuals, disps)`, `disps[frame][scale]` of shape `(B, 1, H / 2^s, W / 2^s)`;
         with learned intrinsics the terms include `INTRINSICS_TERMS`, the camera of the batch.
@@ -285,8 +282,7 @@ def forward_losses(
         if icp_egomotion is not None:
             icp_egomotion = icp_egomotion + (refined - icp_egomotion).detach()
     loss, terms, visuals = compute_losses(
-        [images[:, i] for i in range(frames)], disps, egomotion, K, cfg, icp_egomotion,
-        None if valid is None else [valid[:, i] for i in range(frames)],
+        [images[:, i] for i in range(frames)], disps, egomotion, K, cfg, icp_egomotion
     )
     if refinement is not None:
         loss = loss + cfg.refine_motion_weight * refinement
@@ -348,12 +344,10 @@ def train_step(
     precision: str,
     info: DistInfo = DistInfo(),
     K_reference: torch.Tensor | None = None,
-    valid: torch.Tensor | None = None,
 ) -> StepOutcome:
     """One step; a non-finite loss or gradient leaves weights, buffers and optimizer untouched.
 
-    `K_reference`, `valid`: see `forward_losses` (only with `model.learn_intrinsics`, and
-    `data.mount_pitch_deg`).
+    `K_reference`: see `forward_losses` (only with `model.learn_intrinsics`).
 
     Under torchrun a step is skipped on every rank when the loss is non-finite on any of them
     (gradients, being averaged over the ranks, are the same everywhere after backward).
@@ -366,8 +360,7 @@ def train_step(
     saved_buffers = [b.detach().clone() for b in _buffers(depth_net, pose_net)]
     optimizer.zero_grad(set_to_none=True)
     loss, terms, visuals, disps = forward_losses(
-        depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True,
-        valid=valid,
+        depth_net, pose_net, images, K, config, precision, K_reference=K_reference, rotation_consistency=True
     )
     loss.backward()
     params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
@@ -1024,10 +1017,9 @@ def _loop(run: _Run, sigterm: threading.Event, started: float) -> TrainResult:
                 raise_batch_errors(batch)
                 images = batch["images"].to(run.device, non_blocking=True)
                 K = batch["K"].to(run.device, non_blocking=True)
-                valid = batch["valid"].to(run.device, non_blocking=True) if "valid" in batch else None
                 outcome = train_step(
                     run.step_depth_net, run.step_pose_net, run.optimizer, images, K, run.config, run.precision, run.info,
-                    run.K_reference, valid,
+                    run.K_reference,
                 )
                 progress.step += 1
                 bar.update(1)
