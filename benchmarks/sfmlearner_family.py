@@ -129,11 +129,15 @@ def train(args: argparse.Namespace, data: Path, seed: int) -> dict:
                     log.write(os.read(leader, 65536))
                 except OSError:  # the terminal closed: the process ended
                     break
-        if process.poll() is None:
+        stopped = process.poll() is None
+        if stopped:
             os.killpg(process.pid, signal.SIGTERM)
             process.wait(timeout=60)
     os.close(leader)
     seconds = time.monotonic() - started
+    if not stopped and process.returncode != 0:
+        raise RuntimeError(f"{run / 'train.log'}: SfmLearner's train.py failed (exit {process.returncode}) "
+                           f"after {seconds:.0f} s")
     checkpoints = sorted(run.glob("checkpoints/*/*/exp_pose_checkpoint.pth.tar"))
     if not checkpoints:
         raise RuntimeError(f"{run / 'train.log'}: SfmLearner saved no checkpoint in {seconds:.0f} s")

@@ -3,8 +3,13 @@ data format, the conversion of its pose network's motions, and its refusals."""
 
 from __future__ import annotations
 
+import argparse
+import sys
+import time
+
 import numpy as np
 import pytest
+import torch
 from bench_module import load_benchmark
 from PIL import Image
 
@@ -12,8 +17,6 @@ from vid2depth.data.format import ExampleRef, write_example, write_split
 from vid2depth.eval.infer import snippet_poses
 from vid2depth.eval.pose import invert_rigid
 from vid2depth.geometry.pose import pose_vec_to_mat
-
-import torch
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +90,47 @@ def test_refusals_name_what_is_wrong(sfm, tmp_path, capsys):
     with pytest.raises(SystemExit):
         sfm.main(["--sfmlearner", str(tmp_path), "--budget", "0"])
     assert "--budget must be > 0" in capsys.readouterr().err
+
+
+def _fake_clone(root, body: str):
+    """A stand-in for SfmLearner-Pytorch's train.py (the real one is not in this repository)."""
+    (root / "models").mkdir(parents=True)
+    (root / "models" / "PoseExpNet.py").write_text("")
+    (root / "train.py").write_text(body)
+    return root
+
+
+def _args(tmp_path, clone, budget):
+    return argparse.Namespace(out=tmp_path / "out", python=sys.executable, sfmlearner=clone, budget=budget, jobs=2)
+
+
+def test_a_run_is_stopped_at_its_budget_and_counted(sfm, tmp_path):
+    # Like the real one: it needs a terminal, saves per epoch, logs a row per step, runs on.
+    clone = _fake_clone(tmp_path / "clone", """
+import os, sys, time
+from pathlib import Path
+assert os.isatty(sys.stdout.fileno()) and os.get_terminal_size().lines == 50
+folder = Path("checkpoints/data,100000epochs/12-25-10:00")
+folder.mkdir(parents=True)
+(folder / "progress_log_full.csv").write_text("train_loss\\n" + "0.1\\n" * 250)
+(folder / "exp_pose_checkpoint.pth.tar").write_text("")
+print("epoch", flush=True)
+time.sleep(60)
+""")
+    started = time.monotonic()
+    record = sfm.train(_args(tmp_path, clone, 3.0), tmp_path / "data", seed=4)
+    assert time.monotonic() - started < 30
+    assert record["steps"] == 250 and record["checkpointed_steps"] == 200 and record["seed"] == 4
+    assert record["threads"] >= 1 and 3.0 <= record["train_s"] < 30
+    assert b"epoch" in (tmp_path / "out" / "sfmlearner" / "seed4" / "train.log").read_bytes()
+    # Done once: a second call reads its record and trains nothing.
+    assert sfm.train(_args(tmp_path, clone, 3.0), tmp_path / "data", seed=4) == record
+
+
+def test_a_run_that_fails_names_its_log(sfm, tmp_path):
+    clone = _fake_clone(tmp_path / "clone", "import sys; print('no data'); sys.exit(3)\n")
+    with pytest.raises(RuntimeError, match=r"seed0/train.log: SfmLearner's train.py failed \(exit 3\)"):
+        sfm.train(_args(tmp_path, clone, 30.0), tmp_path / "data", seed=0)
+    clone = _fake_clone(tmp_path / "other", "print('nothing saved')\n")
+    with pytest.raises(RuntimeError, match="saved no checkpoint"):
+        sfm.train(_args(tmp_path, clone, 30.0), tmp_path / "data", seed=1)
