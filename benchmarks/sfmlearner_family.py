@@ -3,14 +3,14 @@
 
 Not part of `make bench`, and nothing of SfmLearner-Pytorch is in this repository: give a clone
 of https://github.com/ClementPinard/SfmLearner-Pytorch (`--sfmlearner`) and a Python that has its
-requirements (`--python`; its `utils.py` needs matplotlib < 3.9). For each seed it
+requirements (`--python`; its `utils.py` needs matplotlib < 3.9). It
 
-1. writes the family's training worlds (`transfer.family_world`, the same folders as the
+1. writes (once) the family's training worlds (`transfer.family_world`, the same folders as the
    benchmark's runs) in SfmLearner's "sequential" format, one folder per scene with its frames
    and `cam.txt`; the frames are the very pixels our trainer reads (the middle frame of each
    prepared 3-frame strip, and the strip's ends for the first and the last frame), saved as JPEG
    at quality 100 without chroma subsampling (its loader reads `*.jpg`);
-2. trains `train.py` with its defaults (no explainability mask, smoothness 0.1, lr 2e-4, batch
+2. trains, for each seed, `train.py` with its defaults (no explainability mask, smoothness 0.1, lr 2e-4, batch
    4) but `--epoch-size 100` (a checkpoint every 100 steps) for `--budget` seconds of wall clock,
    `OMP_NUM_THREADS` = cores / `--jobs`, `--jobs` at a time, then stops it (its logger needs a
    terminal: it runs on a pseudo-terminal);
@@ -78,6 +78,10 @@ def write_sequential(out: Path, roots: list[Path]) -> dict[str, list[str]]:
                 examples = sorted((root / scene).glob("*.jpg"))
                 if not examples:
                     raise FileNotFoundError(f"{root / scene}: no prepared examples (*.jpg)")
+                middles = [int(path.stem) for path in examples]
+                if middles != list(range(middles[0], middles[0] + len(middles))):
+                    # Each strip's middle frame is a frame of the scene only for neighbours 1 apart.
+                    raise ValueError(f"{root / scene}: the examples are not consecutive frames ({examples[0].name} ...)")
                 strips = [np.asarray(Image.open(path).convert("RGB")) for path in examples]
                 width = strips[0].shape[1] // 3
                 frames = [strips[0][:, :width], *(s[:, width : 2 * width] for s in strips), strips[-1][:, 2 * width :]]
@@ -127,7 +131,11 @@ def train(args: argparse.Namespace, data: Path, seed: int) -> dict:
             if ready:
                 try:
                     log.write(os.read(leader, 65536))
-                except OSError:  # the terminal closed: the process ended
+                except OSError:  # the terminal closed: the process is ending
+                    try:
+                        process.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        pass
                     break
         stopped = process.poll() is None
         if stopped:

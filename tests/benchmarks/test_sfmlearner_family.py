@@ -134,3 +134,16 @@ def test_a_run_that_fails_names_its_log(sfm, tmp_path):
     clone = _fake_clone(tmp_path / "other", "print('nothing saved')\n")
     with pytest.raises(RuntimeError, match="saved no checkpoint"):
         sfm.train(_args(tmp_path, clone, 30.0), tmp_path / "data", seed=1)
+
+
+def test_examples_that_are_not_neighbouring_frames_are_refused(sfm, tmp_path):
+    root = tmp_path / "eval_000"
+    K = np.array([[50.0, 0, 11.5], [0, 50.0, 3.5], [0, 0, 1]])
+    frames = [np.full((8, 24, 3), 40 * i, np.uint8) for i in range(3)]
+    refs = [ExampleRef("train_000", name) for name in ("000001", "000003")]  # a stride of 2
+    for ref in refs:
+        write_example(root, ref, frames, K, image_format="jpg")
+    write_split(root, "train", refs)
+    write_split(root, "val", refs[:1])
+    with pytest.raises(ValueError, match="train_000: the examples are not consecutive frames"):
+        sfm.write_sequential(tmp_path / "out", [root])
