@@ -4,6 +4,7 @@ data format, the conversion of its pose network's motions, and its refusals."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -101,6 +102,10 @@ def _fake_clone(root, body: str):
 
 
 def _args(tmp_path, clone, budget):
+    try:  # the runs get a pseudo-terminal; a machine without them cannot run SfmLearner's logger either
+        os.close(os.openpty()[0])
+    except OSError as error:
+        pytest.skip(f"no pseudo-terminal here: {error}")
     return argparse.Namespace(out=tmp_path / "out", python=sys.executable, sfmlearner=clone, budget=budget, jobs=2)
 
 
