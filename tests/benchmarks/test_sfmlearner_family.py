@@ -103,7 +103,8 @@ def _fake_clone(root, body: str):
 
 def _args(tmp_path, clone, budget):
     try:  # the runs get a pseudo-terminal; a machine without them cannot run SfmLearner's logger either
-        os.close(os.openpty()[0])
+        for end in os.openpty():
+            os.close(end)
     except OSError as error:
         pytest.skip(f"no pseudo-terminal here: {error}")
     return argparse.Namespace(out=tmp_path / "out", python=sys.executable, sfmlearner=clone, budget=budget, jobs=2)
