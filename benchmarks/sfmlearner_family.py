@@ -158,8 +158,9 @@ def train(args: argparse.Namespace, data: Path, seed: int) -> dict:
     return record
 
 
-def score(args: argparse.Namespace, record: dict, test_roots: dict, poses: dict, constant: dict, base: dict) -> dict:
-    """Depth and ego-motion of one SfmLearner run on every test world (module doc, step 3)."""
+def score(args: argparse.Namespace, record: dict, drives: dict, poses: dict, constant: dict, base: dict) -> dict:
+    """Depth and ego-motion of one SfmLearner run on every test world (module doc, step 3);
+    `drives`: per test world `pipeline.held_out_frames` of its root, read once for all runs."""
     import torch
 
     sys.path.insert(0, str(args.sfmlearner))
@@ -180,8 +181,7 @@ def score(args: argparse.Namespace, record: dict, test_roots: dict, poses: dict,
 
     worlds = {}
     with torch.no_grad():
-        for world, root in test_roots.items():
-            frames, gts, sequences = pipeline.held_out_frames(root)
+        for world, (frames, gts, sequences) in drives.items():
             preds = [1.0 / disp_net(tensor(frame))[0, 0].numpy() for frame in frames]
             depth = evaluate_depth_arrays(list(gts), preds, (pipeline.MAX_DEPTH,), crop=None)["caps"][transfer.CAP]
             drive = sequences[0].frames
@@ -200,8 +200,7 @@ def score(args: argparse.Namespace, record: dict, test_roots: dict, poses: dict,
                 "ate": ate, "ate_ratio": ate / base[str(world)]["train_motion"],
                 "ate_own_ratio": ate / base[str(world)]["own_motion"],
             }
-    mean = {name: float(np.mean([w[name] for w in worlds.values()])) for name in next(iter(worlds.values()))}
-    return {**record, "test": worlds, "mean": mean}
+    return {**record, "test": worlds, "mean": transfer.world_means(worlds)}
 
 
 def table(results: list[dict], args: argparse.Namespace) -> str:
@@ -222,9 +221,8 @@ def table(results: list[dict], args: argparse.Namespace) -> str:
         m = r["mean"]
         lines.append(f"| {r['seed']} | {r['steps']} | {r['train_s']:.0f} | " + " | ".join(f"{m[n]:.3f}" for n in names) + " |")
     if len(results) > 1:
-        values = np.array([[r["mean"][n] for n in names] for r in results])
-        mean, std = values.mean(axis=0), values.std(axis=0, ddof=1)
-        lines.append(f"| mean ± std | | | " + " | ".join(f"{a:.3f} ± {s:.3f}" for a, s in zip(mean, std)) + " |")
+        spreads = [transfer._pm(transfer.mean_std([r["mean"][n] for r in results]), 3) for n in names]
+        lines.append("| mean ± std | | | " + " | ".join(spreads) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -257,8 +255,9 @@ def main(argv: list[str] | None = None) -> int:
         records = list(pool.map(lambda seed: train(args, data, seed), args.seeds))
     poses, constant = transfer.read_test_drives(test_roots)
     base = transfer.baselines(train_roots, poses)
-    results = [score(args, record, test_roots, poses, constant, base) for record in records]
-    _write(args.out / "sfmlearner" / "result.json", json.dumps(results, indent=2))
+    drives = {world: pipeline.held_out_frames(root) for world, root in test_roots.items()}
+    results = [score(args, record, drives, poses, constant, base) for record in records]
+    transfer._write_json(args.out / "sfmlearner" / "result.json", results)
     text = table(results, args)
     _write(args.out / "sfmlearner" / "sfmlearner.md", text)
     print(text)
