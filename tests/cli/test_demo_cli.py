@@ -84,15 +84,6 @@ def test_demo_writes_a_complete_report(tmp_path: Path, capsys, monkeypatch):
     assert html.escape(metrics["machine"]) in page
 
 
-def test_a_demo_within_its_steps_names_no_cut(tmp_path: Path, capsys):
-    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--steps", "2"]) == 0
-    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
-    assert metrics["experiments"]["All losses"]["steps"] == 2
-    assert metrics["experiments"]["All losses"]["cut_short"] is None
-    assert "warning" not in (tmp_path / "report" / "metrics.md").read_text()
-    assert "2 steps (time cap 600 s)" in capsys.readouterr().out
-
-
 def test_the_cut_short_line():
     assert pipeline.cut_short_warning("m", "max_steps", 700, 700, 900.0) is None
     assert pipeline.cut_short_warning("m", "time_budget", 700, 700, 900.0) is None  # the cap came with the last step
@@ -105,13 +96,6 @@ def test_the_default_demo_trains_a_fixed_number_of_steps():
     settings = DemoSettings()
     assert settings.max_steps == pipeline.DEMO_STEPS and settings.train_budget_s > settings.max_steps * pipeline.DEMO_STEP_S
     assert DemoSettings(max_steps=None).expected_minutes() == pytest.approx((settings.train_budget_s + pipeline.DEMO_OTHER_S) / 60)
-
-
-def test_demo_ablation_table_has_the_papers_rows(tmp_path: Path):
-    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "1", "--ablation"]) == 0
-    table = (tmp_path / "report" / "metrics.md").read_text()
-    for row in ("All losses", "No ICP loss", "No SSIM loss", "No principled masks"):
-        assert f"| {row} |" in table
 
 
 def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
@@ -136,11 +120,16 @@ def test_demo_finetune_runs_the_papers_cs_k_protocol(tmp_path: Path):
     assert load_config(runs / "street_only__both_budgets" / "config.yaml").train.time_budget_s == 120.0
 
 
-def test_max_steps_stops_each_model_at_that_many_steps(tmp_path: Path):
-    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--max-steps", "3", "--ablation"]) == 0
+def test_the_ablation_stops_each_model_at_its_steps_and_names_no_cut(tmp_path: Path, capsys):
+    assert main(["demo", "--out", str(tmp_path), *TINY, "--budget", "600", "--steps", "3", "--ablation"]) == 0
     metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
     assert [e["steps"] for e in metrics["experiments"].values()] == [3, 3, 3, 3]
-    assert "| All losses | street | 80 m | 3 |" in (tmp_path / "report" / "metrics.md").read_text()
+    assert all(e["cut_short"] is None for e in metrics["experiments"].values())
+    table = (tmp_path / "report" / "metrics.md").read_text()
+    assert "| All losses | street | 80 m | 3 |" in table and "warning" not in table
+    for row in ("All losses", "No ICP loss", "No SSIM loss", "No principled masks"):
+        assert f"| {row} |" in table
+    assert "3 steps (time cap 600 s)" in capsys.readouterr().out
 
 
 def test_demo_learns_the_intrinsics_when_asked(tmp_path: Path):

@@ -15,15 +15,31 @@ ort = pytest.importorskip("onnxruntime")
 RELATIVE = {"learn_intrinsics": True, "focal_relative_motion": True, "intrinsics_head": "features", "square_pixels": False}
 
 
+VEHICLE_MODEL = {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical", "learn_mount": True,
+                 "mount_axes": "vertical"}
+"""The model fields of `vid2depth.config.VEHICLE` (checked against it below)."""
+
+
+def test_vehicle_model_is_the_recipes():
+    from vid2depth.config import VEHICLE, Config
+
+    recipe = Config().with_overrides(VEHICLE).model
+    assert recipe.pose_input == "affine_flow"
+    assert {field: getattr(recipe, field) for field in VEHICLE_MODEL} == VEHICLE_MODEL
+
+
+# Each affine-flow input costs ~15-30 s of tracing (thousands of ops): the two recipes that read
+# one (hand-held: refined, free motion; vehicle: plain, with its motion model) export it; the
+# vehicle motion model's other variants change only the head and are exported over the stack.
 @pytest.mark.parametrize("pose_input, model", [
-    ("stack", None), ("affine_flow", None),
-    ("refined_affine_flow", None),
-    # The vehicle's motion model: its translation from the rotation.
-    ("refined_affine_flow", {"motion_model": "vehicle"}),
-    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True}),
-    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical"}),
-    ("affine_flow", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical", "learn_mount": True}),
-    ("affine_flow", {"motion_model": "vehicle", "travel_offset": "vertical", "learn_mount": True, "mount_axes": "vertical"}),
+    ("stack", None),
+    ("refined_affine_flow", None),  # the hand-held recipe's input
+    ("affine_flow", VEHICLE_MODEL),  # the vehicle recipe's network
+    # The vehicle's motion model: its translation from the rotation, and its priors one by one.
+    ("stack", {"motion_model": "vehicle"}),
+    ("stack", {"motion_model": "vehicle", "constant_speed": True}),
+    ("stack", {"motion_model": "vehicle", "constant_speed": True, "travel_offset": "vertical"}),
+    ("stack", {"motion_model": "vehicle", "travel_offset": "vertical", "learn_mount": True}),
     # The motions through the learned camera (focal_relative): the intrinsics head is in the graph.
     ("stack", RELATIVE), ("stack", {**RELATIVE, "intrinsics_head": "global", "square_pixels": True}),
 ])
