@@ -119,6 +119,7 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "vehicle-paper-smoothness": tuple(o for o in VEHICLE if o not in SMOOTHNESS),
     "paper-vehicle-loss": VEHICLE_LOSS,
     "vehicle-free-motion": tuple(o for o in VEHICLE if o not in FREE_MOTION_DROPS),
+    "vehicle-moving-objects": (*VEHICLE, *RECIPES["moving-objects"]),
 }
 """Variants that test one suspect each (issue #36, items 3 and 4); run only when `--recipes` names
 them: the vehicle recipe without its learned mount, and without the mount and its two priors as
@@ -127,7 +128,8 @@ the vehicle recipe with both the mount's angles (`model.mount_axes=both`: its si
 and the vehicle recipe with the paper's loss weights (the recipe until 2026-12-25), with the
 paper's photometric weights alone, and with the paper's smoothness weight alone; the paper's
 recipe with the vehicle recipe's loss weights; and the vehicle recipe with a free motion (its pose
-input, rotation-consistency loss, moving average and loss weights kept)."""
+input, rotation-consistency loss, moving average and loss weights kept); and the moving-objects
+recipe's losses on top of the vehicle recipe (what a driving video with traffic would train)."""
 DEFAULT_RECIPES = tuple(RECIPES)
 RECIPES.update(ABLATIONS)
 SOURCES = ("family", "demo", "own")

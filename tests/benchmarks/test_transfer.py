@@ -276,6 +276,11 @@ def test_configs_of_the_recipes_and_stop_rules(transfer: ModuleType, tmp_path: P
     assert free.model.motion_model == "free" and free.model.pose_input == "affine_flow" and not free.model.learn_mount
     assert not free.model.constant_speed and free.model.travel_offset == "none"
     assert free.loss == car_loss and free.train.ema_decay == 0.99
+    # The moving-objects losses on top of the vehicle recipe.
+    moving = recipe("vehicle-moving-objects")
+    assert moving.model == vehicle and moving.train.ema_decay == 0.99
+    assert moving.loss.min_reprojection and moving.loss.automask and moving.loss.automask_margin == 0.1
+    assert (moving.loss.ssim_weight, moving.loss.smoothness_weight) == (0.85, 0.01)
     with pytest.raises(SystemExit):
         transfer._parse(["--steps", "2", "--train-worlds", "0,1", "--test-worlds", "1"])  # not held out
     with pytest.raises(SystemExit):
