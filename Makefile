@@ -36,8 +36,10 @@ install-test: $(VENV)/.installed-test
 demo: $(VENV)/.installed
 	$(VENV)/bin/vid2depth demo $(DEMO_ARGS)
 
+# One pytest worker per core, each test module on one worker (its module fixtures run once), the
+# modules in collection order (tests/conftest.py puts the minutes-long ones first).
 test: $(VENV)/.installed-test
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n auto --dist loadfile --no-loadscope-reorder $(PYTEST_ARGS)
 
 bench: $(VENV)/.installed-test
 	$(PY) benchmarks/run_all.py

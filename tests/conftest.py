@@ -1,7 +1,32 @@
+import os
 from collections.abc import Iterator
 
 import pytest
 import torch
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist (`make test` runs `-n auto`), each worker gets its share of the cores:
+    torch's intra-op threads and, through OMP_NUM_THREADS, the subprocesses that tests start.
+    Two workers with two threads each on two cores would wait for each other in every op."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        threads = max(1, len(os.sched_getaffinity(0)) // int(workers))
+        os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+        torch.set_num_threads(threads)
+
+
+FIRST_MODULES = ("tests/test_fit_e2e.py",)
+"""Modules that take minutes: they are collected first, so that under `make test` (one module per
+worker, in collection order: `--dist loadfile --no-loadscope-reorder`) one worker starts on them
+while the others share the rest."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    first = [item for item in items if item.nodeid.split("::")[0] in FIRST_MODULES]
+    if first:
+        ids = {item.nodeid for item in first}
+        items[:] = first + [item for item in items if item.nodeid not in ids]
 
 
 @pytest.fixture
