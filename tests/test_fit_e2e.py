@@ -23,10 +23,10 @@ from vid2depth.eval.visualize import read_ply
 from vid2depth.fit import score_depth
 
 SCENE = "train_000"
-# The drive's 600-step fit takes about 5 minutes alone on 2 cores of an AMD EPYC Zen 3, and 11 min
-# 14 s with one thread beside another worker under `make test` (2026-12-25); on a container 2.6x
-# slower it ran past the suite's 600-s limit: this module's limit is 30 minutes (still a guard
-# against a hang). It is the suite's longest module, so tests/conftest.py collects it first.
+# The drive's 600-step fit takes about 5 minutes alone on 2 cores of an AMD EPYC Zen 3, and 15 min
+# 24 s at one thread beside `make test`'s other worker (2026-12-25); on a container 2.6x slower it
+# ran past the suite's 600-s limit: this module's limit is 30 minutes (still a guard against a
+# hang). It is the suite's longest module, so tests/conftest.py collects it first.
 pytestmark = pytest.mark.timeout(1800)
 
 
