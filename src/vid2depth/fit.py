@@ -411,7 +411,8 @@ def fit(settings: FitSettings) -> FitResult:
 
 def _prepare(settings: FitSettings, inputs: list[Path], names: list[str], out: Path, earlier: dict | None) -> dict:
     """Stage 1: examples of every input at its stride; the choices that follow from them."""
-    from vid2depth.data.prepare import PrepareSettings, default_workers
+    from vid2depth.choices import default_workers
+    from vid2depth.data.prepare import PrepareSettings
     from vid2depth.data.video import prepare_video
 
     if earlier is not None:

@@ -6,6 +6,8 @@ import argparse
 import os
 import re
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,6 +37,17 @@ def test_every_flag_has_help_that_shows_its_default():
         if not text or not says_default:
             missing.append(f"{' '.join(command)} {action.option_strings[0]}: {text!r}")
     assert not missing, missing
+
+
+def test_the_parser_is_built_without_the_heavy_libraries():
+    """`vid2depth --help`, `--version` and a bad flag answer at once: building every command's
+    parser imports none of torch, the renderer's scipy, matplotlib or the video decoder (those
+    took 5-9 s on 2 cores of an AMD EPYC Zen 3 before their names moved to vid2depth.choices)."""
+    heavy = ("torch", "scipy", "matplotlib", "av", "onnx", "onnxruntime")
+    code = ("import sys; from vid2depth.cli import build_parser; build_parser(); "
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]", done.stdout
 
 
 def test_demo_help_states_the_measured_duration(capsys):

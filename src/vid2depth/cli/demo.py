@@ -9,7 +9,7 @@ from vid2depth.cli import add_precision_flag
 
 
 def register(subparsers) -> None:
-    from vid2depth.demo.pipeline import DemoSettings, add_world_arguments
+    from vid2depth.demo.settings import DemoSettings, add_world_arguments
 
     defaults = DemoSettings()
     parser = subparsers.add_parser(
@@ -55,7 +55,8 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vid2depth.demo.pipeline import DemoSettings, run_demo, world_settings
+    from vid2depth.demo.pipeline import run_demo
+    from vid2depth.demo.settings import DemoSettings, world_settings
     from vid2depth.fileio import check_writable
 
     check_writable(args.out, "--out")

@@ -7,12 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vid2depth.choices import DEFAULT_BATCH_SIZE, DEFAULT_CAPS, DEFAULT_SEQUENCES
 from vid2depth.cli import add_precision_flag
-from vid2depth.eval.depth import DEFAULT_CAPS, format_depth_table, format_region_table, write_json
-from vid2depth.eval.infer import DEFAULT_BATCH_SIZE
-from vid2depth.data.kitti_odometry import parse_sequences
-from vid2depth.eval.kitti_odometry import DEFAULT_SEQUENCES
-from vid2depth.eval.pose import format_ate
 
 PREDICTION_KINDS = ("depth", "disp")
 
@@ -74,6 +70,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _sequences(text: str) -> tuple[str, ...]:
+    from vid2depth.data.kitti_odometry import parse_sequences
+
     try:
         return parse_sequences(text)
     except ValueError as error:
@@ -110,6 +108,7 @@ def _load_predictions(path: str, kind: str) -> np.ndarray:
 
 def run_depth(args: argparse.Namespace) -> int:
     from vid2depth.eval import evaluate as ev
+    from vid2depth.eval.depth import format_depth_table, format_region_table, write_json
 
     _check_json(args)
     if args.kitti_root is not None:
@@ -148,6 +147,8 @@ def run_depth(args: argparse.Namespace) -> int:
 
 def run_pose(args: argparse.Namespace) -> int:
     from vid2depth.eval import evaluate as ev
+    from vid2depth.eval.depth import write_json
+    from vid2depth.eval.pose import format_ate
 
     _check_json(args)
     _, pose_net, config = _load(args)

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 
-from vid2depth.eval.export import export_onnx, synthetic_calibration_frames
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -31,6 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vid2depth.eval.export import export_onnx, synthetic_calibration_frames
     from vid2depth.eval.infer import images_to_tensor, load_frames
     from vid2depth.fileio import check_writable
     from vid2depth.training.checkpoint import load_models

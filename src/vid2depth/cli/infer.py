@@ -6,8 +6,7 @@ import argparse
 import sys
 
 from vid2depth.cli import add_precision_flag, intrinsics_arg
-from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
-from vid2depth.eval.infer import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, INFER_SHAPES, infer_to_files
+from vid2depth.choices import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, IMAGE_SUFFIXES, INFER_SHAPES, VIDEO_SUFFIXES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -69,7 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vid2depth.eval.infer import checkpoint_intrinsics, model_device
+    from vid2depth.eval.infer import checkpoint_intrinsics, infer_to_files, model_device
     from vid2depth.fileio import check_writable
     from vid2depth.precision import for_inference
     from vid2depth.training.checkpoint import load_checkpoint, models_from_state

@@ -21,7 +21,7 @@ def _every_or_auto(text: str) -> int | str:
 
 
 def _common(parser: argparse.ArgumentParser, every_default: int, every_auto: bool = False) -> None:
-    from vid2depth.data.prepare import default_workers
+    from vid2depth.choices import default_workers
 
     parser.add_argument("--input", required=True, type=Path, help="dataset root, video file or folder")
     parser.add_argument("--out", "--output", dest="out", required=True, type=Path,

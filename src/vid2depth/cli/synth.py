@@ -7,8 +7,7 @@ import json
 from pathlib import Path
 
 from vid2depth.cli import warn_frame_size
-from vid2depth.data.synthetic import MOTION_KINDS, SCENE_KINDS, SynthSettings, generate_dataset
-from vid2depth.data.synthetic.family import FAMILIES, FamilySettings, family_settings, generate_family_dataset
+from vid2depth.choices import FAMILIES, MOTION_KINDS, SCENE_KINDS
 
 DEMO_WORLD_FLAGS: dict[str, str] = {
     "kind": "--kind", "motion": "--motion", "hfov": "--hfov", "camera_height": "--camera-height",
@@ -68,6 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vid2depth.data.synthetic import SynthSettings, generate_dataset
+    from vid2depth.data.synthetic.family import FamilySettings, family_settings, generate_family_dataset
     from vid2depth.fileio import check_writable
 
     check_writable(args.out, "--out")

@@ -20,7 +20,6 @@ pass over the full frame. Both steps map output pixel centres to input ones as
 from __future__ import annotations
 
 import multiprocessing
-import os
 import shutil
 import signal
 import sys
@@ -39,6 +38,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from vid2depth.choices import default_workers
 from vid2depth.data.format import (
     ExampleRef,
     example_is_complete,
@@ -54,10 +54,6 @@ CROP_MODES: tuple[str, ...] = ("none", "three")
 RESIZE_REDUCING_GAP = 1.0
 """PIL's `reducing_gap`: box-reduce by the integer part of the factor before the bilinear pass."""
 THREE_CROP_NAMES: tuple[str, ...] = ("upper", "middle", "lower")
-
-
-def default_workers() -> int:
-    return max(1, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)

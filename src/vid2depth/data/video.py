@@ -29,6 +29,7 @@ from pathlib import Path
 
 import av
 
+from vid2depth.choices import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG
 from vid2depth.data.prepare import (
     CameraSpec,
@@ -43,8 +44,6 @@ from vid2depth.data.prepare import (
     subsample,
 )
 
-VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".3gp", ".ts")
-IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 DEFAULT_STATIC_THRESHOLD = 0.01
 """Mean absolute frame difference (in [0, 1]) below which a frame counts as static."""
 

@@ -11,11 +11,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from vid2depth.choices import DEFAULT_CAPS
 from vid2depth.eval.metrics import METRIC_NAMES, MIN_DEPTH, average_metrics, compute_depth_metrics
 from vid2depth.fileio import atomic_write
 
-DEFAULT_CAPS: tuple[float, ...] = (80.0, 50.0)
-"""The two depth caps of the field's tables, in metres."""
 
 TABLE_HEADER = "| Method | Cap | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | δ<1.25² | δ<1.25³ |"
 

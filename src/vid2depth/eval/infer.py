@@ -23,6 +23,7 @@ from PIL import Image
 from torch import nn
 from tqdm import tqdm
 
+from vid2depth.choices import DEFAULT_BATCH_SIZE, DEFAULT_HFOV_DEG, INFER_SHAPES
 from vid2depth.data.format import write_kitti_poses
 from vid2depth.data.prepare import View, fit_frame, make_views
 from vid2depth.data.video import IMAGE_SUFFIXES, VIDEO_SUFFIXES
@@ -38,23 +39,11 @@ from vid2depth.geometry.camera import (
 )
 from vid2depth.models import disp_to_depth
 
-DEFAULT_BATCH_SIZE = 8
-DEFAULT_HFOV_DEG = 50.9
-"""Horizontal field of view assumed for point clouds when neither the user nor the checkpoint
-gives intrinsics: the phone camera of the paper's bike videos (principal point at the centre)."""
 OUTPUT_PATTERNS: tuple[str, ...] = (
     "depth", "depth.mp4", "trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.png", "cloud_*.ply", "cloud.ply",
     "summary.json",
 )
 """Everything `infer_to_files` may write into its output folder."""
-INFER_SHAPES: tuple[str, ...] = ("native", "crops", "squash")
-"""How a frame meets networks trained on frames of another size (`output_size`): "native", the
-whole frame resized to the training's pixel scale at its own aspect (`native_size`); "crops", the
-full-width crops at the training aspect that ``prepare --crops three`` trains on, each resized to
-the training size, their depths merged into one map at the native size (`merge_crop_depths`);
-"squash", the whole frame resized to the training size whatever its aspect (before there was a
-choice, the only one: a 1280x720 frame for a 64x208 model is compressed 1.8 times vertically,
-unlike any frame the networks trained on)."""
 SIZE_MULTIPLE = 8
 """Native sizes are multiples of this: the depth network's four disparity heads (1/1 to 1/8 of
 the input) then have exactly the input's size halved, as at any training size the default

@@ -18,8 +18,6 @@ from tqdm import tqdm
 from vid2depth.eval.infer import IMAGE_SUFFIXES, read_image, resize_frames
 from vid2depth.data.format import read_kitti_poses as read_poses
 
-DEFAULT_SEQUENCES: tuple[str, ...] = ("09", "10")
-"""The two test sequences of the paper's Table 2 (SfMLearner's split)."""
 
 
 def load_odometry_sequence(

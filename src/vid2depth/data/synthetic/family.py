@@ -51,10 +51,9 @@ from vid2depth.data.synthetic.imaging import (
 from vid2depth.data.synthetic.render import Renderer
 from vid2depth.data.synthetic.scene import make_traffic
 from vid2depth.data.synthetic.streets import make_family_street
+from vid2depth.choices import FAMILIES
 from vid2depth.data.synthetic.trajectory import smooth_noise
 
-FAMILIES: tuple[str, ...] = ("eval",)
-"""The world families; "eval" is the one no recipe may be tuned on."""
 FAMILY_FPS = 10.0
 """Frame rate of every family world (KITTI's), frames per second."""
 WORLD_FILE = "world.json"

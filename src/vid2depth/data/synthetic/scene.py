@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from vid2depth.data.synthetic.roads import RoadNetwork
+from vid2depth.choices import SCENE_KINDS
 from vid2depth.data.synthetic.textures import ValueNoise
 
-SCENE_KINDS: tuple[str, ...] = ("street", "park")
 
 
 class ShapeType(enum.IntEnum):

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from vid2depth.choices import MOTION_KINDS
 from vid2depth.data.synthetic.scene import Route
 
-MOTION_KINDS: tuple[str, ...] = ("drive", "handheld", "bike")
 
 
 @dataclass(frozen=True)
