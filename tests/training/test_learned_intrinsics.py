@@ -12,7 +12,7 @@ import pytest
 import torch
 from PIL import Image
 
-import vid2depth.cli.infer as infer_cli
+import vid2depth.eval.infer as infer_module
 from vid2depth.cli import main
 from vid2depth.config import UNKNOWN_CAMERA_HFOV_DEG, LossConfig
 from vid2depth.data.synthetic.render import Renderer
@@ -308,7 +308,7 @@ def test_a_run_reports_its_learned_camera(corridor_root: Path, tmp_path: Path, c
         passed.update(kwargs)
         raise ValueError("captured")  # the arguments are all this test needs
 
-    monkeypatch.setattr(infer_cli, "infer_to_files", capture)
+    monkeypatch.setattr(infer_module, "infer_to_files", capture)  # `vid2depth infer` imports it when it runs
     image = tmp_path / "frame.png"
     Image.fromarray(np.zeros((HEIGHT, WIDTH, 3), np.uint8)).save(image)
     assert main(["infer", str(image), "--checkpoint", str(result.last_checkpoint), "--out", str(tmp_path / "i"),
