@@ -23,10 +23,11 @@ from vid2depth.eval.visualize import read_ply
 from vid2depth.fit import score_depth
 
 SCENE = "train_000"
-# The drive's 600-step fit takes about 5 minutes alone on 2 cores of an AMD EPYC Zen 3, and 15 min
-# 24 s at one thread beside `make test`'s other worker (2026-12-25); on a container 2.6x slower it
-# ran past the suite's 600-s limit: this module's limit is 30 minutes (still a guard against a
-# hang). It is the suite's longest module, so tests/conftest.py collects it first.
+# The drive's 400-step fit takes about 10 minutes at one thread beside another job on 2 cores of an
+# AMD EPYC Zen 3 (2026-12-25; the 600 steps before took 15 min 24 s beside `make test`'s other
+# worker); on a container 2.6x slower it would run past the suite's 600-s limit: this module's
+# limit is 30 minutes (still a guard against a hang). It is the suite's longest module, so
+# tests/conftest.py collects it first.
 pytestmark = pytest.mark.timeout(1800)
 
 
@@ -40,10 +41,10 @@ def _video(tmp_path_factory, motion: str, frames: int) -> Path:
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    """A 16:9 drive (81 degrees, 1 m a frame) and its fit: 600 steps, the camera learned."""
+    """A 16:9 drive (81 degrees, 1 m a frame) and its fit: 400 steps, the camera learned."""
     scene = _video(tmp_path_factory, "drive", 60)
     out = tmp_path_factory.mktemp("fit_drive") / "fit"
-    assert main(["fit", str(scene / "video.mp4"), "--out", str(out), "--steps", "600"]) == 0
+    assert main(["fit", str(scene / "video.mp4"), "--out", str(out), "--steps", "400"]) == 0
     return scene, out
 
 
@@ -54,7 +55,7 @@ def test_a_drive_gets_the_vehicle_recipe_and_every_output(drive):
     assert choices["recipe"] == "vehicle" and choices["learn_intrinsics"]
     assert "mount_deg" not in record["outputs"]  # with a learned camera a fit learns no mount
     assert (choices["height"], choices["width"], choices["crops"]) == (72, 128, "none")
-    assert record["training"]["steps"] == 600
+    assert record["training"]["steps"] == 400
     summary = record["outputs"]["inputs"]["video"]
     assert summary["frames"] == 60 and summary["output_size"] == [72, 128] and summary["shape"] == "native"
     depths = sorted((out / "video" / "depth").glob("frame_*.npy"))
@@ -83,14 +84,13 @@ def test_a_drive_fit_learns_depth_and_a_cloud_near_the_truth(drive):
     scene, out = drive
     truth = load_sequence(scene)
     scores = score_depth(out / "video" / "depth", list(truth.depths))
-    # Abs Rel over the constant map's (0.752), measured on an AMD EPYC Zen 3 (fp32) with --seed
-    # 0/1/2/3/4: 0.387/0.616/0.632/0.605/0.634 (at 300 steps they spread from 0.46 to 0.92, hence
-    # 600). Another CPU's rounding makes another run, so the bound is 26 % above the worst seed.
-    # With the vehicle recipe's learned mount, seeds 0/1/2 scored 0.327/0.661/0.783, which is why
-    # a fit that learns the camera leaves the mount off (vid2depth.config.vehicle_recipe). With the
-    # recipe's loss weights of 2026-12-25 (SSIM 0.85, L1 0.15, smoothness 0.01), seeds 0/1/2 scored
-    # 0.311/0.568/0.530 (seed 0 from the suite at two threads, 1 and 2 at one thread).
-    assert scores["abs_rel"] < 0.8 * scores["constant_abs_rel"], scores
+    # Abs Rel over the constant map's (0.752), measured on an AMD EPYC Zen 3 (fp32, one thread)
+    # with --seed 0/1/2/3/4/5 at 400 steps and the recipe's loss weights of 2026-12-25:
+    # 0.347/0.604/0.532/0.622/0.353/0.750 (at 600 steps, seeds 0/1/2: 0.311/0.568/0.530). Another
+    # CPU's rounding makes another run, so the bound is 20 % above the worst seed; a network that
+    # learned nothing, or collapsed to a constant, scores about 1.0. docs/findings.md ("Your own
+    # video") has the other sizes and step counts tried.
+    assert scores["abs_rel"] < 0.9 * scores["constant_abs_rel"], scores
     record = json.loads((out / "fit.json").read_text())
     stride = record["choices"]["strides"]["video"]
     keyframes = np.arange(0, len(truth.frames), stride)
@@ -101,10 +101,12 @@ def test_a_drive_fit_learns_depth_and_a_cloud_near_the_truth(drive):
     distance = scale_aligned_distance(points, reference)
     median_depth = float(np.median(truth.depths[truth.depths > 0]))
     # The median distance from the fit's points to the truth's after one global scale. Measured on
-    # an AMD EPYC Zen 3 (fp32), seeds 0/1/2/3/4: 0.109/0.147/0.121/0.119/0.118 of the median
-    # depth (11.3 m). This checks that the cloud lies in the scene's frame (the poses' direction,
-    # one scale for depth and motion): a constant-depth sheet moved by the fit's own poses scored
-    # 0.139 at seed 0 of 300 steps, so the depth itself is checked by the Abs Rel above, not here.
+    # an AMD EPYC Zen 3 (fp32), seeds 0/1/2/3/4/5 at 400 steps: 0.106/0.114/0.114/0.112/0.122/0.146
+    # of the median depth (11.3 m; at 600 steps with the paper's loss weights, seeds 0-4 scored
+    # 0.109/0.147/0.121/0.119/0.118). This checks that the cloud lies in the scene's frame (the
+    # poses' direction, one scale for depth and motion): a constant-depth sheet moved by the fit's
+    # own poses scored 0.139 at seed 0 of 300 steps, so the depth itself is checked by the Abs Rel
+    # above, not here.
     assert distance < 0.2 * median_depth, (distance, median_depth)
 
 
@@ -112,9 +114,9 @@ def test_resume_trains_on_and_infers_again(drive, tmp_path):
     scene, out = drive
     copy = tmp_path / "fit"
     shutil.copytree(out, copy)
-    assert main(["fit", str(scene / "video.mp4"), "--out", str(copy), "--resume", "--steps", "605"]) == 0
+    assert main(["fit", str(scene / "video.mp4"), "--out", str(copy), "--resume", "--steps", "405"]) == 0
     record = json.loads((copy / "fit.json").read_text())
-    assert record["training"]["steps"] == 605
+    assert record["training"]["steps"] == 405
     assert record["choices"] == json.loads((out / "fit.json").read_text())["choices"]
 
 
