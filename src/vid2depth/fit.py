@@ -53,7 +53,9 @@ the paper config's 0.93x and 1.40 +- 0.48x; trained on a test world's own drives
 with the paper's loss weights, the recipe's until 2026-12-25), its ego-motion scored 1.38 +- 0.44x,
 and 3.18 +- 0.55x without its mount (as a fit that learns the camera runs it), against 7.19x for
 the paper's config (seed 0) (docs/transfer.md, "Figures"); on a synthetic drive its fit learns
-depth (README)."""
+depth (README). It has no moving-objects losses: on the family's static worlds they cost it 12 % of
+its depth (0.85x against 0.76x, three seeds), with three vehicles a scene they gained 8 %
+(docs/transfer.md, "Without traffic")."""
 CPU_FRAME_PIXELS = 64 * 208
 """Training pixels per frame on a CPU: the demo's 64x208, which its recipes were measured at."""
 GPU_FRAME_PIXELS = 128 * 416
