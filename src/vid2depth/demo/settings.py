@@ -60,7 +60,10 @@ class DemoSettings:
     """Frame width; None picks 208 on CPU and 416 on a GPU."""
     width_mult: float | None = None
     """Depth-network width multiplier; None picks 0.25 on CPU and 1.0 (the paper's) on a GPU. The
-    pose network stays at full width: it costs under 1% of a step."""
+    pose network stays at full width: its forward pass is 5 % of a step here (0.025 of 0.547 s for
+    the paper's network at 64x208, fp32, 2 threads of an AMD EPYC Zen 3,
+    `benchmarks/bench_train_step.py --settings demo`; the vehicle recipe's affine-flow input adds to
+    it)."""
     lr: float = 1e-3
     """Adam learning rate: five times the paper's 2e-4, because the demo trains for minutes, not
     20 epochs of KITTI (measured: at 2e-4 a 6-minute CPU run does not get past the constant)."""
